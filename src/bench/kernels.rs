@@ -1,0 +1,405 @@
+//! `ivmp bench kernels`: the adapter's roofline (FMA GFLOP/s, copy GB/s), then every kernel
+//! family at the shapes the models use: median ms, GFLOP/s, GB/s and fraction of the FMA peak.
+
+use serde::Serialize;
+
+use crate::error::Result;
+use crate::gpu::{BuildOptions, DType, Gpu, Graph, GraphBuilder};
+use crate::ops::conv2d::{Conv2d, Tile};
+use crate::ops::gemm::{self, GemmVariant};
+use crate::ops::preprocess::{self, Crop, PreprocessParams};
+use crate::ops::resample::Resample;
+use crate::ops::se::{self, SeWeights};
+use crate::ops::softmax::{self, SoftmaxParams};
+use crate::ops::{Act, View, roofline, warp};
+use crate::util::{Rng, median};
+
+#[derive(Clone, Debug, Serialize)]
+pub struct Roofline {
+    pub fma_gflops: f64,
+    pub copy_gbps: f64,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct KernelRow {
+    pub name: String,
+    pub shape: String,
+    pub median_ms: f64,
+    pub gflops: f64,
+    pub gbps: f64,
+    pub peak_fraction: f64,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct KernelReport {
+    pub adapter: String,
+    pub device_type: String,
+    pub lp_num_threads: Option<String>,
+    pub samples: usize,
+    pub roofline: Roofline,
+    pub kernels: Vec<KernelRow>,
+}
+
+struct Case {
+    name: String,
+    shape: String,
+    graph: Graph,
+    flops: f64,
+    bytes: f64,
+    reps: usize,
+}
+
+fn input_nhwc(g: &mut GraphBuilder, name: &str, s: [usize; 4]) -> Result<View> {
+    let t = g.input(name, &s, DType::F32)?;
+    View::of(g, t)
+}
+
+fn out_nhwc(g: &mut GraphBuilder, name: &str, s: [usize; 4]) -> Result<View> {
+    let t = g.transient(name, &s)?;
+    g.output(t);
+    View::of(g, t)
+}
+
+fn conv_case(
+    gpu: &Gpu,
+    name: &str,
+    conv: Conv2d,
+    n: usize,
+    h: usize,
+    w: usize,
+    tile: Option<Tile>,
+    rng: &mut Rng,
+) -> Result<Case> {
+    let mut g = GraphBuilder::for_gpu(gpu);
+    let x = input_nhwc(&mut g, "x", [n, h, w, conv.cin])?;
+    let (oh, ow) = conv.out_hw(h, w)?;
+    let y = out_nhwc(&mut g, "y", [n, oh, ow, conv.cout])?;
+    let wt = rng.vec(conv.weight_shape().iter().product(), -0.1, 0.1);
+    let b = rng.vec(conv.cout, -0.1, 0.1);
+    match tile {
+        None => {
+            conv.add(&mut g, name, x, &wt, &b, y, None)?;
+        }
+        Some(t) => {
+            let (wp, bp) = conv.repack(&wt, &b, t);
+            let wt = g.persistent("w", &[wp.len()], Some(&wp))?;
+            let bt = g.persistent("b", &[bp.len()], Some(&bp))?;
+            conv.add_packed(&mut g, name, x, wt, bt, y, None, t)?;
+        }
+    }
+    let graph = g.build(gpu, BuildOptions::default())?;
+    graph.write(x.t, &rng.vec(n * h * w * conv.cin, -1.0, 1.0))?;
+    let flops = 2.0 * conv.macs(n, h, w) as f64;
+    let bytes = 4.0 * (n * h * w * conv.cin + n * oh * ow * conv.cout) as f64;
+    let reps = ((2e8 / flops).ceil() as usize).clamp(1, 64);
+    Ok(Case {
+        name: name.into(),
+        shape: format!(
+            "{n}x{h}x{w}x{} -> {} k{} s{} g{}",
+            conv.cin, conv.cout, conv.kh, conv.stride, conv.groups
+        ),
+        graph,
+        flops,
+        bytes,
+        reps,
+    })
+}
+
+fn gemm_case(gpu: &Gpu, name: &str, variant: GemmVariant, rng: &mut Rng) -> Result<Case> {
+    let (h, w, k, nout) = (64, 64, 160, 64);
+    let conv = Conv2d::new(k, nout, 1);
+    let mut g = GraphBuilder::for_gpu(gpu);
+    let x = input_nhwc(&mut g, "x", [1, h, w, k])?;
+    let y = out_nhwc(&mut g, "y", [1, h, w, nout])?;
+    let wt = rng.vec(k * nout, -0.1, 0.1);
+    let b = rng.vec(nout, -0.1, 0.1);
+    gemm::add(&conv, &mut g, name, x, &wt, &b, y, None, variant)?;
+    let graph = g.build(gpu, BuildOptions::default())?;
+    graph.write(x.t, &rng.vec(h * w * k, -1.0, 1.0))?;
+    let flops = 2.0 * (h * w * k * nout) as f64;
+    Ok(Case {
+        name: name.into(),
+        shape: format!("{}x{k} @ {k}x{nout}", h * w),
+        graph,
+        flops,
+        bytes: 4.0 * (h * w * (k + nout) + k * nout) as f64,
+        reps: 16,
+    })
+}
+
+fn simple_case(
+    gpu: &Gpu,
+    name: &str,
+    shape: String,
+    flops: f64,
+    bytes: f64,
+    build: impl FnOnce(&mut GraphBuilder) -> Result<Vec<(crate::gpu::TensorId, usize)>>,
+    rng: &mut Rng,
+) -> Result<Case> {
+    let mut g = GraphBuilder::for_gpu(gpu);
+    let inputs = build(&mut g)?;
+    let graph = g.build(gpu, BuildOptions::default())?;
+    for (t, len) in inputs {
+        if graph.tensors()[t.0].dtype == DType::U32 {
+            let words: Vec<u32> = (0..len).map(|_| rng.next_u64() as u32).collect();
+            graph.write_bytes(t, 0, bytemuck::cast_slice(&words))?;
+        } else {
+            graph.write(t, &rng.vec(len, -1.0, 1.0))?;
+        }
+    }
+    Ok(Case {
+        name: name.into(),
+        shape,
+        graph,
+        flops,
+        bytes,
+        reps: 8,
+    })
+}
+
+fn cases(gpu: &Gpu, rng: &mut Rng) -> Result<Vec<Case>> {
+    let mut v = Vec::new();
+    // The BEV fusion conv: 64x64 cells, 5 frames x 32 channels -> 64 (small config shape).
+    let c3 = Conv2d::new(160, 64, 3);
+    v.push(conv_case(gpu, "conv3x3", c3, 1, 64, 64, None, rng)?);
+    v.push(gemm_case(gpu, "gemm", GemmVariant::for_adapter(64, gpu.is_software()), rng)?);
+    // Per-variant tables: register tile sizes of the 3x3 conv and both GEMM kernels.
+    for (tp, tc4) in [(4, 1), (8, 2), (16, 2), (8, 4), (16, 4)] {
+        let t = Tile { tp, tc4, wg: 8 };
+        v.push(conv_case(
+            gpu,
+            &format!("conv3x3[{}px x {}ch]", tp, 4 * tc4),
+            c3,
+            1,
+            64,
+            64,
+            Some(t),
+            rng,
+        )?);
+    }
+    v.push(gemm_case(gpu, "gemm[workgroup 64x64]", GemmVariant::Workgroup, rng)?);
+    v.push(gemm_case(
+        gpu,
+        "gemm[register 16x16]",
+        GemmVariant::Register { tm: 16, tc4: 4 },
+        rng,
+    )?);
+    // Backbone shapes (small config: six 64x176 images, stride-2 stem, MBConv blocks).
+    v.push(conv_case(
+        gpu,
+        "conv3x3_s2_stem",
+        Conv2d::new(3, 16, 3).stride(2).act(Act::Silu),
+        6,
+        64,
+        176,
+        None,
+        rng,
+    )?);
+    v.push(conv_case(
+        gpu,
+        "dwconv3x3",
+        Conv2d::new(64, 64, 3).groups(64).act(Act::Silu),
+        6,
+        16,
+        44,
+        None,
+        rng,
+    )?);
+    v.push(conv_case(
+        gpu,
+        "conv3x3_dilated2",
+        Conv2d::new(160, 64, 3).dilation(2).act(Act::Relu),
+        1,
+        64,
+        64,
+        None,
+        rng,
+    )?);
+    {
+        let (n, h, w, c, hid) = (6, 16, 44, 64, 16);
+        let w1 = rng.vec(hid * c, -0.1, 0.1);
+        let b1 = rng.vec(hid, -0.1, 0.1);
+        let w2 = rng.vec(c * hid, -0.1, 0.1);
+        let b2 = rng.vec(c, -0.1, 0.1);
+        v.push(simple_case(
+            gpu,
+            "squeeze_excitation",
+            format!("{n}x{h}x{w}x{c}, hidden {hid}"),
+            (n * h * w * c * 2 + 4 * n * c * hid) as f64,
+            (8 * n * h * w * c) as f64,
+            |g| {
+                let x = input_nhwc(g, "x", [n, h, w, c])?;
+                let y = out_nhwc(g, "y", [n, h, w, c])?;
+                se::add(g, "se", x, hid, &SeWeights { w1: &w1, b1: &b1, w2: &w2, b2: &b2 }, y)?;
+                Ok(vec![(x.t, n * h * w * c)])
+            },
+            rng,
+        )?);
+    }
+    for (name, mode, h, w, c) in [
+        ("upsample2x", Resample::Up2x, 64, 64, 32),
+        ("downsample2x", Resample::Down2x, 128, 128, 8),
+    ] {
+        let (oh, ow) = mode.out_hw(h, w);
+        v.push(simple_case(
+            gpu,
+            name,
+            format!("{h}x{w}x{c} -> {oh}x{ow}x{c}"),
+            (oh * ow * c * 8) as f64,
+            (4 * (h * w * c + oh * ow * c)) as f64,
+            |g| {
+                let x = input_nhwc(g, "x", [1, h, w, c])?;
+                let y = out_nhwc(g, "y", [1, oh, ow, c])?;
+                mode.add(g, name, x, y)?;
+                Ok(vec![(x.t, h * w * c)])
+            },
+            rng,
+        )?);
+    }
+    {
+        let (n, h, w, d) = (6, 8, 22, 41);
+        v.push(simple_case(
+            gpu,
+            "softmax_depth",
+            format!("{n}x{h}x{w} x {d} bins"),
+            (n * h * w * d * 4) as f64,
+            (8 * n * h * w * d) as f64,
+            |g| {
+                let x = input_nhwc(g, "x", [n, h, w, d + 64])?;
+                let y = out_nhwc(g, "y", [n, h, w, d + 64])?;
+                let xv = x.slice(0, d)?;
+                softmax::add(g, "softmax", x.t, y.t, SoftmaxParams::over_channels(xv))?;
+                Ok(vec![(x.t, n * h * w * (d + 64))])
+            },
+            rng,
+        )?);
+    }
+    {
+        let (sw, sh, dw, dh) = (1600, 900, 176, 64);
+        v.push(simple_case(
+            gpu,
+            "preprocess",
+            format!("6 x {sw}x{sh} RGB8 -> 6x{dh}x{dw}x3"),
+            (6 * dw * dh * 3 * 12) as f64,
+            (6 * (dw * dh * 16 + dw * dh * 12)) as f64,
+            |g| {
+                let img = g.input("images", &[6 * sw * sh], DType::U32)?;
+                let y = out_nhwc(g, "y", [6, dh, dw, 3])?;
+                for cam in 0..6 {
+                    let crop = Crop { x: 0.0, y: 0.0, w: sw as f32, h: sh as f32 };
+                    let p = PreprocessParams::new(sw, sh, cam * sw * sh, cam, crop, y);
+                    preprocess::add(g, &format!("pre{cam}"), img, p, y)?;
+                }
+                Ok(vec![(img, 6 * sw * sh)])
+            },
+            rng,
+        )?);
+    }
+    {
+        let (h, w, c) = (64, 64, 32);
+        let grid = warp::BevGrid { x_max: 32.0, y_max: 32.0, cell: 1.0, rows: h, cols: w };
+        let m = warp::warp_matrix(&grid, &warp::Se2 { x: 1.3, y: 0.2, yaw: 0.05 });
+        v.push(simple_case(
+            gpu,
+            "bev_warp",
+            format!("4 x {h}x{w}x{c}"),
+            (4 * h * w * c * 8) as f64,
+            (4 * 4 * h * w * c * 2) as f64,
+            |g| {
+                let x = input_nhwc(g, "x", [4, h, w, c])?;
+                let y = out_nhwc(g, "y", [4, h, w, c])?;
+                warp::add(g, "warp", x, y, m)?;
+                Ok(vec![(x.t, 4 * h * w * c)])
+            },
+            rng,
+        )?);
+    }
+    Ok(v)
+}
+
+/// Runs the whole kernel benchmark. `samples` FMA/kernel pairs per kernel (>= 10).
+pub fn run(gpu: &Gpu, samples: usize, mut progress: impl FnMut(&str)) -> Result<KernelReport> {
+    let samples = samples.max(10);
+    let mut rng = Rng::new(0x5eed);
+    let (mut fma, fma_flops) = roofline::fma_graph(gpu, 16384, 1024)?;
+    let (mut copy, copy_bytes) = roofline::copy_graph(gpu, 4 << 20)?;
+    copy.write(
+        copy.tensors().iter().position(|t| t.name == "copy.src").map(crate::gpu::TensorId).expect("src"),
+        &vec![1.0; 16 << 20],
+    )?;
+    progress("roofline");
+    let fma_ms = time_graph_pairs(&mut fma, 1, samples)?;
+    let copy_ms = crate::bench::time_graph(&mut copy, 1, samples)?;
+    let mut fma_all: Vec<f64> = fma_ms.iter().map(|ms| fma_flops / ms / 1e6).collect();
+    let copy_gbps = copy_bytes / median(&copy_ms) / 1e6;
+
+    let mut rows = Vec::new();
+    for mut case in cases(gpu, &mut rng)? {
+        progress(&case.name);
+        case.graph.run_repeated(1)?;
+        let mut ks = Vec::with_capacity(samples);
+        let mut fr = Vec::with_capacity(samples);
+        for _ in 0..samples {
+            let f = fma.run_repeated(1)?.as_secs_f64() * 1e3;
+            let k = case.graph.run_repeated(case.reps)?.as_secs_f64() * 1e3 / case.reps as f64;
+            let peak = fma_flops / f / 1e6;
+            fma_all.push(peak);
+            fr.push(case.flops / k / 1e6 / peak);
+            ks.push(k);
+        }
+        let ms = median(&ks);
+        rows.push(KernelRow {
+            name: case.name,
+            shape: case.shape,
+            median_ms: ms,
+            gflops: case.flops / ms / 1e6,
+            gbps: case.bytes / ms / 1e6,
+            peak_fraction: median(&fr),
+        });
+    }
+    let s = gpu.summary();
+    Ok(KernelReport {
+        adapter: s.name,
+        device_type: s.device_type,
+        lp_num_threads: s.lp_num_threads.value,
+        samples,
+        roofline: Roofline {
+            fma_gflops: median(&fma_all),
+            copy_gbps,
+        },
+        kernels: rows,
+    })
+}
+
+fn time_graph_pairs(g: &mut Graph, reps: usize, samples: usize) -> Result<Vec<f64>> {
+    crate::bench::time_graph(g, reps, samples)
+}
+
+/// Plain-text table of a report.
+pub fn table(r: &KernelReport) -> String {
+    let mut s = format!(
+        "adapter: {} ({}), LP_NUM_THREADS={}\nroofline: FMA {:.1} GFLOP/s, copy {:.2} GB/s (median of {} samples)\n\n",
+        r.adapter,
+        r.device_type,
+        r.lp_num_threads.as_deref().unwrap_or("-"),
+        r.roofline.fma_gflops,
+        r.roofline.copy_gbps,
+        r.samples
+    );
+    s += &format!(
+        "{:<26} {:<34} {:>9} {:>9} {:>8} {:>6}\n",
+        "kernel", "shape", "ms", "GFLOP/s", "GB/s", "peak"
+    );
+    for k in &r.kernels {
+        s += &format!(
+            "{:<26} {:<34} {:>9.3} {:>9.2} {:>8.2} {:>5.0}%\n",
+            k.name,
+            k.shape,
+            k.median_ms,
+            k.gflops,
+            k.gbps,
+            100.0 * k.peak_fraction
+        );
+    }
+    s
+}

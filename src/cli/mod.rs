@@ -1,0 +1,106 @@
+//! Command-line interface: `ivmp info`, `ivmp bench kernels`, `ivmp demo`.
+
+use anyhow::{Context, Result};
+use clap::{Parser, Subcommand};
+
+use crate::gpu::{Gpu, GpuOptions};
+
+#[derive(Parser)]
+#[command(name = "ivmp", version, about = "Interpretable vision-based motion planning on wgpu")]
+struct Cli {
+    /// Pick the adapter whose name contains this (case-insensitive); default IVMP_ADAPTER, else
+    /// the fastest kind available (discrete > integrated > CPU).
+    #[arg(long, global = true)]
+    adapter: Option<String>,
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Adapter, backend, limits and features in use.
+    Info {
+        #[arg(long)]
+        json: bool,
+    },
+    /// Benchmarks.
+    Bench {
+        #[command(subcommand)]
+        what: BenchCmd,
+    },
+    /// Drive a built-in scene with the shipped student and write pictures (not yet available).
+    Demo {
+        #[arg(long, default_value = "demo-out")]
+        out: std::path::PathBuf,
+    },
+}
+
+#[derive(Subcommand)]
+enum BenchCmd {
+    /// Roofline, then every kernel at the models' shapes.
+    Kernels {
+        #[arg(long)]
+        json: bool,
+        /// FMA/kernel sample pairs per kernel (>= 10).
+        #[arg(long, default_value_t = 15)]
+        samples: usize,
+    },
+}
+
+fn gpu(adapter: &Option<String>) -> Result<Gpu> {
+    Gpu::new(&GpuOptions {
+        adapter: adapter.clone(),
+    })
+    .context("opening the GPU")
+}
+
+pub fn main() -> Result<()> {
+    let cli = Cli::parse();
+    match cli.cmd {
+        Cmd::Info { json } => {
+            let g = gpu(&cli.adapter)?;
+            let s = g.summary();
+            if json {
+                println!("{}", serde_json::to_string_pretty(&serde_json::json!({ "adapter": s }))?);
+            } else {
+                println!("adapter:  {} ({}, {})", s.name, s.device_type, s.backend);
+                println!("driver:   {} {}", s.driver, s.driver_info);
+                println!(
+                    "LP_NUM_THREADS: {}{}",
+                    s.lp_num_threads.value.as_deref().unwrap_or("unset"),
+                    if s.lp_num_threads.set_by_ivmp { " (set by ivmp to the core count)" } else { "" }
+                );
+                println!("features: {}", s.features_in_use.join(", "));
+                println!(
+                    "limits:   storage binding {} MiB, buffer {} MiB, workgroup memory {} KiB, {} invocations/workgroup",
+                    s.max_storage_buffer_binding_size >> 20,
+                    s.max_buffer_size >> 20,
+                    s.max_compute_workgroup_storage_size >> 10,
+                    s.max_compute_invocations_per_workgroup
+                );
+            }
+        }
+        Cmd::Bench { what } => match what {
+            BenchCmd::Kernels { json, samples } => {
+                let g = gpu(&cli.adapter)?;
+                let r = crate::bench::kernels::run(&g, samples, |name| {
+                    if !json {
+                        eprintln!("  bench {name}");
+                    }
+                })?;
+                if json {
+                    println!("{}", serde_json::to_string_pretty(&r)?);
+                } else {
+                    print!("{}", crate::bench::kernels::table(&r));
+                }
+            }
+        },
+        Cmd::Demo { .. } => {
+            anyhow::bail!(
+                "`ivmp demo` is not available yet: it needs the trained model, the planner and \
+                 the synthetic world (open issues). `ivmp info` and `ivmp bench kernels` work."
+            );
+        }
+    }
+    Ok(())
+}

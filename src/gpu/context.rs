@@ -1,0 +1,349 @@
+//! Device selection and the shared GPU context: instance, adapter, device, queue, module and
+//! pipeline caches keyed by (kernel, override constants).
+
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex, Once};
+
+use crate::error::{Error, Result};
+use crate::gpu::kernels::{Family, Kernel};
+
+/// How to pick the adapter.
+#[derive(Clone, Debug, Default)]
+pub struct GpuOptions {
+    /// Case-insensitive substring of the adapter name; `IVMP_ADAPTER` when `None`.
+    pub adapter: Option<String>,
+}
+
+/// Where the lavapipe thread count came from (shown by `ivmp info`).
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct LpThreads {
+    pub value: Option<String>,
+    pub set_by_ivmp: bool,
+}
+
+static LP_ONCE: Once = Once::new();
+static LP_SET: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// lavapipe renders on one thread unless `LP_NUM_THREADS` is set (measured here: FMA throughput
+/// 25 -> 48 GFLOP/s with 2 threads on 2 cores). It reads the variable when the Vulkan instance
+/// is created, so this must run before the first instance.
+pub fn ensure_lp_threads() -> LpThreads {
+    LP_ONCE.call_once(|| {
+        if std::env::var_os("LP_NUM_THREADS").is_none() {
+            let n = std::thread::available_parallelism().map_or(1, |n| n.get());
+            // SAFETY: runs once, before any wgpu instance exists; the variable is read by the
+            // Vulkan driver only when an instance is created, which happens after this returns.
+            unsafe { std::env::set_var("LP_NUM_THREADS", n.to_string()) };
+            LP_SET.store(true, std::sync::atomic::Ordering::SeqCst);
+        }
+    });
+    LpThreads {
+        value: std::env::var("LP_NUM_THREADS").ok(),
+        set_by_ivmp: LP_SET.load(std::sync::atomic::Ordering::SeqCst),
+    }
+}
+
+#[derive(Clone, PartialEq, Eq, Hash)]
+struct PipelineKey {
+    kernel: Kernel,
+    constants: Vec<(&'static str, u64)>,
+}
+
+/// Summary of the adapter, as printed by `ivmp info`.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct AdapterSummary {
+    pub name: String,
+    pub backend: String,
+    pub device_type: String,
+    pub driver: String,
+    pub driver_info: String,
+    pub is_software: bool,
+    pub lp_num_threads: LpThreads,
+    pub features_in_use: Vec<String>,
+    pub max_storage_buffer_binding_size: u64,
+    pub max_buffer_size: u64,
+    pub max_compute_workgroup_storage_size: u32,
+    pub max_compute_invocations_per_workgroup: u32,
+    pub max_compute_workgroups_per_dimension: u32,
+    pub min_storage_buffer_offset_alignment: u32,
+    pub max_storage_buffers_per_shader_stage: u32,
+}
+
+/// The GPU context every graph is built on. Cheap to share by reference; `Sync`.
+pub struct Gpu {
+    pub adapter: wgpu::Adapter,
+    pub device: wgpu::Device,
+    pub queue: wgpu::Queue,
+    pub info: wgpu::AdapterInfo,
+    pub limits: wgpu::Limits,
+    pub features: wgpu::Features,
+    lp: LpThreads,
+    pub(crate) errors: crate::gpu::ErrorSink,
+    modules: Mutex<HashMap<Family, Arc<wgpu::ShaderModule>>>,
+    layouts: Mutex<HashMap<Kernel, Arc<(wgpu::BindGroupLayout, wgpu::PipelineLayout)>>>,
+    pipelines: Mutex<HashMap<PipelineKey, Arc<wgpu::ComputePipeline>>>,
+}
+
+fn device_type_rank(t: wgpu::DeviceType) -> u32 {
+    match t {
+        wgpu::DeviceType::DiscreteGpu => 0,
+        wgpu::DeviceType::IntegratedGpu => 1,
+        wgpu::DeviceType::VirtualGpu => 2,
+        wgpu::DeviceType::Other => 3,
+        wgpu::DeviceType::Cpu => 4,
+    }
+}
+
+/// Features used when the adapter offers them; every one has a fallback path.
+const OPTIONAL_FEATURES: [wgpu::Features; 2] = [
+    wgpu::Features::TIMESTAMP_QUERY,
+    wgpu::Features::SHADER_FLOAT32_ATOMIC,
+];
+
+impl Gpu {
+    /// Picks an adapter (discrete > integrated > virtual > other > CPU, or by name) and opens it.
+    pub fn new(opts: &GpuOptions) -> Result<Gpu> {
+        let lp = ensure_lp_threads();
+        let instance =
+            wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
+        let adapters = pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all()));
+        if adapters.is_empty() {
+            return Err(Error::NoAdapter {
+                hint: " (wgpu enumerated none on Vulkan/Metal/DX12)".into(),
+            });
+        }
+        let wanted = opts
+            .adapter
+            .clone()
+            .or_else(|| std::env::var("IVMP_ADAPTER").ok())
+            .filter(|s| !s.is_empty());
+        let mut candidates: Vec<wgpu::Adapter> = adapters;
+        if let Some(w) = &wanted {
+            let names: Vec<String> = candidates.iter().map(|a| a.get_info().name).collect();
+            let wl = w.to_lowercase();
+            candidates.retain(|a| a.get_info().name.to_lowercase().contains(&wl));
+            if candidates.is_empty() {
+                return Err(Error::AdapterNotFound {
+                    wanted: w.clone(),
+                    available: names.join(", "),
+                });
+            }
+        }
+        candidates.sort_by_key(|a| device_type_rank(a.get_info().device_type));
+        let adapter = candidates.remove(0);
+        let info = adapter.get_info();
+        let alimits = adapter.limits();
+        let afeatures = adapter.features();
+
+        // Defaults are WebGPU's (128 MiB binding, 16 KiB workgroup memory): ask for what the
+        // adapter really has so large BEV tensors and GEMM tiles fit.
+        let mut limits = wgpu::Limits::default();
+        limits.max_storage_buffer_binding_size = alimits.max_storage_buffer_binding_size;
+        limits.max_buffer_size = alimits.max_buffer_size;
+        limits.max_compute_workgroup_storage_size = alimits.max_compute_workgroup_storage_size;
+        limits.max_compute_invocations_per_workgroup =
+            alimits.max_compute_invocations_per_workgroup;
+        limits.max_compute_workgroup_size_x = alimits.max_compute_workgroup_size_x;
+        limits.max_compute_workgroup_size_y = alimits.max_compute_workgroup_size_y;
+        limits.max_compute_workgroup_size_z = alimits.max_compute_workgroup_size_z;
+        limits.max_storage_buffers_per_shader_stage = alimits
+            .max_storage_buffers_per_shader_stage
+            .min(16)
+            .max(limits.max_storage_buffers_per_shader_stage);
+        limits.max_bind_groups = limits.max_bind_groups.min(alimits.max_bind_groups);
+
+        let mut features = wgpu::Features::empty();
+        for f in OPTIONAL_FEATURES {
+            if afeatures.contains(f) {
+                features |= f;
+            }
+        }
+        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("ivmp device"),
+            required_features: features,
+            required_limits: limits.clone(),
+            experimental_features: wgpu::ExperimentalFeatures::disabled(),
+            memory_hints: wgpu::MemoryHints::Performance,
+            trace: wgpu::Trace::Off,
+        }))
+        .map_err(|e| Error::Device {
+            adapter: info.name.clone(),
+            reason: e.to_string(),
+        })?;
+        let errors = crate::gpu::ErrorSink::default();
+        let sink = errors.clone();
+        device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| sink.push(e.to_string())));
+        let sink = errors.clone();
+        device.set_device_lost_callback(move |reason, msg| {
+            sink.push(format!("device lost ({reason:?}): {msg}"))
+        });
+        Ok(Gpu {
+            errors,
+            adapter,
+            device,
+            queue,
+            info,
+            limits,
+            features,
+            lp,
+            modules: Mutex::new(HashMap::new()),
+            layouts: Mutex::new(HashMap::new()),
+            pipelines: Mutex::new(HashMap::new()),
+        })
+    }
+
+    /// True for CPU adapters (lavapipe, WARP, SwiftShader): they want register tiles, not
+    /// workgroup-memory tiles (measured, see shared notes).
+    pub fn is_software(&self) -> bool {
+        self.info.device_type == wgpu::DeviceType::Cpu
+    }
+
+    pub fn has_timestamps(&self) -> bool {
+        self.features.contains(wgpu::Features::TIMESTAMP_QUERY)
+    }
+
+    pub fn has_f32_atomics(&self) -> bool {
+        self.features.contains(wgpu::Features::SHADER_FLOAT32_ATOMIC)
+    }
+
+    pub fn summary(&self) -> AdapterSummary {
+        let l = &self.limits;
+        AdapterSummary {
+            name: self.info.name.clone(),
+            backend: format!("{:?}", self.info.backend),
+            device_type: format!("{:?}", self.info.device_type),
+            driver: self.info.driver.clone(),
+            driver_info: self.info.driver_info.clone(),
+            is_software: self.is_software(),
+            lp_num_threads: self.lp.clone(),
+            features_in_use: self
+                .features
+                .iter_names()
+                .map(|(n, _)| n.to_string())
+                .collect(),
+            max_storage_buffer_binding_size: l.max_storage_buffer_binding_size as u64,
+            max_buffer_size: l.max_buffer_size,
+            max_compute_workgroup_storage_size: l.max_compute_workgroup_storage_size,
+            max_compute_invocations_per_workgroup: l.max_compute_invocations_per_workgroup,
+            max_compute_workgroups_per_dimension: l.max_compute_workgroups_per_dimension,
+            min_storage_buffer_offset_alignment: l.min_storage_buffer_offset_alignment,
+            max_storage_buffers_per_shader_stage: l.max_storage_buffers_per_shader_stage,
+        }
+    }
+
+    fn module(&self, family: Family) -> Result<Arc<wgpu::ShaderModule>> {
+        let mut m = self.modules.lock().expect("module cache poisoned");
+        if let Some(s) = m.get(&family) {
+            return Ok(s.clone());
+        }
+        let src = family.source();
+        let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let module = self
+            .device
+            .create_shader_module(wgpu::ShaderModuleDescriptor {
+                label: Some(family.name()),
+                source: wgpu::ShaderSource::Wgsl(src.into()),
+            });
+        if let Some(e) = pollster::block_on(scope.pop()) {
+            return Err(Error::gpu(format!("shader {}.wgsl", family.name()), e));
+        }
+        let module = Arc::new(module);
+        m.insert(family, module.clone());
+        Ok(module)
+    }
+
+    /// Bind group layout of a kernel: binding 0 = uniform params, 1..=n read-write storage.
+    /// All storage is read-write because aliased tensors share arena buffers and wgpu forbids a
+    /// buffer bound read-only and read-write in one dispatch.
+    pub fn layout(&self, kernel: Kernel) -> Arc<(wgpu::BindGroupLayout, wgpu::PipelineLayout)> {
+        let mut m = self.layouts.lock().expect("layout cache poisoned");
+        if let Some(l) = m.get(&kernel) {
+            return l.clone();
+        }
+        let mut entries = vec![wgpu::BindGroupLayoutEntry {
+            binding: 0,
+            visibility: wgpu::ShaderStages::COMPUTE,
+            ty: wgpu::BindingType::Buffer {
+                ty: wgpu::BufferBindingType::Uniform,
+                has_dynamic_offset: false,
+                min_binding_size: None,
+            },
+            count: None,
+        }];
+        for i in 0..kernel.storage_bindings() {
+            entries.push(wgpu::BindGroupLayoutEntry {
+                binding: 1 + i as u32,
+                visibility: wgpu::ShaderStages::COMPUTE,
+                ty: wgpu::BindingType::Buffer {
+                    ty: wgpu::BufferBindingType::Storage { read_only: false },
+                    has_dynamic_offset: false,
+                    min_binding_size: None,
+                },
+                count: None,
+            });
+        }
+        let bgl = self
+            .device
+            .create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+                label: Some(kernel.entry()),
+                entries: &entries,
+            });
+        let pl = self
+            .device
+            .create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+                label: Some(kernel.entry()),
+                bind_group_layouts: &[Some(&bgl)],
+                immediate_size: 0,
+            });
+        let l = Arc::new((bgl, pl));
+        m.insert(kernel, l.clone());
+        l
+    }
+
+    /// The compute pipeline of `kernel` specialised by WGSL `override` constants; compiled once
+    /// per (kernel, constants) and cached for the life of the context.
+    pub fn pipeline(
+        &self,
+        kernel: Kernel,
+        constants: &[(&'static str, f64)],
+    ) -> Result<Arc<wgpu::ComputePipeline>> {
+        let key = PipelineKey {
+            kernel,
+            constants: constants.iter().map(|(k, v)| (*k, v.to_bits())).collect(),
+        };
+        if let Some(p) = self.pipelines.lock().expect("pipeline cache poisoned").get(&key) {
+            return Ok(p.clone());
+        }
+        let module = self.module(kernel.family())?;
+        let layout = self.layout(kernel);
+        let label = format!("{} {:?}", kernel.entry(), constants);
+        let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let p = self
+            .device
+            .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                label: Some(&label),
+                layout: Some(&layout.1),
+                module: &module,
+                entry_point: Some(kernel.entry()),
+                compilation_options: wgpu::PipelineCompilationOptions {
+                    constants,
+                    zero_initialize_workgroup_memory: false,
+                },
+                cache: None,
+            });
+        if let Some(e) = pollster::block_on(scope.pop()) {
+            return Err(Error::gpu(format!("pipeline {label}"), e));
+        }
+        let p = Arc::new(p);
+        self.pipelines
+            .lock()
+            .expect("pipeline cache poisoned")
+            .insert(key, p.clone());
+        Ok(p)
+    }
+
+    /// Number of distinct compiled pipelines (tests check that graphs share them).
+    pub fn pipeline_count(&self) -> usize {
+        self.pipelines.lock().expect("pipeline cache poisoned").len()
+    }
+}

@@ -1,0 +1,926 @@
+//! The frame graph: tensors (shape, dtype, kind), nodes (kernel, override constants, params,
+//! bound tensors, workgroups), liveness-based placement of transient tensors in a few arena
+//! buffers, and the per-frame replay (write inputs -> one encoder -> one submit -> one readback).
+
+use std::collections::HashMap;
+use std::num::NonZeroU64;
+use std::sync::Arc;
+
+use crate::error::{Error, Result};
+use crate::gpu::Gpu;
+use crate::gpu::kernels::Kernel;
+use crate::gpu::params::GpuParams;
+
+/// Handle of a tensor in one graph.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct TensorId(pub usize);
+
+/// Handle of a node in one graph.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct NodeId(pub usize);
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DType {
+    F32,
+    U32,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum TensorKind {
+    /// Written by the host before each frame; lives from the first node.
+    Input,
+    /// Produced and consumed inside the frame; aliased with other dead transients.
+    Transient,
+    /// Weights, ring buffers, indices: own memory, kept across frames.
+    Persistent,
+}
+
+#[derive(Clone, Debug)]
+pub struct TensorInfo {
+    pub name: String,
+    pub shape: Vec<usize>,
+    pub dtype: DType,
+    pub kind: TensorKind,
+}
+
+impl TensorInfo {
+    pub fn len(&self) -> usize {
+        self.shape.iter().product()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    pub fn bytes(&self) -> u64 {
+        (self.len() * 4) as u64
+    }
+}
+
+/// One dispatch.
+#[derive(Clone, Debug)]
+pub struct NodeDesc {
+    pub name: String,
+    pub kernel: Kernel,
+    pub constants: Vec<(&'static str, f64)>,
+    pub params: Vec<u8>,
+    /// Storage bindings 1..=n, in the kernel's order.
+    pub tensors: Vec<TensorId>,
+    pub workgroups: [u32; 3],
+}
+
+impl NodeDesc {
+    pub fn new<P: GpuParams>(
+        name: impl Into<String>,
+        kernel: Kernel,
+        params: &P,
+        tensors: Vec<TensorId>,
+        workgroups: [u32; 3],
+    ) -> Self {
+        NodeDesc {
+            name: name.into(),
+            kernel,
+            constants: Vec::new(),
+            params: bytemuck::bytes_of(params).to_vec(),
+            tensors,
+            workgroups,
+        }
+    }
+    pub fn with_constants(mut self, c: &[(&'static str, f64)]) -> Self {
+        self.constants = c.to_vec();
+        self
+    }
+}
+
+/// Collects tensors and nodes; `build` turns them into a replayable [`Graph`].
+#[derive(Default)]
+pub struct GraphBuilder {
+    tensors: Vec<TensorInfo>,
+    init: HashMap<usize, Vec<u8>>,
+    nodes: Vec<NodeDesc>,
+    outputs: Vec<TensorId>,
+    names: HashMap<String, TensorId>,
+    /// Tune kernels for a CPU adapter (register tiles) instead of a GPU (workgroup tiles).
+    pub software: bool,
+}
+
+fn add_tensor(
+    b: &mut GraphBuilder,
+    name: &str,
+    shape: &[usize],
+    dtype: DType,
+    kind: TensorKind,
+) -> Result<TensorId> {
+    if b.names.contains_key(name) {
+        return Err(Error::Tensor {
+            tensor: name.into(),
+            reason: "declared twice in one graph".into(),
+        });
+    }
+    if shape.contains(&0) || shape.is_empty() {
+        return Err(Error::Tensor {
+            tensor: name.into(),
+            reason: format!("shape {shape:?} has no elements"),
+        });
+    }
+    let id = TensorId(b.tensors.len());
+    b.tensors.push(TensorInfo {
+        name: name.into(),
+        shape: shape.to_vec(),
+        dtype,
+        kind,
+    });
+    b.names.insert(name.into(), id);
+    Ok(id)
+}
+
+impl GraphBuilder {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// A builder whose kernel tuning follows the adapter of `gpu`.
+    pub fn for_gpu(gpu: &Gpu) -> Self {
+        GraphBuilder {
+            software: gpu.is_software(),
+            ..Self::default()
+        }
+    }
+
+    pub fn input(&mut self, name: &str, shape: &[usize], dtype: DType) -> Result<TensorId> {
+        add_tensor(self, name, shape, dtype, TensorKind::Input)
+    }
+
+    pub fn transient(&mut self, name: &str, shape: &[usize]) -> Result<TensorId> {
+        add_tensor(self, name, shape, DType::F32, TensorKind::Transient)
+    }
+
+    /// A persistent tensor initialised with `data` (weights) or zeros (`None`: ring buffers).
+    pub fn persistent(
+        &mut self,
+        name: &str,
+        shape: &[usize],
+        data: Option<&[f32]>,
+    ) -> Result<TensorId> {
+        let id = add_tensor(self, name, shape, DType::F32, TensorKind::Persistent)?;
+        if let Some(d) = data {
+            let want = self.tensors[id.0].len();
+            if d.len() != want {
+                return Err(Error::Shape {
+                    tensor: name.into(),
+                    expected: shape.to_vec(),
+                    found: vec![d.len()],
+                });
+            }
+            self.init.insert(id.0, bytemuck::cast_slice(d).to_vec());
+        }
+        Ok(id)
+    }
+
+    /// A persistent u32 tensor (indices).
+    pub fn persistent_u32(&mut self, name: &str, shape: &[usize], data: &[u32]) -> Result<TensorId> {
+        let id = add_tensor(self, name, shape, DType::U32, TensorKind::Persistent)?;
+        if data.len() != self.tensors[id.0].len() {
+            return Err(Error::Shape {
+                tensor: name.into(),
+                expected: shape.to_vec(),
+                found: vec![data.len()],
+            });
+        }
+        self.init.insert(id.0, bytemuck::cast_slice(data).to_vec());
+        Ok(id)
+    }
+
+    /// Declares a tensor read back to the host after every frame.
+    pub fn output(&mut self, t: TensorId) {
+        if !self.outputs.contains(&t) {
+            self.outputs.push(t);
+        }
+    }
+
+    pub fn info(&self, t: TensorId) -> &TensorInfo {
+        &self.tensors[t.0]
+    }
+
+    pub fn tensor(&self, name: &str) -> Option<TensorId> {
+        self.names.get(name).copied()
+    }
+
+    /// Checks that `t` has exactly `shape`, naming the node and tensor otherwise.
+    pub fn expect_shape(&self, node: &str, t: TensorId, shape: &[usize]) -> Result<()> {
+        let info = &self.tensors[t.0];
+        if info.shape != shape {
+            return Err(Error::node(
+                node,
+                format!(
+                    "tensor {:?}: expected shape {:?}, found {:?}",
+                    info.name, shape, info.shape
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    pub fn node(&mut self, n: NodeDesc) -> Result<NodeId> {
+        if n.tensors.len() != n.kernel.storage_bindings() {
+            return Err(Error::node(
+                &n.name,
+                format!(
+                    "kernel {} takes {} storage bindings, {} given",
+                    n.kernel.entry(),
+                    n.kernel.storage_bindings(),
+                    n.tensors.len()
+                ),
+            ));
+        }
+        if let Some(t) = n.tensors.iter().find(|t| t.0 >= self.tensors.len()) {
+            return Err(Error::node(&n.name, format!("unknown tensor id {}", t.0)));
+        }
+        if n.workgroups.contains(&0) {
+            return Err(Error::node(&n.name, "dispatch with zero workgroups"));
+        }
+        let id = NodeId(self.nodes.len());
+        self.nodes.push(n);
+        Ok(id)
+    }
+
+    pub fn nodes(&self) -> &[NodeDesc] {
+        &self.nodes
+    }
+
+    /// Compiles pipelines, places tensors, creates buffers and bind groups.
+    pub fn build(self, gpu: &Gpu, opts: BuildOptions) -> Result<Graph> {
+        Graph::build(self, gpu, opts)
+    }
+}
+
+#[derive(Clone, Copy, Debug, Default)]
+pub struct BuildOptions {
+    /// Per-node timestamps (needs TIMESTAMP_QUERY; silently off otherwise).
+    pub profile: bool,
+}
+
+/// Where a tensor lives: arena (or persistent pool) buffer index and byte range.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Placement {
+    pub pool: Pool,
+    pub buffer: usize,
+    pub offset: u64,
+    pub size: u64,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Pool {
+    Arena,
+    Persistent,
+}
+
+/// Live interval of a transient tensor: first and last node index touching it (inclusive).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Interval {
+    pub first: usize,
+    pub last: usize,
+}
+
+impl Interval {
+    pub fn overlaps(&self, o: &Interval) -> bool {
+        self.first <= o.last && o.first <= self.last
+    }
+}
+
+fn align_up(v: u64, a: u64) -> u64 {
+    v.div_ceil(a) * a
+}
+
+/// Greedy first-fit placement by decreasing size: a tensor may share bytes only with tensors
+/// whose live intervals do not overlap its own. Returns (buffer index, offset) per tensor.
+pub fn plan_placements(
+    sizes: &[u64],
+    intervals: &[Interval],
+    align: u64,
+    capacity: u64,
+) -> std::result::Result<Vec<(usize, u64)>, usize> {
+    let mut order: Vec<usize> = (0..sizes.len()).collect();
+    order.sort_by_key(|&i| (std::cmp::Reverse(sizes[i]), i));
+    let mut placed: Vec<Option<(usize, u64)>> = vec![None; sizes.len()];
+    let mut per_buffer: Vec<Vec<usize>> = Vec::new();
+    for &i in &order {
+        let size = align_up(sizes[i].max(4), align);
+        if size > capacity {
+            return Err(i);
+        }
+        let mut spot = None;
+        for (b, members) in per_buffer.iter().enumerate() {
+            let mut busy: Vec<(u64, u64)> = members
+                .iter()
+                .filter(|&&j| intervals[j].overlaps(&intervals[i]))
+                .map(|&j| {
+                    let (_, off) = placed[j].expect("placed");
+                    (off, off + align_up(sizes[j].max(4), align))
+                })
+                .collect();
+            busy.sort();
+            let mut cursor = 0u64;
+            for (s, e) in busy {
+                if cursor + size <= s {
+                    break;
+                }
+                cursor = cursor.max(e);
+            }
+            if cursor + size <= capacity {
+                spot = Some((b, cursor));
+                break;
+            }
+        }
+        let spot = spot.unwrap_or_else(|| {
+            per_buffer.push(Vec::new());
+            (per_buffer.len() - 1, 0)
+        });
+        per_buffer[spot.0].push(i);
+        placed[i] = Some(spot);
+    }
+    Ok(placed.into_iter().map(|p| p.expect("placed")).collect())
+}
+
+/// Returns the first pair of tensors that are live at the same time and share bytes.
+pub fn find_live_overlap(
+    placements: &[Placement],
+    intervals: &[Option<Interval>],
+) -> Option<(usize, usize)> {
+    for i in 0..placements.len() {
+        for j in i + 1..placements.len() {
+            let (a, b) = (&placements[i], &placements[j]);
+            if a.pool != b.pool || a.buffer != b.buffer {
+                continue;
+            }
+            let bytes_overlap = a.offset < b.offset + b.size && b.offset < a.offset + a.size;
+            let live_overlap = match (intervals[i], intervals[j]) {
+                (Some(x), Some(y)) => x.overlaps(&y),
+                _ => true, // persistent tensors are always live
+            };
+            if bytes_overlap && live_overlap {
+                return Some((i, j));
+            }
+        }
+    }
+    None
+}
+
+struct CompiledNode {
+    name: String,
+    pipeline: Arc<wgpu::ComputePipeline>,
+    bind_group: wgpu::BindGroup,
+    workgroups: [u32; 3],
+    params_offset: u64,
+    params_len: usize,
+}
+
+/// Time of one node in the last profiled frame.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct NodeTiming {
+    pub name: String,
+    pub ms: f64,
+}
+
+struct Profiler {
+    queries: wgpu::QuerySet,
+    resolve: wgpu::Buffer,
+    nodes: usize,
+    period_ns: f64,
+}
+
+/// A built frame graph. Replaying it allocates no buffers.
+pub struct Graph {
+    device: wgpu::Device,
+    queue: wgpu::Queue,
+    tensors: Vec<TensorInfo>,
+    placements: Vec<Placement>,
+    intervals: Vec<Option<Interval>>,
+    arenas: Vec<wgpu::Buffer>,
+    persistent: Vec<wgpu::Buffer>,
+    params: wgpu::Buffer,
+    nodes: Vec<CompiledNode>,
+    outputs: Vec<(TensorId, u64)>,
+    host: HashMap<TensorId, Vec<f32>>,
+    staging: wgpu::Buffer,
+    staging_size: u64,
+    profiler: Option<Profiler>,
+    timings: Vec<NodeTiming>,
+    errors: crate::gpu::ErrorSink,
+}
+
+impl Graph {
+    fn build(b: GraphBuilder, gpu: &Gpu, opts: BuildOptions) -> Result<Graph> {
+        let device = &gpu.device;
+        let n_nodes = b.nodes.len();
+        if n_nodes == 0 {
+            return Err(Error::node("<graph>", "graph has no nodes"));
+        }
+        let align = (gpu.limits.min_storage_buffer_offset_alignment as u64).max(16);
+        let capacity = (gpu.limits.max_storage_buffer_binding_size as u64)
+            .min(gpu.limits.max_buffer_size)
+            / align
+            * align;
+        let max_wg = gpu.limits.max_compute_workgroups_per_dimension;
+
+        // Liveness of inputs and transients.
+        let mut intervals: Vec<Option<Interval>> = b
+            .tensors
+            .iter()
+            .map(|t| match t.kind {
+                TensorKind::Input => Some(Interval { first: 0, last: 0 }),
+                TensorKind::Transient => None,
+                TensorKind::Persistent => None,
+            })
+            .collect();
+        for (ni, n) in b.nodes.iter().enumerate() {
+            for &t in &n.tensors {
+                if b.tensors[t.0].kind == TensorKind::Persistent {
+                    continue;
+                }
+                let iv = intervals[t.0].get_or_insert(Interval {
+                    first: ni,
+                    last: ni,
+                });
+                iv.first = iv.first.min(ni);
+                iv.last = iv.last.max(ni);
+            }
+        }
+        for &t in &b.outputs {
+            if let Some(iv) = intervals[t.0].as_mut() {
+                iv.last = n_nodes; // read back after the last node
+            }
+        }
+        for (i, t) in b.tensors.iter().enumerate() {
+            if t.kind == TensorKind::Transient && intervals[i].is_none() {
+                return Err(Error::Tensor {
+                    tensor: t.name.clone(),
+                    reason: "transient tensor is used by no node".into(),
+                });
+            }
+        }
+
+        // Arena placement for inputs and transients; sequential pools for persistents.
+        let arena_ids: Vec<usize> = (0..b.tensors.len())
+            .filter(|&i| b.tensors[i].kind != TensorKind::Persistent)
+            .collect();
+        let sizes: Vec<u64> = arena_ids.iter().map(|&i| b.tensors[i].bytes()).collect();
+        let ivs: Vec<Interval> = arena_ids
+            .iter()
+            .map(|&i| intervals[i].expect("live"))
+            .collect();
+        let spots = plan_placements(&sizes, &ivs, align, capacity).map_err(|k| Error::Tensor {
+            tensor: b.tensors[arena_ids[k]].name.clone(),
+            reason: format!(
+                "{} bytes exceed the adapter's max storage binding of {} bytes; split it",
+                sizes[k], capacity
+            ),
+        })?;
+        let mut placements = vec![
+            Placement {
+                pool: Pool::Persistent,
+                buffer: 0,
+                offset: 0,
+                size: 0
+            };
+            b.tensors.len()
+        ];
+        let mut arena_sizes: Vec<u64> = Vec::new();
+        for (k, &i) in arena_ids.iter().enumerate() {
+            let (buf, off) = spots[k];
+            let size = align_up(b.tensors[i].bytes(), 4);
+            placements[i] = Placement {
+                pool: Pool::Arena,
+                buffer: buf,
+                offset: off,
+                size,
+            };
+            if arena_sizes.len() <= buf {
+                arena_sizes.resize(buf + 1, 0);
+            }
+            arena_sizes[buf] = arena_sizes[buf].max(off + align_up(size, align));
+        }
+        let mut pers_sizes: Vec<u64> = vec![0];
+        for (i, t) in b.tensors.iter().enumerate() {
+            if t.kind != TensorKind::Persistent {
+                continue;
+            }
+            let size = align_up(t.bytes(), align);
+            if size > capacity {
+                return Err(Error::Tensor {
+                    tensor: t.name.clone(),
+                    reason: format!("{size} bytes exceed the max storage binding of {capacity}"),
+                });
+            }
+            if pers_sizes.last().copied().unwrap_or(0) + size > capacity {
+                pers_sizes.push(0);
+            }
+            let buf = pers_sizes.len() - 1;
+            placements[i] = Placement {
+                pool: Pool::Persistent,
+                buffer: buf,
+                offset: pers_sizes[buf],
+                size: t.bytes(),
+            };
+            pers_sizes[buf] += size;
+        }
+
+        let usage =
+            wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::COPY_SRC;
+        let arenas: Vec<wgpu::Buffer> = arena_sizes
+            .iter()
+            .enumerate()
+            .map(|(i, &s)| {
+                device.create_buffer(&wgpu::BufferDescriptor {
+                    label: Some(&format!("arena {i}")),
+                    size: s.max(align),
+                    usage,
+                    mapped_at_creation: false,
+                })
+            })
+            .collect();
+        let persistent: Vec<wgpu::Buffer> = pers_sizes
+            .iter()
+            .enumerate()
+            .map(|(i, &s)| {
+                device.create_buffer(&wgpu::BufferDescriptor {
+                    label: Some(&format!("persistent {i}")),
+                    size: s.max(align),
+                    usage,
+                    mapped_at_creation: false,
+                })
+            })
+            .collect();
+        for (&i, data) in &b.init {
+            let p = placements[i];
+            gpu.queue
+                .write_buffer(&persistent[p.buffer], p.offset, data.as_slice());
+        }
+
+        // One uniform buffer holds every node's params at aligned slots.
+        let ualign = gpu.limits.min_uniform_buffer_offset_alignment as u64;
+        let mut slots = Vec::with_capacity(n_nodes);
+        let mut usize_total = 0u64;
+        for n in &b.nodes {
+            slots.push(usize_total);
+            usize_total += align_up((n.params.len() as u64).max(16), ualign);
+        }
+        let params = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("node params"),
+            size: usize_total.max(16),
+            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let mut bytes = vec![0u8; usize_total as usize];
+        for (n, &s) in b.nodes.iter().zip(&slots) {
+            bytes[s as usize..s as usize + n.params.len()].copy_from_slice(&n.params);
+        }
+        gpu.queue.write_buffer(&params, 0, &bytes);
+
+        let buffer_of = |p: &Placement| match p.pool {
+            Pool::Arena => &arenas[p.buffer],
+            Pool::Persistent => &persistent[p.buffer],
+        };
+
+        let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let mut nodes = Vec::with_capacity(n_nodes);
+        for (ni, n) in b.nodes.iter().enumerate() {
+            if n.workgroups.iter().any(|&w| w > max_wg) {
+                return Err(Error::node(
+                    &n.name,
+                    format!(
+                        "dispatch {:?} exceeds the adapter's {} workgroups per dimension",
+                        n.workgroups, max_wg
+                    ),
+                ));
+            }
+            let pipeline = gpu
+                .pipeline(n.kernel, &n.constants)
+                .map_err(|e| Error::node(&n.name, e.to_string()))?;
+            let layout = gpu.layout(n.kernel);
+            let mut entries = vec![wgpu::BindGroupEntry {
+                binding: 0,
+                resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                    buffer: &params,
+                    offset: slots[ni],
+                    size: NonZeroU64::new(align_up((n.params.len() as u64).max(16), 16)),
+                }),
+            }];
+            for (k, &t) in n.tensors.iter().enumerate() {
+                let p = &placements[t.0];
+                entries.push(wgpu::BindGroupEntry {
+                    binding: 1 + k as u32,
+                    resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                        buffer: buffer_of(p),
+                        offset: p.offset,
+                        size: NonZeroU64::new(p.size),
+                    }),
+                });
+            }
+            let bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
+                label: Some(&n.name),
+                layout: &layout.0,
+                entries: &entries,
+            });
+            nodes.push(CompiledNode {
+                name: n.name.clone(),
+                pipeline,
+                bind_group,
+                workgroups: n.workgroups,
+                params_offset: slots[ni],
+                params_len: n.params.len(),
+            });
+        }
+        if let Some(e) = pollster::block_on(scope.pop()) {
+            return Err(Error::gpu("building bind groups", e));
+        }
+
+        let mut outputs = Vec::new();
+        let mut host = HashMap::new();
+        let mut staging_size = 0u64;
+        for &t in &b.outputs {
+            outputs.push((t, staging_size));
+            staging_size += placements[t.0].size;
+            host.insert(t, vec![0f32; b.tensors[t.0].len()]);
+        }
+        let profiler = if opts.profile && gpu.has_timestamps() {
+            let count = (2 * n_nodes).min(wgpu::QUERY_SET_MAX_QUERIES as usize) as u32;
+            let queries = device.create_query_set(&wgpu::QuerySetDescriptor {
+                label: Some("node timestamps"),
+                ty: wgpu::QueryType::Timestamp,
+                count,
+            });
+            let resolve = device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some("timestamp resolve"),
+                size: count as u64 * 8,
+                usage: wgpu::BufferUsages::QUERY_RESOLVE | wgpu::BufferUsages::COPY_SRC,
+                mapped_at_creation: false,
+            });
+            Some(Profiler {
+                queries,
+                resolve,
+                nodes: count as usize / 2,
+                period_ns: gpu.queue.get_timestamp_period() as f64,
+            })
+        } else {
+            None
+        };
+        let ts_bytes = profiler.as_ref().map_or(0, |p| p.nodes as u64 * 16);
+        let staging = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("readback staging"),
+            size: (staging_size + ts_bytes).max(16),
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+
+        Ok(Graph {
+            device: gpu.device.clone(),
+            queue: gpu.queue.clone(),
+            tensors: b.tensors,
+            placements,
+            intervals,
+            arenas,
+            persistent,
+            params,
+            nodes,
+            outputs,
+            host,
+            staging,
+            staging_size,
+            profiler,
+            timings: Vec::new(),
+            errors: gpu.errors.clone(),
+        })
+    }
+
+    fn buffer(&self, t: TensorId) -> &wgpu::Buffer {
+        let p = &self.placements[t.0];
+        match p.pool {
+            Pool::Arena => &self.arenas[p.buffer],
+            Pool::Persistent => &self.persistent[p.buffer],
+        }
+    }
+
+    fn check_writable(&self, t: TensorId, offset: u64, len: u64) -> Result<()> {
+        let info = self.tensors.get(t.0).ok_or_else(|| Error::Tensor {
+            tensor: format!("#{}", t.0),
+            reason: "no such tensor in this graph".into(),
+        })?;
+        if info.kind == TensorKind::Transient {
+            return Err(Error::Tensor {
+                tensor: info.name.clone(),
+                reason: "is transient; only inputs and persistent tensors can be written".into(),
+            });
+        }
+        if offset + len > info.bytes() || offset % 4 != 0 || len % 4 != 0 {
+            return Err(Error::Tensor {
+                tensor: info.name.clone(),
+                reason: format!(
+                    "write of {len} bytes at {offset} does not fit its {} bytes (shape {:?})",
+                    info.bytes(),
+                    info.shape
+                ),
+            });
+        }
+        Ok(())
+    }
+
+    /// Writes a whole f32 input or persistent tensor.
+    pub fn write(&self, t: TensorId, data: &[f32]) -> Result<()> {
+        let info = &self.tensors[t.0];
+        if data.len() != info.len() {
+            return Err(Error::Shape {
+                tensor: info.name.clone(),
+                expected: info.shape.clone(),
+                found: vec![data.len()],
+            });
+        }
+        self.write_bytes(t, 0, bytemuck::cast_slice(data))
+    }
+
+    /// Writes raw 4-byte words at a byte offset into an input or persistent tensor.
+    pub fn write_bytes(&self, t: TensorId, offset: u64, data: &[u8]) -> Result<()> {
+        self.check_writable(t, offset, data.len() as u64)?;
+        let p = self.placements[t.0];
+        self.queue
+            .write_buffer(self.buffer(t), p.offset + offset, data);
+        Ok(())
+    }
+
+    /// Replaces a node's params (per-frame values such as an ego-motion transform).
+    pub fn set_params<P: GpuParams>(&self, node: NodeId, params: &P) -> Result<()> {
+        let n = self
+            .nodes
+            .get(node.0)
+            .ok_or_else(|| Error::node(format!("#{}", node.0), "no such node"))?;
+        let bytes = bytemuck::bytes_of(params);
+        if bytes.len() != n.params_len {
+            return Err(Error::node(
+                &n.name,
+                format!("params of {} bytes, node has {}", bytes.len(), n.params_len),
+            ));
+        }
+        self.queue.write_buffer(&self.params, n.params_offset, bytes);
+        Ok(())
+    }
+
+    fn encode(&self, encoder: &mut wgpu::CommandEncoder, repeats: usize) {
+        match &self.profiler {
+            Some(prof) if repeats == 1 => {
+                for (i, n) in self.nodes.iter().enumerate() {
+                    let tw = (i < prof.nodes).then(|| wgpu::ComputePassTimestampWrites {
+                        query_set: &prof.queries,
+                        beginning_of_pass_write_index: Some(2 * i as u32),
+                        end_of_pass_write_index: Some(2 * i as u32 + 1),
+                    });
+                    let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                        label: Some(&n.name),
+                        timestamp_writes: tw,
+                    });
+                    pass.set_pipeline(&n.pipeline);
+                    pass.set_bind_group(0, &n.bind_group, &[]);
+                    let [x, y, z] = n.workgroups;
+                    pass.dispatch_workgroups(x, y, z);
+                }
+            }
+            _ => {
+                let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                    label: Some("frame"),
+                    timestamp_writes: None,
+                });
+                for _ in 0..repeats {
+                    for n in &self.nodes {
+                        pass.set_pipeline(&n.pipeline);
+                        pass.set_bind_group(0, &n.bind_group, &[]);
+                        let [x, y, z] = n.workgroups;
+                        pass.dispatch_workgroups(x, y, z);
+                    }
+                }
+            }
+        }
+    }
+
+    fn take_error(&self, context: &str) -> Result<()> {
+        if let Some(e) = self.errors.take() {
+            return Err(Error::gpu(context, e));
+        }
+        Ok(())
+    }
+
+    /// Runs one frame: all nodes in one encoder, one submit, one readback of the outputs.
+    pub fn run(&mut self) -> Result<()> {
+        let mut encoder = self
+            .device
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                label: Some("frame"),
+            });
+        self.encode(&mut encoder, 1);
+        for &(t, off) in &self.outputs {
+            let p = self.placements[t.0];
+            encoder.copy_buffer_to_buffer(self.buffer(t), p.offset, &self.staging, off, p.size);
+        }
+        if let Some(prof) = &self.profiler {
+            encoder.resolve_query_set(&prof.queries, 0..(2 * prof.nodes) as u32, &prof.resolve, 0);
+            encoder.copy_buffer_to_buffer(
+                &prof.resolve,
+                0,
+                &self.staging,
+                self.staging_size,
+                prof.nodes as u64 * 16,
+            );
+        }
+        self.queue.submit(Some(encoder.finish()));
+        let slice = self.staging.slice(..);
+        let (tx, rx) = std::sync::mpsc::channel();
+        slice.map_async(wgpu::MapMode::Read, move |r| {
+            let _ = tx.send(r);
+        });
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| Error::gpu("waiting for the frame", e))?;
+        self.take_error("frame")?;
+        rx.recv()
+            .map_err(|e| Error::gpu("readback", e))?
+            .map_err(|e| Error::gpu("readback map", e))?;
+        {
+            let view = slice
+                .get_mapped_range()
+                .map_err(|e| Error::gpu("readback view", e))?;
+            for &(t, off) in &self.outputs {
+                let n = self.tensors[t.0].len();
+                let src: &[f32] = bytemuck::cast_slice(&view[off as usize..off as usize + 4 * n]);
+                self.host
+                    .get_mut(&t)
+                    .expect("output buffer")
+                    .copy_from_slice(src);
+            }
+            if let Some(prof) = &self.profiler {
+                let ts: &[u64] = bytemuck::cast_slice(
+                    &view[self.staging_size as usize
+                        ..self.staging_size as usize + prof.nodes * 16],
+                );
+                self.timings.clear();
+                for (i, n) in self.nodes.iter().take(prof.nodes).enumerate() {
+                    let dt = ts[2 * i + 1].saturating_sub(ts[2 * i]) as f64 * prof.period_ns;
+                    self.timings.push(NodeTiming {
+                        name: n.name.clone(),
+                        ms: dt / 1e6,
+                    });
+                }
+            }
+        }
+        self.staging.unmap();
+        Ok(())
+    }
+
+    /// Encodes the whole graph `repeats` times in one pass, submits and waits; no readback.
+    /// Used by benchmarks to amortise the submit cost.
+    pub fn run_repeated(&mut self, repeats: usize) -> Result<std::time::Duration> {
+        let t0 = std::time::Instant::now();
+        let mut encoder = self
+            .device
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                label: Some("repeated"),
+            });
+        self.encode(&mut encoder, repeats.max(1));
+        self.queue.submit(Some(encoder.finish()));
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| Error::gpu("waiting for the frame", e))?;
+        self.take_error("repeated run")?;
+        Ok(t0.elapsed())
+    }
+
+    /// Host copy of an output after the last `run`.
+    pub fn read(&self, t: TensorId) -> Result<&[f32]> {
+        self.host.get(&t).map(|v| v.as_slice()).ok_or_else(|| Error::Tensor {
+            tensor: self.tensors[t.0].name.clone(),
+            reason: "is not a declared output of this graph".into(),
+        })
+    }
+
+    /// Per-node GPU times of the last frame (empty unless built with `profile` on an adapter
+    /// with TIMESTAMP_QUERY).
+    pub fn timings(&self) -> &[NodeTiming] {
+        &self.timings
+    }
+
+    pub fn tensors(&self) -> &[TensorInfo] {
+        &self.tensors
+    }
+    pub fn placements(&self) -> &[Placement] {
+        &self.placements
+    }
+    pub fn intervals(&self) -> &[Option<Interval>] {
+        &self.intervals
+    }
+    pub fn node_names(&self) -> impl Iterator<Item = &str> {
+        self.nodes.iter().map(|n| n.name.as_str())
+    }
+
+    /// Bytes of GPU memory held: (arena, persistent).
+    pub fn memory_bytes(&self) -> (u64, u64) {
+        (
+            self.arenas.iter().map(|b| b.size()).sum(),
+            self.persistent.iter().map(|b| b.size()).sum(),
+        )
+    }
+}

@@ -1,0 +1,176 @@
+//! The kernel registry: every WGSL entry point, the family file it lives in (embedded with
+//! `include_str!`, prefixed by `common.wgsl`) and how many storage bindings it takes.
+
+macro_rules! family_source {
+    ($file:literal) => {
+        concat!(
+            include_str!("../../shaders/common.wgsl"),
+            "\n",
+            include_str!(concat!("../../shaders/", $file))
+        )
+    };
+}
+
+/// One `.wgsl` file in `shaders/`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Family {
+    Roofline,
+    Conv2d,
+    Gemm,
+    Se,
+    Resample,
+    Softmax,
+    Preprocess,
+    Warp,
+}
+
+impl Family {
+    pub const ALL: [Family; 8] = [
+        Family::Roofline,
+        Family::Conv2d,
+        Family::Gemm,
+        Family::Se,
+        Family::Resample,
+        Family::Softmax,
+        Family::Preprocess,
+        Family::Warp,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Family::Roofline => "roofline",
+            Family::Conv2d => "conv2d",
+            Family::Gemm => "gemm",
+            Family::Se => "se",
+            Family::Resample => "resample",
+            Family::Softmax => "softmax",
+            Family::Preprocess => "preprocess",
+            Family::Warp => "warp",
+        }
+    }
+
+    /// The WGSL source: `common.wgsl` followed by the family's file.
+    pub fn source(self) -> &'static str {
+        match self {
+            Family::Roofline => family_source!("roofline.wgsl"),
+            Family::Conv2d => family_source!("conv2d.wgsl"),
+            Family::Gemm => family_source!("gemm.wgsl"),
+            Family::Se => family_source!("se.wgsl"),
+            Family::Resample => family_source!("resample.wgsl"),
+            Family::Softmax => family_source!("softmax.wgsl"),
+            Family::Preprocess => family_source!("preprocess.wgsl"),
+            Family::Warp => family_source!("warp.wgsl"),
+        }
+    }
+}
+
+/// One compute entry point. Binding 0 is always the uniform params struct, bindings
+/// 1..=`storage_bindings()` are read-write storage buffers in the order given here.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Kernel {
+    /// out
+    Fma,
+    /// src, dst
+    Copy,
+    /// x, w, b, y, res
+    Conv2d,
+    /// x, w, b, y, res
+    Conv2dDepthwise,
+    /// x, w, b, y, res
+    GemmReg,
+    /// x, w, b, y, res
+    GemmWg,
+    /// x, w1, b1, w2, b2, s
+    SeSqueeze,
+    /// x, s, y
+    SeScale,
+    /// x, y
+    Upsample2x,
+    /// x, y
+    Downsample2x,
+    /// x, y
+    Softmax,
+    /// img (packed RGBA8 u32), y
+    Preprocess,
+    /// x, y
+    BevWarp,
+}
+
+impl Kernel {
+    pub const ALL: [Kernel; 13] = [
+        Kernel::Fma,
+        Kernel::Copy,
+        Kernel::Conv2d,
+        Kernel::Conv2dDepthwise,
+        Kernel::GemmReg,
+        Kernel::GemmWg,
+        Kernel::SeSqueeze,
+        Kernel::SeScale,
+        Kernel::Upsample2x,
+        Kernel::Downsample2x,
+        Kernel::Softmax,
+        Kernel::Preprocess,
+        Kernel::BevWarp,
+    ];
+
+    pub fn family(self) -> Family {
+        match self {
+            Kernel::Fma | Kernel::Copy => Family::Roofline,
+            Kernel::Conv2d | Kernel::Conv2dDepthwise => Family::Conv2d,
+            Kernel::GemmReg | Kernel::GemmWg => Family::Gemm,
+            Kernel::SeSqueeze | Kernel::SeScale => Family::Se,
+            Kernel::Upsample2x | Kernel::Downsample2x => Family::Resample,
+            Kernel::Softmax => Family::Softmax,
+            Kernel::Preprocess => Family::Preprocess,
+            Kernel::BevWarp => Family::Warp,
+        }
+    }
+
+    pub fn entry(self) -> &'static str {
+        match self {
+            Kernel::Fma => "fma_peak",
+            Kernel::Copy => "copy",
+            Kernel::Conv2d => "conv2d",
+            Kernel::Conv2dDepthwise => "conv2d_dw",
+            Kernel::GemmReg => "gemm_reg",
+            Kernel::GemmWg => "gemm_wg",
+            Kernel::SeSqueeze => "se_squeeze",
+            Kernel::SeScale => "se_scale",
+            Kernel::Upsample2x => "upsample2x",
+            Kernel::Downsample2x => "downsample2x",
+            Kernel::Softmax => "softmax",
+            Kernel::Preprocess => "preprocess",
+            Kernel::BevWarp => "bev_warp",
+        }
+    }
+
+    pub fn storage_bindings(self) -> usize {
+        match self {
+            Kernel::Fma => 1,
+            Kernel::Copy
+            | Kernel::Upsample2x
+            | Kernel::Downsample2x
+            | Kernel::Softmax
+            | Kernel::Preprocess
+            | Kernel::BevWarp => 2,
+            Kernel::SeScale => 3,
+            Kernel::Conv2d | Kernel::Conv2dDepthwise | Kernel::GemmReg | Kernel::GemmWg => 5,
+            Kernel::SeSqueeze => 6,
+        }
+    }
+
+    /// Name of the WGSL params struct bound at binding 0 (checked against the Rust struct).
+    pub fn params_struct(self) -> &'static str {
+        match self {
+            Kernel::Fma | Kernel::Copy => "RooflineParams",
+            Kernel::Conv2d | Kernel::Conv2dDepthwise | Kernel::GemmReg | Kernel::GemmWg => {
+                "ConvParams"
+            }
+            Kernel::SeSqueeze | Kernel::SeScale => "SeParams",
+            Kernel::Upsample2x | Kernel::Downsample2x => "ResampleParams",
+            Kernel::Softmax => "SoftmaxParams",
+            Kernel::Preprocess => "PreprocessParams",
+            Kernel::BevWarp => "WarpParams",
+        }
+    }
+}

@@ -1,0 +1,4 @@
+//! The `ivmp` binary: see `ivmp --help`.
+fn main() -> anyhow::Result<()> {
+    ivmp::cli::main()
+}

@@ -1,0 +1,413 @@
+//! 2-D convolution (kernel 1..7, stride 1/2, any padding, dilation 1..4, groups incl.
+//! depthwise) with fused bias, activation and residual: x `[n, ih, iw, cin]` (a channel view),
+//! weight OIHW `[cout, cin/groups, kh, kw]`, bias `[cout]` -> y `[n, oh, ow, cout]` (a view).
+
+use crate::error::{Error, Result};
+use crate::gpu::{GraphBuilder, Kernel, NodeDesc, NodeId, TensorId, groups};
+use crate::gpu_params;
+use crate::ops::{Act, HostTensor, View};
+
+gpu_params! {
+    /// Mirrors `ConvParams` in conv2d.wgsl and gemm.wgsl.
+    pub struct ConvParams {
+        pub n: u32,
+        pub ih: u32,
+        pub iw: u32,
+        pub in_cs: u32,
+        pub in_co: u32,
+        pub oh: u32,
+        pub ow: u32,
+        pub out_cs: u32,
+        pub out_co: u32,
+        pub res_cs: u32,
+        pub res_co: u32,
+        pub cin_g: u32,
+        pub cout_g: u32,
+        pub cout_g4: u32,
+        pub groups: u32,
+        pub pad_y: u32,
+        pub pad_x: u32,
+        pub tiles_w: u32,
+        pub cblocks: u32,
+        pub pad0: u32,
+    }
+}
+
+/// Register tile of one invocation: `tp` output pixels x `tc4` vec4 output channels.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Tile {
+    pub tp: usize,
+    pub tc4: usize,
+    pub wg: usize,
+}
+
+/// The hyper-parameters of one convolution layer.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Conv2d {
+    pub cin: usize,
+    pub cout: usize,
+    pub kh: usize,
+    pub kw: usize,
+    pub stride: usize,
+    pub pad_y: usize,
+    pub pad_x: usize,
+    pub dil: usize,
+    pub groups: usize,
+    pub act: Act,
+}
+
+impl Conv2d {
+    /// A square `k x k` convolution with "same" padding for stride 1 (`dil * (k - 1) / 2`).
+    pub fn new(cin: usize, cout: usize, k: usize) -> Self {
+        Conv2d {
+            cin,
+            cout,
+            kh: k,
+            kw: k,
+            stride: 1,
+            pad_y: k / 2,
+            pad_x: k / 2,
+            dil: 1,
+            groups: 1,
+            act: Act::None,
+        }
+    }
+    pub fn stride(mut self, s: usize) -> Self {
+        self.stride = s;
+        self
+    }
+    pub fn dilation(mut self, d: usize) -> Self {
+        self.dil = d;
+        self.pad_y = d * (self.kh - 1) / 2;
+        self.pad_x = d * (self.kw - 1) / 2;
+        self
+    }
+    pub fn padding(mut self, py: usize, px: usize) -> Self {
+        self.pad_y = py;
+        self.pad_x = px;
+        self
+    }
+    pub fn groups(mut self, g: usize) -> Self {
+        self.groups = g;
+        self
+    }
+    pub fn act(mut self, a: Act) -> Self {
+        self.act = a;
+        self
+    }
+
+    pub fn is_depthwise(&self) -> bool {
+        self.groups > 1 && self.groups == self.cin && self.groups == self.cout
+    }
+
+    pub fn cin_g(&self) -> usize {
+        self.cin / self.groups
+    }
+    pub fn cout_g(&self) -> usize {
+        self.cout / self.groups
+    }
+
+    /// OIHW weight shape.
+    pub fn weight_shape(&self) -> [usize; 4] {
+        [self.cout, self.cin_g(), self.kh, self.kw]
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        let bad = |r: String| Err(Error::param("conv2d", r));
+        if self.groups == 0 || self.cin % self.groups != 0 || self.cout % self.groups != 0 {
+            return bad(format!(
+                "groups {} must divide cin {} and cout {}",
+                self.groups, self.cin, self.cout
+            ));
+        }
+        if !(1..=7).contains(&self.kh) || !(1..=7).contains(&self.kw) {
+            return bad(format!("kernel {}x{} outside 1..7", self.kh, self.kw));
+        }
+        if !(1..=4).contains(&self.stride) || !(1..=4).contains(&self.dil) {
+            return bad(format!("stride {} / dilation {} outside 1..4", self.stride, self.dil));
+        }
+        Ok(())
+    }
+
+    pub fn out_hw(&self, ih: usize, iw: usize) -> Result<(usize, usize)> {
+        let ek_y = self.dil * (self.kh - 1) + 1;
+        let ek_x = self.dil * (self.kw - 1) + 1;
+        if ih + 2 * self.pad_y < ek_y || iw + 2 * self.pad_x < ek_x {
+            return Err(Error::param(
+                "conv2d",
+                format!("input {ih}x{iw} smaller than the dilated kernel {ek_y}x{ek_x}"),
+            ));
+        }
+        Ok((
+            (ih + 2 * self.pad_y - ek_y) / self.stride + 1,
+            (iw + 2 * self.pad_x - ek_x) / self.stride + 1,
+        ))
+    }
+
+    /// Register tile for this layer: big tiles on CPU adapters (FMAs per load), small on GPUs.
+    pub fn tile(&self, ow: usize, software: bool) -> Tile {
+        let c4 = if self.is_depthwise() {
+            self.cout.div_ceil(4)
+        } else {
+            self.cout_g().div_ceil(4)
+        };
+        if software {
+            let tc4 = if self.is_depthwise() { c4.min(2) } else { c4.min(4) };
+            Tile {
+                tp: ow.min(16),
+                tc4,
+                wg: 8,
+            }
+        } else {
+            Tile {
+                tp: ow.min(4),
+                tc4: c4.min(2),
+                wg: 64,
+            }
+        }
+    }
+
+    /// Vec4 channel count per group after padding to a multiple of the tile.
+    fn cout_g4(&self, tile: Tile) -> usize {
+        let c = if self.is_depthwise() {
+            self.cout
+        } else {
+            self.cout_g()
+        };
+        c.div_ceil(4).div_ceil(tile.tc4) * tile.tc4
+    }
+
+    /// Repacks OIHW weights and bias into the kernel's layout (dense: `[g][ky][kx][ci][cout_g4*4]`,
+    /// depthwise: `[ky][kx][c4*4]`), zero-padded.
+    pub fn repack(&self, w_oihw: &[f32], bias: &[f32], tile: Tile) -> (Vec<f32>, Vec<f32>) {
+        let c4 = self.cout_g4(tile);
+        let (kh, kw) = (self.kh, self.kw);
+        if self.is_depthwise() {
+            let mut w = vec![0f32; kh * kw * c4 * 4];
+            for c in 0..self.cout {
+                for ky in 0..kh {
+                    for kx in 0..kw {
+                        w[(ky * kw + kx) * c4 * 4 + c] = w_oihw[(c * kh + ky) * kw + kx];
+                    }
+                }
+            }
+            let mut b = vec![0f32; c4 * 4];
+            b[..self.cout].copy_from_slice(bias);
+            return (w, b);
+        }
+        let (cig, cog, g) = (self.cin_g(), self.cout_g(), self.groups);
+        let mut w = vec![0f32; g * kh * kw * cig * c4 * 4];
+        for gi in 0..g {
+            for co in 0..cog {
+                for ci in 0..cig {
+                    for ky in 0..kh {
+                        for kx in 0..kw {
+                            let src = (((gi * cog + co) * cig + ci) * kh + ky) * kw + kx;
+                            let dst = (((gi * kh + ky) * kw + kx) * cig + ci) * c4 * 4 + co;
+                            w[dst] = w_oihw[src];
+                        }
+                    }
+                }
+            }
+        }
+        let mut b = vec![0f32; g * c4 * 4];
+        for gi in 0..g {
+            b[gi * c4 * 4..gi * c4 * 4 + cog].copy_from_slice(&bias[gi * cog..(gi + 1) * cog]);
+        }
+        (w, b)
+    }
+
+    /// Adds the layer to a graph with its weights as persistent tensors `{name}.weight` /
+    /// `{name}.bias` (OIHW in, repacked here). Returns the node.
+    #[allow(clippy::too_many_arguments)]
+    pub fn add(
+        &self,
+        g: &mut GraphBuilder,
+        name: &str,
+        x: View,
+        w_oihw: &[f32],
+        bias: &[f32],
+        y: View,
+        res: Option<View>,
+    ) -> Result<NodeId> {
+        self.validate().map_err(|e| Error::node(name, e.to_string()))?;
+        let ws = self.weight_shape();
+        if w_oihw.len() != ws.iter().product::<usize>() {
+            return Err(Error::Shape {
+                tensor: format!("{name}.weight"),
+                expected: ws.to_vec(),
+                found: vec![w_oihw.len()],
+            });
+        }
+        if bias.len() != self.cout {
+            return Err(Error::Shape {
+                tensor: format!("{name}.bias"),
+                expected: vec![self.cout],
+                found: vec![bias.len()],
+            });
+        }
+        if crate::ops::gemm::is_pointwise(self) {
+            let v = crate::ops::gemm::GemmVariant::for_adapter(self.cout, g.software);
+            return crate::ops::gemm::add(self, g, name, x, w_oihw, bias, y, res, v);
+        }
+        let (oh, ow) = self.out_hw(x.h, x.w).map_err(|e| Error::node(name, e.to_string()))?;
+        check_io(name, x, y, res, self.cin, self.cout, oh, ow)?;
+        let tile = self.tile(ow, g.software);
+        let (wp, bp) = self.repack(w_oihw, bias, tile);
+        let wt = g.persistent(&format!("{name}.weight"), &[wp.len()], Some(&wp))?;
+        let bt = g.persistent(&format!("{name}.bias"), &[bp.len()], Some(&bp))?;
+        self.add_packed(g, name, x, wt, bt, y, res, tile)
+    }
+
+    /// Like [`Conv2d::add`] with weights already repacked for `tile`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn add_packed(
+        &self,
+        g: &mut GraphBuilder,
+        name: &str,
+        x: View,
+        wt: TensorId,
+        bt: TensorId,
+        y: View,
+        res: Option<View>,
+        tile: Tile,
+    ) -> Result<NodeId> {
+        let (oh, ow) = self.out_hw(x.h, x.w).map_err(|e| Error::node(name, e.to_string()))?;
+        let c4 = self.cout_g4(tile);
+        let tiles_w = ow.div_ceil(tile.tp);
+        let cblocks = c4 / tile.tc4;
+        let dw = self.is_depthwise();
+        let r = res.unwrap_or(y);
+        let p = ConvParams {
+            n: x.n as u32,
+            ih: x.h as u32,
+            iw: x.w as u32,
+            in_cs: x.c_total as u32,
+            in_co: x.c_off as u32,
+            oh: oh as u32,
+            ow: ow as u32,
+            out_cs: y.c_total as u32,
+            out_co: y.c_off as u32,
+            res_cs: r.c_total as u32,
+            res_co: r.c_off as u32,
+            cin_g: self.cin_g() as u32,
+            cout_g: self.cout_g() as u32,
+            cout_g4: c4 as u32,
+            groups: self.groups as u32,
+            pad_y: self.pad_y as u32,
+            pad_x: self.pad_x as u32,
+            tiles_w: tiles_w as u32,
+            cblocks: cblocks as u32,
+            pad0: 0,
+        };
+        let zgroups = if dw { cblocks } else { self.groups * cblocks };
+        let kernel = if dw {
+            Kernel::Conv2dDepthwise
+        } else {
+            Kernel::Conv2d
+        };
+        let node = NodeDesc::new(
+            name,
+            kernel,
+            &p,
+            vec![x.t, wt, bt, y.t, r.t],
+            [groups(x.n * oh * tiles_w, tile.wg), 1, zgroups as u32],
+        )
+        .with_constants(&[
+            ("TP", tile.tp as f64),
+            ("TC4", tile.tc4 as f64),
+            ("KH", self.kh as f64),
+            ("KW", self.kw as f64),
+            ("STRIDE", self.stride as f64),
+            ("DIL", self.dil as f64),
+            ("ACT", self.act.code()),
+            ("RES", if res.is_some() { 1.0 } else { 0.0 }),
+            ("WG", tile.wg as f64),
+        ]);
+        g.node(node)
+    }
+
+    /// CPU reference: `act(conv(x, w) + b) + res`, weights OIHW, f64 accumulation.
+    pub fn cpu(
+        &self,
+        x: &HostTensor,
+        w_oihw: &[f32],
+        bias: &[f32],
+        res: Option<&HostTensor>,
+    ) -> HostTensor {
+        let (oh, ow) = self.out_hw(x.h, x.w).expect("conv shape");
+        let mut y = HostTensor::zeros(x.n, oh, ow, self.cout);
+        let (cig, cog) = (self.cin_g(), self.cout_g());
+        for n in 0..x.n {
+            for oy in 0..oh {
+                for ox in 0..ow {
+                    for co in 0..self.cout {
+                        let gi = co / cog;
+                        let mut s = bias[co] as f64;
+                        for ky in 0..self.kh {
+                            let iy = (oy * self.stride + ky * self.dil) as isize - self.pad_y as isize;
+                            if iy < 0 || iy >= x.h as isize {
+                                continue;
+                            }
+                            for kx in 0..self.kw {
+                                let ix =
+                                    (ox * self.stride + kx * self.dil) as isize - self.pad_x as isize;
+                                if ix < 0 || ix >= x.w as isize {
+                                    continue;
+                                }
+                                for ci in 0..cig {
+                                    let wv = w_oihw[((co * cig + ci) * self.kh + ky) * self.kw + kx];
+                                    s += wv as f64
+                                        * x.at(n, iy as usize, ix as usize, gi * cig + ci) as f64;
+                                }
+                            }
+                        }
+                        let mut v = self.act.apply(s as f32);
+                        if let Some(r) = res {
+                            v += r.at(n, oy, ox, co);
+                        }
+                        let i = y.idx(n, oy, ox, co);
+                        y.data[i] = v;
+                    }
+                }
+            }
+        }
+        y
+    }
+
+    /// Multiply-adds of one application on an `ih x iw` input of batch `n`.
+    pub fn macs(&self, n: usize, ih: usize, iw: usize) -> u64 {
+        let (oh, ow) = self.out_hw(ih, iw).unwrap_or((0, 0));
+        (n * oh * ow * self.cout * self.cin_g() * self.kh * self.kw) as u64
+    }
+}
+
+/// Checks the input/output/residual views of a conv-like node against its channels and size.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn check_io(
+    name: &str,
+    x: View,
+    y: View,
+    res: Option<View>,
+    cin: usize,
+    cout: usize,
+    oh: usize,
+    ow: usize,
+) -> Result<()> {
+    if x.c != cin {
+        return Err(Error::node(name, format!("input has {} channels, layer takes {cin}", x.c)));
+    }
+    for (what, v) in [("output", Some(y)), ("residual", res)] {
+        let Some(v) = v else { continue };
+        if (v.n, v.h, v.w, v.c) != (x.n, oh, ow, cout) {
+            return Err(Error::node(
+                name,
+                format!(
+                    "{what} view is [{}, {}, {}, {}], expected [{}, {oh}, {ow}, {cout}]",
+                    v.n, v.h, v.w, v.c, x.n
+                ),
+            ));
+        }
+    }
+    Ok(())
+}

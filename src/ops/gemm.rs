@@ -1,0 +1,125 @@
+//! 1x1 convolution as a GEMM over pixels: x `[n, h, w, cin]` (view) x W `[cin, cout]` + b ->
+//! y `[n, h, w, cout]` (view). Two kernels: a register-tiled one for CPU adapters and a
+//! workgroup-memory tiled one for GPUs; `Conv2d` layers with k = 1, stride 1, no padding and one
+//! group are routed here.
+
+use crate::error::{Error, Result};
+use crate::gpu::{GraphBuilder, Kernel, NodeDesc, NodeId, groups};
+use crate::ops::conv2d::{Conv2d, ConvParams, Tile, check_io};
+use crate::ops::View;
+
+/// Which GEMM kernel to use.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum GemmVariant {
+    /// `tm` rows x `tc4` vec4 columns per invocation, no workgroup memory.
+    Register { tm: usize, tc4: usize },
+    /// 64x64 workgroup tile staged in workgroup memory.
+    Workgroup,
+}
+
+impl GemmVariant {
+    /// The default for an adapter: register tiles on CPU adapters (measured), workgroup tiles
+    /// on GPUs.
+    pub fn for_adapter(cout: usize, software: bool) -> Self {
+        if software {
+            GemmVariant::Register {
+                tm: 16,
+                tc4: cout.div_ceil(4).min(4),
+            }
+        } else {
+            GemmVariant::Workgroup
+        }
+    }
+}
+
+/// True when `c` is a plain 1x1 convolution that the GEMM kernels compute.
+pub fn is_pointwise(c: &Conv2d) -> bool {
+    c.kh == 1 && c.kw == 1 && c.stride == 1 && c.pad_x == 0 && c.pad_y == 0 && c.groups == 1
+}
+
+/// Adds a pointwise convolution as a GEMM node; weights OIHW `[cout, cin, 1, 1]`.
+#[allow(clippy::too_many_arguments)]
+pub fn add(
+    c: &Conv2d,
+    g: &mut GraphBuilder,
+    name: &str,
+    x: View,
+    w_oihw: &[f32],
+    bias: &[f32],
+    y: View,
+    res: Option<View>,
+    variant: GemmVariant,
+) -> Result<NodeId> {
+    if !is_pointwise(c) {
+        return Err(Error::node(name, "GEMM path needs a 1x1, stride-1, unpadded, ungrouped conv"));
+    }
+    if w_oihw.len() != c.cin * c.cout || bias.len() != c.cout {
+        return Err(Error::Shape {
+            tensor: format!("{name}.weight"),
+            expected: vec![c.cout, c.cin, 1, 1],
+            found: vec![w_oihw.len()],
+        });
+    }
+    check_io(name, x, y, res, c.cin, c.cout, x.h, x.w)?;
+    let tc4 = match variant {
+        GemmVariant::Register { tc4, .. } => tc4,
+        GemmVariant::Workgroup => 1,
+    };
+    let tile = Tile { tp: 1, tc4, wg: 8 };
+    let (wp, bp) = c.repack(w_oihw, bias, tile);
+    let c4 = wp.len() / 4 / c.cin;
+    let wt = g.persistent(&format!("{name}.weight"), &[wp.len()], Some(&wp))?;
+    let bt = g.persistent(&format!("{name}.bias"), &[bp.len()], Some(&bp))?;
+    let r = res.unwrap_or(y);
+    let m = x.n * x.h * x.w;
+    let mut p = ConvParams {
+        n: x.n as u32,
+        ih: x.h as u32,
+        iw: x.w as u32,
+        in_cs: x.c_total as u32,
+        in_co: x.c_off as u32,
+        oh: x.h as u32,
+        ow: x.w as u32,
+        out_cs: y.c_total as u32,
+        out_co: y.c_off as u32,
+        res_cs: r.c_total as u32,
+        res_co: r.c_off as u32,
+        cin_g: c.cin as u32,
+        cout_g: c.cout as u32,
+        cout_g4: c4 as u32,
+        groups: 1,
+        ..Default::default()
+    };
+    let resc = if res.is_some() { 1.0 } else { 0.0 };
+    let node = match variant {
+        GemmVariant::Register { tm, tc4 } => {
+            let tiles = m.div_ceil(tm);
+            p.tiles_w = tiles as u32;
+            p.cblocks = (c4 / tc4) as u32;
+            let wg = 8;
+            NodeDesc::new(
+                name,
+                Kernel::GemmReg,
+                &p,
+                vec![x.t, wt, bt, y.t, r.t],
+                [groups(tiles, wg), 1, (c4 / tc4) as u32],
+            )
+            .with_constants(&[
+                ("TM", tm as f64),
+                ("TC4", tc4 as f64),
+                ("ACT", c.act.code()),
+                ("RES", resc),
+                ("WG", wg as f64),
+            ])
+        }
+        GemmVariant::Workgroup => NodeDesc::new(
+            name,
+            Kernel::GemmWg,
+            &p,
+            vec![x.t, wt, bt, y.t, r.t],
+            [groups(m, 64), groups(c4, 16), 1],
+        )
+        .with_constants(&[("ACT", c.act.code()), ("RES", resc)]),
+    };
+    g.node(node)
+}

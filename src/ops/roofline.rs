@@ -1,0 +1,48 @@
+//! The adapter's roofline: an FMA-throughput kernel (GFLOP/s) and a copy kernel (GB/s), each a
+//! one-node graph over a flat `[n * 4]` f32 buffer.
+
+use crate::error::Result;
+use crate::gpu::{BuildOptions, Gpu, Graph, GraphBuilder, Kernel, NodeDesc, flat_dispatch};
+use crate::gpu_params;
+
+gpu_params! {
+    /// Mirrors `RooflineParams` in roofline.wgsl.
+    pub struct RooflineParams {
+        pub n: u32,
+        pub iters: u32,
+        pub seed: f32,
+        pub pad0: u32,
+    }
+}
+
+/// A built FMA graph and the FLOPs one run performs.
+pub fn fma_graph(gpu: &Gpu, invocations: usize, iters: usize) -> Result<(Graph, f64)> {
+    let mut g = GraphBuilder::for_gpu(gpu);
+    let out = g.transient("fma.out", &[invocations * 4])?;
+    g.output(out);
+    let p = RooflineParams {
+        n: invocations as u32,
+        iters: iters as u32,
+        seed: 0.5,
+        pad0: 0,
+    };
+    g.node(NodeDesc::new("fma", Kernel::Fma, &p, vec![out], flat_dispatch(invocations, 64)))?;
+    let flops = invocations as f64 * iters as f64 * 8.0 * 4.0 * 2.0;
+    Ok((g.build(gpu, BuildOptions::default())?, flops))
+}
+
+/// A built copy graph over `vec4s` vec4 elements and the bytes one run moves.
+pub fn copy_graph(gpu: &Gpu, vec4s: usize) -> Result<(Graph, f64)> {
+    let mut g = GraphBuilder::for_gpu(gpu);
+    let a = g.input("copy.src", &[vec4s * 4], crate::gpu::DType::F32)?;
+    let b = g.transient("copy.dst", &[vec4s * 4])?;
+    g.output(b);
+    let p = RooflineParams {
+        n: vec4s as u32,
+        iters: 0,
+        seed: 0.0,
+        pad0: 0,
+    };
+    g.node(NodeDesc::new("copy", Kernel::Copy, &p, vec![a, b], flat_dispatch(vec4s, 64)))?;
+    Ok((g.build(gpu, BuildOptions::default())?, vec4s as f64 * 32.0))
+}

@@ -1,0 +1,128 @@
+//! Squeeze-excitation: x `[n, h, w, c]` (view) -> s = sigmoid(W2 silu(W1 mean(x) + b1) + b2)
+//! `[n, c]` -> y = x * s (view, in place allowed). W1 `[hidden, c, 1, 1]`, W2 `[c, hidden, 1, 1]`
+//! as in PyTorch's SE blocks (reduce / expand 1x1 convs).
+
+use crate::error::{Error, Result};
+use crate::gpu::{GraphBuilder, Kernel, NodeDesc, TensorId, flat_dispatch};
+use crate::gpu_params;
+use crate::ops::{HostTensor, View};
+
+gpu_params! {
+    /// Mirrors `SeParams` in se.wgsl.
+    pub struct SeParams {
+        pub n: u32,
+        pub hw: u32,
+        pub c: u32,
+        pub hidden: u32,
+        pub in_cs: u32,
+        pub in_co: u32,
+        pub out_cs: u32,
+        pub out_co: u32,
+    }
+}
+
+pub const MAX_CHANNELS: usize = 2048;
+pub const MAX_HIDDEN: usize = 512;
+
+/// Weights of one SE block (PyTorch layouts, flattened).
+pub struct SeWeights<'a> {
+    pub w1: &'a [f32],
+    pub b1: &'a [f32],
+    pub w2: &'a [f32],
+    pub b2: &'a [f32],
+}
+
+/// Adds squeeze + scale nodes. `s` scratch `[n, c]` is a transient named `{name}.s`.
+pub fn add(
+    g: &mut GraphBuilder,
+    name: &str,
+    x: View,
+    hidden: usize,
+    w: &SeWeights,
+    y: View,
+) -> Result<TensorId> {
+    let c = x.c;
+    if c > MAX_CHANNELS || hidden > MAX_HIDDEN || hidden == 0 {
+        return Err(Error::node(
+            name,
+            format!("SE with {c} channels / {hidden} hidden exceeds {MAX_CHANNELS} / {MAX_HIDDEN}"),
+        ));
+    }
+    for (t, len, shape) in [
+        ("fc1.weight", w.w1.len(), vec![hidden, c, 1, 1]),
+        ("fc1.bias", w.b1.len(), vec![hidden]),
+        ("fc2.weight", w.w2.len(), vec![c, hidden, 1, 1]),
+        ("fc2.bias", w.b2.len(), vec![c]),
+    ] {
+        if len != shape.iter().product::<usize>() {
+            return Err(Error::Shape {
+                tensor: format!("{name}.{t}"),
+                expected: shape,
+                found: vec![len],
+            });
+        }
+    }
+    if (y.n, y.h, y.w, y.c) != (x.n, x.h, x.w, x.c) {
+        return Err(Error::node(name, "SE output view must match its input"));
+    }
+    let w1 = g.persistent(&format!("{name}.fc1.weight"), &[hidden * c], Some(w.w1))?;
+    let b1 = g.persistent(&format!("{name}.fc1.bias"), &[hidden], Some(w.b1))?;
+    let w2 = g.persistent(&format!("{name}.fc2.weight"), &[c * hidden], Some(w.w2))?;
+    let b2 = g.persistent(&format!("{name}.fc2.bias"), &[c], Some(w.b2))?;
+    let s = g.transient(&format!("{name}.s"), &[x.n, c])?;
+    let p = SeParams {
+        n: x.n as u32,
+        hw: (x.h * x.w) as u32,
+        c: c as u32,
+        hidden: hidden as u32,
+        in_cs: x.c_total as u32,
+        in_co: x.c_off as u32,
+        out_cs: y.c_total as u32,
+        out_co: y.c_off as u32,
+    };
+    g.node(NodeDesc::new(
+        format!("{name}.squeeze"),
+        Kernel::SeSqueeze,
+        &p,
+        vec![x.t, w1, b1, w2, b2, s],
+        [x.n as u32, 1, 1],
+    ))?;
+    g.node(NodeDesc::new(
+        format!("{name}.scale"),
+        Kernel::SeScale,
+        &p,
+        vec![x.t, s, y.t],
+        flat_dispatch(x.n * x.h * x.w * c, 64),
+    ))?;
+    Ok(s)
+}
+
+/// CPU reference: returns (scaled x, s).
+pub fn cpu(x: &HostTensor, hidden: usize, w: &SeWeights) -> (HostTensor, Vec<f32>) {
+    let c = x.c;
+    let hw = x.h * x.w;
+    let mut s = vec![0f32; x.n * c];
+    for n in 0..x.n {
+        let mean: Vec<f64> = (0..c)
+            .map(|ci| (0..hw).map(|i| x.data[(n * hw + i) * c + ci] as f64).sum::<f64>() / hw as f64)
+            .collect();
+        let h: Vec<f32> = (0..hidden)
+            .map(|r| {
+                let v = w.b1[r] as f64 + (0..c).map(|ci| w.w1[r * c + ci] as f64 * mean[ci]).sum::<f64>();
+                crate::ops::Act::Silu.apply(v as f32)
+            })
+            .collect();
+        for ci in 0..c {
+            let v = w.b2[ci] as f64
+                + (0..hidden).map(|r| w.w2[ci * hidden + r] as f64 * h[r] as f64).sum::<f64>();
+            s[n * c + ci] = crate::ops::Act::Sigmoid.apply(v as f32);
+        }
+    }
+    let mut y = x.clone();
+    for (i, v) in y.data.iter_mut().enumerate() {
+        let ci = i % c;
+        let n = i / (hw * c);
+        *v *= s[n * c + ci];
+    }
+    (y, s)
+}

@@ -1,0 +1,105 @@
+//! Numerically stable softmax over one strided axis of a flat f32 tensor (see softmax.wgsl for
+//! the addressing). Helpers build the two layouts the model needs: the depth bins of every
+//! pixel of an NHWC view, and the per-class two-way (class / not class) pairs of a BEV map.
+
+use crate::error::{Error, Result};
+use crate::gpu::{GraphBuilder, Kernel, NodeDesc, NodeId, TensorId, flat_dispatch};
+use crate::gpu_params;
+use crate::ops::View;
+
+gpu_params! {
+    /// Mirrors `SoftmaxParams` in softmax.wgsl.
+    pub struct SoftmaxParams {
+        pub outer: u32,
+        pub outer_div: u32,
+        pub stride0: u32,
+        pub stride1: u32,
+        pub len: u32,
+        pub axis_stride: u32,
+        pub in_off: u32,
+        pub out_off: u32,
+    }
+}
+
+impl SoftmaxParams {
+    /// Softmax over the channels of an NHWC view (e.g. the depth logits of every pixel).
+    pub fn over_channels(v: View) -> Self {
+        SoftmaxParams {
+            outer: (v.n * v.h * v.w) as u32,
+            outer_div: 1,
+            stride0: 0,
+            stride1: v.c_total as u32,
+            len: v.c as u32,
+            axis_stride: 1,
+            in_off: v.c_off as u32,
+            out_off: v.c_off as u32,
+        }
+    }
+
+    /// Two-way softmax of `classes` consecutive (class, not-class) channel pairs per pixel.
+    pub fn class_pairs(v: View, classes: usize) -> Self {
+        SoftmaxParams {
+            outer: (v.n * v.h * v.w * classes) as u32,
+            outer_div: classes as u32,
+            stride0: 2,
+            stride1: v.c_total as u32,
+            len: 2,
+            axis_stride: 1,
+            in_off: v.c_off as u32,
+            out_off: v.c_off as u32,
+        }
+    }
+
+    fn max_index(&self) -> usize {
+        let o = self.outer.saturating_sub(1) as usize;
+        let (o1, o0) = (o / self.outer_div as usize, o % self.outer_div as usize);
+        o1 * self.stride1 as usize
+            + o0 * self.stride0 as usize
+            + self.len.saturating_sub(1) as usize * self.axis_stride as usize
+    }
+}
+
+/// Adds a softmax node; `x` and `y` may be the same tensor (in place).
+pub fn add(
+    g: &mut GraphBuilder,
+    name: &str,
+    x: TensorId,
+    y: TensorId,
+    p: SoftmaxParams,
+) -> Result<NodeId> {
+    if p.len == 0 || p.outer == 0 || p.outer_div == 0 {
+        return Err(Error::node(name, "softmax over an empty axis"));
+    }
+    for (t, off) in [(x, p.in_off), (y, p.out_off)] {
+        let info = g.info(t);
+        if off as usize + p.max_index() >= info.len() {
+            return Err(Error::node(
+                name,
+                format!("softmax reaches past the end of tensor {:?} {:?}", info.name, info.shape),
+            ));
+        }
+    }
+    g.node(NodeDesc::new(
+        name,
+        Kernel::Softmax,
+        &p,
+        vec![x, y],
+        flat_dispatch(p.outer as usize, 64),
+    ))
+}
+
+/// CPU reference on flat data, in place, same addressing.
+pub fn cpu(data: &mut [f32], p: &SoftmaxParams, out: &mut [f32]) {
+    for o in 0..p.outer as usize {
+        let base = (o / p.outer_div as usize) * p.stride1 as usize + (o % p.outer_div as usize) * p.stride0 as usize;
+        let idx = |a: usize| base + a * p.axis_stride as usize;
+        let vals: Vec<f64> = (0..p.len as usize)
+            .map(|a| data[p.in_off as usize + idx(a)] as f64)
+            .collect();
+        let m = vals.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+        let s: f64 = vals.iter().map(|v| (v - m).exp()).sum();
+        for (a, v) in vals.iter().enumerate() {
+            out[p.out_off as usize + idx(a)] = ((v - m).exp() / s) as f32;
+        }
+    }
+}
