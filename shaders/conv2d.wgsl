@@ -3,11 +3,11 @@
 // Input/output/residual are channel views (stride = total channels, offset = first channel), so
 // a concat is two convs writing at different offsets.
 //
-// `conv2d` (dense, any groups): each invocation computes TP consecutive output pixels of one row
-// x TC4 vec4 output channels of one group: the register tile that llvmpipe needs (see
-// shared/notes/lavapipe-kernels.md). Weights are repacked [g][ky][kx][ci][cout_g4] (vec4,
-// zero-padded), bias [g][cout_g4].
-// `conv2d_dw` (depthwise, groups = C): TP pixels x TC4 vec4 channels; weights [ky][kx][C4].
+// `conv2d` (dense, any groups): each invocation computes TP (4/8/16) consecutive output pixels of
+// one row x 4*TC4 (4/8/16) output channels of one group: the register tile that llvmpipe needs
+// (shared/notes/lavapipe-kernels.md). Weights are repacked [g][ky][kx][ci][cout_g4] (vec4,
+// zero-padded to a multiple of TC4), bias [g][cout_g4].
+// `conv2d_dw` (depthwise, groups = C): TP pixels x 4 channels; weights [ky][kx][C4] (vec4).
 
 struct ConvParams {
     n: u32,
@@ -32,8 +32,8 @@ struct ConvParams {
     pad0: u32,
 }
 
-override TP: u32 = 8u;
-override TC4: u32 = 2u;
+override TP: u32 = 16u;
+override TC4: u32 = 4u;
 override KH: u32 = 3u;
 override KW: u32 = 3u;
 override STRIDE: u32 = 1u;
@@ -42,9 +42,7 @@ override ACT: u32 = 0u;
 override RES: u32 = 0u;
 override WG: u32 = 8u;
 
-const MAX_TP: u32 = 16u;
-const MAX_TC4: u32 = 8u;
-const MAX_ACC: u32 = 64u;
+const INVALID: u32 = 0xffffffffu;
 
 @group(0) @binding(0) var<uniform> p: ConvParams;
 @group(0) @binding(1) var<storage, read_write> x: array<f32>;
@@ -53,20 +51,76 @@ const MAX_ACC: u32 = 64u;
 @group(0) @binding(4) var<storage, read_write> y: array<f32>;
 @group(0) @binding(5) var<storage, read_write> res: array<f32>;
 
-fn store_tile(img: u32, oy: u32, ox: u32, cbase: u32, cvalid: u32, v_in: vec4<f32>) {
-    let pix = (img * p.oh + oy) * p.ow + ox;
-    var v = v_in;
-    if (RES != 0u) {
-        let rb = pix * p.res_cs + p.res_co + cbase;
+// The register tile is written out as named variables (a0..a15, one mat4x4 = 16 output
+// channels per pixel) rather than an array: llvmpipe keeps loop-indexed private arrays in
+// memory, named values stay in registers. TP (4, 8, 16) and TC4 (1, 2, 4) are override
+// constants; the `if` guards on them fold away when the pipeline is specialised.
+
+fn acc16(a: mat4x4<f32>, xv: f32, w: mat4x4<f32>) -> mat4x4<f32> {
+    var r = a;
+    let v = vec4<f32>(xv);
+    r[0] = fma(v, w[0], a[0]);
+    if (TC4 > 1u) { r[1] = fma(v, w[1], a[1]); }
+    if (TC4 > 2u) {
+        r[2] = fma(v, w[2], a[2]);
+        r[3] = fma(v, w[3], a[3]);
+    }
+    return r;
+}
+
+fn ldx(b: u32, ci: u32) -> f32 {
+    // Taps outside the image read 0 (b == INVALID), never a neighbour's value.
+    return select(0.0, x[b + ci], b != INVALID);
+}
+
+fn load_w(i: u32) -> mat4x4<f32> {
+    var w = mat4x4<f32>();
+    w[0] = wt[i];
+    if (TC4 > 1u) { w[1] = wt[i + 1u]; }
+    if (TC4 > 2u) {
+        w[2] = wt[i + 2u];
+        w[3] = wt[i + 3u];
+    }
+    return w;
+}
+
+fn store_px(pix: u32, cbase: u32, c_end: u32, bofs: u32, a: mat4x4<f32>) {
+    for (var j = 0u; j < TC4; j++) {
+        let c0 = cbase + 4u * j;
+        if (c0 >= c_end) { break; }
+        let cvalid = min(4u, c_end - c0);
+        var v = activate4(a[j] + bias[bofs + j], ACT);
+        if (RES != 0u) {
+            let rb = pix * p.res_cs + p.res_co + c0;
+            for (var k = 0u; k < 4u; k++) {
+                if (k < cvalid) { v[k] += res[rb + k]; }
+            }
+        }
+        let ob = pix * p.out_cs + p.out_co + c0;
         for (var k = 0u; k < 4u; k++) {
-            if (k < cvalid) { v[k] += res[rb + k]; }
+            if (k < cvalid) { y[ob + k] = v[k]; }
         }
     }
-    let ob = pix * p.out_cs + p.out_co + cbase;
-    for (var k = 0u; k < 4u; k++) {
-        if (k < cvalid) { y[ob + k] = v[k]; }
-    }
 }
+
+fn tap(rowbase: u32, ox: u32, kx: u32, cin_off: u32) -> u32 {
+    let ix = i32(ox * STRIDE + kx * DIL) - i32(p.pad_x);
+    if (ix < 0 || ix >= i32(p.iw)) { return INVALID; }
+    return (rowbase + u32(ix)) * p.in_cs + cin_off;
+}
+
+
+fn ldx4(b: u32, nc: u32) -> vec4<f32> {
+    // Branch-free (divergent branches run both sides on llvmpipe): taps outside the image or
+    // channels past the last read 0.
+    let ok = b != INVALID;
+    return vec4<f32>(
+        select(0.0, x[b], ok),
+        select(0.0, x[b + 1u], ok && nc > 1u),
+        select(0.0, x[b + 2u], ok && nc > 2u),
+        select(0.0, x[b + 3u], ok && nc > 3u));
+}
+
 
 @compute @workgroup_size(WG)
 fn conv2d(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
@@ -79,52 +133,85 @@ fn conv2d(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(workgroup_id) 
     let ox0 = tile * TP;
     let g = wid.z / p.cblocks;
     let cb = wid.z % p.cblocks;
-
-    var acc: array<vec4<f32>, MAX_ACC>;
-    for (var i = 0u; i < TP * TC4; i++) { acc[i] = vec4<f32>(0.0); }
-
-    let iy0 = i32(oy * STRIDE) - i32(p.pad_y);
     let cin_off = p.in_co + g * p.cin_g;
+    var a0 = mat4x4<f32>(); var a1 = mat4x4<f32>(); var a2 = mat4x4<f32>(); var a3 = mat4x4<f32>();
+    var a4 = mat4x4<f32>(); var a5 = mat4x4<f32>(); var a6 = mat4x4<f32>(); var a7 = mat4x4<f32>();
+    var a8 = mat4x4<f32>(); var a9 = mat4x4<f32>(); var a10 = mat4x4<f32>(); var a11 = mat4x4<f32>();
+    var a12 = mat4x4<f32>(); var a13 = mat4x4<f32>(); var a14 = mat4x4<f32>(); var a15 = mat4x4<f32>();
+    let iy0 = i32(oy * STRIDE) - i32(p.pad_y);
     for (var ky = 0u; ky < KH; ky++) {
         let iy = iy0 + i32(ky * DIL);
         if (iy < 0 || iy >= i32(p.ih)) { continue; }
         let rowbase = (img * p.ih + u32(iy)) * p.iw;
         for (var kx = 0u; kx < KW; kx++) {
-            var xb: array<u32, MAX_TP>;
-            var xok: array<bool, MAX_TP>;
-            for (var pp = 0u; pp < TP; pp++) {
-                let ix = i32((ox0 + pp) * STRIDE + kx * DIL) - i32(p.pad_x);
-                let ok = ix >= 0 && ix < i32(p.iw);
-                xok[pp] = ok;
-                xb[pp] = select(0u, (rowbase + u32(ix)) * p.in_cs + cin_off, ok);
+            let b0 = tap(rowbase, ox0, kx, cin_off); let b1 = tap(rowbase, ox0 + 1u, kx, cin_off);
+            let b2 = tap(rowbase, ox0 + 2u, kx, cin_off); let b3 = tap(rowbase, ox0 + 3u, kx, cin_off);
+            var b4 = INVALID; var b5 = INVALID; var b6 = INVALID; var b7 = INVALID;
+            var b8 = INVALID; var b9 = INVALID; var b10 = INVALID; var b11 = INVALID;
+            var b12 = INVALID; var b13 = INVALID; var b14 = INVALID; var b15 = INVALID;
+            if (TP > 4u) {
+                b4 = tap(rowbase, ox0 + 4u, kx, cin_off);
+                b5 = tap(rowbase, ox0 + 5u, kx, cin_off);
+                b6 = tap(rowbase, ox0 + 6u, kx, cin_off);
+                b7 = tap(rowbase, ox0 + 7u, kx, cin_off);
+            }
+            if (TP > 8u) {
+                b8 = tap(rowbase, ox0 + 8u, kx, cin_off);
+                b9 = tap(rowbase, ox0 + 9u, kx, cin_off);
+                b10 = tap(rowbase, ox0 + 10u, kx, cin_off);
+                b11 = tap(rowbase, ox0 + 11u, kx, cin_off);
+                b12 = tap(rowbase, ox0 + 12u, kx, cin_off);
+                b13 = tap(rowbase, ox0 + 13u, kx, cin_off);
+                b14 = tap(rowbase, ox0 + 14u, kx, cin_off);
+                b15 = tap(rowbase, ox0 + 15u, kx, cin_off);
             }
             let wb = ((g * KH + ky) * KW + kx) * p.cin_g * p.cout_g4 + cb * TC4;
             for (var ci = 0u; ci < p.cin_g; ci++) {
-                var wv: array<vec4<f32>, MAX_TC4>;
-                let wrow = wb + ci * p.cout_g4;
-                for (var j = 0u; j < TC4; j++) { wv[j] = wt[wrow + j]; }
-                for (var pp = 0u; pp < TP; pp++) {
-                    let xv = vec4<f32>(select(0.0, x[xb[pp] + ci], xok[pp]));
-                    for (var j = 0u; j < TC4; j++) {
-                        acc[pp * TC4 + j] = fma(xv, wv[j], acc[pp * TC4 + j]);
-                    }
+                let w = load_w(wb + ci * p.cout_g4);
+                a0 = acc16(a0, ldx(b0, ci), w);
+                a1 = acc16(a1, ldx(b1, ci), w);
+                a2 = acc16(a2, ldx(b2, ci), w);
+                a3 = acc16(a3, ldx(b3, ci), w);
+                if (TP > 4u) {
+                    a4 = acc16(a4, ldx(b4, ci), w);
+                    a5 = acc16(a5, ldx(b5, ci), w);
+                    a6 = acc16(a6, ldx(b6, ci), w);
+                    a7 = acc16(a7, ldx(b7, ci), w);
+                }
+                if (TP > 8u) {
+                    a8 = acc16(a8, ldx(b8, ci), w);
+                    a9 = acc16(a9, ldx(b9, ci), w);
+                    a10 = acc16(a10, ldx(b10, ci), w);
+                    a11 = acc16(a11, ldx(b11, ci), w);
+                    a12 = acc16(a12, ldx(b12, ci), w);
+                    a13 = acc16(a13, ldx(b13, ci), w);
+                    a14 = acc16(a14, ldx(b14, ci), w);
+                    a15 = acc16(a15, ldx(b15, ci), w);
                 }
             }
         }
     }
-
-    for (var j = 0u; j < TC4; j++) {
-        let c4 = cb * TC4 + j;
-        let c0 = c4 * 4u;
-        if (c0 >= p.cout_g) { break; }
-        let cvalid = min(4u, p.cout_g - c0);
-        let b = bias[g * p.cout_g4 + c4];
-        for (var pp = 0u; pp < TP; pp++) {
-            let ox = ox0 + pp;
-            if (ox >= p.ow) { break; }
-            store_tile(img, oy, ox, g * p.cout_g + c0, cvalid, activate4(acc[pp * TC4 + j] + b, ACT));
-        }
-    }
+    let cbase = g * p.cout_g + cb * TC4 * 4u;
+    let c_end = g * p.cout_g + p.cout_g;
+    let bofs = g * p.cout_g4 + cb * TC4;
+    let pix0 = (img * p.oh + oy) * p.ow + ox0;
+    let nvalid = min(TP, p.ow - ox0);
+    if (0u < nvalid) { store_px(pix0 + 0u, cbase, c_end, bofs, a0); }
+    if (1u < nvalid) { store_px(pix0 + 1u, cbase, c_end, bofs, a1); }
+    if (2u < nvalid) { store_px(pix0 + 2u, cbase, c_end, bofs, a2); }
+    if (3u < nvalid) { store_px(pix0 + 3u, cbase, c_end, bofs, a3); }
+    if (4u < nvalid) { store_px(pix0 + 4u, cbase, c_end, bofs, a4); }
+    if (5u < nvalid) { store_px(pix0 + 5u, cbase, c_end, bofs, a5); }
+    if (6u < nvalid) { store_px(pix0 + 6u, cbase, c_end, bofs, a6); }
+    if (7u < nvalid) { store_px(pix0 + 7u, cbase, c_end, bofs, a7); }
+    if (8u < nvalid) { store_px(pix0 + 8u, cbase, c_end, bofs, a8); }
+    if (9u < nvalid) { store_px(pix0 + 9u, cbase, c_end, bofs, a9); }
+    if (10u < nvalid) { store_px(pix0 + 10u, cbase, c_end, bofs, a10); }
+    if (11u < nvalid) { store_px(pix0 + 11u, cbase, c_end, bofs, a11); }
+    if (12u < nvalid) { store_px(pix0 + 12u, cbase, c_end, bofs, a12); }
+    if (13u < nvalid) { store_px(pix0 + 13u, cbase, c_end, bofs, a13); }
+    if (14u < nvalid) { store_px(pix0 + 14u, cbase, c_end, bofs, a14); }
+    if (15u < nvalid) { store_px(pix0 + 15u, cbase, c_end, bofs, a15); }
 }
 
 @compute @workgroup_size(WG)
@@ -136,43 +223,83 @@ fn conv2d_dw(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(workgroup_i
     let oy = row % p.oh;
     let img = row / p.oh;
     let ox0 = tile * TP;
-    // Depthwise: groups = channels; cout_g4 holds the total vec4 channel count.
-    let c = p.groups;
-
-    var acc: array<vec4<f32>, MAX_ACC>;
-    for (var i = 0u; i < TP * TC4; i++) { acc[i] = vec4<f32>(0.0); }
+    // Depthwise: one vec4 of channels per invocation (TC4 = 1), groups = channels.
+    let c0 = wid.z * 4u;
+    let cin_off = p.in_co + c0;
+    let nc = p.groups - c0;
+    var a0 = mat4x4<f32>(); var a1 = mat4x4<f32>(); var a2 = mat4x4<f32>(); var a3 = mat4x4<f32>();
+    var a4 = mat4x4<f32>(); var a5 = mat4x4<f32>(); var a6 = mat4x4<f32>(); var a7 = mat4x4<f32>();
+    var a8 = mat4x4<f32>(); var a9 = mat4x4<f32>(); var a10 = mat4x4<f32>(); var a11 = mat4x4<f32>();
+    var a12 = mat4x4<f32>(); var a13 = mat4x4<f32>(); var a14 = mat4x4<f32>(); var a15 = mat4x4<f32>();
     let iy0 = i32(oy * STRIDE) - i32(p.pad_y);
     for (var ky = 0u; ky < KH; ky++) {
         let iy = iy0 + i32(ky * DIL);
         if (iy < 0 || iy >= i32(p.ih)) { continue; }
         let rowbase = (img * p.ih + u32(iy)) * p.iw;
         for (var kx = 0u; kx < KW; kx++) {
-            let wb = (ky * KW + kx) * p.cout_g4 + wid.z * TC4;
-            for (var pp = 0u; pp < TP; pp++) {
-                let ix = i32((ox0 + pp) * STRIDE + kx * DIL) - i32(p.pad_x);
-                if (ix < 0 || ix >= i32(p.iw)) { continue; }
-                let xb = (rowbase + u32(ix)) * p.in_cs + p.in_co;
-                for (var j = 0u; j < TC4; j++) {
-                    let c0 = (wid.z * TC4 + j) * 4u;
-                    var xv = vec4<f32>(0.0);
-                    for (var k = 0u; k < 4u; k++) {
-                        if (c0 + k < c) { xv[k] = x[xb + c0 + k]; }
-                    }
-                    acc[pp * TC4 + j] = fma(xv, wt[wb + j], acc[pp * TC4 + j]);
-                }
+            let b0 = tap(rowbase, ox0, kx, cin_off); let b1 = tap(rowbase, ox0 + 1u, kx, cin_off);
+            let b2 = tap(rowbase, ox0 + 2u, kx, cin_off); let b3 = tap(rowbase, ox0 + 3u, kx, cin_off);
+            var b4 = INVALID; var b5 = INVALID; var b6 = INVALID; var b7 = INVALID;
+            var b8 = INVALID; var b9 = INVALID; var b10 = INVALID; var b11 = INVALID;
+            var b12 = INVALID; var b13 = INVALID; var b14 = INVALID; var b15 = INVALID;
+            if (TP > 4u) {
+                b4 = tap(rowbase, ox0 + 4u, kx, cin_off);
+                b5 = tap(rowbase, ox0 + 5u, kx, cin_off);
+                b6 = tap(rowbase, ox0 + 6u, kx, cin_off);
+                b7 = tap(rowbase, ox0 + 7u, kx, cin_off);
+            }
+            if (TP > 8u) {
+                b8 = tap(rowbase, ox0 + 8u, kx, cin_off);
+                b9 = tap(rowbase, ox0 + 9u, kx, cin_off);
+                b10 = tap(rowbase, ox0 + 10u, kx, cin_off);
+                b11 = tap(rowbase, ox0 + 11u, kx, cin_off);
+                b12 = tap(rowbase, ox0 + 12u, kx, cin_off);
+                b13 = tap(rowbase, ox0 + 13u, kx, cin_off);
+                b14 = tap(rowbase, ox0 + 14u, kx, cin_off);
+                b15 = tap(rowbase, ox0 + 15u, kx, cin_off);
+            }
+            let w = wt[(ky * KW + kx) * p.cout_g4 + wid.z];
+            a0[0] = fma(ldx4(b0, nc), w, a0[0]);
+            a1[0] = fma(ldx4(b1, nc), w, a1[0]);
+            a2[0] = fma(ldx4(b2, nc), w, a2[0]);
+            a3[0] = fma(ldx4(b3, nc), w, a3[0]);
+            if (TP > 4u) {
+                a4[0] = fma(ldx4(b4, nc), w, a4[0]);
+                a5[0] = fma(ldx4(b5, nc), w, a5[0]);
+                a6[0] = fma(ldx4(b6, nc), w, a6[0]);
+                a7[0] = fma(ldx4(b7, nc), w, a7[0]);
+            }
+            if (TP > 8u) {
+                a8[0] = fma(ldx4(b8, nc), w, a8[0]);
+                a9[0] = fma(ldx4(b9, nc), w, a9[0]);
+                a10[0] = fma(ldx4(b10, nc), w, a10[0]);
+                a11[0] = fma(ldx4(b11, nc), w, a11[0]);
+                a12[0] = fma(ldx4(b12, nc), w, a12[0]);
+                a13[0] = fma(ldx4(b13, nc), w, a13[0]);
+                a14[0] = fma(ldx4(b14, nc), w, a14[0]);
+                a15[0] = fma(ldx4(b15, nc), w, a15[0]);
             }
         }
     }
-    for (var j = 0u; j < TC4; j++) {
-        let c4 = wid.z * TC4 + j;
-        let c0 = c4 * 4u;
-        if (c0 >= c) { break; }
-        let cvalid = min(4u, c - c0);
-        let b = bias[c4];
-        for (var pp = 0u; pp < TP; pp++) {
-            let ox = ox0 + pp;
-            if (ox >= p.ow) { break; }
-            store_tile(img, oy, ox, c0, cvalid, activate4(acc[pp * TC4 + j] + b, ACT));
-        }
-    }
+    let cbase = c0;
+    let c_end = p.groups;
+    let bofs = wid.z;
+    let pix0 = (img * p.oh + oy) * p.ow + ox0;
+    let nvalid = min(TP, p.ow - ox0);
+    if (0u < nvalid) { store_px(pix0 + 0u, cbase, c_end, bofs, a0); }
+    if (1u < nvalid) { store_px(pix0 + 1u, cbase, c_end, bofs, a1); }
+    if (2u < nvalid) { store_px(pix0 + 2u, cbase, c_end, bofs, a2); }
+    if (3u < nvalid) { store_px(pix0 + 3u, cbase, c_end, bofs, a3); }
+    if (4u < nvalid) { store_px(pix0 + 4u, cbase, c_end, bofs, a4); }
+    if (5u < nvalid) { store_px(pix0 + 5u, cbase, c_end, bofs, a5); }
+    if (6u < nvalid) { store_px(pix0 + 6u, cbase, c_end, bofs, a6); }
+    if (7u < nvalid) { store_px(pix0 + 7u, cbase, c_end, bofs, a7); }
+    if (8u < nvalid) { store_px(pix0 + 8u, cbase, c_end, bofs, a8); }
+    if (9u < nvalid) { store_px(pix0 + 9u, cbase, c_end, bofs, a9); }
+    if (10u < nvalid) { store_px(pix0 + 10u, cbase, c_end, bofs, a10); }
+    if (11u < nvalid) { store_px(pix0 + 11u, cbase, c_end, bofs, a11); }
+    if (12u < nvalid) { store_px(pix0 + 12u, cbase, c_end, bofs, a12); }
+    if (13u < nvalid) { store_px(pix0 + 13u, cbase, c_end, bofs, a13); }
+    if (14u < nvalid) { store_px(pix0 + 14u, cbase, c_end, bofs, a14); }
+    if (15u < nvalid) { store_px(pix0 + 15u, cbase, c_end, bofs, a15); }
 }

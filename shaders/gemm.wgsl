@@ -1,6 +1,6 @@
 // gemm.wgsl: 1x1 convolution as a GEMM over pixels: y[m, n] = act(sum_k x[m, k] w[k, n] + b[n])
 // [+ res[m, n]], m over all n*h*w pixels of a channel view, weights [K][cout_g4] vec4 (padded).
-// `gemm_reg`: register tile (TM rows x TC4 vec4 columns per invocation), no workgroup memory:
+// `gemm_reg`: register tile (TM rows x 4*TC4 columns per invocation), no workgroup memory:
 //   the fast variant on llvmpipe, which serialises invocations of a workgroup.
 // `gemm_wg`: 64x64 workgroup tile with K steps of 16 staged in workgroup memory, 16x16
 //   invocations of 4x4 outputs each: the classic variant for discrete GPUs.
@@ -34,10 +34,6 @@ override ACT: u32 = 0u;
 override RES: u32 = 0u;
 override WG: u32 = 8u;
 
-const MAX_TM: u32 = 16u;
-const MAX_TC4: u32 = 8u;
-const MAX_ACC: u32 = 64u;
-
 @group(0) @binding(0) var<uniform> p: ConvParams;
 @group(0) @binding(1) var<storage, read_write> x: array<f32>;
 @group(0) @binding(2) var<storage, read_write> wt: array<vec4<f32>>;
@@ -60,6 +56,39 @@ fn store_row(row: u32, c0: u32, v_in: vec4<f32>) {
     }
 }
 
+// Named accumulators (r0..r15 rows, one mat4x4 = 16 columns each) instead of an array: see
+// conv2d.wgsl for why. TM (4/8/16) and TC4 (1/2/4) guards fold away at specialisation.
+fn acc16(a: mat4x4<f32>, xv: f32, w: mat4x4<f32>) -> mat4x4<f32> {
+    var r = a;
+    let v = vec4<f32>(xv);
+    r[0] = fma(v, w[0], a[0]);
+    if (TC4 > 1u) { r[1] = fma(v, w[1], a[1]); }
+    if (TC4 > 2u) {
+        r[2] = fma(v, w[2], a[2]);
+        r[3] = fma(v, w[3], a[3]);
+    }
+    return r;
+}
+
+fn load_w(i: u32) -> mat4x4<f32> {
+    var w = mat4x4<f32>();
+    w[0] = wt[i];
+    if (TC4 > 1u) { w[1] = wt[i + 1u]; }
+    if (TC4 > 2u) {
+        w[2] = wt[i + 2u];
+        w[3] = wt[i + 3u];
+    }
+    return w;
+}
+
+fn store_rows(row: u32, cb: u32, a: mat4x4<f32>) {
+    for (var j = 0u; j < TC4; j++) {
+        let c0 = (cb * TC4 + j) * 4u;
+        if (c0 >= p.cout_g) { break; }
+        store_row(row, c0, a[j]);
+    }
+}
+
 @compute @workgroup_size(WG)
 fn gemm_reg(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
     let m_total = p.n * p.ih * p.iw;
@@ -67,31 +96,67 @@ fn gemm_reg(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(workgroup_id
     if (t >= p.tiles_w) { return; }
     let r0 = t * TM;
     let cb = wid.z;
-    var acc: array<vec4<f32>, MAX_ACC>;
-    for (var i = 0u; i < TM * TC4; i++) { acc[i] = vec4<f32>(0.0); }
-    var xb: array<u32, MAX_TM>;
-    for (var r = 0u; r < TM; r++) {
-        xb[r] = min(r0 + r, m_total - 1u) * p.in_cs + p.in_co;
-    }
+    let last = m_total - 1u;
+    var a0 = mat4x4<f32>(); var a1 = mat4x4<f32>(); var a2 = mat4x4<f32>(); var a3 = mat4x4<f32>();
+    var a4 = mat4x4<f32>(); var a5 = mat4x4<f32>(); var a6 = mat4x4<f32>(); var a7 = mat4x4<f32>();
+    var a8 = mat4x4<f32>(); var a9 = mat4x4<f32>(); var a10 = mat4x4<f32>(); var a11 = mat4x4<f32>();
+    var a12 = mat4x4<f32>(); var a13 = mat4x4<f32>(); var a14 = mat4x4<f32>(); var a15 = mat4x4<f32>();
+    let b0 = min(r0 + 0u, last) * p.in_cs + p.in_co;
+    let b1 = min(r0 + 1u, last) * p.in_cs + p.in_co;
+    let b2 = min(r0 + 2u, last) * p.in_cs + p.in_co;
+    let b3 = min(r0 + 3u, last) * p.in_cs + p.in_co;
+    let b4 = min(r0 + 4u, last) * p.in_cs + p.in_co;
+    let b5 = min(r0 + 5u, last) * p.in_cs + p.in_co;
+    let b6 = min(r0 + 6u, last) * p.in_cs + p.in_co;
+    let b7 = min(r0 + 7u, last) * p.in_cs + p.in_co;
+    let b8 = min(r0 + 8u, last) * p.in_cs + p.in_co;
+    let b9 = min(r0 + 9u, last) * p.in_cs + p.in_co;
+    let b10 = min(r0 + 10u, last) * p.in_cs + p.in_co;
+    let b11 = min(r0 + 11u, last) * p.in_cs + p.in_co;
+    let b12 = min(r0 + 12u, last) * p.in_cs + p.in_co;
+    let b13 = min(r0 + 13u, last) * p.in_cs + p.in_co;
+    let b14 = min(r0 + 14u, last) * p.in_cs + p.in_co;
+    let b15 = min(r0 + 15u, last) * p.in_cs + p.in_co;
     for (var k = 0u; k < p.cin_g; k++) {
-        var wv: array<vec4<f32>, MAX_TC4>;
-        let wrow = k * p.cout_g4 + cb * TC4;
-        for (var j = 0u; j < TC4; j++) { wv[j] = wt[wrow + j]; }
-        for (var r = 0u; r < TM; r++) {
-            let xv = vec4<f32>(x[xb[r] + k]);
-            for (var j = 0u; j < TC4; j++) {
-                acc[r * TC4 + j] = fma(xv, wv[j], acc[r * TC4 + j]);
-            }
+        let w = load_w(k * p.cout_g4 + cb * TC4);
+        a0 = acc16(a0, x[b0 + k], w);
+        a1 = acc16(a1, x[b1 + k], w);
+        a2 = acc16(a2, x[b2 + k], w);
+        a3 = acc16(a3, x[b3 + k], w);
+        if (TM > 4u) {
+            a4 = acc16(a4, x[b4 + k], w);
+            a5 = acc16(a5, x[b5 + k], w);
+            a6 = acc16(a6, x[b6 + k], w);
+            a7 = acc16(a7, x[b7 + k], w);
+        }
+        if (TM > 8u) {
+            a8 = acc16(a8, x[b8 + k], w);
+            a9 = acc16(a9, x[b9 + k], w);
+            a10 = acc16(a10, x[b10 + k], w);
+            a11 = acc16(a11, x[b11 + k], w);
+            a12 = acc16(a12, x[b12 + k], w);
+            a13 = acc16(a13, x[b13 + k], w);
+            a14 = acc16(a14, x[b14 + k], w);
+            a15 = acc16(a15, x[b15 + k], w);
         }
     }
-    for (var j = 0u; j < TC4; j++) {
-        let c0 = (cb * TC4 + j) * 4u;
-        if (c0 >= p.cout_g) { break; }
-        for (var r = 0u; r < TM; r++) {
-            if (r0 + r >= m_total) { break; }
-            store_row(r0 + r, c0, acc[r * TC4 + j]);
-        }
-    }
+    let nvalid = min(TM, m_total - r0);
+    if (0u < nvalid) { store_rows(r0 + 0u, cb, a0); }
+    if (1u < nvalid) { store_rows(r0 + 1u, cb, a1); }
+    if (2u < nvalid) { store_rows(r0 + 2u, cb, a2); }
+    if (3u < nvalid) { store_rows(r0 + 3u, cb, a3); }
+    if (4u < nvalid) { store_rows(r0 + 4u, cb, a4); }
+    if (5u < nvalid) { store_rows(r0 + 5u, cb, a5); }
+    if (6u < nvalid) { store_rows(r0 + 6u, cb, a6); }
+    if (7u < nvalid) { store_rows(r0 + 7u, cb, a7); }
+    if (8u < nvalid) { store_rows(r0 + 8u, cb, a8); }
+    if (9u < nvalid) { store_rows(r0 + 9u, cb, a9); }
+    if (10u < nvalid) { store_rows(r0 + 10u, cb, a10); }
+    if (11u < nvalid) { store_rows(r0 + 11u, cb, a11); }
+    if (12u < nvalid) { store_rows(r0 + 12u, cb, a12); }
+    if (13u < nvalid) { store_rows(r0 + 13u, cb, a13); }
+    if (14u < nvalid) { store_rows(r0 + 14u, cb, a14); }
+    if (15u < nvalid) { store_rows(r0 + 15u, cb, a15); }
 }
 
 var<workgroup> tile_a: array<f32, 1024>;

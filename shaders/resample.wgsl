@@ -1,6 +1,6 @@
 // resample.wgsl: `upsample2x`: bilinear 2x (PyTorch align_corners=False, edge-clamped);
 // `downsample2x`: 2x2 average (what bilinear 0.5x with align_corners=False computes on even
-// sizes). Both read and write channel views of NHWC tensors; one invocation per output element.
+// sizes). Both read and write channel views of NHWC tensors.
 
 struct ResampleParams {
     n: u32,
@@ -21,37 +21,39 @@ struct ResampleParams {
 @group(0) @binding(1) var<storage, read_write> rs_x: array<f32>;
 @group(0) @binding(2) var<storage, read_write> rs_y: array<f32>;
 
-fn rs_in(img: u32, yy: u32, xx: u32, c: u32) -> f32 {
-    return rs_x[((img * rs.ih + yy) * rs.iw + xx) * rs.in_cs + rs.in_co + c];
-}
-
-@compute @workgroup_size(64)
+// One invocation per output pixel (x, y, image in gid.xyz), looping over channels: no integer
+// division per element (scalarised on llvmpipe), interpolation weights computed once per pixel.
+@compute @workgroup_size(8, 8)
 fn upsample2x(@builtin(global_invocation_id) gid: vec3<u32>) {
-    let i = gid.x + gid.y * 65535u * 64u;
-    if (i >= rs.n * rs.oh * rs.ow * rs.c) { return; }
-    let c = i % rs.c;
-    let pix = i / rs.c;
-    let ox = pix % rs.ow;
-    let oy = (pix / rs.ow) % rs.oh;
-    let img = pix / (rs.ow * rs.oh);
+    let ox = gid.x;
+    let oy = gid.y;
+    let img = gid.z;
+    if (ox >= rs.ow || oy >= rs.oh) { return; }
     let ly = lerp_axis_clamp((f32(oy) + 0.5) * 0.5 - 0.5, rs.ih);
     let lx = lerp_axis_clamp((f32(ox) + 0.5) * 0.5 - 0.5, rs.iw);
-    let y0 = u32(ly.x); let y1 = u32(ly.y); let x0 = u32(lx.x); let x1 = u32(lx.y);
-    let top = mix(rs_in(img, y0, x0, c), rs_in(img, y0, x1, c), lx.z);
-    let bot = mix(rs_in(img, y1, x0, c), rs_in(img, y1, x1, c), lx.z);
-    rs_y[pix * rs.out_cs + rs.out_co + c] = mix(top, bot, ly.z);
+    let b00 = ((img * rs.ih + u32(ly.x)) * rs.iw + u32(lx.x)) * rs.in_cs + rs.in_co;
+    let b01 = ((img * rs.ih + u32(ly.x)) * rs.iw + u32(lx.y)) * rs.in_cs + rs.in_co;
+    let b10 = ((img * rs.ih + u32(ly.y)) * rs.iw + u32(lx.x)) * rs.in_cs + rs.in_co;
+    let b11 = ((img * rs.ih + u32(ly.y)) * rs.iw + u32(lx.y)) * rs.in_cs + rs.in_co;
+    let ob = ((img * rs.oh + oy) * rs.ow + ox) * rs.out_cs + rs.out_co;
+    for (var c = 0u; c < rs.c; c++) {
+        let top = mix(rs_x[b00 + c], rs_x[b01 + c], lx.z);
+        let bot = mix(rs_x[b10 + c], rs_x[b11 + c], lx.z);
+        rs_y[ob + c] = mix(top, bot, ly.z);
+    }
 }
 
-@compute @workgroup_size(64)
+@compute @workgroup_size(8, 8)
 fn downsample2x(@builtin(global_invocation_id) gid: vec3<u32>) {
-    let i = gid.x + gid.y * 65535u * 64u;
-    if (i >= rs.n * rs.oh * rs.ow * rs.c) { return; }
-    let c = i % rs.c;
-    let pix = i / rs.c;
-    let ox = pix % rs.ow;
-    let oy = (pix / rs.ow) % rs.oh;
-    let img = pix / (rs.ow * rs.oh);
-    let s = rs_in(img, 2u * oy, 2u * ox, c) + rs_in(img, 2u * oy, 2u * ox + 1u, c)
-        + rs_in(img, 2u * oy + 1u, 2u * ox, c) + rs_in(img, 2u * oy + 1u, 2u * ox + 1u, c);
-    rs_y[pix * rs.out_cs + rs.out_co + c] = 0.25 * s;
+    let ox = gid.x;
+    let oy = gid.y;
+    let img = gid.z;
+    if (ox >= rs.ow || oy >= rs.oh) { return; }
+    let b00 = ((img * rs.ih + 2u * oy) * rs.iw + 2u * ox) * rs.in_cs + rs.in_co;
+    let b10 = b00 + rs.iw * rs.in_cs;
+    let ob = ((img * rs.oh + oy) * rs.ow + ox) * rs.out_cs + rs.out_co;
+    for (var c = 0u; c < rs.c; c++) {
+        let s = rs_x[b00 + c] + rs_x[b00 + rs.in_cs + c] + rs_x[b10 + c] + rs_x[b10 + rs.in_cs + c];
+        rs_y[ob + c] = 0.25 * s;
+    }
 }

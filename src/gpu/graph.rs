@@ -27,7 +27,7 @@ pub enum DType {
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum TensorKind {
-    /// Written by the host before each frame; lives from the first node.
+    /// Written by the host; never aliased, so it keeps its value until the next write.
     Input,
     /// Produced and consumed inside the frame; aliased with other dead transients.
     Transient,
@@ -176,7 +176,12 @@ impl GraphBuilder {
     }
 
     /// A persistent u32 tensor (indices).
-    pub fn persistent_u32(&mut self, name: &str, shape: &[usize], data: &[u32]) -> Result<TensorId> {
+    pub fn persistent_u32(
+        &mut self,
+        name: &str,
+        shape: &[usize],
+        data: &[u32],
+    ) -> Result<TensorId> {
         let id = add_tensor(self, name, shape, DType::U32, TensorKind::Persistent)?;
         if data.len() != self.tensors[id.0].len() {
             return Err(Error::Shape {
@@ -415,7 +420,9 @@ impl Graph {
             return Err(Error::node("<graph>", "graph has no nodes"));
         }
         let align = (gpu.limits.min_storage_buffer_offset_alignment as u64).max(16);
-        let capacity = (gpu.limits.max_storage_buffer_binding_size as u64)
+        let capacity = gpu
+            .limits
+            .max_storage_buffer_binding_size
             .min(gpu.limits.max_buffer_size)
             / align
             * align;
@@ -426,7 +433,12 @@ impl Graph {
             .tensors
             .iter()
             .map(|t| match t.kind {
-                TensorKind::Input => Some(Interval { first: 0, last: 0 }),
+                // Inputs keep their bytes for the whole frame (and across frames), so a
+                // host write stays valid for repeated runs.
+                TensorKind::Input => Some(Interval {
+                    first: 0,
+                    last: n_nodes,
+                }),
                 TensorKind::Transient => None,
                 TensorKind::Persistent => None,
             })
@@ -523,8 +535,9 @@ impl Graph {
             pers_sizes[buf] += size;
         }
 
-        let usage =
-            wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::COPY_SRC;
+        let usage = wgpu::BufferUsages::STORAGE
+            | wgpu::BufferUsages::COPY_DST
+            | wgpu::BufferUsages::COPY_SRC;
         let arenas: Vec<wgpu::Buffer> = arena_sizes
             .iter()
             .enumerate()
@@ -710,7 +723,7 @@ impl Graph {
                 reason: "is transient; only inputs and persistent tensors can be written".into(),
             });
         }
-        if offset + len > info.bytes() || offset % 4 != 0 || len % 4 != 0 {
+        if offset + len > info.bytes() || !offset.is_multiple_of(4) || !len.is_multiple_of(4) {
             return Err(Error::Tensor {
                 tensor: info.name.clone(),
                 reason: format!(
@@ -758,7 +771,8 @@ impl Graph {
                 format!("params of {} bytes, node has {}", bytes.len(), n.params_len),
             ));
         }
-        self.queue.write_buffer(&self.params, n.params_offset, bytes);
+        self.queue
+            .write_buffer(&self.params, n.params_offset, bytes);
         Ok(())
     }
 
@@ -854,8 +868,7 @@ impl Graph {
             }
             if let Some(prof) = &self.profiler {
                 let ts: &[u64] = bytemuck::cast_slice(
-                    &view[self.staging_size as usize
-                        ..self.staging_size as usize + prof.nodes * 16],
+                    &view[self.staging_size as usize..self.staging_size as usize + prof.nodes * 16],
                 );
                 self.timings.clear();
                 for (i, n) in self.nodes.iter().take(prof.nodes).enumerate() {
@@ -891,10 +904,13 @@ impl Graph {
 
     /// Host copy of an output after the last `run`.
     pub fn read(&self, t: TensorId) -> Result<&[f32]> {
-        self.host.get(&t).map(|v| v.as_slice()).ok_or_else(|| Error::Tensor {
-            tensor: self.tensors[t.0].name.clone(),
-            reason: "is not a declared output of this graph".into(),
-        })
+        self.host
+            .get(&t)
+            .map(|v| v.as_slice())
+            .ok_or_else(|| Error::Tensor {
+                tensor: self.tensors[t.0].name.clone(),
+                reason: "is not a declared output of this graph".into(),
+            })
     }
 
     /// Per-node GPU times of the last frame (empty unless built with `profile` on an adapter

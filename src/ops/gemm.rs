@@ -5,8 +5,8 @@
 
 use crate::error::{Error, Result};
 use crate::gpu::{GraphBuilder, Kernel, NodeDesc, NodeId, groups};
-use crate::ops::conv2d::{Conv2d, ConvParams, Tile, check_io};
 use crate::ops::View;
+use crate::ops::conv2d::{Conv2d, ConvParams, Tile, check_io};
 
 /// Which GEMM kernel to use.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -24,7 +24,11 @@ impl GemmVariant {
         if software {
             GemmVariant::Register {
                 tm: 16,
-                tc4: cout.div_ceil(4).min(4),
+                tc4: match cout.div_ceil(4) {
+                    1 => 1,
+                    2 => 2,
+                    _ => 4,
+                },
             }
         } else {
             GemmVariant::Workgroup
@@ -51,7 +55,10 @@ pub fn add(
     variant: GemmVariant,
 ) -> Result<NodeId> {
     if !is_pointwise(c) {
-        return Err(Error::node(name, "GEMM path needs a 1x1, stride-1, unpadded, ungrouped conv"));
+        return Err(Error::node(
+            name,
+            "GEMM path needs a 1x1, stride-1, unpadded, ungrouped conv",
+        ));
     }
     if w_oihw.len() != c.cin * c.cout || bias.len() != c.cout {
         return Err(Error::Shape {

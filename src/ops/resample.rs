@@ -2,7 +2,7 @@
 //! `align_corners=False`) and 2x2 average downsampling `[n, h, w, c] -> [n, h/2, w/2, c]`.
 
 use crate::error::{Error, Result};
-use crate::gpu::{GraphBuilder, Kernel, NodeDesc, NodeId, flat_dispatch};
+use crate::gpu::{GraphBuilder, Kernel, NodeDesc, NodeId, groups};
 use crate::gpu_params;
 use crate::ops::{HostTensor, View};
 
@@ -71,7 +71,7 @@ impl Resample {
             k,
             &p,
             vec![x.t, y.t],
-            flat_dispatch(x.n * oh * ow * x.c, 64),
+            [groups(ow, 8), groups(oh, 8), x.n as u32],
         ))
     }
 

@@ -1,0 +1,8 @@
+//! `cargo bench --bench kernels`: the same benchmark as `ivmp bench kernels`, printed as a table.
+
+fn main() -> anyhow::Result<()> {
+    let gpu = ivmp::gpu::Gpu::new(&ivmp::gpu::GpuOptions::default())?;
+    let report = ivmp::bench::kernels::run(&gpu, 15, |name| eprintln!("  bench {name}"))?;
+    print!("{}", ivmp::bench::kernels::table(&report));
+    Ok(())
+}

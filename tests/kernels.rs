@@ -1,0 +1,502 @@
+//! Every WGSL kernel against its CPU reference on seeded random shapes and data (lavapipe in CI).
+
+mod common;
+
+use common::{assert_close, gpu};
+use ivmp::gpu::{BuildOptions, DType, GraphBuilder, TensorId};
+use ivmp::ops::conv2d::{Conv2d, Tile};
+use ivmp::ops::gemm::{self, GemmVariant};
+use ivmp::ops::preprocess::{self, Crop, PreprocessParams};
+use ivmp::ops::resample::Resample;
+use ivmp::ops::se::{self, SeWeights};
+use ivmp::ops::softmax::{self, SoftmaxParams};
+use ivmp::ops::{Act, HostTensor, View, warp};
+use ivmp::util::Rng;
+
+const SENTINEL: f32 = -777.0;
+
+/// An NHWC input tensor with `extra` channels around the view: `pre` before, the rest after.
+fn input_view(
+    g: &mut GraphBuilder,
+    name: &str,
+    s: [usize; 4],
+    pre: usize,
+    post: usize,
+) -> (TensorId, View) {
+    let t = g
+        .input(name, &[s[0], s[1], s[2], pre + s[3] + post], DType::F32)
+        .unwrap();
+    let v = View::of(g, t).unwrap().slice(pre, s[3]).unwrap();
+    (t, v)
+}
+
+fn embed(h: &HostTensor, pre: usize, post: usize, fill: f32) -> Vec<f32> {
+    let ct = pre + h.c + post;
+    let mut v = vec![fill; h.n * h.h * h.w * ct];
+    for p in 0..h.n * h.h * h.w {
+        v[p * ct + pre..p * ct + pre + h.c].copy_from_slice(&h.data[p * h.c..(p + 1) * h.c]);
+    }
+    v
+}
+
+fn rand_host(rng: &mut Rng, n: usize, h: usize, w: usize, c: usize) -> HostTensor {
+    HostTensor::from_vec(n, h, w, c, rng.vec(n * h * w * c, -1.0, 1.0))
+}
+
+/// Output channels outside the written view must keep their sentinel.
+fn check_untouched(got: &[f32], ct: usize, pre: usize, c: usize) {
+    for (i, v) in got.iter().enumerate() {
+        let ch = i % ct;
+        if ch < pre || ch >= pre + c {
+            assert_eq!(*v, SENTINEL, "channel {ch} outside the view was written");
+        }
+    }
+}
+
+fn random_act(rng: &mut Rng) -> Act {
+    [Act::None, Act::Relu, Act::Silu, Act::Sigmoid][rng.int(0, 3)]
+}
+
+enum ConvPath {
+    Auto,
+    Tile(Tile),
+    Gemm(GemmVariant),
+}
+
+fn run_conv_case(seed: u64, path_pick: usize) {
+    let mut rng = Rng::new(seed);
+    let gpu = gpu();
+    let k = [1, 3, 5, 7][rng.int(0, 3)];
+    let stride = rng.int(1, 2);
+    let dil = if k == 1 { 1 } else { rng.int(1, 4) };
+    let groups_kind = rng.int(0, 2);
+    let (cin, cout, groups) = match groups_kind {
+        0 => (rng.int(1, 24), rng.int(1, 40), 1),
+        1 => {
+            let gr = 2;
+            (2 * rng.int(1, 8), 2 * rng.int(1, 10), gr)
+        }
+        _ => {
+            let c = rng.int(1, 19);
+            (c, c, c)
+        }
+    };
+    let groups = if cin == 1 && groups > 1 { 1 } else { groups };
+    let pad = rng.int(0, dil * (k - 1) / 2 + 1);
+    let conv = Conv2d::new(cin, cout, k)
+        .stride(stride)
+        .dilation(dil)
+        .padding(pad, rng.int(0, pad))
+        .groups(groups)
+        .act(random_act(&mut rng));
+    let n = rng.int(1, 3);
+    let ek = dil * (k - 1) + 1;
+    let h = rng.int(ek.saturating_sub(2 * conv.pad_y).max(1), 19);
+    let w = rng.int(ek.saturating_sub(2 * conv.pad_x).max(1), 37);
+    let (oh, ow) = conv.out_hw(h, w).unwrap();
+    let residual = rng.int(0, 1) == 1;
+    let (xpre, xpost, ypre, ypost) = (rng.int(0, 3), rng.int(0, 2), rng.int(0, 3), rng.int(0, 2));
+
+    let x = rand_host(&mut rng, n, h, w, cin);
+    let wts = rng.vec(conv.weight_shape().iter().product(), -0.5, 0.5);
+    let bias = rng.vec(cout, -0.5, 0.5);
+    let res = residual.then(|| rand_host(&mut rng, n, oh, ow, cout));
+
+    let mut g = GraphBuilder::for_gpu(gpu);
+    let (xt, xv) = input_view(&mut g, "x", [n, h, w, cin], xpre, xpost);
+    let (yt, yv) = input_view(&mut g, "y", [n, oh, ow, cout], ypre, ypost);
+    let rt = res
+        .as_ref()
+        .map(|_| input_view(&mut g, "res", [n, oh, ow, cout], 1, 0));
+    g.output(yt);
+    let path = match path_pick {
+        0 => ConvPath::Auto,
+        1 if gemm::is_pointwise(&conv) => ConvPath::Gemm(GemmVariant::Workgroup),
+        1 => {
+            let tp = [4, 8, 16][rng.int(0, 2)];
+            let tc4 = if conv.is_depthwise() {
+                1
+            } else {
+                [1, 2, 4][rng.int(0, 2)]
+            };
+            ConvPath::Tile(Tile {
+                tp,
+                tc4,
+                wg: [1, 8, 64][rng.int(0, 2)],
+            })
+        }
+        _ if gemm::is_pointwise(&conv) => ConvPath::Gemm(GemmVariant::Register {
+            tm: [4, 8, 16][rng.int(0, 2)],
+            tc4: [1, 2, 4][rng.int(0, 2)],
+        }),
+        _ => ConvPath::Auto,
+    };
+    let rv = rt.map(|(_, v)| v);
+    match path {
+        ConvPath::Auto => {
+            conv.add(&mut g, "conv", xv, &wts, &bias, yv, rv).unwrap();
+        }
+        ConvPath::Tile(t) => {
+            let (wp, bp) = conv.repack(&wts, &bias, t);
+            let wt = g.persistent("w", &[wp.len()], Some(&wp)).unwrap();
+            let bt = g.persistent("b", &[bp.len()], Some(&bp)).unwrap();
+            conv.add_packed(&mut g, "conv", xv, wt, bt, yv, rv, t)
+                .unwrap();
+        }
+        ConvPath::Gemm(v) => {
+            gemm::add(&conv, &mut g, "conv", xv, &wts, &bias, yv, rv, v).unwrap();
+        }
+    }
+    let mut graph = g.build(gpu, BuildOptions::default()).unwrap();
+    graph.write(xt, &embed(&x, xpre, xpost, 9.0)).unwrap();
+    graph
+        .write(yt, &vec![SENTINEL; n * oh * ow * (ypre + cout + ypost)])
+        .unwrap();
+    if let (Some((rt, _)), Some(r)) = (rt, &res) {
+        graph.write(rt, &embed(r, 1, 0, 5.0)).unwrap();
+    }
+    graph.run().unwrap();
+    let got = graph.read(yt).unwrap();
+    let want = conv.cpu(&x, &wts, &bias, res.as_ref());
+    let ct = ypre + cout + ypost;
+    check_untouched(got, ct, ypre, cout);
+    let got_view: Vec<f32> = (0..n * oh * ow)
+        .flat_map(|p| got[p * ct + ypre..p * ct + ypre + cout].to_vec())
+        .collect();
+    assert_close(
+        &format!("conv seed {seed} {conv:?} n{n} {h}x{w}"),
+        &got_view,
+        &want.data,
+        1e-4,
+        1e-4,
+    );
+}
+
+#[test]
+fn conv2d_matches_cpu_reference_on_random_layers() {
+    for seed in 0..24 {
+        run_conv_case(seed, 0);
+    }
+}
+
+#[test]
+fn conv2d_tile_variants_match_cpu_reference() {
+    for seed in 100..124 {
+        run_conv_case(seed, 1);
+    }
+}
+
+#[test]
+fn gemm_variants_match_cpu_reference() {
+    let gpu = gpu();
+    for seed in 200..216 {
+        let mut rng = Rng::new(seed);
+        let (cin, cout) = (rng.int(1, 70), rng.int(1, 70));
+        let (n, h, w) = (rng.int(1, 2), rng.int(1, 17), rng.int(1, 23));
+        let conv = Conv2d::new(cin, cout, 1).act(random_act(&mut rng));
+        let x = rand_host(&mut rng, n, h, w, cin);
+        let wts = rng.vec(cin * cout, -0.5, 0.5);
+        let bias = rng.vec(cout, -0.5, 0.5);
+        let want = conv.cpu(&x, &wts, &bias, None);
+        for variant in [
+            GemmVariant::Workgroup,
+            GemmVariant::Register { tm: 16, tc4: 4 },
+            GemmVariant::Register { tm: 4, tc4: 1 },
+            GemmVariant::Register { tm: 8, tc4: 2 },
+        ] {
+            let mut g = GraphBuilder::for_gpu(gpu);
+            let (xt, xv) = input_view(&mut g, "x", [n, h, w, cin], 0, 0);
+            let yt = g.transient("y", &[n, h, w, cout]).unwrap();
+            g.output(yt);
+            let yv = View::of(&g, yt).unwrap();
+            gemm::add(&conv, &mut g, "gemm", xv, &wts, &bias, yv, None, variant).unwrap();
+            let mut graph = g.build(gpu, BuildOptions::default()).unwrap();
+            graph.write(xt, &x.data).unwrap();
+            graph.run().unwrap();
+            assert_close(
+                &format!("gemm seed {seed} {variant:?} {cin}->{cout}"),
+                graph.read(yt).unwrap(),
+                &want.data,
+                1e-4,
+                1e-4,
+            );
+        }
+    }
+}
+
+#[test]
+fn squeeze_excitation_matches_cpu_reference() {
+    let gpu = gpu();
+    for seed in 300..310 {
+        let mut rng = Rng::new(seed);
+        let (n, h, w, c, hid) = (
+            rng.int(1, 6),
+            rng.int(1, 9),
+            rng.int(1, 13),
+            rng.int(1, 100),
+            rng.int(1, 24),
+        );
+        let x = rand_host(&mut rng, n, h, w, c);
+        let w1 = rng.vec(hid * c, -0.5, 0.5);
+        let b1 = rng.vec(hid, -0.5, 0.5);
+        let w2 = rng.vec(c * hid, -0.5, 0.5);
+        let b2 = rng.vec(c, -0.5, 0.5);
+        let sw = SeWeights {
+            w1: &w1,
+            b1: &b1,
+            w2: &w2,
+            b2: &b2,
+        };
+        let mut g = GraphBuilder::for_gpu(gpu);
+        let (xt, xv) = input_view(&mut g, "x", [n, h, w, c], 2, 1);
+        let (yt, yv) = input_view(&mut g, "y", [n, h, w, c], 1, 0);
+        g.output(yt);
+        se::add(&mut g, "se", xv, hid, &sw, yv).unwrap();
+        let mut graph = g.build(gpu, BuildOptions::default()).unwrap();
+        graph.write(xt, &embed(&x, 2, 1, 3.0)).unwrap();
+        graph
+            .write(yt, &vec![SENTINEL; n * h * w * (c + 1)])
+            .unwrap();
+        graph.run().unwrap();
+        let (want, _) = se::cpu(&x, hid, &sw);
+        let got = graph.read(yt).unwrap();
+        check_untouched(got, c + 1, 1, c);
+        let view: Vec<f32> = (0..n * h * w)
+            .flat_map(|p| got[p * (c + 1) + 1..(p + 1) * (c + 1)].to_vec())
+            .collect();
+        assert_close(&format!("se seed {seed}"), &view, &want.data, 1e-5, 1e-4);
+    }
+}
+
+#[test]
+fn resample_matches_cpu_reference() {
+    let gpu = gpu();
+    for seed in 400..416 {
+        let mut rng = Rng::new(seed);
+        let mode = if seed % 2 == 0 {
+            Resample::Up2x
+        } else {
+            Resample::Down2x
+        };
+        let (n, h, w, c) = (rng.int(1, 3), rng.int(2, 17), rng.int(2, 21), rng.int(1, 9));
+        let (oh, ow) = mode.out_hw(h, w);
+        let x = rand_host(&mut rng, n, h, w, c);
+        let mut g = GraphBuilder::for_gpu(gpu);
+        let (xt, xv) = input_view(&mut g, "x", [n, h, w, c], 1, 2);
+        let (yt, yv) = input_view(&mut g, "y", [n, oh, ow, c], 2, 1);
+        g.output(yt);
+        mode.add(&mut g, "rs", xv, yv).unwrap();
+        let mut graph = g.build(gpu, BuildOptions::default()).unwrap();
+        graph.write(xt, &embed(&x, 1, 2, 4.0)).unwrap();
+        graph
+            .write(yt, &vec![SENTINEL; n * oh * ow * (c + 3)])
+            .unwrap();
+        graph.run().unwrap();
+        let got = graph.read(yt).unwrap();
+        check_untouched(got, c + 3, 2, c);
+        let view: Vec<f32> = (0..n * oh * ow)
+            .flat_map(|p| got[p * (c + 3) + 2..p * (c + 3) + 2 + c].to_vec())
+            .collect();
+        assert_close(
+            &format!("{mode:?} seed {seed}"),
+            &view,
+            &mode.cpu(&x).data,
+            1e-6,
+            1e-5,
+        );
+    }
+}
+
+#[test]
+fn softmax_matches_cpu_reference_and_is_stable() {
+    let gpu = gpu();
+    for seed in 500..512 {
+        let mut rng = Rng::new(seed);
+        let (n, h, w) = (rng.int(1, 3), rng.int(1, 9), rng.int(1, 9));
+        let pairs = seed % 2 == 0;
+        let (c_view, classes) = if pairs { (8, 4) } else { (rng.int(1, 45), 0) };
+        let pre = rng.int(0, 3);
+        let ct = pre + c_view + 2;
+        let scale = if seed % 3 == 0 { 1e4 } else { 5.0 };
+        let data = rng.vec(n * h * w * ct, -scale, scale);
+        let mut g = GraphBuilder::for_gpu(gpu);
+        let xt = g.input("x", &[n, h, w, ct], DType::F32).unwrap();
+        let yt = g.input("y", &[n, h, w, ct], DType::F32).unwrap();
+        g.output(yt);
+        let v = View::of(&g, xt).unwrap().slice(pre, c_view).unwrap();
+        let p = if pairs {
+            SoftmaxParams::class_pairs(v, classes)
+        } else {
+            SoftmaxParams::over_channels(v)
+        };
+        softmax::add(&mut g, "sm", xt, yt, p).unwrap();
+        let mut graph = g.build(gpu, BuildOptions::default()).unwrap();
+        graph.write(xt, &data).unwrap();
+        graph.write(yt, &vec![SENTINEL; data.len()]).unwrap();
+        graph.run().unwrap();
+        let mut want = vec![SENTINEL; data.len()];
+        let mut src = data.clone();
+        softmax::cpu(&mut src, &p, &mut want);
+        let got = graph.read(yt).unwrap();
+        assert!(
+            got.iter().all(|v| v.is_finite()),
+            "softmax produced NaN/Inf at scale {scale}"
+        );
+        assert_close(&format!("softmax seed {seed}"), got, &want, 1e-6, 1e-4);
+    }
+}
+
+#[test]
+fn preprocess_matches_cpu_reference() {
+    let gpu = gpu();
+    for seed in 600..606 {
+        let mut rng = Rng::new(seed);
+        let cams = rng.int(1, 3);
+        let (dw, dh) = (rng.int(4, 40), rng.int(4, 24));
+        let sizes: Vec<(usize, usize)> = (0..cams)
+            .map(|_| (rng.int(8, 300), rng.int(8, 200)))
+            .collect();
+        let total: usize = sizes.iter().map(|(w, h)| w * h).sum();
+        let mut g = GraphBuilder::for_gpu(gpu);
+        let img = g.input("images", &[total], DType::U32).unwrap();
+        let yt = g.transient("y", &[cams, dh, dw, 3]).unwrap();
+        g.output(yt);
+        let yv = View::of(&g, yt).unwrap();
+        let mut off = 0;
+        let mut params = Vec::new();
+        let mut rgbs = Vec::new();
+        for (cam, &(sw, sh)) in sizes.iter().enumerate() {
+            let rgb: Vec<u8> = (0..sw * sh * 3).map(|_| rng.int(0, 255) as u8).collect();
+            let cx = rng.range(0.0, sw as f32 * 0.3);
+            let cy = rng.range(0.0, sh as f32 * 0.3);
+            let crop = Crop {
+                x: cx,
+                y: cy,
+                w: sw as f32 - cx - rng.range(0.0, 3.0),
+                h: sh as f32 - cy,
+            };
+            let p = PreprocessParams::new(sw, sh, off, cam, crop, yv);
+            preprocess::add(&mut g, &format!("pre{cam}"), img, p, yv).unwrap();
+            off += sw * sh;
+            params.push(p);
+            rgbs.push(rgb);
+        }
+        let mut graph = g.build(gpu, BuildOptions::default()).unwrap();
+        let mut words = Vec::new();
+        for rgb in &rgbs {
+            words.extend(preprocess::pack_rgb8(rgb));
+        }
+        graph
+            .write_bytes(img, 0, bytemuck::cast_slice(&words))
+            .unwrap();
+        graph.run().unwrap();
+        let got = graph.read(yt).unwrap();
+        let per = dh * dw * 3;
+        for (cam, (rgb, p)) in rgbs.iter().zip(&params).enumerate() {
+            let want = preprocess::cpu(rgb, p);
+            assert_close(
+                &format!("preprocess seed {seed} cam {cam}"),
+                &got[cam * per..(cam + 1) * per],
+                &want.data,
+                1e-4,
+                1e-4,
+            );
+        }
+    }
+}
+
+fn run_warp(x: &HostTensor, m: [f32; 6]) -> Vec<f32> {
+    let gpu = gpu();
+    let mut g = GraphBuilder::for_gpu(gpu);
+    let (xt, xv) = input_view(&mut g, "x", [x.n, x.h, x.w, x.c], 1, 0);
+    let (yt, yv) = input_view(&mut g, "y", [x.n, x.h, x.w, x.c], 0, 2);
+    g.output(yt);
+    warp::add(&mut g, "warp", xv, yv, m).unwrap();
+    let mut graph = g.build(gpu, BuildOptions::default()).unwrap();
+    graph.write(xt, &embed(x, 1, 0, f32::NAN)).unwrap();
+    graph
+        .write(yt, &vec![SENTINEL; x.n * x.h * x.w * (x.c + 2)])
+        .unwrap();
+    graph.run().unwrap();
+    let got = graph.read(yt).unwrap();
+    check_untouched(got, x.c + 2, 0, x.c);
+    (0..x.n * x.h * x.w)
+        .flat_map(|p| got[p * (x.c + 2)..p * (x.c + 2) + x.c].to_vec())
+        .collect()
+}
+
+#[test]
+fn bev_warp_matches_cpu_reference() {
+    for seed in 700..708 {
+        let mut rng = Rng::new(seed);
+        let (h, w, c) = (rng.int(4, 24), rng.int(4, 24), rng.int(1, 6));
+        let grid = warp::BevGrid {
+            x_max: h as f32 * 0.25,
+            y_max: w as f32 * 0.25,
+            cell: 0.5,
+            rows: h,
+            cols: w,
+        };
+        let motion = warp::Se2 {
+            x: rng.range(-2.0, 2.0),
+            y: rng.range(-2.0, 2.0),
+            yaw: rng.range(-0.4, 0.4),
+        };
+        let m = warp::warp_matrix(&grid, &motion);
+        let nb = rng.int(1, 2);
+        let x = rand_host(&mut rng, nb, h, w, c);
+        let got = run_warp(&x, m);
+        assert!(
+            got.iter().all(|v| v.is_finite()),
+            "NaN outside the view leaked into the warp"
+        );
+        assert_close(
+            &format!("warp seed {seed}"),
+            &got,
+            &warp::cpu(&x, m).data,
+            1e-4,
+            1e-4,
+        );
+    }
+}
+
+#[test]
+fn bev_warp_identity_and_one_cell_shift() {
+    let mut rng = Rng::new(9);
+    let (h, w) = (12, 10);
+    let x = rand_host(&mut rng, 1, h, w, 3);
+    let grid = warp::BevGrid {
+        x_max: 6.0,
+        y_max: 5.0,
+        cell: 1.0,
+        rows: h,
+        cols: w,
+    };
+    let id = run_warp(&x, warp::warp_matrix(&grid, &warp::Se2::IDENTITY));
+    assert_eq!(id, x.data, "warp by the identity must be the identity");
+    // The previous frame's ego was 1 m behind: a point at row r in the previous map is at row
+    // r + 1 (further back) now; prev_from_cur translates current points forward by +1 m.
+    let shifted = run_warp(
+        &x,
+        warp::warp_matrix(
+            &grid,
+            &warp::Se2 {
+                x: 1.0,
+                y: 0.0,
+                yaw: 0.0,
+            },
+        ),
+    );
+    for r in 0..h {
+        for q in 0..w {
+            for c in 0..3 {
+                let got = shifted[(r * w + q) * 3 + c];
+                let want = if r == 0 { 0.0 } else { x.at(0, r - 1, q, c) };
+                assert!(
+                    (got - want).abs() < 1e-6,
+                    "shift at ({r},{q},{c}): {got} vs {want}"
+                );
+            }
+        }
+    }
+}
