@@ -5,7 +5,9 @@
 pub mod bench;
 pub mod cli;
 pub mod error;
+pub mod geometry;
 pub mod gpu;
+pub mod model;
 pub mod ops;
 pub mod util;
 

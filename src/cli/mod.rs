@@ -49,6 +49,13 @@ enum BenchCmd {
         #[arg(long, default_value_t = 15)]
         samples: usize,
     },
+    /// Lift + splat (gather vs scatter vs CPU) at the small and paper configs.
+    Splat {
+        #[arg(long)]
+        json: bool,
+        #[arg(long, default_value_t = 15)]
+        samples: usize,
+    },
 }
 
 fn gpu(adapter: &Option<String>) -> Result<Gpu> {
@@ -103,6 +110,15 @@ pub fn main() -> Result<()> {
                     println!("{}", serde_json::to_string_pretty(&r)?);
                 } else {
                     print!("{}", crate::bench::kernels::table(&r));
+                }
+            }
+            BenchCmd::Splat { json, samples } => {
+                let g = gpu(&cli.adapter)?;
+                let r = crate::bench::splat::run(&g, samples)?;
+                if json {
+                    println!("{}", serde_json::to_string_pretty(&r)?);
+                } else {
+                    print!("{}", crate::bench::splat::table(&r));
                 }
             }
         },

@@ -100,6 +100,8 @@ pub struct GraphBuilder {
     names: HashMap<String, TensorId>,
     /// Tune kernels for a CPU adapter (register tiles) instead of a GPU (workgroup tiles).
     pub software: bool,
+    /// The adapter has SHADER_FLOAT32_ATOMIC (f32 scatter-add available).
+    pub f32_atomics: bool,
 }
 
 fn add_tensor(
@@ -141,6 +143,7 @@ impl GraphBuilder {
     pub fn for_gpu(gpu: &Gpu) -> Self {
         GraphBuilder {
             software: gpu.is_software(),
+            f32_atomics: gpu.has_f32_atomics(),
             ..Self::default()
         }
     }

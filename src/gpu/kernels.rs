@@ -22,10 +22,15 @@ pub enum Family {
     Softmax,
     Preprocess,
     Warp,
+    Splat,
+    /// Needs SHADER_FLOAT32_ATOMIC.
+    SplatAtomic,
 }
 
 impl Family {
-    pub const ALL: [Family; 8] = [
+    pub const ALL: [Family; 10] = [
+        Family::Splat,
+        Family::SplatAtomic,
         Family::Roofline,
         Family::Conv2d,
         Family::Gemm,
@@ -46,6 +51,8 @@ impl Family {
             Family::Softmax => "softmax",
             Family::Preprocess => "preprocess",
             Family::Warp => "warp",
+            Family::Splat => "splat",
+            Family::SplatAtomic => "splat_atomic",
         }
     }
 
@@ -60,6 +67,8 @@ impl Family {
             Family::Softmax => family_source!("softmax.wgsl"),
             Family::Preprocess => family_source!("preprocess.wgsl"),
             Family::Warp => family_source!("warp.wgsl"),
+            Family::Splat => family_source!("splat.wgsl"),
+            Family::SplatAtomic => family_source!("splat_atomic.wgsl"),
         }
     }
 }
@@ -94,10 +103,28 @@ pub enum Kernel {
     Preprocess,
     /// x, y
     BevWarp,
+    /// feat, offsets, entries, out
+    SplatGather,
+    /// feat, rig, acc, counts, flag
+    SplatScatterFixed,
+    /// acc, out
+    SplatResolveFixed,
+    /// buf
+    SplatClear,
+    /// feat, rig, out (f32 atomics)
+    SplatScatterF32,
+    /// feat, rig, out (zeroes the out view; f32 atomics family)
+    SplatClearView,
 }
 
 impl Kernel {
-    pub const ALL: [Kernel; 13] = [
+    pub const ALL: [Kernel; 19] = [
+        Kernel::SplatGather,
+        Kernel::SplatScatterFixed,
+        Kernel::SplatResolveFixed,
+        Kernel::SplatClear,
+        Kernel::SplatScatterF32,
+        Kernel::SplatClearView,
         Kernel::Fma,
         Kernel::Copy,
         Kernel::Conv2d,
@@ -123,6 +150,11 @@ impl Kernel {
             Kernel::Softmax => Family::Softmax,
             Kernel::Preprocess => Family::Preprocess,
             Kernel::BevWarp => Family::Warp,
+            Kernel::SplatGather
+            | Kernel::SplatScatterFixed
+            | Kernel::SplatResolveFixed
+            | Kernel::SplatClear => Family::Splat,
+            Kernel::SplatScatterF32 | Kernel::SplatClearView => Family::SplatAtomic,
         }
     }
 
@@ -141,21 +173,30 @@ impl Kernel {
             Kernel::Softmax => "softmax",
             Kernel::Preprocess => "preprocess",
             Kernel::BevWarp => "bev_warp",
+            Kernel::SplatGather => "splat_gather",
+            Kernel::SplatScatterFixed => "splat_scatter_fixed",
+            Kernel::SplatResolveFixed => "splat_resolve_fixed",
+            Kernel::SplatClear => "splat_clear",
+            Kernel::SplatScatterF32 => "splat_scatter_f32",
+            Kernel::SplatClearView => "splat_clear_view",
         }
     }
 
     pub fn storage_bindings(self) -> usize {
         match self {
-            Kernel::Fma => 1,
+            Kernel::Fma | Kernel::SplatClear => 1,
             Kernel::Copy
             | Kernel::Upsample2x
             | Kernel::Downsample2x
             | Kernel::Softmax
             | Kernel::Preprocess
             | Kernel::BevWarp => 2,
-            Kernel::SeScale => 3,
+            Kernel::SeScale | Kernel::SplatScatterF32 | Kernel::SplatClearView => 3,
+            Kernel::SplatResolveFixed => 2,
             Kernel::Conv2d | Kernel::Conv2dDepthwise | Kernel::GemmReg | Kernel::GemmWg => 5,
             Kernel::SeSqueeze => 6,
+            Kernel::SplatGather => 4,
+            Kernel::SplatScatterFixed => 5,
         }
     }
 
@@ -171,6 +212,12 @@ impl Kernel {
             Kernel::Softmax => "SoftmaxParams",
             Kernel::Preprocess => "PreprocessParams",
             Kernel::BevWarp => "WarpParams",
+            Kernel::SplatGather
+            | Kernel::SplatScatterFixed
+            | Kernel::SplatResolveFixed
+            | Kernel::SplatClear
+            | Kernel::SplatScatterF32
+            | Kernel::SplatClearView => "SplatParams",
         }
     }
 }

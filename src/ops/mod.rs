@@ -9,6 +9,7 @@ pub mod resample;
 pub mod roofline;
 pub mod se;
 pub mod softmax;
+pub mod splat;
 pub mod warp;
 
 use crate::error::{Error, Result};
