@@ -51,17 +51,21 @@ struct SplatParams {
 
 // Number of vec4 channel blocks = lanes of a workgroup (C / 4 rounded up).
 override GATHER_WG: u32 = 8u;
+// Pillars per workgroup, walked one after the other (llvmpipe pays per workgroup launched).
+override GATHER_PPW: u32 = 8u;
 
 // One workgroup per pillar, one lane per vec4 channel block. The pillar, its entry range and
 // every entry/pi load are the same in all lanes (workgroup-uniform), so llvmpipe loads them once
 // and runs the loop unmasked; only the feature loads differ per lane.
 @compute @workgroup_size(GATHER_WG)
 fn splat_gather(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
-    let pillar = wid.x + wid.y * 65535u;
-    if (pillar >= sp.pillars) { return; }
     let c0 = lid.x * 4u;
     if (c0 >= sp.c) { return; }
     let nc = min(4u, sp.c - c0);
+    let first = (wid.x + wid.y * 65535u) * GATHER_PPW;
+    for (var q = 0u; q < GATHER_PPW; q++) {
+    let pillar = first + q;
+    if (pillar >= sp.pillars) { return; }
     let e0 = g_offsets[pillar];
     let e1 = g_offsets[pillar + 1u];
     var acc = vec4<f32>(0.0);
@@ -80,6 +84,7 @@ fn splat_gather(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup
     let ob = pillar * sp.out_cs + sp.out_co + c0;
     for (var k = 0u; k < 4u; k++) {
         if (k < nc) { g_out[ob + k] = acc[k]; }
+    }
     }
 }
 

@@ -217,7 +217,9 @@ pub fn add(
                 &[entries_data.len()],
                 &entries_data,
             )?;
-            let wg = (pillars.min(65535), pillars.div_ceil(65535));
+            const PPW: usize = 8;
+            let nwg = pillars.div_ceil(PPW);
+            let wg = (nwg.min(65535), nwg.div_ceil(65535));
             let n = g.node(
                 NodeDesc::new(
                     format!("{name}.gather"),
@@ -226,7 +228,10 @@ pub fn add(
                     vec![f.t, offsets, entries, out.t],
                     [wg.0 as u32, wg.1 as u32, 1],
                 )
-                .with_constants(&[("GATHER_WG", f.c.div_ceil(4) as f64)]),
+                .with_constants(&[
+                    ("GATHER_WG", f.c.div_ceil(4) as f64),
+                    ("GATHER_PPW", PPW as f64),
+                ]),
             )?;
             Ok(SplatHandles {
                 rig: None,
