@@ -36,6 +36,13 @@ pub enum Error {
     #[error("invalid parameter {name}: {reason}")]
     Param { name: String, reason: String },
 
+    #[error("camera rig, camera {camera}, field {field}: {reason}")]
+    Rig {
+        camera: String,
+        field: String,
+        reason: String,
+    },
+
     #[error("{path}: {reason}")]
     File { path: PathBuf, reason: String },
 

@@ -5,8 +5,10 @@
 pub mod bench;
 pub mod cli;
 pub mod error;
+pub mod geometry;
 pub mod gpu;
 pub mod ops;
+pub mod sim;
 pub mod util;
 
 pub use error::{Error, Result};

@@ -162,7 +162,12 @@ fn cases(gpu: &Gpu, rng: &mut Rng) -> Result<Vec<Case>> {
     // The BEV fusion conv: 64x64 cells, 5 frames x 32 channels -> 64 (small config shape).
     let c3 = Conv2d::new(160, 64, 3);
     v.push(conv_case(gpu, "conv3x3", c3, 1, 64, 64, None, rng)?);
-    v.push(gemm_case(gpu, "gemm", GemmVariant::for_adapter(64, gpu.is_software()), rng)?);
+    v.push(gemm_case(
+        gpu,
+        "gemm",
+        GemmVariant::for_adapter(64, gpu.is_software()),
+        rng,
+    )?);
     // Per-variant tables: register tile sizes of the 3x3 conv and both GEMM kernels.
     for (tp, tc4) in [(4, 1), (8, 2), (16, 2), (8, 4), (16, 4)] {
         let t = Tile { tp, tc4, wg: 8 };
@@ -177,7 +182,12 @@ fn cases(gpu: &Gpu, rng: &mut Rng) -> Result<Vec<Case>> {
             rng,
         )?);
     }
-    v.push(gemm_case(gpu, "gemm[workgroup 64x64]", GemmVariant::Workgroup, rng)?);
+    v.push(gemm_case(
+        gpu,
+        "gemm[workgroup 64x64]",
+        GemmVariant::Workgroup,
+        rng,
+    )?);
     v.push(gemm_case(
         gpu,
         "gemm[register 16x16]",
@@ -230,7 +240,19 @@ fn cases(gpu: &Gpu, rng: &mut Rng) -> Result<Vec<Case>> {
             |g| {
                 let x = input_nhwc(g, "x", [n, h, w, c])?;
                 let y = out_nhwc(g, "y", [n, h, w, c])?;
-                se::add(g, "se", x, hid, &SeWeights { w1: &w1, b1: &b1, w2: &w2, b2: &b2 }, y)?;
+                se::add(
+                    g,
+                    "se",
+                    x,
+                    hid,
+                    &SeWeights {
+                        w1: &w1,
+                        b1: &b1,
+                        w2: &w2,
+                        b2: &b2,
+                    },
+                    y,
+                )?;
                 Ok(vec![(x.t, n * h * w * c)])
             },
             rng,
@@ -286,7 +308,12 @@ fn cases(gpu: &Gpu, rng: &mut Rng) -> Result<Vec<Case>> {
                 let img = g.input("images", &[6 * sw * sh], DType::U32)?;
                 let y = out_nhwc(g, "y", [6, dh, dw, 3])?;
                 for cam in 0..6 {
-                    let crop = Crop { x: 0.0, y: 0.0, w: sw as f32, h: sh as f32 };
+                    let crop = Crop {
+                        x: 0.0,
+                        y: 0.0,
+                        w: sw as f32,
+                        h: sh as f32,
+                    };
                     let p = PreprocessParams::new(sw, sh, cam * sw * sh, cam, crop, y);
                     preprocess::add(g, &format!("pre{cam}"), img, p, y)?;
                 }
@@ -297,8 +324,21 @@ fn cases(gpu: &Gpu, rng: &mut Rng) -> Result<Vec<Case>> {
     }
     {
         let (h, w, c) = (64, 64, 32);
-        let grid = warp::BevGrid { x_max: 32.0, y_max: 32.0, cell: 1.0, rows: h, cols: w };
-        let m = warp::warp_matrix(&grid, &warp::Se2 { x: 1.3, y: 0.2, yaw: 0.05 });
+        let grid = warp::BevGrid {
+            x_max: 32.0,
+            y_max: 32.0,
+            cell: 1.0,
+            rows: h,
+            cols: w,
+        };
+        let m = warp::warp_matrix(
+            &grid,
+            &warp::Se2 {
+                x: 1.3,
+                y: 0.2,
+                yaw: 0.05,
+            },
+        );
         v.push(simple_case(
             gpu,
             "bev_warp",
@@ -324,7 +364,11 @@ pub fn run(gpu: &Gpu, samples: usize, mut progress: impl FnMut(&str)) -> Result<
     let (mut fma, fma_flops) = roofline::fma_graph(gpu, 16384, 1024)?;
     let (mut copy, copy_bytes) = roofline::copy_graph(gpu, 4 << 20)?;
     copy.write(
-        copy.tensors().iter().position(|t| t.name == "copy.src").map(crate::gpu::TensorId).expect("src"),
+        copy.tensors()
+            .iter()
+            .position(|t| t.name == "copy.src")
+            .map(crate::gpu::TensorId)
+            .expect("src"),
         &vec![1.0; 16 << 20],
     )?;
     progress("roofline");

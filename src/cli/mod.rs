@@ -6,7 +6,11 @@ use clap::{Parser, Subcommand};
 use crate::gpu::{Gpu, GpuOptions};
 
 #[derive(Parser)]
-#[command(name = "ivmp", version, about = "Interpretable vision-based motion planning on wgpu")]
+#[command(
+    name = "ivmp",
+    version,
+    about = "Interpretable vision-based motion planning on wgpu"
+)]
 struct Cli {
     /// Pick the adapter whose name contains this (case-insensitive); default IVMP_ADAPTER, else
     /// the fastest kind available (discrete > integrated > CPU).
@@ -61,14 +65,21 @@ pub fn main() -> Result<()> {
             let g = gpu(&cli.adapter)?;
             let s = g.summary();
             if json {
-                println!("{}", serde_json::to_string_pretty(&serde_json::json!({ "adapter": s }))?);
+                println!(
+                    "{}",
+                    serde_json::to_string_pretty(&serde_json::json!({ "adapter": s }))?
+                );
             } else {
                 println!("adapter:  {} ({}, {})", s.name, s.device_type, s.backend);
                 println!("driver:   {} {}", s.driver, s.driver_info);
                 println!(
                     "LP_NUM_THREADS: {}{}",
                     s.lp_num_threads.value.as_deref().unwrap_or("unset"),
-                    if s.lp_num_threads.set_by_ivmp { " (set by ivmp to the core count)" } else { "" }
+                    if s.lp_num_threads.set_by_ivmp {
+                        " (set by ivmp to the core count)"
+                    } else {
+                        ""
+                    }
                 );
                 println!("features: {}", s.features_in_use.join(", "));
                 println!(

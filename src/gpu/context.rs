@@ -203,7 +203,8 @@ impl Gpu {
     }
 
     pub fn has_f32_atomics(&self) -> bool {
-        self.features.contains(wgpu::Features::SHADER_FLOAT32_ATOMIC)
+        self.features
+            .contains(wgpu::Features::SHADER_FLOAT32_ATOMIC)
     }
 
     pub fn summary(&self) -> AdapterSummary {
@@ -311,7 +312,12 @@ impl Gpu {
             kernel,
             constants: constants.iter().map(|(k, v)| (*k, v.to_bits())).collect(),
         };
-        if let Some(p) = self.pipelines.lock().expect("pipeline cache poisoned").get(&key) {
+        if let Some(p) = self
+            .pipelines
+            .lock()
+            .expect("pipeline cache poisoned")
+            .get(&key)
+        {
             return Ok(p.clone());
         }
         let module = self.module(kernel.family())?;
@@ -344,6 +350,9 @@ impl Gpu {
 
     /// Number of distinct compiled pipelines (tests check that graphs share them).
     pub fn pipeline_count(&self) -> usize {
-        self.pipelines.lock().expect("pipeline cache poisoned").len()
+        self.pipelines
+            .lock()
+            .expect("pipeline cache poisoned")
+            .len()
     }
 }

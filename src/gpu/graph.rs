@@ -176,7 +176,12 @@ impl GraphBuilder {
     }
 
     /// A persistent u32 tensor (indices).
-    pub fn persistent_u32(&mut self, name: &str, shape: &[usize], data: &[u32]) -> Result<TensorId> {
+    pub fn persistent_u32(
+        &mut self,
+        name: &str,
+        shape: &[usize],
+        data: &[u32],
+    ) -> Result<TensorId> {
         let id = add_tensor(self, name, shape, DType::U32, TensorKind::Persistent)?;
         if data.len() != self.tensors[id.0].len() {
             return Err(Error::Shape {
@@ -523,8 +528,9 @@ impl Graph {
             pers_sizes[buf] += size;
         }
 
-        let usage =
-            wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::COPY_SRC;
+        let usage = wgpu::BufferUsages::STORAGE
+            | wgpu::BufferUsages::COPY_DST
+            | wgpu::BufferUsages::COPY_SRC;
         let arenas: Vec<wgpu::Buffer> = arena_sizes
             .iter()
             .enumerate()
@@ -758,7 +764,8 @@ impl Graph {
                 format!("params of {} bytes, node has {}", bytes.len(), n.params_len),
             ));
         }
-        self.queue.write_buffer(&self.params, n.params_offset, bytes);
+        self.queue
+            .write_buffer(&self.params, n.params_offset, bytes);
         Ok(())
     }
 
@@ -854,8 +861,7 @@ impl Graph {
             }
             if let Some(prof) = &self.profiler {
                 let ts: &[u64] = bytemuck::cast_slice(
-                    &view[self.staging_size as usize
-                        ..self.staging_size as usize + prof.nodes * 16],
+                    &view[self.staging_size as usize..self.staging_size as usize + prof.nodes * 16],
                 );
                 self.timings.clear();
                 for (i, n) in self.nodes.iter().take(prof.nodes).enumerate() {
@@ -891,10 +897,13 @@ impl Graph {
 
     /// Host copy of an output after the last `run`.
     pub fn read(&self, t: TensorId) -> Result<&[f32]> {
-        self.host.get(&t).map(|v| v.as_slice()).ok_or_else(|| Error::Tensor {
-            tensor: self.tensors[t.0].name.clone(),
-            reason: "is not a declared output of this graph".into(),
-        })
+        self.host
+            .get(&t)
+            .map(|v| v.as_slice())
+            .ok_or_else(|| Error::Tensor {
+                tensor: self.tensors[t.0].name.clone(),
+                reason: "is not a declared output of this graph".into(),
+            })
     }
 
     /// Per-node GPU times of the last frame (empty unless built with `profile` on an adapter

@@ -38,7 +38,13 @@ pub fn check_layout<P: GpuParams>(family: Family) -> Result<(), String> {
         .iter()
         .find(|(_, t)| t.name.as_deref() == Some(P::WGSL_NAME))
         .map(|(_, t)| t)
-        .ok_or_else(|| format!("struct {} not found in {}.wgsl", P::WGSL_NAME, family.name()))?;
+        .ok_or_else(|| {
+            format!(
+                "struct {} not found in {}.wgsl",
+                P::WGSL_NAME,
+                family.name()
+            )
+        })?;
     let wgpu::naga::TypeInner::Struct { members, span } = &ty.inner else {
         return Err(format!("{} is not a struct", P::WGSL_NAME));
     };

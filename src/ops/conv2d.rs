@@ -124,7 +124,10 @@ impl Conv2d {
             return bad(format!("kernel {}x{} outside 1..7", self.kh, self.kw));
         }
         if !(1..=4).contains(&self.stride) || !(1..=4).contains(&self.dil) {
-            return bad(format!("stride {} / dilation {} outside 1..4", self.stride, self.dil));
+            return bad(format!(
+                "stride {} / dilation {} outside 1..4",
+                self.stride, self.dil
+            ));
         }
         Ok(())
     }
@@ -152,7 +155,11 @@ impl Conv2d {
             self.cout_g().div_ceil(4)
         };
         if software {
-            let tc4 = if self.is_depthwise() { c4.min(2) } else { c4.min(4) };
+            let tc4 = if self.is_depthwise() {
+                c4.min(2)
+            } else {
+                c4.min(4)
+            };
             Tile {
                 tp: ow.min(16),
                 tc4,
@@ -230,7 +237,8 @@ impl Conv2d {
         y: View,
         res: Option<View>,
     ) -> Result<NodeId> {
-        self.validate().map_err(|e| Error::node(name, e.to_string()))?;
+        self.validate()
+            .map_err(|e| Error::node(name, e.to_string()))?;
         let ws = self.weight_shape();
         if w_oihw.len() != ws.iter().product::<usize>() {
             return Err(Error::Shape {
@@ -250,7 +258,9 @@ impl Conv2d {
             let v = crate::ops::gemm::GemmVariant::for_adapter(self.cout, g.software);
             return crate::ops::gemm::add(self, g, name, x, w_oihw, bias, y, res, v);
         }
-        let (oh, ow) = self.out_hw(x.h, x.w).map_err(|e| Error::node(name, e.to_string()))?;
+        let (oh, ow) = self
+            .out_hw(x.h, x.w)
+            .map_err(|e| Error::node(name, e.to_string()))?;
         check_io(name, x, y, res, self.cin, self.cout, oh, ow)?;
         let tile = self.tile(ow, g.software);
         let (wp, bp) = self.repack(w_oihw, bias, tile);
@@ -272,7 +282,9 @@ impl Conv2d {
         res: Option<View>,
         tile: Tile,
     ) -> Result<NodeId> {
-        let (oh, ow) = self.out_hw(x.h, x.w).map_err(|e| Error::node(name, e.to_string()))?;
+        let (oh, ow) = self
+            .out_hw(x.h, x.w)
+            .map_err(|e| Error::node(name, e.to_string()))?;
         let c4 = self.cout_g4(tile);
         let tiles_w = ow.div_ceil(tile.tp);
         let cblocks = c4 / tile.tc4;
@@ -345,18 +357,20 @@ impl Conv2d {
                         let gi = co / cog;
                         let mut s = bias[co] as f64;
                         for ky in 0..self.kh {
-                            let iy = (oy * self.stride + ky * self.dil) as isize - self.pad_y as isize;
+                            let iy =
+                                (oy * self.stride + ky * self.dil) as isize - self.pad_y as isize;
                             if iy < 0 || iy >= x.h as isize {
                                 continue;
                             }
                             for kx in 0..self.kw {
-                                let ix =
-                                    (ox * self.stride + kx * self.dil) as isize - self.pad_x as isize;
+                                let ix = (ox * self.stride + kx * self.dil) as isize
+                                    - self.pad_x as isize;
                                 if ix < 0 || ix >= x.w as isize {
                                     continue;
                                 }
                                 for ci in 0..cig {
-                                    let wv = w_oihw[((co * cig + ci) * self.kh + ky) * self.kw + kx];
+                                    let wv =
+                                        w_oihw[((co * cig + ci) * self.kh + ky) * self.kw + kx];
                                     s += wv as f64
                                         * x.at(n, iy as usize, ix as usize, gi * cig + ci) as f64;
                                 }
@@ -395,7 +409,10 @@ pub(crate) fn check_io(
     ow: usize,
 ) -> Result<()> {
     if x.c != cin {
-        return Err(Error::node(name, format!("input has {} channels, layer takes {cin}", x.c)));
+        return Err(Error::node(
+            name,
+            format!("input has {} channels, layer takes {cin}", x.c),
+        ));
     }
     for (what, v) in [("output", Some(y)), ("residual", res)] {
         let Some(v) = v else { continue };

@@ -5,8 +5,8 @@
 
 use crate::error::{Error, Result};
 use crate::gpu::{GraphBuilder, Kernel, NodeDesc, NodeId, groups};
-use crate::ops::conv2d::{Conv2d, ConvParams, Tile, check_io};
 use crate::ops::View;
+use crate::ops::conv2d::{Conv2d, ConvParams, Tile, check_io};
 
 /// Which GEMM kernel to use.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -51,7 +51,10 @@ pub fn add(
     variant: GemmVariant,
 ) -> Result<NodeId> {
     if !is_pointwise(c) {
-        return Err(Error::node(name, "GEMM path needs a 1x1, stride-1, unpadded, ungrouped conv"));
+        return Err(Error::node(
+            name,
+            "GEMM path needs a 1x1, stride-1, unpadded, ungrouped conv",
+        ));
     }
     if w_oihw.len() != c.cin * c.cout || bias.len() != c.cout {
         return Err(Error::Shape {

@@ -64,7 +64,10 @@ impl View {
         let [n, h, w, c] = info.shape[..] else {
             return Err(Error::Tensor {
                 tensor: info.name.clone(),
-                reason: format!("expected an NHWC (4-D) tensor, found shape {:?}", info.shape),
+                reason: format!(
+                    "expected an NHWC (4-D) tensor, found shape {:?}",
+                    info.shape
+                ),
             });
         };
         Ok(View {
@@ -83,7 +86,11 @@ impl View {
         if off + c > self.c {
             return Err(Error::param(
                 "view",
-                format!("channel slice {off}..{} outside {} channels", off + c, self.c),
+                format!(
+                    "channel slice {off}..{} outside {} channels",
+                    off + c,
+                    self.c
+                ),
             ));
         }
         Ok(View {
@@ -130,7 +137,8 @@ impl HostTensor {
     pub fn channels(&self, off: usize, c: usize) -> HostTensor {
         let mut o = HostTensor::zeros(self.n, self.h, self.w, c);
         for p in 0..self.n * self.h * self.w {
-            o.data[p * c..(p + 1) * c].copy_from_slice(&self.data[p * self.c + off..p * self.c + off + c]);
+            o.data[p * c..(p + 1) * c]
+                .copy_from_slice(&self.data[p * self.c + off..p * self.c + off + c]);
         }
         o
     }

@@ -48,7 +48,14 @@ pub struct Crop {
 
 impl PreprocessParams {
     /// Params for one image at batch index `img` of `y`.
-    pub fn new(src_w: usize, src_h: usize, src_off: usize, img: usize, crop: Crop, y: View) -> Self {
+    pub fn new(
+        src_w: usize,
+        src_h: usize,
+        src_off: usize,
+        img: usize,
+        crop: Crop,
+        y: View,
+    ) -> Self {
         PreprocessParams {
             src_w: src_w as u32,
             src_h: src_h as u32,
@@ -89,13 +96,19 @@ pub fn add(
     y: View,
 ) -> Result<NodeId> {
     if y.c != 3 || p.img as usize >= y.n {
-        return Err(Error::node(name, format!("output view needs 3 channels and batch > {}", p.img)));
+        return Err(Error::node(
+            name,
+            format!("output view needs 3 channels and batch > {}", p.img),
+        ));
     }
     let need = p.src_off as usize + (p.src_w * p.src_h) as usize;
     if need > g.info(images).len() {
         return Err(Error::node(
             name,
-            format!("image of {}x{} at word {} does not fit the image buffer", p.src_w, p.src_h, p.src_off),
+            format!(
+                "image of {}x{} at word {} does not fit the image buffer",
+                p.src_w, p.src_h, p.src_off
+            ),
         ));
     }
     g.node(NodeDesc::new(

@@ -26,7 +26,13 @@ pub fn fma_graph(gpu: &Gpu, invocations: usize, iters: usize) -> Result<(Graph, 
         seed: 0.5,
         pad0: 0,
     };
-    g.node(NodeDesc::new("fma", Kernel::Fma, &p, vec![out], flat_dispatch(invocations, 64)))?;
+    g.node(NodeDesc::new(
+        "fma",
+        Kernel::Fma,
+        &p,
+        vec![out],
+        flat_dispatch(invocations, 64),
+    ))?;
     let flops = invocations as f64 * iters as f64 * 8.0 * 4.0 * 2.0;
     Ok((g.build(gpu, BuildOptions::default())?, flops))
 }
@@ -43,6 +49,12 @@ pub fn copy_graph(gpu: &Gpu, vec4s: usize) -> Result<(Graph, f64)> {
         seed: 0.0,
         pad0: 0,
     };
-    g.node(NodeDesc::new("copy", Kernel::Copy, &p, vec![a, b], flat_dispatch(vec4s, 64)))?;
+    g.node(NodeDesc::new(
+        "copy",
+        Kernel::Copy,
+        &p,
+        vec![a, b],
+        flat_dispatch(vec4s, 64),
+    ))?;
     Ok((g.build(gpu, BuildOptions::default())?, vec4s as f64 * 32.0))
 }

@@ -104,17 +104,27 @@ pub fn cpu(x: &HostTensor, hidden: usize, w: &SeWeights) -> (HostTensor, Vec<f32
     let mut s = vec![0f32; x.n * c];
     for n in 0..x.n {
         let mean: Vec<f64> = (0..c)
-            .map(|ci| (0..hw).map(|i| x.data[(n * hw + i) * c + ci] as f64).sum::<f64>() / hw as f64)
+            .map(|ci| {
+                (0..hw)
+                    .map(|i| x.data[(n * hw + i) * c + ci] as f64)
+                    .sum::<f64>()
+                    / hw as f64
+            })
             .collect();
         let h: Vec<f32> = (0..hidden)
             .map(|r| {
-                let v = w.b1[r] as f64 + (0..c).map(|ci| w.w1[r * c + ci] as f64 * mean[ci]).sum::<f64>();
+                let v = w.b1[r] as f64
+                    + (0..c)
+                        .map(|ci| w.w1[r * c + ci] as f64 * mean[ci])
+                        .sum::<f64>();
                 crate::ops::Act::Silu.apply(v as f32)
             })
             .collect();
         for ci in 0..c {
             let v = w.b2[ci] as f64
-                + (0..hidden).map(|r| w.w2[ci * hidden + r] as f64 * h[r] as f64).sum::<f64>();
+                + (0..hidden)
+                    .map(|r| w.w2[ci * hidden + r] as f64 * h[r] as f64)
+                    .sum::<f64>();
             s[n * c + ci] = crate::ops::Act::Sigmoid.apply(v as f32);
         }
     }

@@ -75,7 +75,10 @@ pub fn add(
         if off as usize + p.max_index() >= info.len() {
             return Err(Error::node(
                 name,
-                format!("softmax reaches past the end of tensor {:?} {:?}", info.name, info.shape),
+                format!(
+                    "softmax reaches past the end of tensor {:?} {:?}",
+                    info.name, info.shape
+                ),
             ));
         }
     }
@@ -91,7 +94,8 @@ pub fn add(
 /// CPU reference on flat data, in place, same addressing.
 pub fn cpu(data: &mut [f32], p: &SoftmaxParams, out: &mut [f32]) {
     for o in 0..p.outer as usize {
-        let base = (o / p.outer_div as usize) * p.stride1 as usize + (o % p.outer_div as usize) * p.stride0 as usize;
+        let base = (o / p.outer_div as usize) * p.stride1 as usize
+            + (o % p.outer_div as usize) * p.stride0 as usize;
         let idx = |a: usize| base + a * p.axis_stride as usize;
         let vals: Vec<f64> = (0..p.len as usize)
             .map(|a| data[p.in_off as usize + idx(a)] as f64)

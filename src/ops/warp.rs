@@ -80,10 +80,16 @@ pub struct BevGrid {
 impl BevGrid {
     /// Continuous (col, row) cell coordinates (cell centres at +0.5) of an ego-frame point.
     pub fn to_cell(&self, p: [f32; 2]) -> [f32; 2] {
-        [(self.y_max - p[1]) / self.cell, (self.x_max - p[0]) / self.cell]
+        [
+            (self.y_max - p[1]) / self.cell,
+            (self.x_max - p[0]) / self.cell,
+        ]
     }
     pub fn to_ego(&self, cr: [f32; 2]) -> [f32; 2] {
-        [self.x_max - cr[1] * self.cell, self.y_max - cr[0] * self.cell]
+        [
+            self.x_max - cr[1] * self.cell,
+            self.y_max - cr[0] * self.cell,
+        ]
     }
 }
 
