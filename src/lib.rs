@@ -4,6 +4,7 @@
 
 pub mod bench;
 pub mod cli;
+pub mod data;
 pub mod error;
 pub mod geometry;
 pub mod gpu;

@@ -1,4 +1,6 @@
-//! Command-line interface: `ivmp info`, `ivmp bench kernels`, `ivmp demo`.
+//! Command-line interface: `ivmp info`, `ivmp bench kernels`, `ivmp demo`, `ivmp dataset`, `ivmp sim`.
+
+mod dataset;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
@@ -31,6 +33,16 @@ enum Cmd {
     Bench {
         #[command(subcommand)]
         what: BenchCmd,
+    },
+    /// Synthetic data sets: generate, check.
+    Dataset {
+        #[command(subcommand)]
+        what: dataset::DatasetCmd,
+    },
+    /// The synthetic world: render a mosaic.
+    Sim {
+        #[command(subcommand)]
+        what: dataset::SimCmd,
     },
     /// Drive a built-in scene with the shipped student and write pictures (not yet available).
     Demo {
@@ -106,6 +118,8 @@ pub fn main() -> Result<()> {
                 }
             }
         },
+        Cmd::Dataset { what } => dataset::run_dataset(what)?,
+        Cmd::Sim { what } => dataset::run_sim(what)?,
         Cmd::Demo { .. } => {
             anyhow::bail!(
                 "`ivmp demo` is not available yet: it needs the trained model, the planner and \

@@ -7,6 +7,7 @@
 pub mod agents;
 pub mod expert;
 pub mod labels;
+pub mod mosaic;
 pub mod render;
 pub mod town;
 pub mod traffic;
