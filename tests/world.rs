@@ -82,3 +82,228 @@ fn agents_do_not_overlap() {
         }
     }
 }
+
+use ivmp::data::{self, GenOptions, Split};
+use ivmp::geometry::Rig;
+use ivmp::sim::{Environment, labels};
+
+fn small_opts(threads: usize) -> GenOptions {
+    GenOptions {
+        samples_per_drive: 2,
+        threads,
+        ..GenOptions::default()
+    }
+}
+
+fn read_tree(dir: &std::path::Path) -> Vec<(String, Vec<u8>)> {
+    let mut out = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                stack.push(p);
+            } else {
+                out.push((
+                    p.strip_prefix(dir).unwrap().display().to_string(),
+                    std::fs::read(&p).unwrap(),
+                ));
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
+/// The same seed gives byte-identical data sets, whatever the thread count; the reader and the
+/// checker accept them; the ego's own lane is drivable in every label map.
+#[test]
+fn dataset_is_deterministic_and_valid() {
+    let base = std::env::temp_dir().join(format!("ivmp_world_ds_{}", std::process::id()));
+    let (a, b) = (base.join("a"), base.join("b"));
+    let _ = std::fs::remove_dir_all(&base);
+    data::generate(&a, Split::Val, 3, 7, &small_opts(2), |_| {}).unwrap();
+    data::generate(&b, Split::Val, 3, 7, &small_opts(1), |_| {}).unwrap();
+    let (ta, tb) = (read_tree(&a), read_tree(&b));
+    assert_eq!(ta.len(), tb.len());
+    for (x, y) in ta.iter().zip(&tb) {
+        assert_eq!(x.0, y.0);
+        assert!(x.1 == y.1, "{} differs between runs", x.0);
+    }
+    let r = data::check(&a).unwrap();
+    assert_eq!(
+        (r.samples, r.cameras, r.past_frames, r.future_steps),
+        (3, 6, 5, 10)
+    );
+    assert!(r.class_shares["drivable"] > 0.05 && r.class_shares["lane_divider"] > 0.001);
+    let ds = data::Dataset::open(&a).unwrap();
+    let mut n = 0;
+    for i in 0..ds.num_sequences() {
+        let seq = ds.sequence(i).unwrap();
+        for j in 0..seq.num_samples() {
+            let s = seq.sample(j).unwrap();
+            n += 1;
+            assert_eq!(s.images.len(), 5);
+            assert!(
+                s.images
+                    .iter()
+                    .all(|f| f.len() == 6 && f.iter().all(|im| im.len() == 176 * 64 * 3))
+            );
+            assert_eq!(
+                (s.labels.steps, s.future.len(), s.past_poses.len()),
+                (11, 10, 5)
+            );
+            assert!(s.route.len() > 10);
+            let g = labels::DEFAULT_GRID;
+            for step in 0..11 {
+                // The ego footprint and where the expert drives are drivable in every map.
+                let mut pts = vec![
+                    [0.0, 0.0],
+                    [2.0, 0.7],
+                    [2.0, -0.7],
+                    [-2.0, 0.7],
+                    [-2.0, -0.7],
+                ];
+                pts.extend(s.future.iter().map(|f| [f[0], f[1]]));
+                for p in pts {
+                    let [c, r] = g.to_cell(p);
+                    assert!(
+                        s.labels.get(step, 0, r as usize, c as usize),
+                        "ego lane not drivable at {p:?} step {step}"
+                    );
+                }
+            }
+        }
+    }
+    assert_eq!(n, 3);
+    // A broken file is reported by name.
+    let seq0 = a.join(&ds.meta.sequences[0].name).join("labels");
+    let first = std::fs::read_dir(&seq0)
+        .unwrap()
+        .next()
+        .unwrap()
+        .unwrap()
+        .path();
+    std::fs::write(&first, b"not a png").unwrap();
+    let e = data::check(&a).unwrap_err().to_string();
+    assert!(
+        e.contains(&first.file_name().unwrap().to_string_lossy().to_string()),
+        "{e}"
+    );
+    let _ = std::fs::remove_dir_all(&base);
+}
+
+/// A vehicle's 3-D box centre projects into a pixel whose rendered depth matches its distance
+/// (up to the box's half size, or less when something nearer hides it) and whose BEV cell is
+/// labelled vehicle.
+#[test]
+fn vehicle_centre_depth_and_label_agree() {
+    let rig = Rig::nuscenes_like(352, 128);
+    let mut matched = 0;
+    for seed in 0..6u64 {
+        let mut w = World::new(WorldParams::new(
+            300 + seed,
+            families()[(seed % 3) as usize],
+            1.2,
+        ));
+        w.step(3.0, None);
+        let frames = w.render(&rig, None, &Environment::clear(), 2);
+        let lm = w.labels(&labels::DEFAULT_GRID);
+        let inv = w.ego_pose().inverse();
+        for a in w.agents().iter().filter(|a| a.kind.is_vehicle()) {
+            let [x, y] = inv.apply([a.x, a.y]);
+            let p = glam::Vec3::new(x, y, a.height * 0.5);
+            if x.abs() > 30.0 || y.abs() > 30.0 {
+                continue;
+            }
+            let [c, r] = labels::DEFAULT_GRID.to_cell([x, y]);
+            assert!(
+                lm.get(0, 2, r as usize, c as usize),
+                "seed {seed}: vehicle {} centre not labelled",
+                a.id
+            );
+            let Some(pr) = rig.project(p) else { continue };
+            let f = &frames[pr.cam];
+            let d = f.depth[pr.v as usize * f.width + pr.u as usize];
+            let tol = 0.5 * (a.length * a.length + a.width * a.width).sqrt() + 0.3;
+            assert!(
+                d < pr.depth + tol,
+                "seed {seed}: vehicle {} depth {d} vs centre {}",
+                a.id,
+                pr.depth
+            );
+            if (d - pr.depth).abs() <= tol && d > 0.0 {
+                matched += 1;
+            }
+        }
+    }
+    assert!(
+        matched >= 10,
+        "only {matched} vehicles seen unoccluded at their centre"
+    );
+}
+
+/// Ground-truth flow warps frame t-1 onto frame t with low photometric error (static world).
+#[test]
+fn flow_warps_previous_frame() {
+    let rig = Rig::nuscenes_like(352, 128);
+    let mut w = World::new(WorldParams::new(77, TownFamily::Grid, 0.0));
+    w.step(4.0, None);
+    let env = Environment::clear();
+    let prev = w.snapshot();
+    let f0 = w.render(&rig, None, &env, 2);
+    w.step(0.5, None);
+    assert!(w.ego_state().speed > 2.0, "the ego must move for this test");
+    let f1 = w.render(&rig, Some(&prev), &env, 2);
+    let (mut warped, mut ident, mut n) = (0f64, 0f64, 0usize);
+    for c in 0..6 {
+        let (a, b) = (&f0[c], &f1[c]);
+        let (wd, ht) = (b.width, b.height);
+        let px = |im: &[u8], x: usize, y: usize, ch: usize| im[(y * wd + x) * 3 + ch] as f64;
+        for y in 0..ht {
+            for x in 0..wd {
+                let i = y * wd + x;
+                if !b.flow_valid[i] || b.depth[i] == 0.0 {
+                    continue;
+                }
+                let sx = x as f32 + 0.5 - b.flow[i][0] - 0.5;
+                let sy = y as f32 + 0.5 - b.flow[i][1] - 0.5;
+                if sx < 0.0 || sy < 0.0 || sx >= (wd - 1) as f32 || sy >= (ht - 1) as f32 {
+                    continue;
+                }
+                let (x0, y0) = (sx as usize, sy as usize);
+                let (tx, ty) = ((sx - x0 as f32) as f64, (sy - y0 as f32) as f64);
+                for ch in 0..3 {
+                    let v = px(&a.rgb, x0, y0, ch) * (1.0 - tx) * (1.0 - ty)
+                        + px(&a.rgb, x0 + 1, y0, ch) * tx * (1.0 - ty)
+                        + px(&a.rgb, x0, y0 + 1, ch) * (1.0 - tx) * ty
+                        + px(&a.rgb, x0 + 1, y0 + 1, ch) * tx * ty;
+                    warped += (v - px(&b.rgb, x, y, ch)).abs();
+                    ident += (px(&a.rgb, x, y, ch) - px(&b.rgb, x, y, ch)).abs();
+                }
+                n += 3;
+            }
+        }
+    }
+    let (warped, ident) = (warped / n as f64, ident / n as f64);
+    eprintln!("photometric error: warped {warped:.2}, unwarped {ident:.2} (of 255), {n} samples");
+    assert!(n > 100_000);
+    assert!(
+        warped < 6.0 && warped < 0.5 * ident,
+        "warped {warped} unwarped {ident}"
+    );
+}
+
+/// Threads split the image, never the result.
+#[test]
+fn render_does_not_depend_on_threads() {
+    let rig = Rig::nuscenes_like(176, 64);
+    let mut w = World::new(WorldParams::new(5, TownFamily::Downtown, 1.0));
+    w.step(2.0, None);
+    let prev = w.snapshot();
+    w.step(0.5, None);
+    let env = Environment::sample(9);
+    let a = w.render(&rig, Some(&prev), &env, 1);
+    let b = w.render(&rig, Some(&prev), &env, 3);
+    assert!(a == b);
+}

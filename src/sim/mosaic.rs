@@ -42,7 +42,8 @@ pub fn mosaic(
     let (w, h) = (frames[0].width as u32, frames[0].height as u32);
     let side = 4 * h;
     let mut img = RgbImage::new(3 * w + side, 4 * h);
-    let flow_max = frames
+    // Scale the colour wheel by the 95th percentile so a few near-field pixels do not wash it out.
+    let mut mags: Vec<f32> = frames
         .iter()
         .flat_map(|f| {
             f.flow
@@ -51,7 +52,13 @@ pub fn mosaic(
                 .filter(|(_, v)| **v)
                 .map(|(f, _)| (f[0] * f[0] + f[1] * f[1]).sqrt())
         })
-        .fold(1.0f32, f32::max);
+        .collect();
+    mags.sort_by(|a, b| a.total_cmp(b));
+    let flow_max = mags
+        .get(mags.len() * 95 / 100)
+        .copied()
+        .unwrap_or(1.0)
+        .max(0.5);
     for (row, cams) in [FRONT, BACK].iter().enumerate() {
         for (col, &c) in cams.iter().enumerate() {
             let f = &frames[c];
