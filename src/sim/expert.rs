@@ -259,10 +259,8 @@ impl Ego {
             }
             let gap = cs - self.s - half.x - 0.5;
             let need = v * v / (2.0 * 2.5) + 8.0;
-            if gap < need {
-                if !res.request(town, conn, EGO_ID, now) && gap > -1.0 {
-                    a = a.min(idm(v, v0, Some((gap.max(0.05), 0.0)), 1.5, 2.0, 1.0, 0.5));
-                }
+            if gap < need && !res.request(town, conn, EGO_ID, now) && gap > -1.0 {
+                a = a.min(idm(v, v0, Some((gap.max(0.05), 0.0)), 1.5, 2.0, 1.0, 0.5));
             }
             break;
         }

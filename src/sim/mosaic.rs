@@ -42,7 +42,7 @@ pub fn mosaic(
     let (w, h) = (frames[0].width as u32, frames[0].height as u32);
     let side = 4 * h;
     let mut img = RgbImage::new(3 * w + side, 4 * h);
-    // Scale the colour wheel by the 95th percentile so a few near-field pixels do not wash it out.
+    // Scale the colour wheel by the 70th percentile so a few near-field pixels do not wash it out.
     let mut mags: Vec<f32> = frames
         .iter()
         .flat_map(|f| {

@@ -462,8 +462,7 @@ pub fn render(
         .map(|c| CamSetup::new(rig, c, now, prev, &prims))
         .collect();
     let threads = threads.max(1).min(jobs.len());
-    let mut outputs: Vec<Vec<(usize, usize, Vec<u8>, Vec<f32>, Vec<[f32; 2]>, Vec<bool>)>> =
-        Vec::new();
+    let mut outputs: Vec<Vec<Band>> = Vec::new();
     std::thread::scope(|sc| {
         let handles: Vec<_> = (0..threads)
             .map(|t| {
@@ -517,6 +516,9 @@ pub fn render(
     }
     frames
 }
+
+/// One rendered row band: (camera, first row, rgb, depth, flow, flow valid).
+type Band = (usize, usize, Vec<u8>, Vec<f32>, Vec<[f32; 2]>, Vec<bool>);
 
 struct CamSetup {
     cam: usize,
@@ -700,6 +702,8 @@ fn shade_pixel(
             && prims[pi].material == 3
             && p.z > 0.5
             && p.z < 0.9
+            && let Solid::Box { yaw, .. } = prims[pi].solid
+            && n.truncate().dot(Vec2::from_angle(yaw)).abs() > 0.9
         {
             // Head/tail lamps of other vehicles.
             c += Vec3::new(0.6, 0.1, 0.05);

@@ -141,7 +141,7 @@ fn vehicle_color(rng: &mut Rng) -> [u8; 3] {
 impl Traffic {
     /// Spawns `density`-scaled traffic that keeps clear of `keep_out` (the ego footprint).
     pub fn spawn(town: &Town, density: f32, seed: u64, keep_out: &[AgentState]) -> Traffic {
-        let mut rng = Rng::new(seed ^ 0x7AFF_1C);
+        let mut rng = Rng::new(seed ^ 0x007A_FF1C);
         let mut t = Traffic {
             vehicles: vec![],
             peds: vec![],
@@ -316,7 +316,7 @@ impl Traffic {
                 let lane = &town.lanes[*l];
                 for (i, kap) in lane.kappa.iter().enumerate() {
                     let ds = lane.s[i] - if k == 0 { v.s } else { 0.0 } + d;
-                    if ds < 0.0 || ds > 35.0 {
+                    if !(0.0..=35.0).contains(&ds) {
                         continue;
                     }
                     let vc = (2.0 / kap.max(1e-3)).sqrt();
