@@ -307,14 +307,30 @@ impl Rig {
     }
 
     pub fn from_json_str(s: &str, path: &Path) -> Result<Rig> {
-        let rig: Rig = serde_json::from_str(s).map_err(|e| Error::File {
+        let bad = |reason: String| Error::File {
             path: path.to_path_buf(),
-            reason: format!("not a valid rig JSON: {e}"),
-        })?;
-        rig.validate().map_err(|e| Error::File {
-            path: path.to_path_buf(),
-            reason: e.to_string(),
-        })?;
+            reason,
+        };
+        let v: serde_json::Value =
+            serde_json::from_str(s).map_err(|e| bad(format!("not valid JSON: {e}")))?;
+        let list = v
+            .get("cameras")
+            .and_then(|c| c.as_array())
+            .ok_or_else(|| bad("field `cameras`: missing or not a list of cameras".into()))?;
+        // Per camera, so the error names the camera whose field is wrong.
+        let mut cameras = Vec::with_capacity(list.len());
+        for (i, c) in list.iter().enumerate() {
+            let name = c
+                .get("name")
+                .and_then(|n| n.as_str())
+                .map_or(format!("#{i}"), str::to_string);
+            cameras.push(
+                serde_json::from_value::<Camera>(c.clone())
+                    .map_err(|e| bad(format!("camera {name}: {e}")))?,
+            );
+        }
+        let rig = Rig { cameras };
+        rig.validate().map_err(|e| bad(e.to_string()))?;
         Ok(rig)
     }
 
