@@ -4,11 +4,13 @@
 
 pub mod bench;
 pub mod cli;
+pub mod data;
 pub mod error;
 pub mod geometry;
 pub mod gpu;
 pub mod model;
 pub mod ops;
+pub mod sim;
 pub mod util;
 
 pub use error::{Error, Result};

@@ -1,5 +1,6 @@
 //! Geometry shared by the world, the data set and the model: the six-camera rig (intrinsics,
-//! camera-to-ego extrinsics, projection) in nuScenes axis conventions.
+//! camera-to-ego extrinsics, projection) in nuScenes axis conventions, and the lift frustum /
+//! pillar index.
 
 pub mod frustum;
 pub mod rig;
