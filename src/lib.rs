@@ -7,6 +7,7 @@ pub mod cli;
 pub mod error;
 pub mod gpu;
 pub mod ops;
+pub mod plan;
 pub mod util;
 
 pub use error::{Error, Result};

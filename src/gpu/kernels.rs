@@ -22,10 +22,13 @@ pub enum Family {
     Softmax,
     Preprocess,
     Warp,
+    PlanSample,
+    PlanCost,
+    PlanSelect,
 }
 
 impl Family {
-    pub const ALL: [Family; 8] = [
+    pub const ALL: [Family; 11] = [
         Family::Roofline,
         Family::Conv2d,
         Family::Gemm,
@@ -34,6 +37,9 @@ impl Family {
         Family::Softmax,
         Family::Preprocess,
         Family::Warp,
+        Family::PlanSample,
+        Family::PlanCost,
+        Family::PlanSelect,
     ];
 
     pub fn name(self) -> &'static str {
@@ -46,6 +52,9 @@ impl Family {
             Family::Softmax => "softmax",
             Family::Preprocess => "preprocess",
             Family::Warp => "warp",
+            Family::PlanSample => "plan_sample",
+            Family::PlanCost => "plan_cost",
+            Family::PlanSelect => "plan_select",
         }
     }
 
@@ -60,6 +69,9 @@ impl Family {
             Family::Softmax => family_source!("softmax.wgsl"),
             Family::Preprocess => family_source!("preprocess.wgsl"),
             Family::Warp => family_source!("warp.wgsl"),
+            Family::PlanSample => family_source!("plan_sample.wgsl"),
+            Family::PlanCost => family_source!("plan_cost.wgsl"),
+            Family::PlanSelect => family_source!("plan_select.wgsl"),
         }
     }
 }
@@ -94,10 +106,18 @@ pub enum Kernel {
     Preprocess,
     /// x, y
     BevWarp,
+    /// ctx, traj
+    PlanSample,
+    /// packed, maps, flags
+    PlanMaps,
+    /// packed, traj, ctx, costs, keys
+    PlanCost,
+    /// keys, costs, traj, flags, out
+    PlanSelect,
 }
 
 impl Kernel {
-    pub const ALL: [Kernel; 13] = [
+    pub const ALL: [Kernel; 17] = [
         Kernel::Fma,
         Kernel::Copy,
         Kernel::Conv2d,
@@ -111,6 +131,10 @@ impl Kernel {
         Kernel::Softmax,
         Kernel::Preprocess,
         Kernel::BevWarp,
+        Kernel::PlanSample,
+        Kernel::PlanMaps,
+        Kernel::PlanCost,
+        Kernel::PlanSelect,
     ];
 
     pub fn family(self) -> Family {
@@ -123,6 +147,9 @@ impl Kernel {
             Kernel::Softmax => Family::Softmax,
             Kernel::Preprocess => Family::Preprocess,
             Kernel::BevWarp => Family::Warp,
+            Kernel::PlanSample => Family::PlanSample,
+            Kernel::PlanMaps | Kernel::PlanCost => Family::PlanCost,
+            Kernel::PlanSelect => Family::PlanSelect,
         }
     }
 
@@ -141,6 +168,10 @@ impl Kernel {
             Kernel::Softmax => "softmax",
             Kernel::Preprocess => "preprocess",
             Kernel::BevWarp => "bev_warp",
+            Kernel::PlanSample => "plan_sample",
+            Kernel::PlanMaps => "plan_maps",
+            Kernel::PlanCost => "plan_cost",
+            Kernel::PlanSelect => "plan_select",
         }
     }
 
@@ -152,8 +183,10 @@ impl Kernel {
             | Kernel::Downsample2x
             | Kernel::Softmax
             | Kernel::Preprocess
-            | Kernel::BevWarp => 2,
-            Kernel::SeScale => 3,
+            | Kernel::BevWarp
+            | Kernel::PlanSample => 2,
+            Kernel::SeScale | Kernel::PlanMaps => 3,
+            Kernel::PlanCost | Kernel::PlanSelect => 5,
             Kernel::Conv2d | Kernel::Conv2dDepthwise | Kernel::GemmReg | Kernel::GemmWg => 5,
             Kernel::SeSqueeze => 6,
         }
@@ -171,6 +204,9 @@ impl Kernel {
             Kernel::Softmax => "SoftmaxParams",
             Kernel::Preprocess => "PreprocessParams",
             Kernel::BevWarp => "WarpParams",
+            Kernel::PlanSample => "SampleParams",
+            Kernel::PlanMaps | Kernel::PlanCost => "CostParams",
+            Kernel::PlanSelect => "SelectParams",
         }
     }
 }

@@ -1,0 +1,626 @@
+//! The learned cost f = f_m + f_o (paper eqs. 4-5) of trajectories `[N, 10, 6]` against the
+//! eleven maps `[11, H, W, 8]` (pairs (p_class, p_not) for drivable, lane divider, vehicle,
+//! pedestrian): per-term costs `[N, 12]` and order-preserving keys `[N]`. Every term is its
+//! learned weight times a feature, so the cost is linear in the weights (what the max-margin
+//! trainer needs). GPU kernels `plan_maps` + `plan_cost` in plan_cost.wgsl; [`evaluate`] is the
+//! CPU reference, a pure function of (trajectory, route, maps, weights, config).
+
+use std::collections::HashMap;
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+use crate::gpu::{GraphBuilder, Kernel, NodeDesc, NodeId, TensorId, flat_dispatch};
+use crate::gpu_params;
+use crate::ops::warp::BevGrid;
+use crate::plan::route::{ROUTE_DS, ROUTE_POINTS, ROUTE_S0, RouteFrame, mix};
+use crate::plan::sampler::Limits;
+use crate::plan::{MAP_CHANNELS, MAP_STEPS, STATE_FLOATS, STEPS, Trajectory};
+
+/// Floats per trajectory in the costs tensor: total, 9 weighted terms, max obstacle
+/// probability, feasible (1/0).
+pub const COST_STRIDE: usize = 12;
+/// Workgroup size of `plan_maps` (one non-finite count per workgroup).
+pub const PREP_WG: usize = 256;
+
+gpu_params! {
+    /// Mirrors `CostParams` in plan_cost.wgsl.
+    pub struct CostParams {
+        pub n: u32,
+        pub n_long: u32,
+        pub n_lat: u32,
+        pub t_maps: u32,
+        pub rows: u32,
+        pub cols: u32,
+        pub route_n: u32,
+        pub prep_n: u32,
+        pub x_max: f32,
+        pub y_max: f32,
+        pub cell: f32,
+        pub fp_len: f32,
+        pub fp_wid: f32,
+        pub fp_off: f32,
+        pub route_s0: f32,
+        pub route_ds: f32,
+        pub goal_x: f32,
+        pub goal_y: f32,
+        pub lane_width: f32,
+        pub d0: f32,
+        pub w_veh: f32,
+        pub w_ped: f32,
+        pub w_nd: f32,
+        pub w_route: f32,
+        pub w_lane: f32,
+        pub w_lon: f32,
+        pub w_lat: f32,
+        pub w_jerk: f32,
+        pub w_curv: f32,
+        pub thr_lon: f32,
+        pub thr_lat: f32,
+        pub thr_jerk: f32,
+        pub thr_curv: f32,
+        pub a0: f32,
+        pub kappa_max: f32,
+        pub a_min: f32,
+        pub a_max: f32,
+        pub v_max: f32,
+        pub p_block: f32,
+        pub pad0: f32,
+    }
+}
+
+/// The planner's learned parameters w (weights file tensors `planner.*`).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CostWeights {
+    /// `planner.w_map`: vehicle, pedestrian, non-drivable (per step of mean footprint
+    /// probability).
+    pub w_map: [f32; 3],
+    /// `planner.w_route`: per metre between the end point and the route goal.
+    pub w_route: f32,
+    /// `planner.w_lane`: per lane change.
+    pub w_lane: f32,
+    /// `planner.w_comfort`: longitudinal acceleration, lateral acceleration, jerk, curvature
+    /// (per unit above the threshold, summed over the ten steps).
+    pub w_comfort: [f32; 4],
+}
+
+impl Default for CostWeights {
+    /// Untrained priors (docs/planner.md): a full-footprint vehicle overlap for one step costs
+    /// as much as ending 20 m from the goal.
+    fn default() -> Self {
+        CostWeights {
+            w_map: [20.0, 40.0, 10.0],
+            w_route: 1.0,
+            w_lane: 2.0,
+            w_comfort: [2.0, 2.0, 1.0, 20.0],
+        }
+    }
+}
+
+impl CostWeights {
+    /// Tensor names in the weights file.
+    pub const NAMES: [&'static str; 4] = [
+        "planner.w_map",
+        "planner.w_route",
+        "planner.w_lane",
+        "planner.w_comfort",
+    ];
+
+    /// Reads `planner.*` tensors; an absent tensor keeps its default, a wrong length or a
+    /// non-finite value is an error naming the tensor.
+    pub fn from_tensors(t: &HashMap<String, Vec<f32>>) -> Result<CostWeights> {
+        let mut w = CostWeights::default();
+        let get = |name: &str, dst: &mut [f32]| -> Result<()> {
+            if let Some(v) = t.get(name) {
+                if v.len() != dst.len() {
+                    return Err(Error::Shape {
+                        tensor: name.into(),
+                        expected: vec![dst.len()],
+                        found: vec![v.len()],
+                    });
+                }
+                if v.iter().any(|x| !x.is_finite()) {
+                    return Err(Error::Tensor {
+                        tensor: name.into(),
+                        reason: "holds a non-finite value".into(),
+                    });
+                }
+                dst.copy_from_slice(v);
+            }
+            Ok(())
+        };
+        get(Self::NAMES[0], &mut w.w_map)?;
+        get(Self::NAMES[1], std::slice::from_mut(&mut w.w_route))?;
+        get(Self::NAMES[2], std::slice::from_mut(&mut w.w_lane))?;
+        get(Self::NAMES[3], &mut w.w_comfort)?;
+        Ok(w)
+    }
+
+    pub fn to_tensors(&self) -> HashMap<String, Vec<f32>> {
+        HashMap::from([
+            (Self::NAMES[0].to_string(), self.w_map.to_vec()),
+            (Self::NAMES[1].to_string(), vec![self.w_route]),
+            (Self::NAMES[2].to_string(), vec![self.w_lane]),
+            (Self::NAMES[3].to_string(), self.w_comfort.to_vec()),
+        ])
+    }
+}
+
+/// The ego box and where the map is read on it.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Footprint {
+    /// Box length and width (m).
+    pub length: f32,
+    pub width: f32,
+    /// Box centre ahead of the trajectory point (the rear axle), metres.
+    pub offset: f32,
+    /// Read points: an `n_long x n_lat` grid of cell centres over the box.
+    pub n_long: u32,
+    pub n_lat: u32,
+}
+
+impl Default for Footprint {
+    fn default() -> Self {
+        Footprint {
+            length: 4.6,
+            width: 1.9,
+            offset: 1.4,
+            n_long: 3,
+            n_lat: 2,
+        }
+    }
+}
+
+impl Footprint {
+    /// Read points in the vehicle frame (x forward, y left of the trajectory point).
+    pub fn points(&self) -> Vec<[f32; 2]> {
+        let mut v = Vec::new();
+        for il in 0..self.n_long {
+            let lx = self.offset + ((il as f32 + 0.5) / self.n_long as f32 - 0.5) * self.length;
+            for iw in 0..self.n_lat {
+                v.push([
+                    lx,
+                    ((iw as f32 + 0.5) / self.n_lat as f32 - 0.5) * self.width,
+                ]);
+            }
+        }
+        v
+    }
+}
+
+/// Comfort thresholds: only the part of a value above its threshold costs.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Thresholds {
+    /// |longitudinal acceleration| (m/s^2).
+    pub lon_accel: f32,
+    /// |v^2 kappa| (m/s^2).
+    pub lat_accel: f32,
+    /// |da/dt| over each 0.5 s step (m/s^3), the first step against the ego's acceleration.
+    pub jerk: f32,
+    /// |kappa| (1/m).
+    pub curvature: f32,
+}
+
+impl Default for Thresholds {
+    fn default() -> Self {
+        Thresholds {
+            lon_accel: 2.5,
+            lat_accel: 2.5,
+            jerk: 3.0,
+            curvature: 0.1,
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CostConfig {
+    pub grid: BevGrid,
+    pub footprint: Footprint,
+    pub thresholds: Thresholds,
+    /// A footprint read at or above this vehicle/pedestrian probability is a collision (the
+    /// "all samples blocked" fallback).
+    pub p_block: f32,
+    /// Feasibility limits re-checked per state (small tolerances for the integrators).
+    pub limits: Limits,
+}
+
+impl Default for CostConfig {
+    fn default() -> Self {
+        CostConfig {
+            grid: BevGrid {
+                x_max: 32.0,
+                y_max: 32.0,
+                cell: 0.5,
+                rows: 128,
+                cols: 128,
+            },
+            footprint: Footprint::default(),
+            thresholds: Thresholds::default(),
+            p_block: 0.5,
+            limits: Limits::default(),
+        }
+    }
+}
+
+/// The explanation of one trajectory: each weighted term of its cost.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct CostTerms {
+    pub total: f32,
+    pub vehicle: f32,
+    pub pedestrian: f32,
+    pub non_drivable: f32,
+    pub route: f32,
+    pub lane_change: f32,
+    pub comfort_lon: f32,
+    pub comfort_lat: f32,
+    pub comfort_jerk: f32,
+    pub comfort_curvature: f32,
+    /// Highest vehicle/pedestrian probability read on the footprint (not a cost).
+    pub max_obstacle_p: f32,
+    /// Within the vehicle limits and finite; an infeasible sample is never selected.
+    pub feasible: bool,
+}
+
+impl CostTerms {
+    pub fn from_slice(v: &[f32]) -> CostTerms {
+        CostTerms {
+            total: v[0],
+            vehicle: v[1],
+            pedestrian: v[2],
+            non_drivable: v[3],
+            route: v[4],
+            lane_change: v[5],
+            comfort_lon: v[6],
+            comfort_lat: v[7],
+            comfort_jerk: v[8],
+            comfort_curvature: v[9],
+            max_obstacle_p: v[10],
+            feasible: v[11] != 0.0,
+        }
+    }
+    pub fn to_array(&self) -> [f32; COST_STRIDE] {
+        [
+            self.total,
+            self.vehicle,
+            self.pedestrian,
+            self.non_drivable,
+            self.route,
+            self.lane_change,
+            self.comfort_lon,
+            self.comfort_lat,
+            self.comfort_jerk,
+            self.comfort_curvature,
+            self.max_obstacle_p,
+            if self.feasible { 1.0 } else { 0.0 },
+        ]
+    }
+    /// Whether argmin may pick it: feasible with a finite total.
+    pub fn selectable(&self) -> bool {
+        self.feasible && self.total.is_finite()
+    }
+}
+
+/// Maps on the host, `[11, H, W, 8]` channels-last, for the CPU reference and tests.
+#[derive(Clone, Debug, PartialEq)]
+pub struct HostMaps {
+    pub grid: BevGrid,
+    pub data: Vec<f32>,
+}
+
+impl HostMaps {
+    /// Empty road: drivable everywhere, no vehicles or pedestrians.
+    pub fn empty_road(grid: BevGrid) -> HostMaps {
+        let mut data = vec![0f32; MAP_STEPS * grid.rows * grid.cols * MAP_CHANNELS];
+        for cell in data.chunks_mut(MAP_CHANNELS) {
+            // (p, 1 - p) pairs: drivable 1, lane divider 0, vehicle 0, pedestrian 0.
+            cell.copy_from_slice(&[1.0, 0.0, 0.0, 1.0, 0.0, 1.0, 0.0, 1.0]);
+        }
+        HostMaps { grid, data }
+    }
+
+    pub fn len(grid: &BevGrid) -> usize {
+        MAP_STEPS * grid.rows * grid.cols * MAP_CHANNELS
+    }
+
+    pub fn index(&self, t: usize, r: usize, q: usize) -> usize {
+        ((t * self.grid.rows + r) * self.grid.cols + q) * MAP_CHANNELS
+    }
+
+    /// Sets class `c` (0 drivable, 1 lane divider, 2 vehicle, 3 pedestrian) of one cell to `p`.
+    pub fn set(&mut self, t: usize, r: usize, q: usize, c: usize, p: f32) {
+        let i = self.index(t, r, q) + 2 * c;
+        self.data[i] = p;
+        self.data[i + 1] = 1.0 - p;
+    }
+
+    /// Sets class `c` to `p` in every map over the cells whose centres lie in the ego-frame
+    /// rectangle [x0, x1] x [y0, y1].
+    pub fn fill_rect(&mut self, c: usize, x: [f32; 2], y: [f32; 2], p: f32) {
+        let g = self.grid;
+        for t in 0..MAP_STEPS {
+            for r in 0..g.rows {
+                for q in 0..g.cols {
+                    let [ex, ey] = g.to_ego([q as f32 + 0.5, r as f32 + 0.5]);
+                    if ex >= x[0] && ex <= x[1] && ey >= y[0] && ey <= y[1] {
+                        self.set(t, r, q, c, p);
+                    }
+                }
+            }
+        }
+    }
+
+    /// (p_vehicle, p_pedestrian, 1 - p_drivable) of one cell: the packed value `plan_maps`
+    /// writes.
+    fn packed(&self, t: usize, r: usize, q: usize) -> [f32; 3] {
+        let b = self.index(t, r, q);
+        [self.data[b + 4], self.data[b + 6], 1.0 - self.data[b]]
+    }
+
+    /// Bilinear read at an ego point, clamped to the edge cells (same as `map_at` in WGSL).
+    pub fn sample(&self, t: usize, p: [f32; 2]) -> [f32; 3] {
+        let g = &self.grid;
+        let cc = (g.y_max - p[1]) / g.cell - 0.5;
+        let rr = (g.x_max - p[0]) / g.cell - 0.5;
+        let (fc, fr) = (cc.floor(), rr.floor());
+        let (tc, tr) = (cc - fc, rr - fr);
+        let cl = |v: f32, n: usize| v.clamp(0.0, (n - 1) as f32) as usize;
+        let (c0, c1) = (cl(fc, g.cols), cl(fc + 1.0, g.cols));
+        let (r0, r1) = (cl(fr, g.rows), cl(fr + 1.0, g.rows));
+        let (m00, m01) = (self.packed(t, r0, c0), self.packed(t, r0, c1));
+        let (m10, m11) = (self.packed(t, r1, c0), self.packed(t, r1, c1));
+        std::array::from_fn(|j| mix(mix(m00[j], m01[j], tc), mix(m10[j], m11[j], tc), tr))
+    }
+
+    /// Number of non-finite values (the NaN/Inf fallback).
+    pub fn non_finite(&self) -> usize {
+        self.data.iter().filter(|v| !v.is_finite()).count()
+    }
+}
+
+/// The per-plan context of the cost besides maps and weights.
+#[derive(Clone, Copy, Debug)]
+pub struct CostContext<'a> {
+    pub route: &'a RouteFrame,
+    /// The ego's acceleration at t0 (the first jerk step).
+    pub a0: f32,
+}
+
+/// CPU reference of `plan_cost` for one trajectory: the weighted terms and their total.
+pub fn evaluate(
+    traj: &Trajectory,
+    ctx: &CostContext,
+    maps: &HostMaps,
+    w: &CostWeights,
+    cfg: &CostConfig,
+) -> CostTerms {
+    let th = &cfg.thresholds;
+    let l = &cfg.limits;
+    let pts = cfg.footprint.points();
+    let inv_pts = 1.0 / pts.len() as f32;
+    let lw = ctx.route.lane_width;
+    let (mut acc, mut pmax) = ([0f32; 3], 0f32);
+    let (mut f_lon, mut f_lat, mut f_jerk, mut f_curv) = (0f32, 0f32, 0f32, 0f32);
+    let mut feasible = true;
+    let mut a_prev = ctx.a0;
+    let mut s_guess = 0.0;
+    let mut lane_prev = (ctx.route.d0 / lw).round_ties_even();
+    let mut lanes = 0f32;
+    for (k, s) in traj.states.iter().enumerate() {
+        let (ch, sh) = (s.heading.cos(), s.heading.sin());
+        let mut m = [0f32; 3];
+        for p in &pts {
+            let q = [s.x + ch * p[0] - sh * p[1], s.y + sh * p[0] + ch * p[1]];
+            let v = maps.sample(k + 1, q);
+            for j in 0..3 {
+                m[j] += v[j];
+            }
+            pmax = pmax.max(v[0].max(v[1]));
+        }
+        for j in 0..3 {
+            acc[j] += m[j] * inv_pts;
+        }
+        f_lon += (s.accel.abs() - th.lon_accel).max(0.0);
+        f_lat += ((s.speed * s.speed * s.curvature).abs() - th.lat_accel).max(0.0);
+        f_jerk += ((s.accel - a_prev).abs() * 2.0 - th.jerk).max(0.0);
+        f_curv += (s.curvature.abs() - th.curvature).max(0.0);
+        a_prev = s.accel;
+        let (sp, d) = ctx.route.project([s.x, s.y], s_guess);
+        s_guess = sp;
+        let lane = (d / lw).round_ties_even();
+        lanes += (lane - lane_prev).abs();
+        lane_prev = lane;
+        feasible &= s.curvature.abs() <= l.kappa_max * 1.02 + 1e-3
+            && s.accel >= l.a_min - 0.05
+            && s.accel <= l.a_max + 0.05
+            && s.speed >= 0.0
+            && s.speed <= l.v_max + 0.05
+            && s.x.is_finite()
+            && s.y.is_finite()
+            && s.heading.is_finite();
+    }
+    let end = traj.states[STEPS - 1];
+    let (ex, ey) = (end.x - ctx.route.goal[0], end.y - ctx.route.goal[1]);
+    let mut t = CostTerms {
+        vehicle: w.w_map[0] * acc[0],
+        pedestrian: w.w_map[1] * acc[1],
+        non_drivable: w.w_map[2] * acc[2],
+        route: w.w_route * (ex * ex + ey * ey).sqrt(),
+        lane_change: w.w_lane * lanes,
+        comfort_lon: w.w_comfort[0] * f_lon,
+        comfort_lat: w.w_comfort[1] * f_lat,
+        comfort_jerk: w.w_comfort[2] * f_jerk,
+        comfort_curvature: w.w_comfort[3] * f_curv,
+        max_obstacle_p: pmax,
+        feasible,
+        total: 0.0,
+    };
+    t.total = t.vehicle
+        + t.pedestrian
+        + t.non_drivable
+        + t.route
+        + t.lane_change
+        + t.comfort_lon
+        + t.comfort_lat
+        + t.comfort_jerk
+        + t.comfort_curvature;
+    t
+}
+
+/// CPU reference over all trajectories `[N * 60]` on `threads` threads.
+pub fn evaluate_all(
+    traj: &[f32],
+    ctx: &CostContext,
+    maps: &HostMaps,
+    w: &CostWeights,
+    cfg: &CostConfig,
+    threads: usize,
+) -> Vec<CostTerms> {
+    let n = traj.len() / STATE_FLOATS;
+    let mut out = vec![CostTerms::default(); n];
+    let per = n.div_ceil(threads.max(1)).max(1);
+    std::thread::scope(|sc| {
+        for (c, chunk) in out.chunks_mut(per).enumerate() {
+            sc.spawn(move || {
+                for (j, o) in chunk.iter_mut().enumerate() {
+                    let i = c * per + j;
+                    let t = Trajectory::from_slice(&traj[i * STATE_FLOATS..(i + 1) * STATE_FLOATS]);
+                    *o = evaluate(&t, ctx, maps, w, cfg);
+                }
+            });
+        }
+    });
+    out
+}
+
+impl CostParams {
+    pub fn new(n: usize, cfg: &CostConfig, w: &CostWeights) -> Result<CostParams> {
+        let g = &cfg.grid;
+        let fp = &cfg.footprint;
+        if fp.n_long == 0 || fp.n_lat == 0 || fp.n_long * fp.n_lat > 64 {
+            return Err(Error::param(
+                "cost.footprint",
+                format!("{} x {} read points (1 ..= 64 in all)", fp.n_long, fp.n_lat),
+            ));
+        }
+        if g.rows < 2 || g.cols < 2 || g.cell.is_nan() || g.cell <= 0.0 {
+            return Err(Error::param("cost.grid", format!("{g:?}")));
+        }
+        let th = &cfg.thresholds;
+        Ok(CostParams {
+            n: n as u32,
+            n_long: fp.n_long,
+            n_lat: fp.n_lat,
+            t_maps: MAP_STEPS as u32,
+            rows: g.rows as u32,
+            cols: g.cols as u32,
+            route_n: ROUTE_POINTS as u32,
+            prep_n: (MAP_STEPS * g.rows * g.cols) as u32,
+            x_max: g.x_max,
+            y_max: g.y_max,
+            cell: g.cell,
+            fp_len: fp.length,
+            fp_wid: fp.width,
+            fp_off: fp.offset,
+            route_s0: ROUTE_S0,
+            route_ds: ROUTE_DS,
+            goal_x: 0.0,
+            goal_y: 0.0,
+            lane_width: 3.5,
+            d0: 0.0,
+            w_veh: w.w_map[0],
+            w_ped: w.w_map[1],
+            w_nd: w.w_map[2],
+            w_route: w.w_route,
+            w_lane: w.w_lane,
+            w_lon: w.w_comfort[0],
+            w_lat: w.w_comfort[1],
+            w_jerk: w.w_comfort[2],
+            w_curv: w.w_comfort[3],
+            thr_lon: th.lon_accel,
+            thr_lat: th.lat_accel,
+            thr_jerk: th.jerk,
+            thr_curv: th.curvature,
+            a0: 0.0,
+            kappa_max: cfg.limits.kappa_max,
+            a_min: cfg.limits.a_min,
+            a_max: cfg.limits.a_max,
+            v_max: cfg.limits.v_max,
+            p_block: cfg.p_block,
+            pad0: 0.0,
+        })
+    }
+
+    /// The per-plan fields.
+    pub fn with_context(mut self, ctx: &CostContext) -> CostParams {
+        self.goal_x = ctx.route.goal[0];
+        self.goal_y = ctx.route.goal[1];
+        self.lane_width = ctx.route.lane_width;
+        self.d0 = ctx.route.d0;
+        self.a0 = ctx.a0;
+        self
+    }
+}
+
+/// Workgroups of `plan_maps` (= entries of its non-finite count tensor).
+pub fn prep_groups(grid: &BevGrid) -> usize {
+    (MAP_STEPS * grid.rows * grid.cols).div_ceil(PREP_WG)
+}
+
+/// Adds `plan_maps`: maps `[11, H, W, 8]` -> packed `[11 * H * W * 4]`, flags `[groups]`.
+pub fn add_prep(
+    g: &mut GraphBuilder,
+    name: &str,
+    p: &CostParams,
+    maps: TensorId,
+    packed: TensorId,
+    flags: TensorId,
+) -> Result<NodeId> {
+    let cells = p.prep_n as usize;
+    if g.info(maps).len() != cells * MAP_CHANNELS {
+        return Err(Error::node(
+            name,
+            format!(
+                "maps tensor {:?} has shape {:?}, expected [{MAP_STEPS}, {}, {}, {MAP_CHANNELS}]",
+                g.info(maps).name,
+                g.info(maps).shape,
+                p.rows,
+                p.cols
+            ),
+        ));
+    }
+    g.expect_shape(name, packed, &[cells * 4])?;
+    g.expect_shape(name, flags, &[cells.div_ceil(PREP_WG)])?;
+    let groups = cells.div_ceil(PREP_WG) as u32;
+    g.node(NodeDesc::new(
+        name,
+        Kernel::PlanMaps,
+        p,
+        vec![packed, maps, flags],
+        [groups, 1, 1],
+    ))
+}
+
+/// Adds `plan_cost`: packed maps, traj `[N * 60]`, ctx -> costs `[N * 12]`, keys `[N]`.
+#[allow(clippy::too_many_arguments)]
+pub fn add_cost(
+    g: &mut GraphBuilder,
+    name: &str,
+    p: &CostParams,
+    packed: TensorId,
+    traj: TensorId,
+    ctx: TensorId,
+    costs: TensorId,
+    keys: TensorId,
+) -> Result<NodeId> {
+    let n = p.n as usize;
+    g.expect_shape(name, traj, &[n * STATE_FLOATS])?;
+    g.expect_shape(name, costs, &[n * COST_STRIDE])?;
+    g.expect_shape(name, keys, &[n])?;
+    g.node(NodeDesc::new(
+        name,
+        Kernel::PlanCost,
+        p,
+        vec![packed, traj, ctx, costs, keys],
+        flat_dispatch(n, 64),
+    ))
+}
