@@ -3,6 +3,7 @@
 //! peak is only meaningful against a peak measured at the same moment).
 
 pub mod kernels;
+pub mod planner;
 
 use crate::error::Result;
 use crate::gpu::Graph;

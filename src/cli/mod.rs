@@ -45,6 +45,14 @@ enum BenchCmd {
         #[arg(long, default_value_t = 15)]
         samples: usize,
     },
+    /// Planner: sampling, cost + argmin on the GPU and the CPU reference, N = 1024/4096/16384.
+    Planner {
+        #[arg(long)]
+        json: bool,
+        /// Timed repetitions per N (median, >= 5).
+        #[arg(long, default_value_t = 15)]
+        samples: usize,
+    },
 }
 
 fn gpu(adapter: &Option<String>) -> Result<Gpu> {
@@ -92,6 +100,19 @@ pub fn main() -> Result<()> {
                     println!("{}", serde_json::to_string_pretty(&r)?);
                 } else {
                     print!("{}", crate::bench::kernels::table(&r));
+                }
+            }
+            BenchCmd::Planner { json, samples } => {
+                let g = gpu(&cli.adapter)?;
+                let r = crate::bench::planner::run(&g, samples, |what| {
+                    if !json {
+                        eprintln!("  bench planner {what}");
+                    }
+                })?;
+                if json {
+                    println!("{}", serde_json::to_string_pretty(&r)?);
+                } else {
+                    print!("{}", crate::bench::planner::table(&r));
                 }
             }
         },
