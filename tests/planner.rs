@@ -84,6 +84,7 @@ fn trajectory_row(all: &[f32], i: usize) -> Trajectory {
 fn params_layouts_match_wgsl() {
     check_layout::<SampleParams>(Family::PlanSample).unwrap();
     check_layout::<CostParams>(Family::PlanCost).unwrap();
+    check_layout::<ivmp::plan::cost::MapsParams>(Family::PlanMaps).unwrap();
     check_layout::<SelectParams>(Family::PlanSelect).unwrap();
 }
 

@@ -23,12 +23,13 @@ pub enum Family {
     Preprocess,
     Warp,
     PlanSample,
+    PlanMaps,
     PlanCost,
     PlanSelect,
 }
 
 impl Family {
-    pub const ALL: [Family; 11] = [
+    pub const ALL: [Family; 12] = [
         Family::Roofline,
         Family::Conv2d,
         Family::Gemm,
@@ -38,6 +39,7 @@ impl Family {
         Family::Preprocess,
         Family::Warp,
         Family::PlanSample,
+        Family::PlanMaps,
         Family::PlanCost,
         Family::PlanSelect,
     ];
@@ -53,6 +55,7 @@ impl Family {
             Family::Preprocess => "preprocess",
             Family::Warp => "warp",
             Family::PlanSample => "plan_sample",
+            Family::PlanMaps => "plan_maps",
             Family::PlanCost => "plan_cost",
             Family::PlanSelect => "plan_select",
         }
@@ -70,6 +73,7 @@ impl Family {
             Family::Preprocess => family_source!("preprocess.wgsl"),
             Family::Warp => family_source!("warp.wgsl"),
             Family::PlanSample => family_source!("plan_sample.wgsl"),
+            Family::PlanMaps => family_source!("plan_maps.wgsl"),
             Family::PlanCost => family_source!("plan_cost.wgsl"),
             Family::PlanSelect => family_source!("plan_select.wgsl"),
         }
@@ -108,7 +112,7 @@ pub enum Kernel {
     BevWarp,
     /// ctx, traj
     PlanSample,
-    /// packed, maps, flags
+    /// maps, packed, flags
     PlanMaps,
     /// packed, traj, ctx, costs, keys
     PlanCost,
@@ -148,7 +152,8 @@ impl Kernel {
             Kernel::Preprocess => Family::Preprocess,
             Kernel::BevWarp => Family::Warp,
             Kernel::PlanSample => Family::PlanSample,
-            Kernel::PlanMaps | Kernel::PlanCost => Family::PlanCost,
+            Kernel::PlanMaps => Family::PlanMaps,
+            Kernel::PlanCost => Family::PlanCost,
             Kernel::PlanSelect => Family::PlanSelect,
         }
     }
@@ -205,7 +210,8 @@ impl Kernel {
             Kernel::Preprocess => "PreprocessParams",
             Kernel::BevWarp => "WarpParams",
             Kernel::PlanSample => "SampleParams",
-            Kernel::PlanMaps | Kernel::PlanCost => "CostParams",
+            Kernel::PlanMaps => "MapsParams",
+            Kernel::PlanCost => "CostParams",
             Kernel::PlanSelect => "SelectParams",
         }
     }

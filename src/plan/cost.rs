@@ -20,20 +20,20 @@ use crate::plan::{MAP_CHANNELS, MAP_STEPS, STATE_FLOATS, STEPS, Trajectory};
 /// Floats per trajectory in the costs tensor: total, 9 weighted terms, max obstacle
 /// probability, feasible (1/0).
 pub const COST_STRIDE: usize = 12;
-/// Workgroup size of `plan_maps` (one non-finite count per workgroup).
-pub const PREP_WG: usize = 256;
+/// Cells per `plan_maps` invocation (one non-finite count per invocation).
+pub const MAPS_PER: usize = 8;
 
 gpu_params! {
     /// Mirrors `CostParams` in plan_cost.wgsl.
     pub struct CostParams {
         pub n: u32,
-        pub n_long: u32,
-        pub n_lat: u32,
         pub t_maps: u32,
         pub rows: u32,
         pub cols: u32,
         pub route_n: u32,
-        pub prep_n: u32,
+        pub pad_u0: u32,
+        pub pad_u1: u32,
+        pub pad_u2: u32,
         pub x_max: f32,
         pub y_max: f32,
         pub cell: f32,
@@ -65,7 +65,21 @@ gpu_params! {
         pub a_max: f32,
         pub v_max: f32,
         pub p_block: f32,
+        pub ego_x: f32,
+        pub ego_y: f32,
         pub pad0: f32,
+        pub pad1: f32,
+        pub pad2: f32,
+    }
+}
+
+gpu_params! {
+    /// Mirrors `MapsParams` in plan_maps.wgsl.
+    pub struct MapsParams {
+        pub n_cells: u32,
+        pub n_inv: u32,
+        pub cols: u32,
+        pub pad0: u32,
     }
 }
 
@@ -349,23 +363,26 @@ impl HostMaps {
         }
     }
 
-    /// (p_vehicle, p_pedestrian, 1 - p_drivable) of one cell: the packed value `plan_maps`
-    /// writes.
+    /// (p_vehicle, p_pedestrian, 1 - p_drivable) of one cell as `plan_maps` stores them:
+    /// 16-bit unorm (WGSL `pack2x16unorm`, step 1/65535, clamped to [0, 1]).
     fn packed(&self, t: usize, r: usize, q: usize) -> [f32; 3] {
         let b = self.index(t, r, q);
-        [self.data[b + 4], self.data[b + 6], 1.0 - self.data[b]]
+        [
+            unorm16(self.data[b + 4]),
+            unorm16(self.data[b + 6]),
+            unorm16(1.0 - self.data[b]),
+        ]
     }
 
     /// Bilinear read at an ego point, clamped to the edge cells (same as `map_at` in WGSL).
     pub fn sample(&self, t: usize, p: [f32; 2]) -> [f32; 3] {
         let g = &self.grid;
-        let cc = (g.y_max - p[1]) / g.cell - 0.5;
-        let rr = (g.x_max - p[0]) / g.cell - 0.5;
+        let cc = ((g.y_max - p[1]) / g.cell - 0.5).clamp(0.0, (g.cols - 1) as f32);
+        let rr = ((g.x_max - p[0]) / g.cell - 0.5).clamp(0.0, (g.rows - 1) as f32);
         let (fc, fr) = (cc.floor(), rr.floor());
         let (tc, tr) = (cc - fc, rr - fr);
-        let cl = |v: f32, n: usize| v.clamp(0.0, (n - 1) as f32) as usize;
-        let (c0, c1) = (cl(fc, g.cols), cl(fc + 1.0, g.cols));
-        let (r0, r1) = (cl(fr, g.rows), cl(fr + 1.0, g.rows));
+        let (c0, r0) = (fc as usize, fr as usize);
+        let (c1, r1) = ((c0 + 1).min(g.cols - 1), (r0 + 1).min(g.rows - 1));
         let (m00, m01) = (self.packed(t, r0, c0), self.packed(t, r0, c1));
         let (m10, m11) = (self.packed(t, r1, c0), self.packed(t, r1, c1));
         std::array::from_fn(|j| mix(mix(m00[j], m01[j], tc), mix(m10[j], m11[j], tc), tr))
@@ -375,6 +392,14 @@ impl HostMaps {
     pub fn non_finite(&self) -> usize {
         self.data.iter().filter(|v| !v.is_finite()).count()
     }
+}
+
+/// WGSL `pack2x16unorm` then `unpack2x16unorm` of one value.
+pub fn unorm16(x: f32) -> f32 {
+    if x.is_nan() {
+        return x;
+    }
+    (0.5 + 65535.0 * x.clamp(0.0, 1.0)).floor() / 65535.0
 }
 
 /// The per-plan context of the cost besides maps and weights.
@@ -403,6 +428,7 @@ pub fn evaluate(
     let mut feasible = true;
     let mut a_prev = ctx.a0;
     let mut s_guess = 0.0;
+    let mut prev = ctx.route.ego;
     let mut lane_prev = (ctx.route.d0 / lw).round_ties_even();
     let mut lanes = 0f32;
     for (k, s) in traj.states.iter().enumerate() {
@@ -424,8 +450,10 @@ pub fn evaluate(
         f_jerk += ((s.accel - a_prev).abs() * 2.0 - th.jerk).max(0.0);
         f_curv += (s.curvature.abs() - th.curvature).max(0.0);
         a_prev = s.accel;
-        let (sp, d) = ctx.route.project([s.x, s.y], s_guess);
+        let guess = s_guess + (s.x - prev[0]).hypot(s.y - prev[1]);
+        let (sp, d) = ctx.route.project([s.x, s.y], guess);
         s_guess = sp;
+        prev = [s.x, s.y];
         let lane = (d / lw).round_ties_even();
         lanes += (lane - lane_prev).abs();
         lane_prev = lane;
@@ -508,13 +536,13 @@ impl CostParams {
         let th = &cfg.thresholds;
         Ok(CostParams {
             n: n as u32,
-            n_long: fp.n_long,
-            n_lat: fp.n_lat,
             t_maps: MAP_STEPS as u32,
             rows: g.rows as u32,
             cols: g.cols as u32,
             route_n: ROUTE_POINTS as u32,
-            prep_n: (MAP_STEPS * g.rows * g.cols) as u32,
+            pad_u0: 0,
+            pad_u1: 0,
+            pad_u2: 0,
             x_max: g.x_max,
             y_max: g.y_max,
             cell: g.cell,
@@ -546,7 +574,11 @@ impl CostParams {
             a_max: cfg.limits.a_max,
             v_max: cfg.limits.v_max,
             p_block: cfg.p_block,
+            ego_x: 0.0,
+            ego_y: 0.0,
             pad0: 0.0,
+            pad1: 0.0,
+            pad2: 0.0,
         })
     }
 
@@ -557,25 +589,27 @@ impl CostParams {
         self.lane_width = ctx.route.lane_width;
         self.d0 = ctx.route.d0;
         self.a0 = ctx.a0;
+        self.ego_x = ctx.route.ego[0];
+        self.ego_y = ctx.route.ego[1];
         self
     }
 }
 
-/// Workgroups of `plan_maps` (= entries of its non-finite count tensor).
+/// Invocations of `plan_maps` (= entries of its non-finite count tensor).
 pub fn prep_groups(grid: &BevGrid) -> usize {
-    (MAP_STEPS * grid.rows * grid.cols).div_ceil(PREP_WG)
+    (MAP_STEPS * grid.rows * grid.cols).div_ceil(MAPS_PER)
 }
 
-/// Adds `plan_maps`: maps `[11, H, W, 8]` -> packed `[11 * H * W * 4]`, flags `[groups]`.
+/// Adds `plan_maps`: maps `[11, H, W, 8]` -> packed `[11 * H * W * 4]`, flags `[invocations]`.
 pub fn add_prep(
     g: &mut GraphBuilder,
     name: &str,
-    p: &CostParams,
+    grid: &BevGrid,
     maps: TensorId,
     packed: TensorId,
     flags: TensorId,
 ) -> Result<NodeId> {
-    let cells = p.prep_n as usize;
+    let cells = MAP_STEPS * grid.rows * grid.cols;
     if g.info(maps).len() != cells * MAP_CHANNELS {
         return Err(Error::node(
             name,
@@ -583,20 +617,26 @@ pub fn add_prep(
                 "maps tensor {:?} has shape {:?}, expected [{MAP_STEPS}, {}, {}, {MAP_CHANNELS}]",
                 g.info(maps).name,
                 g.info(maps).shape,
-                p.rows,
-                p.cols
+                grid.rows,
+                grid.cols
             ),
         ));
     }
+    let n_inv = prep_groups(grid);
     g.expect_shape(name, packed, &[cells * 4])?;
-    g.expect_shape(name, flags, &[cells.div_ceil(PREP_WG)])?;
-    let groups = cells.div_ceil(PREP_WG) as u32;
+    g.expect_shape(name, flags, &[n_inv])?;
+    let p = MapsParams {
+        n_cells: cells as u32,
+        n_inv: n_inv as u32,
+        cols: grid.cols as u32,
+        pad0: 0,
+    };
     g.node(NodeDesc::new(
         name,
         Kernel::PlanMaps,
-        p,
-        vec![packed, maps, flags],
-        [groups, 1, 1],
+        &p,
+        vec![maps, packed, flags],
+        flat_dispatch(n_inv, 64),
     ))
 }
 
@@ -606,6 +646,7 @@ pub fn add_cost(
     g: &mut GraphBuilder,
     name: &str,
     p: &CostParams,
+    fp: &Footprint,
     packed: TensorId,
     traj: TensorId,
     ctx: TensorId,
@@ -616,11 +657,14 @@ pub fn add_cost(
     g.expect_shape(name, traj, &[n * STATE_FLOATS])?;
     g.expect_shape(name, costs, &[n * COST_STRIDE])?;
     g.expect_shape(name, keys, &[n])?;
-    g.node(NodeDesc::new(
-        name,
-        Kernel::PlanCost,
-        p,
-        vec![packed, traj, ctx, costs, keys],
-        flat_dispatch(n, 64),
-    ))
+    g.node(
+        NodeDesc::new(
+            name,
+            Kernel::PlanCost,
+            p,
+            vec![packed, traj, ctx, costs, keys],
+            flat_dispatch(n, 64),
+        )
+        .with_constants(&[("FP_LONG", fp.n_long as f64), ("FP_LAT", fp.n_lat as f64)]),
+    )
 }

@@ -177,7 +177,6 @@ pub struct PlannerNodes {
     pub out: TensorId,
     sample: NodeId,
     cost: NodeId,
-    prep: NodeId,
     cost_base: CostParams,
     ctx_host: Vec<f32>,
     last_sample: SampleParams,
@@ -222,8 +221,19 @@ impl PlannerNodes {
         let sp = cfg.sampler.params(&ego, &rf, &mut ctx_host);
         let cost_base = CostParams::new(n, &cfg.cost, weights)?;
         let sample = sampler::add(g, "plan.sample", &sp, ctx, traj)?;
-        let prep = cost::add_prep(g, "plan.maps", &cost_base, maps, packed, flags)?;
-        let cost = cost::add_cost(g, "plan.cost", &cost_base, packed, traj, ctx, costs, keys)?;
+        cost::add_prep(g, "plan.maps", &grid, maps, packed, flags)?;
+        let fp = cfg.cost.footprint;
+        let cost = cost::add_cost(
+            g,
+            "plan.cost",
+            &cost_base,
+            &fp,
+            packed,
+            traj,
+            ctx,
+            costs,
+            keys,
+        )?;
         let selp = SelectParams {
             n: n as u32,
             k_total: cfg.top_k as u32 + 1,
@@ -241,7 +251,6 @@ impl PlannerNodes {
             out,
             sample,
             cost,
-            prep,
             cost_base,
             ctx_host,
             last_sample: sp,
@@ -264,7 +273,6 @@ impl PlannerNodes {
         graph.write(self.ctx, &self.ctx_host)?;
         graph.set_params(self.sample, &sp)?;
         graph.set_params(self.cost, &cp)?;
-        graph.set_params(self.prep, &cp)?;
         self.last_sample = sp;
         self.last_cost = cp;
         Ok(rf)
@@ -416,7 +424,6 @@ pub struct CostEvaluator {
     ctx: TensorId,
     costs: TensorId,
     out: TensorId,
-    prep: NodeId,
     cost: NodeId,
     base: CostParams,
     n: usize,
@@ -452,8 +459,19 @@ impl CostEvaluator {
         g.output(out);
         g.output(costs);
         let base = CostParams::new(n, cfg, weights)?;
-        let prep = cost::add_prep(&mut g, "eval.maps", &base, maps, packed, flags)?;
-        let cost = cost::add_cost(&mut g, "eval.cost", &base, packed, traj, ctx, costs, keys)?;
+        cost::add_prep(&mut g, "eval.maps", &grid, maps, packed, flags)?;
+        let fp = cfg.footprint;
+        let cost = cost::add_cost(
+            &mut g,
+            "eval.cost",
+            &base,
+            &fp,
+            packed,
+            traj,
+            ctx,
+            costs,
+            keys,
+        )?;
         let selp = SelectParams {
             n: n as u32,
             k_total: top_k as u32 + 1,
@@ -469,7 +487,6 @@ impl CostEvaluator {
             ctx,
             costs,
             out,
-            prep,
             cost,
             base,
             n,
@@ -487,7 +504,6 @@ impl CostEvaluator {
         }
         self.graph.write(self.ctx, &c)?;
         let p = self.base.with_context(ctx);
-        self.graph.set_params(self.prep, &p)?;
         self.graph.set_params(self.cost, &p)
     }
 

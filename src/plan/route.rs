@@ -85,6 +85,8 @@ pub struct RouteFrame {
     /// Where the route term measures the end point against (see [`Route::speed`]).
     pub goal: [f32; 2],
     pub speed: f32,
+    /// The ego position the frame was built for (where the first projection starts).
+    pub ego: [f32; 2],
 }
 
 fn wrap(a: f32) -> f32 {
@@ -195,6 +197,7 @@ impl RouteFrame {
             lanes_right: route.lanes_right,
             goal: [0.0, 0.0],
             speed: route.speed,
+            ego: [ego.x, ego.y],
         };
         let (_, th0, _) = f.eval(0.0);
         f.dpsi = wrap(ego.heading - th0);
@@ -218,12 +221,12 @@ impl RouteFrame {
         )
     }
 
-    /// Arc length and signed lateral offset of `p`: three Newton steps of the projection from
+    /// Arc length and signed lateral offset of `p`: two Newton steps of the projection from
     /// `s` (same arithmetic as `route_project` in plan_cost.wgsl).
     pub fn project(&self, p: [f32; 2], s_in: f32) -> (f32, f32) {
         let mut s = s_in;
         let mut d = 0.0;
-        for _ in 0..3 {
+        for _ in 0..2 {
             let rs = (s - ROUTE_S0) / ROUTE_DS;
             let idx = rs.floor().clamp(0.0, (ROUTE_POINTS - 2) as f32) as usize;
             let f = rs - idx as f32;
