@@ -15,6 +15,8 @@ struct MapsParams {
 }
 
 const MAPS_PER: u32 = 8u;
+// Row length of the grid: a constant so that the column index is not a runtime modulo.
+override MAP_COLS: u32 = 128u;
 
 @group(0) @binding(0) var<uniform> mp: MapsParams;
 @group(0) @binding(1) var<storage, read_write> mp_raw: array<vec4<f32>>;
@@ -39,8 +41,8 @@ fn plan_maps(@builtin(global_invocation_id) gid: vec3<u32>) {
             let b = mp_raw[2u * i + 1u];
             bad = bad + bad4(a) + bad4(b);
             // Right neighbour: the same cell in the last column (clamp to edge).
-            let q = i % mp.cols;
-            let ir = select(i + 1u, i, q + 1u == mp.cols);
+            let q = i % MAP_COLS;
+            let ir = select(i + 1u, i, q + 1u == MAP_COLS);
             let ar = mp_raw[2u * ir];
             let br = mp_raw[2u * ir + 1u];
             mp_packed[i] = vec4<u32>(

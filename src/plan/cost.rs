@@ -631,13 +631,16 @@ pub fn add_prep(
         cols: grid.cols as u32,
         pad0: 0,
     };
-    g.node(NodeDesc::new(
-        name,
-        Kernel::PlanMaps,
-        &p,
-        vec![maps, packed, flags],
-        flat_dispatch(n_inv, 64),
-    ))
+    g.node(
+        NodeDesc::new(
+            name,
+            Kernel::PlanMaps,
+            &p,
+            vec![maps, packed, flags],
+            flat_dispatch(n_inv, 64),
+        )
+        .with_constants(&[("MAP_COLS", grid.cols as f64)]),
+    )
 }
 
 /// Adds `plan_cost`: packed maps, traj `[N * 60]`, ctx -> costs `[N * 12]`, keys `[N]`.
