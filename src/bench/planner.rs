@@ -31,6 +31,10 @@ pub struct PlannerRow {
     pub argmin_agrees: bool,
     pub gpu_argmin: usize,
     pub cpu_argmin: usize,
+    /// The adapter's FMA throughput and copy bandwidth measured right before this row: this
+    /// machine's speed swings with other load, so read the times against them.
+    pub fma_gflops: f64,
+    pub copy_gbps: f64,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -90,9 +94,15 @@ pub fn run(gpu: &Gpu, samples: usize, mut progress: impl FnMut(&str)) -> Result<
         accel: 0.3,
         ..State::default()
     };
+    let (mut fma, fma_flops) = crate::ops::roofline::fma_graph(gpu, 16384, 256)?;
+    let (mut copy, copy_bytes) = crate::ops::roofline::copy_graph(gpu, 1 << 20)?;
     let mut rows = Vec::new();
     for n in [1024usize, 4096, 16384] {
         progress(&format!("n = {n}"));
+        let fma_gflops =
+            fma_flops / time_ms(samples, || Ok(fma.run_repeated(1)?.as_secs_f64() * 1e3))? / 1e6;
+        let copy_gbps =
+            copy_bytes / time_ms(samples, || Ok(copy.run_repeated(1)?.as_secs_f64() * 1e3))? / 1e6;
         let mut cfg = PlannerConfig::default();
         cfg.sampler.n = n;
         cfg.read_all = true;
@@ -181,6 +191,8 @@ pub fn run(gpu: &Gpu, samples: usize, mut progress: impl FnMut(&str)) -> Result<
             argmin_agrees: gpu_argmin == cpu_argmin,
             gpu_argmin,
             cpu_argmin,
+            fma_gflops,
+            copy_gbps,
         });
     }
     let s = gpu.summary();
@@ -209,7 +221,7 @@ pub fn table(r: &PlannerReport) -> String {
         r.samples
     );
     s += &format!(
-        "{:>6} {:>10} {:>14} {:>9} {:>12} {:>14} {:>7}   {}\n",
+        "{:>6} {:>10} {:>14} {:>9} {:>12} {:>14} {:>7} {:>8} {:>9}   {}\n",
         "N",
         "sample ms",
         "cost+argmin ms",
@@ -217,6 +229,8 @@ pub fn table(r: &PlannerReport) -> String {
         "cpu cost ms",
         "cpu sample ms",
         "agree",
+        "FMA GF/s",
+        "copy GB/s",
         "gpu nodes (ms)"
     );
     for x in &r.rows {
@@ -226,7 +240,7 @@ pub fn table(r: &PlannerReport) -> String {
             .map(|(n, m)| format!("{n} {m:.3}"))
             .collect();
         s += &format!(
-            "{:>6} {:>10.3} {:>14.3} {:>9.3} {:>12.3} {:>14.3} {:>7}   {}\n",
+            "{:>6} {:>10.3} {:>14.3} {:>9.3} {:>12.3} {:>14.3} {:>7} {:>8.1} {:>9.2}   {}\n",
             x.n,
             x.sample_ms,
             x.gpu_ms,
@@ -234,6 +248,8 @@ pub fn table(r: &PlannerReport) -> String {
             x.cpu_ms,
             x.cpu_sample_ms,
             x.argmin_agrees,
+            x.fma_gflops,
+            x.copy_gbps,
             nodes.join(", ")
         );
     }
