@@ -10,6 +10,7 @@ pub mod geometry;
 pub mod gpu;
 pub mod model;
 pub mod ops;
+pub mod plan;
 pub mod sim;
 pub mod util;
 

@@ -25,12 +25,20 @@ pub enum Family {
     Splat,
     /// Needs SHADER_FLOAT32_ATOMIC.
     SplatAtomic,
+    PlanSample,
+    PlanMaps,
+    PlanCost,
+    PlanSelect,
 }
 
 impl Family {
-    pub const ALL: [Family; 10] = [
+    pub const ALL: [Family; 14] = [
         Family::Splat,
         Family::SplatAtomic,
+        Family::PlanSample,
+        Family::PlanMaps,
+        Family::PlanCost,
+        Family::PlanSelect,
         Family::Roofline,
         Family::Conv2d,
         Family::Gemm,
@@ -53,6 +61,10 @@ impl Family {
             Family::Warp => "warp",
             Family::Splat => "splat",
             Family::SplatAtomic => "splat_atomic",
+            Family::PlanSample => "plan_sample",
+            Family::PlanMaps => "plan_maps",
+            Family::PlanCost => "plan_cost",
+            Family::PlanSelect => "plan_select",
         }
     }
 
@@ -69,6 +81,10 @@ impl Family {
             Family::Warp => family_source!("warp.wgsl"),
             Family::Splat => family_source!("splat.wgsl"),
             Family::SplatAtomic => family_source!("splat_atomic.wgsl"),
+            Family::PlanSample => family_source!("plan_sample.wgsl"),
+            Family::PlanMaps => family_source!("plan_maps.wgsl"),
+            Family::PlanCost => family_source!("plan_cost.wgsl"),
+            Family::PlanSelect => family_source!("plan_select.wgsl"),
         }
     }
 }
@@ -115,16 +131,28 @@ pub enum Kernel {
     SplatScatterF32,
     /// feat, rig, out (zeroes the out view; f32 atomics family)
     SplatClearView,
+    /// ctx, traj
+    PlanSample,
+    /// maps, packed, flags
+    PlanMaps,
+    /// packed, traj, ctx, costs, keys
+    PlanCost,
+    /// keys, costs, traj, flags, out
+    PlanSelect,
 }
 
 impl Kernel {
-    pub const ALL: [Kernel; 19] = [
+    pub const ALL: [Kernel; 23] = [
         Kernel::SplatGather,
         Kernel::SplatScatterFixed,
         Kernel::SplatResolveFixed,
         Kernel::SplatClear,
         Kernel::SplatScatterF32,
         Kernel::SplatClearView,
+        Kernel::PlanSample,
+        Kernel::PlanMaps,
+        Kernel::PlanCost,
+        Kernel::PlanSelect,
         Kernel::Fma,
         Kernel::Copy,
         Kernel::Conv2d,
@@ -155,6 +183,10 @@ impl Kernel {
             | Kernel::SplatResolveFixed
             | Kernel::SplatClear => Family::Splat,
             Kernel::SplatScatterF32 | Kernel::SplatClearView => Family::SplatAtomic,
+            Kernel::PlanSample => Family::PlanSample,
+            Kernel::PlanMaps => Family::PlanMaps,
+            Kernel::PlanCost => Family::PlanCost,
+            Kernel::PlanSelect => Family::PlanSelect,
         }
     }
 
@@ -179,6 +211,10 @@ impl Kernel {
             Kernel::SplatClear => "splat_clear",
             Kernel::SplatScatterF32 => "splat_scatter_f32",
             Kernel::SplatClearView => "splat_clear_view",
+            Kernel::PlanSample => "plan_sample",
+            Kernel::PlanMaps => "plan_maps",
+            Kernel::PlanCost => "plan_cost",
+            Kernel::PlanSelect => "plan_select",
         }
     }
 
@@ -190,13 +226,22 @@ impl Kernel {
             | Kernel::Downsample2x
             | Kernel::Softmax
             | Kernel::Preprocess
-            | Kernel::BevWarp => 2,
-            Kernel::SeScale | Kernel::SplatScatterF32 | Kernel::SplatClearView => 3,
-            Kernel::SplatResolveFixed => 2,
-            Kernel::Conv2d | Kernel::Conv2dDepthwise | Kernel::GemmReg | Kernel::GemmWg => 5,
-            Kernel::SeSqueeze => 6,
+            | Kernel::BevWarp
+            | Kernel::SplatResolveFixed
+            | Kernel::PlanSample => 2,
+            Kernel::SeScale
+            | Kernel::SplatScatterF32
+            | Kernel::SplatClearView
+            | Kernel::PlanMaps => 3,
             Kernel::SplatGather => 4,
-            Kernel::SplatScatterFixed => 5,
+            Kernel::Conv2d
+            | Kernel::Conv2dDepthwise
+            | Kernel::GemmReg
+            | Kernel::GemmWg
+            | Kernel::SplatScatterFixed
+            | Kernel::PlanCost
+            | Kernel::PlanSelect => 5,
+            Kernel::SeSqueeze => 6,
         }
     }
 
@@ -218,6 +263,10 @@ impl Kernel {
             | Kernel::SplatClear
             | Kernel::SplatScatterF32
             | Kernel::SplatClearView => "SplatParams",
+            Kernel::PlanSample => "SampleParams",
+            Kernel::PlanMaps => "MapsParams",
+            Kernel::PlanCost => "CostParams",
+            Kernel::PlanSelect => "SelectParams",
         }
     }
 }
