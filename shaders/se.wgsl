@@ -1,6 +1,7 @@
 // se.wgsl: squeeze-excitation. `se_squeeze`: one workgroup per image computes the channel means
 // of a view, h = silu(W1 mean + b1), s = sigmoid(W2 h + b2) (W1 [hidden, C], W2 [C, hidden],
 // PyTorch 1x1-conv layouts). `se_scale`: y = x * s per channel (in place allowed).
+// `se_pool`: global mean per channel (the IL head).
 
 struct SeParams {
     n: u32,
@@ -61,4 +62,18 @@ fn se_scale(@builtin(global_invocation_id) gid: vec3<u32>) {
     let pix = i / sp.c;
     let img = pix / sp.hw;
     se_b1[pix * sp.out_cs + sp.out_co + c] = se_x[pix * sp.in_cs + sp.in_co + c] * se_w1[img * sp.c + c];
+}
+
+@compute @workgroup_size(64)
+fn se_pool(@builtin(global_invocation_id) gid: vec3<u32>) {
+    // Global mean per (image, channel): bindings 1 (x) and 2 (y, [n, 1, 1, out_cs] view).
+    let i = gid.x;
+    if (i >= sp.n * sp.c) { return; }
+    let c = i % sp.c;
+    let img = i / sp.c;
+    var s = 0.0;
+    for (var k = 0u; k < sp.hw; k++) {
+        s += se_x[(img * sp.hw + k) * sp.in_cs + sp.in_co + c];
+    }
+    se_w1[img * sp.out_cs + sp.out_co + c] = s / f32(sp.hw);
 }

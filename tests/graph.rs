@@ -199,10 +199,7 @@ fn aliasing_never_overlaps_live_tensors() {
         1e-4,
         1e-4,
     );
-    assert_eq!(
-        find_live_overlap(graph.placements(), graph.intervals()),
-        None
-    );
+    assert_eq!(graph.live_overlap(), None);
     // Aliasing must actually happen (the arena is smaller than the sum of transients).
     let transient_bytes: u64 = graph.tensors().iter().map(|t| t.bytes()).sum();
     assert!(

@@ -41,6 +41,9 @@ pub struct TensorInfo {
     pub shape: Vec<usize>,
     pub dtype: DType,
     pub kind: TensorKind,
+    /// A sub-range of another tensor: (root tensor, element offset). Shares its memory and
+    /// liveness; used for batch slices (one step of a sequence) and reshapes.
+    pub alias: Option<(TensorId, usize)>,
 }
 
 impl TensorInfo {
@@ -129,6 +132,7 @@ fn add_tensor(
         shape: shape.to_vec(),
         dtype,
         kind,
+        alias: None,
     });
     b.names.insert(name.into(), id);
     Ok(id)
@@ -194,6 +198,33 @@ impl GraphBuilder {
             });
         }
         self.init.insert(id.0, bytemuck::cast_slice(data).to_vec());
+        Ok(id)
+    }
+
+    /// A view of `len(shape)` elements of `parent` starting at element `offset` (a batch slice
+    /// or a reshape). The byte offset must meet the adapter's storage offset alignment (256 B
+    /// on most adapters), checked at build.
+    pub fn alias(
+        &mut self,
+        name: &str,
+        parent: TensorId,
+        offset: usize,
+        shape: &[usize],
+    ) -> Result<TensorId> {
+        let p = self.tensors[parent.0].clone();
+        let (root, base) = p.alias.unwrap_or((parent, 0));
+        let len: usize = shape.iter().product();
+        if offset + len > p.len() {
+            return Err(Error::Tensor {
+                tensor: name.into(),
+                reason: format!(
+                    "alias of {offset}+{len} elements outside {:?} {:?}",
+                    p.name, p.shape
+                ),
+            });
+        }
+        let id = add_tensor(self, name, shape, p.dtype, p.kind)?;
+        self.tensors[id.0].alias = Some((root, base + offset));
         Ok(id)
     }
 
@@ -446,8 +477,10 @@ impl Graph {
                 TensorKind::Persistent => None,
             })
             .collect();
+        let root = |t: TensorId| b.tensors[t.0].alias.map_or(t, |(r, _)| r);
         for (ni, n) in b.nodes.iter().enumerate() {
             for &t in &n.tensors {
+                let t = root(t);
                 if b.tensors[t.0].kind == TensorKind::Persistent {
                     continue;
                 }
@@ -460,12 +493,12 @@ impl Graph {
             }
         }
         for &t in &b.outputs {
-            if let Some(iv) = intervals[t.0].as_mut() {
+            if let Some(iv) = intervals[root(t).0].as_mut() {
                 iv.last = n_nodes; // read back after the last node
             }
         }
         for (i, t) in b.tensors.iter().enumerate() {
-            if t.kind == TensorKind::Transient && intervals[i].is_none() {
+            if t.kind == TensorKind::Transient && t.alias.is_none() && intervals[i].is_none() {
                 return Err(Error::Tensor {
                     tensor: t.name.clone(),
                     reason: "transient tensor is used by no node".into(),
@@ -475,7 +508,9 @@ impl Graph {
 
         // Arena placement for inputs and transients; sequential pools for persistents.
         let arena_ids: Vec<usize> = (0..b.tensors.len())
-            .filter(|&i| b.tensors[i].kind != TensorKind::Persistent)
+            .filter(|&i| {
+                b.tensors[i].kind != TensorKind::Persistent && b.tensors[i].alias.is_none()
+            })
             .collect();
         let sizes: Vec<u64> = arena_ids.iter().map(|&i| b.tensors[i].bytes()).collect();
         let ivs: Vec<Interval> = arena_ids
@@ -515,7 +550,7 @@ impl Graph {
         }
         let mut pers_sizes: Vec<u64> = vec![0];
         for (i, t) in b.tensors.iter().enumerate() {
-            if t.kind != TensorKind::Persistent {
+            if t.kind != TensorKind::Persistent || t.alias.is_some() {
                 continue;
             }
             let size = align_up(t.bytes(), align);
@@ -536,6 +571,27 @@ impl Graph {
                 size: t.bytes(),
             };
             pers_sizes[buf] += size;
+        }
+
+        for (i, t) in b.tensors.iter().enumerate() {
+            let Some((r, off)) = t.alias else { continue };
+            let rp = placements[r.0];
+            let offset = rp.offset + 4 * off as u64;
+            if !offset.is_multiple_of(align) {
+                return Err(Error::Tensor {
+                    tensor: t.name.clone(),
+                    reason: format!(
+                        "alias at byte {offset} of its buffer is not a multiple of the adapter's \
+                         storage offset alignment {align}"
+                    ),
+                });
+            }
+            placements[i] = Placement {
+                offset,
+                size: t.bytes(),
+                ..rp
+            };
+            intervals[i] = None;
         }
 
         let usage = wgpu::BufferUsages::STORAGE
@@ -930,6 +986,22 @@ impl Graph {
     }
     pub fn intervals(&self) -> &[Option<Interval>] {
         &self.intervals
+    }
+
+    /// The first two distinct tensors (aliases excluded: they share their root's bytes by
+    /// design) that are live at once and share bytes; `None` for a correct placement.
+    pub fn live_overlap(&self) -> Option<(String, String)> {
+        let roots: Vec<usize> = (0..self.tensors.len())
+            .filter(|&i| self.tensors[i].alias.is_none())
+            .collect();
+        let pl: Vec<Placement> = roots.iter().map(|&i| self.placements[i]).collect();
+        let iv: Vec<Option<Interval>> = roots.iter().map(|&i| self.intervals[i]).collect();
+        find_live_overlap(&pl, &iv).map(|(a, b)| {
+            (
+                self.tensors[roots[a]].name.clone(),
+                self.tensors[roots[b]].name.clone(),
+            )
+        })
     }
     pub fn node_names(&self) -> impl Iterator<Item = &str> {
         self.nodes.iter().map(|n| n.name.as_str())

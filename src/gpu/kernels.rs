@@ -110,6 +110,8 @@ pub enum Kernel {
     /// x, s, y
     SeScale,
     /// x, y
+    SePool,
+    /// x, y
     Upsample2x,
     /// x, y
     Downsample2x,
@@ -142,7 +144,7 @@ pub enum Kernel {
 }
 
 impl Kernel {
-    pub const ALL: [Kernel; 23] = [
+    pub const ALL: [Kernel; 24] = [
         Kernel::SplatGather,
         Kernel::SplatScatterFixed,
         Kernel::SplatResolveFixed,
@@ -161,6 +163,7 @@ impl Kernel {
         Kernel::GemmWg,
         Kernel::SeSqueeze,
         Kernel::SeScale,
+        Kernel::SePool,
         Kernel::Upsample2x,
         Kernel::Downsample2x,
         Kernel::Softmax,
@@ -173,7 +176,7 @@ impl Kernel {
             Kernel::Fma | Kernel::Copy => Family::Roofline,
             Kernel::Conv2d | Kernel::Conv2dDepthwise => Family::Conv2d,
             Kernel::GemmReg | Kernel::GemmWg => Family::Gemm,
-            Kernel::SeSqueeze | Kernel::SeScale => Family::Se,
+            Kernel::SeSqueeze | Kernel::SeScale | Kernel::SePool => Family::Se,
             Kernel::Upsample2x | Kernel::Downsample2x => Family::Resample,
             Kernel::Softmax => Family::Softmax,
             Kernel::Preprocess => Family::Preprocess,
@@ -200,6 +203,7 @@ impl Kernel {
             Kernel::GemmWg => "gemm_wg",
             Kernel::SeSqueeze => "se_squeeze",
             Kernel::SeScale => "se_scale",
+            Kernel::SePool => "se_pool",
             Kernel::Upsample2x => "upsample2x",
             Kernel::Downsample2x => "downsample2x",
             Kernel::Softmax => "softmax",
@@ -228,6 +232,7 @@ impl Kernel {
             | Kernel::Preprocess
             | Kernel::BevWarp
             | Kernel::SplatResolveFixed
+            | Kernel::SePool
             | Kernel::PlanSample => 2,
             Kernel::SeScale
             | Kernel::SplatScatterF32
@@ -252,7 +257,7 @@ impl Kernel {
             Kernel::Conv2d | Kernel::Conv2dDepthwise | Kernel::GemmReg | Kernel::GemmWg => {
                 "ConvParams"
             }
-            Kernel::SeSqueeze | Kernel::SeScale => "SeParams",
+            Kernel::SeSqueeze | Kernel::SeScale | Kernel::SePool => "SeParams",
             Kernel::Upsample2x | Kernel::Downsample2x => "ResampleParams",
             Kernel::Softmax => "SoftmaxParams",
             Kernel::Preprocess => "PreprocessParams",

@@ -97,6 +97,47 @@ pub fn add(
     Ok(s)
 }
 
+/// Adds a global mean pool: x `[n, h, w, c]` (view) -> y `[n, 1, 1, c]` (view).
+pub fn add_pool(g: &mut GraphBuilder, name: &str, x: View, y: View) -> Result<()> {
+    if (y.n, y.h, y.w, y.c) != (x.n, 1, 1, x.c) {
+        return Err(Error::node(
+            name,
+            format!("pool output must be [{}, 1, 1, {}]", x.n, x.c),
+        ));
+    }
+    let p = SeParams {
+        n: x.n as u32,
+        hw: (x.h * x.w) as u32,
+        c: x.c as u32,
+        hidden: 0,
+        in_cs: x.c_total as u32,
+        in_co: x.c_off as u32,
+        out_cs: y.c_total as u32,
+        out_co: y.c_off as u32,
+    };
+    g.node(NodeDesc::new(
+        name,
+        Kernel::SePool,
+        &p,
+        vec![x.t, y.t],
+        [crate::gpu::groups(x.n * x.c, 64), 1, 1],
+    ))?;
+    Ok(())
+}
+
+/// CPU reference of the pool: `[n, 1, 1, c]`.
+pub fn cpu_pool(x: &HostTensor) -> HostTensor {
+    let hw = x.h * x.w;
+    let mut y = HostTensor::zeros(x.n, 1, 1, x.c);
+    for n in 0..x.n {
+        for c in 0..x.c {
+            let s: f32 = (0..hw).map(|i| x.data[(n * hw + i) * x.c + c]).sum();
+            y.data[n * x.c + c] = s / hw as f32;
+        }
+    }
+    y
+}
+
 /// CPU reference: returns (scaled x, s).
 pub fn cpu(x: &HostTensor, hidden: usize, w: &SeWeights) -> (HostTensor, Vec<f32>) {
     let c = x.c;

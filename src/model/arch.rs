@@ -1,0 +1,301 @@
+//! The IVMP network architecture as data: layer hyper-parameters and the weight schema (PyTorch
+//! names and layouts) per config and variant. The runtime graph (`net.rs`), the CPU reference
+//! (`cpu.rs`), the weight loader and the trainer all walk this one description.
+//!
+//! Student (per frame): 6 images `[6, H, W, 3]` -> EfficientNet-style backbone (stem, MBConv
+//! blocks with depthwise convs, SE, SiLU) -> head 1x1 -> `[6, fh, fw, D + C]` (depth logits,
+//! context) -> softmax over depth -> lift + splat -> BEV `[1, X', Y', C]`; five frames
+//! (ring + SE(2) warps) -> F_b `[1, X', Y', 5C]` -> fusion (two parallel 3x3 convs, dilation 1
+//! and 2) -> F_f `[1, X', Y', Cf]` -> init (3x3 conv, U) -> S_t0; ten recurrent steps
+//! S_t = S_{t-1} + U(concat(F_f, down(S_{t-1}))) -> S `[11, X, Y, 8]` -> per-class two-way
+//! softmax -> M `[11, X, Y, 8]` (channel 2c = class c, 2c + 1 = not class c).
+//! U(z) = conv1x1(relu(conv3x3(up2x(reduce1x1(z))))): the linear 1x1 `reduce` runs before the
+//! bilinear 2x (they commute exactly: both are linear and bilinear weights sum to one), which
+//! keeps the high-resolution convs narrow.
+//! Teacher: plus a flow backbone on `[6, H, W, 2]` optical flow -> f' `[6, fh, fw, C]`, and a
+//! 1x1 `mix` of concat(f, f') -> f before the lift.
+//! IL: plus a head on M: per-map 3 strided 3x3 convs, global mean, concat the ego state, two
+//! linear layers -> ten future states `[10, 6]`.
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+use crate::model::config::{CLASSES, FUTURE_MAPS, ModelConfig, PAST_FRAMES};
+
+/// Which network a weights file holds.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum Variant {
+    /// IVMP-S, distilled from the teacher.
+    Student,
+    /// IVMP-T, with optical flow.
+    Teacher,
+    /// IVMP-S-ND: the student graph trained without distillation.
+    StudentNd,
+    /// Imitation baseline: regresses the trajectory from M.
+    Il,
+}
+
+impl Variant {
+    pub const ALL: [Variant; 4] = [
+        Variant::Student,
+        Variant::Teacher,
+        Variant::StudentNd,
+        Variant::Il,
+    ];
+    pub fn name(self) -> &'static str {
+        match self {
+            Variant::Student => "ivmp-s",
+            Variant::Teacher => "ivmp-t",
+            Variant::StudentNd => "ivmp-s-nd",
+            Variant::Il => "ivmp-il",
+        }
+    }
+    pub fn parse(s: &str) -> Result<Variant> {
+        match s {
+            "ivmp-s" | "student" | "s" => Ok(Variant::Student),
+            "ivmp-t" | "teacher" | "t" => Ok(Variant::Teacher),
+            "ivmp-s-nd" | "student-nd" | "s-nd" => Ok(Variant::StudentNd),
+            "ivmp-il" | "il" => Ok(Variant::Il),
+            _ => Err(Error::param(
+                "variant",
+                format!("unknown variant {s:?} (ivmp-s, ivmp-t, ivmp-s-nd, ivmp-il)"),
+            )),
+        }
+    }
+    pub fn has_flow(self) -> bool {
+        self == Variant::Teacher
+    }
+    pub fn has_il(self) -> bool {
+        self == Variant::Il
+    }
+}
+
+/// One MBConv block (EfficientNet): optional 1x1 expand, depthwise kxk (stride), SE, 1x1
+/// project; residual when stride 1 and cin == cout. BN after every conv, SiLU after expand/dw.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct MbBlock {
+    pub cin: usize,
+    pub cout: usize,
+    pub expand: usize,
+    pub k: usize,
+    pub stride: usize,
+    pub se_hidden: usize,
+}
+
+impl MbBlock {
+    pub fn mid(&self) -> usize {
+        self.cin * self.expand
+    }
+    pub fn residual(&self) -> bool {
+        self.stride == 1 && self.cin == self.cout
+    }
+}
+
+/// The layer hyper-parameters of one config.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Arch {
+    pub cfg: ModelConfig,
+    pub stem: usize,
+    pub blocks: Vec<MbBlock>,
+    /// Fusion: channels of each of the two parallel branches (F_f has twice as many).
+    pub fusion: usize,
+    /// Hidden channels of the init conv and of U.
+    pub hidden: usize,
+    /// Flow backbone channels: one stride-2 3x3 conv each (log2(stride) of them).
+    pub flow: Vec<usize>,
+    /// IL head: conv channels and hidden units.
+    pub il_conv: usize,
+    pub il_hidden: usize,
+}
+
+/// Logit channels of S and M: two per class.
+pub const S_CHANNELS: usize = 2 * CLASSES;
+/// States per trajectory step: x, y, heading, curvature, speed, accel.
+pub const STATE: usize = 6;
+pub const PLAN_STEPS: usize = 10;
+/// PyTorch's BatchNorm eps.
+pub const BN_EPS: f32 = 1e-5;
+
+fn mb(cin: usize, cout: usize, expand: usize, k: usize, stride: usize) -> MbBlock {
+    MbBlock {
+        cin,
+        cout,
+        expand,
+        k,
+        stride,
+        se_hidden: (cin / 4).max(1),
+    }
+}
+
+impl Arch {
+    pub fn new(cfg: &ModelConfig) -> Arch {
+        let (stem, blocks) = if cfg.name == "paper" {
+            // EfficientNet-B0 trunk up to stride 16 (stages 1-5).
+            (
+                32,
+                vec![
+                    mb(32, 16, 1, 3, 1),
+                    mb(16, 24, 6, 3, 2),
+                    mb(24, 24, 6, 3, 1),
+                    mb(24, 40, 6, 5, 2),
+                    mb(40, 40, 6, 5, 1),
+                    mb(40, 80, 6, 3, 2),
+                    mb(80, 80, 6, 3, 1),
+                    mb(80, 80, 6, 3, 1),
+                    mb(80, 112, 6, 5, 1),
+                    mb(112, 112, 6, 5, 1),
+                    mb(112, 112, 6, 5, 1),
+                ],
+            )
+        } else {
+            // A narrow EfficientNet-style trunk to stride 8, sized for CPU training.
+            (
+                16,
+                vec![
+                    mb(16, 16, 1, 3, 1),
+                    mb(16, 24, 4, 3, 2),
+                    mb(24, 40, 4, 3, 2),
+                    mb(40, 40, 4, 3, 1),
+                ],
+            )
+        };
+        let paper = cfg.name == "paper";
+        Arch {
+            cfg: cfg.clone(),
+            stem,
+            blocks,
+            fusion: if paper { 64 } else { 16 },
+            hidden: if paper { 32 } else { 16 },
+            flow: if paper {
+                vec![16, 32, 48, 64]
+            } else {
+                vec![16, 24, 32]
+            },
+            il_conv: 16,
+            il_hidden: 64,
+        }
+    }
+
+    /// Channels of the head output: depth logits then context.
+    pub fn head_out(&self) -> usize {
+        self.cfg.depth_bins + self.cfg.channels
+    }
+    /// Channels of the per-camera feature tensor: [depth logits | context | (teacher: flow
+    /// features | mixed context)], padded to a multiple of 4 so per-frame batch slices stay
+    /// aligned to 256-byte storage offsets.
+    pub fn feat_channels(&self, variant: Variant) -> usize {
+        let mut c = self.head_out();
+        if variant.has_flow() {
+            c += self.flow_out() + self.cfg.channels;
+        }
+        c.div_ceil(4) * 4
+    }
+    /// Channel offset of the context the lift uses.
+    pub fn ctx_offset(&self, variant: Variant) -> usize {
+        if variant.has_flow() {
+            self.head_out() + self.flow_out()
+        } else {
+            self.cfg.depth_bins
+        }
+    }
+    pub fn flow_out(&self) -> usize {
+        self.flow.last().copied().unwrap_or(0)
+    }
+    pub fn last_channels(&self) -> usize {
+        self.blocks.last().map_or(self.stem, |b| b.cout)
+    }
+    /// F_f channels.
+    pub fn ff(&self) -> usize {
+        2 * self.fusion
+    }
+    pub fn fb(&self) -> usize {
+        PAST_FRAMES * self.cfg.channels
+    }
+    /// IL input features: per map `il_conv` means, plus the ego state.
+    pub fn il_in(&self) -> usize {
+        FUTURE_MAPS * self.il_conv + STATE
+    }
+
+    /// Every tensor of the variant's weights file, in a stable order, with PyTorch shapes.
+    pub fn schema(&self, variant: Variant) -> Vec<(String, Vec<usize>)> {
+        let mut s: Vec<(String, Vec<usize>)> = Vec::new();
+        let c = self.cfg.channels;
+        let conv_bn =
+            |s: &mut Vec<(String, Vec<usize>)>, name: &str, o: usize, i: usize, k: usize| {
+                s.push((format!("{name}.conv.weight"), vec![o, i, k, k]));
+                for p in ["weight", "bias", "running_mean", "running_var"] {
+                    s.push((format!("{name}.bn.{p}"), vec![o]));
+                }
+            };
+        let conv_b =
+            |s: &mut Vec<(String, Vec<usize>)>, name: &str, o: usize, i: usize, k: usize| {
+                s.push((format!("{name}.weight"), vec![o, i, k, k]));
+                s.push((format!("{name}.bias"), vec![o]));
+            };
+        conv_bn(&mut s, "backbone.stem", self.stem, 3, 3);
+        for (i, b) in self.blocks.iter().enumerate() {
+            let p = format!("backbone.blocks.{i}");
+            if b.expand != 1 {
+                conv_bn(&mut s, &format!("{p}.expand"), b.mid(), b.cin, 1);
+            }
+            conv_bn(&mut s, &format!("{p}.dw"), b.mid(), 1, b.k);
+            conv_b(&mut s, &format!("{p}.se.fc1"), b.se_hidden, b.mid(), 1);
+            conv_b(&mut s, &format!("{p}.se.fc2"), b.mid(), b.se_hidden, 1);
+            conv_bn(&mut s, &format!("{p}.project"), b.cout, b.mid(), 1);
+        }
+        conv_b(
+            &mut s,
+            "backbone.head",
+            self.head_out(),
+            self.last_channels(),
+            1,
+        );
+        if variant.has_flow() {
+            let mut cin = 2;
+            for (i, &co) in self.flow.iter().enumerate() {
+                conv_bn(&mut s, &format!("flow.conv{}", i + 1), co, cin, 3);
+                cin = co;
+            }
+            conv_b(&mut s, "flow.mix", c, c + cin, 1);
+        }
+        conv_bn(&mut s, "bev.fusion.d1", self.fusion, self.fb(), 3);
+        conv_bn(&mut s, "bev.fusion.d2", self.fusion, self.fb(), 3);
+        conv_bn(&mut s, "bev.init.conv", self.hidden, self.ff(), 3);
+        conv_b(&mut s, "bev.init.conv1", S_CHANNELS, self.hidden, 3);
+        conv_b(&mut s, "bev.init.conv2", S_CHANNELS, S_CHANNELS, 1);
+        conv_b(
+            &mut s,
+            "bev.u.reduce",
+            self.hidden,
+            self.ff() + S_CHANNELS,
+            1,
+        );
+        conv_b(&mut s, "bev.u.conv1", S_CHANNELS, self.hidden, 3);
+        conv_b(&mut s, "bev.u.conv2", S_CHANNELS, S_CHANNELS, 1);
+        if variant.has_il() {
+            conv_b(&mut s, "il.conv1", self.il_conv, S_CHANNELS, 3);
+            conv_b(&mut s, "il.conv2", self.il_conv, self.il_conv, 3);
+            conv_b(&mut s, "il.conv3", self.il_conv, self.il_conv, 3);
+            s.push(("il.fc1.weight".into(), vec![self.il_hidden, self.il_in()]));
+            s.push(("il.fc1.bias".into(), vec![self.il_hidden]));
+            s.push((
+                "il.fc2.weight".into(),
+                vec![PLAN_STEPS * STATE, self.il_hidden],
+            ));
+            s.push(("il.fc2.bias".into(), vec![PLAN_STEPS * STATE]));
+        }
+        s.push(("planner.w_map".into(), vec![3]));
+        s.push(("planner.w_route".into(), vec![1]));
+        s.push(("planner.w_lane".into(), vec![1]));
+        s.push(("planner.w_comfort".into(), vec![4]));
+        s
+    }
+
+    pub fn parameter_count(&self, variant: Variant) -> usize {
+        self.schema(variant)
+            .iter()
+            .filter(|(n, _)| !n.ends_with("running_mean") && !n.ends_with("running_var"))
+            .map(|(_, s)| s.iter().product::<usize>())
+            .sum()
+    }
+}

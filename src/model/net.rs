@@ -1,0 +1,634 @@
+//! The IVMP networks as frame graphs (see `arch.rs` for the data flow). Streaming mode lifts
+//! only the six new images per frame and keeps the four older BEV maps in a ring buffer; full
+//! mode recomputes all five frames (30 images) every call. Both produce S (logits) and M
+//! `[11, X, Y, 8]`, and the IL variant also the trajectory `[10, 6]`.
+
+use crate::error::{Error, Result};
+use crate::geometry::frustum::PillarIndex;
+use crate::geometry::rig::Rig;
+use crate::gpu::{BuildOptions, DType, Gpu, Graph, GraphBuilder, NodeId, TensorId};
+use crate::model::arch::{Arch, PLAN_STEPS, S_CHANNELS, STATE, Variant};
+use crate::model::config::{CAMERAS, CLASSES, FUTURE_MAPS, PAST_FRAMES};
+use crate::model::temporal::Temporal;
+use crate::model::weights::Weights;
+use crate::ops::conv2d::Conv2d;
+use crate::ops::preprocess::{self, Crop, PreprocessParams};
+use crate::ops::resample::Resample;
+use crate::ops::se::{self, SeWeights};
+use crate::ops::softmax::{self, SoftmaxParams};
+use crate::ops::splat::{self, FeatLayout, SplatHandles, SplatMode};
+use crate::ops::warp::{self, Se2, WarpParams};
+use crate::ops::{Act, View};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Mode {
+    /// Six new images per frame; older BEV maps from the ring buffer.
+    Streaming,
+    /// All five frames recomputed per call.
+    Full,
+}
+
+/// One frame of camera input: six RGB8 images of `width x height` (camera order of the rig).
+pub struct FrameInput<'a> {
+    pub images: [&'a [u8]; CAMERAS],
+    pub width: usize,
+    pub height: usize,
+    /// Ego pose in the world (SE(2)) at this frame.
+    pub pose: Se2,
+    /// Teacher only: optical flow t-1 -> t per camera, `[6, H, W, 2]` at network resolution.
+    pub flow: Option<&'a [f32]>,
+}
+
+/// Adds convolution layers with weights looked up by schema name.
+struct Builder<'a> {
+    g: GraphBuilder,
+    w: &'a Weights,
+}
+
+impl Builder<'_> {
+    fn tensor(&mut self, name: &str, shape: [usize; 4]) -> Result<View> {
+        let t = self.g.transient(name, &shape)?;
+        View::of(&self.g, t)
+    }
+
+    /// Conv + folded BN (`bn`) or conv with bias, named `name` in the schema; node `node`.
+    #[allow(clippy::too_many_arguments)]
+    fn conv(
+        &mut self,
+        node: &str,
+        name: &str,
+        spec: Conv2d,
+        bn: bool,
+        x: View,
+        y: View,
+        res: Option<View>,
+    ) -> Result<()> {
+        let (w, b) = if bn {
+            self.w.conv_bn(name)?
+        } else {
+            self.w.conv_b(name)?
+        };
+        spec.add(&mut self.g, node, x, &w, &b, y, res)?;
+        Ok(())
+    }
+
+    /// The image backbone on `x` `[n, H, W, 3]`; the head writes channels [0, D + C) of `feat`.
+    fn backbone(&mut self, arch: &Arch, x: View, feat: View) -> Result<()> {
+        let n = x.n;
+        let stem = Conv2d::new(3, arch.stem, 3).stride(2).act(Act::Silu);
+        let (mut h, mut w) = stem.out_hw(x.h, x.w)?;
+        let mut cur = self.tensor("bb.stem", [n, h, w, arch.stem])?;
+        self.conv("backbone.stem", "backbone.stem", stem, true, x, cur, None)?;
+        for (i, b) in arch.blocks.iter().enumerate() {
+            let p = format!("backbone.blocks.{i}");
+            let input = cur;
+            let e = if b.expand != 1 {
+                let e = self.tensor(&format!("bb.{i}.expand"), [n, h, w, b.mid()])?;
+                let spec = Conv2d::new(b.cin, b.mid(), 1).act(Act::Silu);
+                self.conv(
+                    &format!("{p}.expand"),
+                    &format!("{p}.expand"),
+                    spec,
+                    true,
+                    input,
+                    e,
+                    None,
+                )?;
+                e
+            } else {
+                input
+            };
+            let dw = Conv2d::new(b.mid(), b.mid(), b.k)
+                .stride(b.stride)
+                .groups(b.mid())
+                .act(Act::Silu);
+            let (oh, ow) = dw.out_hw(h, w)?;
+            let d = self.tensor(&format!("bb.{i}.dw"), [n, oh, ow, b.mid()])?;
+            self.conv(&format!("{p}.dw"), &format!("{p}.dw"), dw, true, e, d, None)?;
+            let (w1, b1) = self.w.conv_b(&format!("{p}.se.fc1"))?;
+            let (w2, b2) = self.w.conv_b(&format!("{p}.se.fc2"))?;
+            let sw = SeWeights {
+                w1: &w1,
+                b1: &b1,
+                w2: &w2,
+                b2: &b2,
+            };
+            se::add(&mut self.g, &format!("{p}.se"), d, b.se_hidden, &sw, d)?;
+            let out = self.tensor(&format!("bb.{i}.out"), [n, oh, ow, b.cout])?;
+            let proj = Conv2d::new(b.mid(), b.cout, 1);
+            let res = b.residual().then_some(input);
+            self.conv(
+                &format!("{p}.project"),
+                &format!("{p}.project"),
+                proj,
+                true,
+                d,
+                out,
+                res,
+            )?;
+            cur = out;
+            (h, w) = (oh, ow);
+        }
+        let head = Conv2d::new(arch.last_channels(), arch.head_out(), 1);
+        self.conv(
+            "backbone.head",
+            "backbone.head",
+            head,
+            false,
+            cur,
+            feat.slice(0, arch.head_out())?,
+            None,
+        )?;
+        Ok(())
+    }
+
+    /// Teacher: flow backbone on `flow` `[n, H, W, 2]` into feat's flow channels, then `mix`.
+    fn flow_branch(&mut self, arch: &Arch, flow: View, feat: View) -> Result<()> {
+        let n = flow.n;
+        let (mut h, mut w) = (flow.h, flow.w);
+        let mut cur = flow;
+        let last = arch.flow.len() - 1;
+        let mut cin = 2;
+        for (i, &co) in arch.flow.iter().enumerate() {
+            let spec = Conv2d::new(cin, co, 3).stride(2).act(Act::Silu);
+            (h, w) = spec.out_hw(h, w)?;
+            let out = if i == last {
+                feat.slice(arch.head_out(), co)?
+            } else {
+                self.tensor(&format!("flow.{i}"), [n, h, w, co])?
+            };
+            let name = format!("flow.conv{}", i + 1);
+            self.conv(&name, &name, spec, true, cur, out, None)?;
+            cur = out;
+            cin = co;
+        }
+        let c = arch.cfg.channels;
+        let mix = Conv2d::new(c + cin, c, 1);
+        let src = feat.slice(arch.cfg.depth_bins, c + cin)?;
+        let dst = feat.slice(arch.ctx_offset(Variant::Teacher), c)?;
+        self.conv("flow.mix", "flow.mix", mix, false, src, dst, None)
+    }
+
+    /// F_b -> F_f -> S_t0 .. S_t10 (batch slices of `s`) -> M; returns (S, M).
+    fn bev(&mut self, arch: &Arch, fb: View) -> Result<(TensorId, TensorId)> {
+        let grid = arch.cfg.pillars;
+        let out = arch.cfg.output;
+        let (ff, hid) = (arch.ff(), arch.hidden);
+        let cat = self.tensor("bev.cat", [1, grid.rows, grid.cols, ff + S_CHANNELS])?;
+        let d1 = Conv2d::new(arch.fb(), arch.fusion, 3).act(Act::Relu);
+        let d2 = Conv2d::new(arch.fb(), arch.fusion, 3)
+            .dilation(2)
+            .act(Act::Relu);
+        self.conv(
+            "bev.fusion.d1",
+            "bev.fusion.d1",
+            d1,
+            true,
+            fb,
+            cat.slice(0, arch.fusion)?,
+            None,
+        )?;
+        self.conv(
+            "bev.fusion.d2",
+            "bev.fusion.d2",
+            d2,
+            true,
+            fb,
+            cat.slice(arch.fusion, arch.fusion)?,
+            None,
+        )?;
+        let f_f = cat.slice(0, ff)?;
+
+        let per = out.rows * out.cols * S_CHANNELS;
+        let s = self
+            .g
+            .transient("S", &[FUTURE_MAPS, out.rows, out.cols, S_CHANNELS])?;
+        self.g.output(s);
+        let mut st = Vec::with_capacity(FUTURE_MAPS);
+        for t in 0..FUTURE_MAPS {
+            let a = self.g.alias(
+                &format!("S.{t}"),
+                s,
+                t * per,
+                &[1, out.rows, out.cols, S_CHANNELS],
+            )?;
+            st.push(View::of(&self.g, a)?);
+        }
+        // Init: conv (BN, ReLU) at pillar resolution, then U's tail.
+        let h0 = self.tensor("bev.init.h", [1, grid.rows, grid.cols, hid])?;
+        self.conv(
+            "bev.init.conv",
+            "bev.init.conv",
+            Conv2d::new(ff, hid, 3).act(Act::Relu),
+            true,
+            f_f,
+            h0,
+            None,
+        )?;
+        self.u_tail("bev.init", "bev.init", arch, h0, st[0], None)?;
+        for t in 1..FUTURE_MAPS {
+            let (prev, cur) = (st[t - 1], st[t]);
+            Resample::Down2x.add(
+                &mut self.g,
+                &format!("bev.step{t}.down"),
+                prev,
+                cat.slice(ff, S_CHANNELS)?,
+            )?;
+            let r = self.tensor(
+                &format!("bev.step{t}.reduce"),
+                [1, grid.rows, grid.cols, hid],
+            )?;
+            self.conv(
+                &format!("bev.step{t}.reduce"),
+                "bev.u.reduce",
+                Conv2d::new(ff + S_CHANNELS, hid, 1),
+                false,
+                cat,
+                r,
+                None,
+            )?;
+            self.u_tail(&format!("bev.step{t}"), "bev.u", arch, r, cur, Some(prev))?;
+        }
+        let m = self
+            .g
+            .transient("M", &[FUTURE_MAPS, out.rows, out.cols, S_CHANNELS])?;
+        self.g.output(m);
+        let sv = View::of(&self.g, s)?;
+        softmax::add(
+            &mut self.g,
+            "M.softmax",
+            s,
+            m,
+            SoftmaxParams::class_pairs(sv, CLASSES),
+        )?;
+        Ok((s, m))
+    }
+
+    /// up2x -> conv1 3x3 (ReLU) -> conv2 1x1 [+ residual] into `y`.
+    fn u_tail(
+        &mut self,
+        node: &str,
+        name: &str,
+        arch: &Arch,
+        x: View,
+        y: View,
+        res: Option<View>,
+    ) -> Result<()> {
+        let out = arch.cfg.output;
+        let hid = arch.hidden;
+        let up = self.tensor(&format!("{node}.up"), [1, out.rows, out.cols, hid])?;
+        Resample::Up2x.add(&mut self.g, &format!("{node}.up"), x, up)?;
+        let t1 = self.tensor(
+            &format!("{node}.conv1"),
+            [1, out.rows, out.cols, S_CHANNELS],
+        )?;
+        let c1 = Conv2d::new(hid, S_CHANNELS, 3).act(Act::Relu);
+        self.conv(
+            &format!("{node}.conv1"),
+            &format!("{name}.conv1"),
+            c1,
+            false,
+            up,
+            t1,
+            None,
+        )?;
+        let c2 = Conv2d::new(S_CHANNELS, S_CHANNELS, 1);
+        self.conv(
+            &format!("{node}.conv2"),
+            &format!("{name}.conv2"),
+            c2,
+            false,
+            t1,
+            y,
+            res,
+        )
+    }
+
+    /// IL head on M; returns (input tensor whose last 6 values the host fills with the ego
+    /// state, trajectory output `[1, 1, 1, 60]`).
+    fn il(&mut self, arch: &Arch, m: TensorId) -> Result<(TensorId, TensorId)> {
+        let out = arch.cfg.output;
+        let c = arch.il_conv;
+        let mut cur = View::of(&self.g, m)?;
+        let (mut h, mut w) = (out.rows, out.cols);
+        let mut cin = S_CHANNELS;
+        for i in 1..=3 {
+            let spec = Conv2d::new(cin, c, 3).stride(2).act(Act::Relu);
+            (h, w) = spec.out_hw(h, w)?;
+            let y = self.tensor(&format!("il.{i}"), [FUTURE_MAPS, h, w, c])?;
+            let name = format!("il.conv{i}");
+            self.conv(&name, &name, spec, false, cur, y, None)?;
+            cur = y;
+            cin = c;
+        }
+        let il_in = self
+            .g
+            .input("il.in", &[1, 1, 1, arch.il_in()], DType::F32)?;
+        let pooled = self
+            .g
+            .alias("il.pooled", il_in, 0, &[FUTURE_MAPS, 1, 1, c])?;
+        let pv = View::of(&self.g, pooled)?;
+        se::add_pool(&mut self.g, "il.pool", cur, pv)?;
+        let hid = self.tensor("il.hidden", [1, 1, 1, arch.il_hidden])?;
+        let fc1 = Conv2d::new(arch.il_in(), arch.il_hidden, 1).act(Act::Relu);
+        let inv = View::of(&self.g, il_in)?;
+        self.conv("il.fc1", "il.fc1", fc1, false, inv, hid, None)?;
+        let traj = self.tensor("il.traj", [1, 1, 1, PLAN_STEPS * STATE])?;
+        self.g.output(traj.t);
+        self.conv(
+            "il.fc2",
+            "il.fc2",
+            Conv2d::new(arch.il_hidden, PLAN_STEPS * STATE, 1),
+            false,
+            hid,
+            traj,
+            None,
+        )?;
+        Ok((il_in, traj.t))
+    }
+}
+
+/// A built network: one frame graph plus the per-frame bookkeeping.
+pub struct Net {
+    pub graph: Graph,
+    pub mode: Mode,
+    pub variant: Variant,
+    pub arch: Arch,
+    images: TensorId,
+    src: (usize, usize),
+    flow: Option<TensorId>,
+    temporal: Option<Temporal>,
+    splats: Vec<SplatHandles>,
+    full_warps: Vec<(NodeId, WarpParams)>,
+    pub logits: TensorId,
+    pub maps: TensorId,
+    pub il: Option<(TensorId, TensorId)>,
+    frames_seen: usize,
+}
+
+impl Net {
+    /// Builds the graph for source images of `src_w x src_h` (resized to the network input).
+    pub fn build(
+        gpu: &Gpu,
+        weights: &Weights,
+        rig: &Rig,
+        mode: Mode,
+        src_w: usize,
+        src_h: usize,
+        profile: bool,
+    ) -> Result<Net> {
+        let arch = weights.arch();
+        let cfg = arch.cfg.clone();
+        let variant = weights.variant;
+        let frames = if mode == Mode::Full { PAST_FRAMES } else { 1 };
+        let n = frames * CAMERAS;
+        let lift = cfg.lift();
+        let index = PillarIndex::cached(rig, &lift)?;
+        if rig.len() != CAMERAS {
+            return Err(Error::param(
+                "rig",
+                format!("{} cameras, the model takes {CAMERAS}", rig.len()),
+            ));
+        }
+        let mut b = Builder {
+            g: GraphBuilder::for_gpu(gpu),
+            w: weights,
+        };
+        let images = b.g.input("images", &[n * src_w * src_h], DType::U32)?;
+        let x = b.tensor("x", [n, cfg.image_h, cfg.image_w, 3])?;
+        for i in 0..n {
+            let crop = Crop {
+                x: 0.0,
+                y: 0.0,
+                w: src_w as f32,
+                h: src_h as f32,
+            };
+            let p = PreprocessParams::new(src_w, src_h, i * src_w * src_h, i, crop, x);
+            preprocess::add(&mut b.g, &format!("pre.{i}"), images, p, x)?;
+        }
+        let (fh, fw) = (lift.feat_h(), lift.feat_w());
+        let cs = arch.feat_channels(variant);
+        let feat = b.tensor("feat", [n, fh, fw, cs])?;
+        b.backbone(&arch, x, feat)?;
+        let flow = if variant.has_flow() {
+            let f =
+                b.g.input("flow", &[n, cfg.image_h, cfg.image_w, 2], DType::F32)?;
+            let fv = View::of(&b.g, f)?;
+            b.flow_branch(&arch, fv, feat)?;
+            Some(f)
+        } else {
+            None
+        };
+        softmax::add(
+            &mut b.g,
+            "depth.softmax",
+            feat.t,
+            feat.t,
+            SoftmaxParams::over_channels(feat.slice(0, cfg.depth_bins)?),
+        )?;
+        let c = cfg.channels;
+        let fb = b.tensor("F_b", [1, lift.grid.rows, lift.grid.cols, arch.fb()])?;
+        let mut splats = Vec::new();
+        let mut full_warps = Vec::new();
+        let mut temporal = None;
+        let per_frame = CAMERAS * fh * fw * cs;
+        match mode {
+            Mode::Streaming => {
+                let mut tmp = Temporal::add(&mut b.g, "bev", lift.grid, c)?;
+                let slot = tmp.slot_view(&b.g, 0)?;
+                let layout = FeatLayout {
+                    t: feat.t,
+                    cs,
+                    depth_off: 0,
+                    ctx_off: arch.ctx_offset(variant),
+                    c,
+                };
+                splats.push(splat::add(
+                    &mut b.g,
+                    "lift",
+                    &lift,
+                    CAMERAS,
+                    SplatMode::Gather,
+                    Some(&index),
+                    0,
+                    layout,
+                    slot,
+                )?);
+                tmp.add_warps(&mut b.g, fb)?;
+                temporal = Some(tmp);
+            }
+            Mode::Full => {
+                let ring =
+                    b.tensor("bev.frames", [1, lift.grid.rows, lift.grid.cols, arch.fb()])?;
+                for k in 0..PAST_FRAMES {
+                    let fk = b.g.alias(
+                        &format!("feat.{k}"),
+                        feat.t,
+                        k * per_frame,
+                        &[CAMERAS, fh, fw, cs],
+                    )?;
+                    let layout = FeatLayout {
+                        t: fk,
+                        cs,
+                        depth_off: 0,
+                        ctx_off: arch.ctx_offset(variant),
+                        c,
+                    };
+                    splats.push(splat::add(
+                        &mut b.g,
+                        &format!("lift.{k}"),
+                        &lift,
+                        CAMERAS,
+                        SplatMode::Gather,
+                        Some(&index),
+                        0,
+                        layout,
+                        ring.slice(k * c, c)?,
+                    )?);
+                }
+                let id = warp::warp_matrix(&lift.grid, &Se2::IDENTITY);
+                for k in 0..PAST_FRAMES {
+                    let (src, dst) = (ring.slice(k * c, c)?, fb.slice(k * c, c)?);
+                    let node = warp::add(&mut b.g, &format!("bev.warp{k}"), src, dst, id)?;
+                    full_warps.push((node, WarpParams::new(src, dst, id)));
+                }
+            }
+        }
+        let (logits, maps) = b.bev(&arch, fb)?;
+        let il = if variant.has_il() {
+            Some(b.il(&arch, maps)?)
+        } else {
+            None
+        };
+        let graph = b.g.build(gpu, BuildOptions { profile })?;
+        Ok(Net {
+            graph,
+            mode,
+            variant,
+            arch,
+            images,
+            src: (src_w, src_h),
+            flow,
+            temporal,
+            splats,
+            full_warps,
+            logits,
+            maps,
+            il,
+            frames_seen: 0,
+        })
+    }
+
+    /// Forgets the temporal history (streaming); the next frame starts a new sequence.
+    pub fn reset(&mut self) {
+        if let Some(t) = self.temporal.as_mut() {
+            t.reset();
+        }
+        self.frames_seen = 0;
+    }
+
+    fn write_images(&self, frames: &[FrameInput]) -> Result<()> {
+        let (w, h) = self.src;
+        for (fi, f) in frames.iter().enumerate() {
+            if (f.width, f.height) != (w, h) {
+                return Err(Error::param(
+                    "images",
+                    format!(
+                        "frame {fi}: images are {}x{}, the graph was built for {w}x{h}",
+                        f.width, f.height
+                    ),
+                ));
+            }
+            for (cam, img) in f.images.iter().enumerate() {
+                if img.len() != w * h * 3 {
+                    return Err(Error::param(
+                        "images",
+                        format!(
+                            "frame {fi} camera {}: {} bytes, expected {w}x{h}x3 = {}",
+                            crate::geometry::CAMERA_NAMES[cam],
+                            img.len(),
+                            w * h * 3
+                        ),
+                    ));
+                }
+                let words = preprocess::pack_rgb8(img);
+                let off = ((fi * CAMERAS + cam) * w * h * 4) as u64;
+                self.graph
+                    .write_bytes(self.images, off, bytemuck::cast_slice(&words))?;
+            }
+        }
+        if let Some(ft) = self.flow {
+            let per = self.arch.cfg.image_h * self.arch.cfg.image_w * 2 * CAMERAS;
+            for (fi, f) in frames.iter().enumerate() {
+                let fl = f.flow.ok_or_else(|| {
+                    Error::param("flow", "the teacher needs optical flow for every frame")
+                })?;
+                if fl.len() != per {
+                    return Err(Error::param(
+                        "flow",
+                        format!("{} values, expected {per}", fl.len()),
+                    ));
+                }
+                self.graph
+                    .write_bytes(ft, (fi * per * 4) as u64, bytemuck::cast_slice(fl))?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Streaming: one new frame. Full: exactly five frames, oldest first.
+    pub fn run(&mut self, frames: &[FrameInput], ego_state: [f32; STATE]) -> Result<()> {
+        match self.mode {
+            Mode::Streaming => {
+                if frames.len() != 1 {
+                    return Err(Error::param("frames", "streaming takes one frame per call"));
+                }
+                self.write_images(frames)?;
+                let t = self.temporal.as_mut().expect("streaming has a ring");
+                let slot = t.begin_frame(&self.graph, frames[0].pose)?;
+                self.splats[0].retarget(&self.graph, slot * self.arch.cfg.channels)?;
+            }
+            Mode::Full => {
+                if frames.len() != PAST_FRAMES {
+                    return Err(Error::param(
+                        "frames",
+                        format!(
+                            "full recompute takes {PAST_FRAMES} frames, got {}",
+                            frames.len()
+                        ),
+                    ));
+                }
+                self.write_images(frames)?;
+                let cur = frames[PAST_FRAMES - 1].pose;
+                let grid = self.arch.cfg.pillars;
+                for (k, (node, base)) in self.full_warps.iter().enumerate() {
+                    let m = warp::warp_matrix(&grid, &frames[k].pose.inverse().compose(&cur));
+                    let mut p = *base;
+                    [p.m00, p.m01, p.m02, p.m10, p.m11, p.m12] = m;
+                    self.graph.set_params(*node, &p)?;
+                }
+            }
+        }
+        if let Some((il_in, _)) = self.il {
+            let off = (FUTURE_MAPS * self.arch.il_conv * 4) as u64;
+            self.graph
+                .write_bytes(il_in, off, bytemuck::cast_slice(&ego_state))?;
+        }
+        self.graph.run()?;
+        self.frames_seen += 1;
+        Ok(())
+    }
+
+    pub fn logits(&self) -> Result<&[f32]> {
+        self.graph.read(self.logits)
+    }
+    pub fn maps(&self) -> Result<&[f32]> {
+        self.graph.read(self.maps)
+    }
+    pub fn il_trajectory(&self) -> Result<Option<&[f32]>> {
+        match self.il {
+            Some((_, t)) => Ok(Some(self.graph.read(t)?)),
+            None => Ok(None),
+        }
+    }
+}

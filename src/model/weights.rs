@@ -1,0 +1,283 @@
+//! Weights files: safetensors with PyTorch names and layouts (conv OIHW; BN weight, bias,
+//! running_mean, running_var), the config JSON and variant name in the metadata. Loading checks
+//! the file against the architecture's schema and reports every missing, unexpected,
+//! mis-shaped, non-f32 or non-finite tensor in one error. BN is folded into the preceding conv
+//! here (w' = w * g / sqrt(var + eps), b' = beta - mean * g / sqrt(var + eps)).
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::Path;
+
+use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+
+use crate::error::{Error, Result};
+use crate::model::arch::{Arch, BN_EPS, Variant};
+use crate::model::config::ModelConfig;
+use crate::util::Rng;
+
+/// The default student weights, embedded in the binary (present once trained and committed).
+pub const EMBEDDED_STUDENT: Option<&[u8]> = None;
+
+/// One network's parameters, keyed by schema name.
+#[derive(Clone, Debug)]
+pub struct Weights {
+    pub config: ModelConfig,
+    pub variant: Variant,
+    pub tensors: BTreeMap<String, (Vec<usize>, Vec<f32>)>,
+    /// Everything else the file's metadata said (training seeds, data, steps).
+    pub metadata: BTreeMap<String, String>,
+}
+
+impl Weights {
+    /// Seeded random weights for tests and benchmarks (NOT trained): He-scaled convs, BN
+    /// statistics near identity.
+    pub fn random(cfg: &ModelConfig, variant: Variant, seed: u64) -> Weights {
+        let arch = Arch::new(cfg);
+        let mut rng = Rng::new(seed);
+        let mut tensors = BTreeMap::new();
+        for (name, shape) in arch.schema(variant) {
+            let n: usize = shape.iter().product();
+            let data = if name.ends_with("running_var") {
+                rng.vec(n, 0.5, 1.5)
+            } else if name.ends_with("bn.weight") {
+                rng.vec(n, 0.7, 1.3)
+            } else if name.ends_with("bias") || name.ends_with("running_mean") {
+                rng.vec(n, -0.1, 0.1)
+            } else if name.starts_with("planner.") {
+                let d = crate::plan::cost::CostWeights::default();
+                match name.as_str() {
+                    "planner.w_map" => d.w_map.to_vec(),
+                    "planner.w_route" => vec![d.w_route],
+                    "planner.w_lane" => vec![d.w_lane],
+                    _ => d.w_comfort.to_vec(),
+                }
+            } else {
+                let fan_in: usize = shape[1..].iter().product::<usize>().max(1);
+                let a = (3.0 / fan_in as f32).sqrt();
+                rng.vec(n, -a, a)
+            };
+            tensors.insert(name, (shape, data));
+        }
+        let mut metadata = BTreeMap::new();
+        metadata.insert("trained".into(), "false (seeded random weights)".into());
+        metadata.insert("seed".into(), seed.to_string());
+        Weights {
+            config: cfg.clone(),
+            variant,
+            tensors,
+            metadata,
+        }
+    }
+
+    pub fn arch(&self) -> Arch {
+        Arch::new(&self.config)
+    }
+
+    /// Reads and validates a weights file.
+    pub fn load(path: &Path) -> Result<Weights> {
+        let bytes = std::fs::read(path).map_err(|e| Error::Io {
+            path: path.to_path_buf(),
+            source: e,
+        })?;
+        Self::from_bytes(&bytes, path)
+    }
+
+    /// Parses and validates safetensors bytes; `source` names them in errors.
+    pub fn from_bytes(bytes: &[u8], source: &Path) -> Result<Weights> {
+        let file_err = |reason: String| Error::File {
+            path: source.to_path_buf(),
+            reason,
+        };
+        let (_, meta) = SafeTensors::read_metadata(bytes)
+            .map_err(|e| file_err(format!("not a valid safetensors file: {e}")))?;
+        let st = SafeTensors::deserialize(bytes)
+            .map_err(|e| file_err(format!("not a valid safetensors file: {e}")))?;
+        let md: BTreeMap<String, String> = meta
+            .metadata()
+            .clone()
+            .unwrap_or_default()
+            .into_iter()
+            .collect();
+        let config: ModelConfig = match md.get("config") {
+            Some(c) => serde_json::from_str(c)
+                .map_err(|e| file_err(format!("metadata `config` is not a model config: {e}")))?,
+            None => {
+                return Err(file_err(
+                    "metadata has no `config` (model config JSON)".into(),
+                ));
+            }
+        };
+        let variant = Variant::parse(
+            md.get("variant")
+                .ok_or_else(|| file_err("metadata has no `variant`".into()))?,
+        )
+        .map_err(|e| file_err(e.to_string()))?;
+        let schema: HashMap<String, Vec<usize>> =
+            Arch::new(&config).schema(variant).into_iter().collect();
+        let mut problems = Vec::new();
+        let mut tensors = BTreeMap::new();
+        for (name, view) in st.tensors() {
+            let Some(want) = schema.get(&name) else {
+                problems.push(format!("unexpected tensor {name:?} {:?}", view.shape()));
+                continue;
+            };
+            if view.dtype() != Dtype::F32 {
+                problems.push(format!(
+                    "tensor {name:?} has dtype {:?}, expected F32",
+                    view.dtype()
+                ));
+                continue;
+            }
+            if view.shape() != want.as_slice() {
+                problems.push(format!(
+                    "tensor {name:?}: expected shape {want:?}, found {:?}",
+                    view.shape()
+                ));
+                continue;
+            }
+            let data: Vec<f32> = view
+                .data()
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect();
+            if let Some(i) = data.iter().position(|v| !v.is_finite()) {
+                problems.push(format!(
+                    "tensor {name:?} holds a non-finite value ({}) at element {i}",
+                    data[i]
+                ));
+                continue;
+            }
+            tensors.insert(name, (want.clone(), data));
+        }
+        let mut missing: Vec<&String> = schema
+            .keys()
+            .filter(|k| !tensors.contains_key(*k))
+            .collect();
+        missing.sort();
+        for m in missing {
+            // Do not double-report tensors that were present but invalid.
+            if !problems.iter().any(|p| p.contains(&format!("{m:?}"))) {
+                problems.push(format!("missing tensor {m:?} {:?}", schema[m]));
+            }
+        }
+        if !problems.is_empty() {
+            return Err(file_err(format!(
+                "{} problem(s) with {} weights for config {:?}:\n  {}",
+                problems.len(),
+                variant.name(),
+                config.name,
+                problems.join("\n  ")
+            )));
+        }
+        Ok(Weights {
+            config,
+            variant,
+            tensors,
+            metadata: md,
+        })
+    }
+
+    /// Serialises to safetensors bytes with config and variant in the metadata.
+    pub fn to_bytes(&self) -> Result<Vec<u8>> {
+        let mut md: HashMap<String, String> = self.metadata.clone().into_iter().collect();
+        md.insert(
+            "config".into(),
+            serde_json::to_string(&self.config)
+                .map_err(|e| Error::param("config", e.to_string()))?,
+        );
+        md.insert("variant".into(), self.variant.name().into());
+        let bytes: Vec<(String, Vec<usize>, Vec<u8>)> = self
+            .tensors
+            .iter()
+            .map(|(n, (s, d))| (n.clone(), s.clone(), bytemuck::cast_slice(d).to_vec()))
+            .collect();
+        let views: Vec<(String, TensorView)> = bytes
+            .iter()
+            .map(|(n, s, b)| {
+                (
+                    n.clone(),
+                    TensorView::new(Dtype::F32, s.clone(), b).expect("f32 view"),
+                )
+            })
+            .collect();
+        safetensors::serialize(views, Some(md)).map_err(|e| Error::param("weights", e.to_string()))
+    }
+
+    /// Writes atomically (temporary file, then rename): a failed save leaves no partial file.
+    pub fn save(&self, path: &Path) -> Result<()> {
+        let bytes = self.to_bytes()?;
+        let tmp = path.with_extension("safetensors.tmp");
+        std::fs::write(&tmp, &bytes).map_err(|e| Error::Io {
+            path: tmp.clone(),
+            source: e,
+        })?;
+        std::fs::rename(&tmp, path).map_err(|e| Error::Io {
+            path: path.to_path_buf(),
+            source: e,
+        })
+    }
+
+    pub fn get(&self, name: &str) -> Result<&[f32]> {
+        self.tensors
+            .get(name)
+            .map(|(_, d)| d.as_slice())
+            .ok_or_else(|| Error::Tensor {
+                tensor: name.into(),
+                reason: "missing from the weights".into(),
+            })
+    }
+
+    /// A conv followed by BN, folded: (OIHW weight, bias).
+    pub fn conv_bn(&self, name: &str) -> Result<(Vec<f32>, Vec<f32>)> {
+        let w = self.get(&format!("{name}.conv.weight"))?;
+        let g = self.get(&format!("{name}.bn.weight"))?;
+        let b = self.get(&format!("{name}.bn.bias"))?;
+        let m = self.get(&format!("{name}.bn.running_mean"))?;
+        let v = self.get(&format!("{name}.bn.running_var"))?;
+        let o = g.len();
+        let per = w.len() / o;
+        let mut wf = w.to_vec();
+        let mut bf = vec![0f32; o];
+        for c in 0..o {
+            let s = g[c] / (v[c] + BN_EPS).sqrt();
+            for x in &mut wf[c * per..(c + 1) * per] {
+                *x *= s;
+            }
+            bf[c] = b[c] - m[c] * s;
+        }
+        Ok((wf, bf))
+    }
+
+    /// A conv (or linear layer) with its own bias: (weight, bias).
+    pub fn conv_b(&self, name: &str) -> Result<(Vec<f32>, Vec<f32>)> {
+        Ok((
+            self.get(&format!("{name}.weight"))?.to_vec(),
+            self.get(&format!("{name}.bias"))?.to_vec(),
+        ))
+    }
+
+    /// The planner's learned cost weights.
+    pub fn cost_weights(&self) -> Result<crate::plan::cost::CostWeights> {
+        let map: HashMap<String, Vec<f32>> = self
+            .tensors
+            .iter()
+            .filter(|(n, _)| n.starts_with("planner."))
+            .map(|(n, (_, d))| (n.clone(), d.clone()))
+            .collect();
+        crate::plan::cost::CostWeights::from_tensors(&map)
+    }
+
+    /// FNV-1a hash of the serialised tensors (shown by `ivmp info`).
+    pub fn hash(&self) -> u64 {
+        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+        for (n, (_, d)) in &self.tensors {
+            for b in n
+                .bytes()
+                .chain(bytemuck::cast_slice::<f32, u8>(d).iter().copied())
+            {
+                h ^= b as u64;
+                h = h.wrapping_mul(0x0100_0000_01b3);
+            }
+        }
+        h
+    }
+}

@@ -1,0 +1,256 @@
+//! The networks on lavapipe with seeded random (untrained) weights: GPU forward vs the CPU
+//! reference for S, T and IL; streaming equals full recompute at every frame; hostile weight
+//! files give clear errors.
+
+mod common;
+
+use common::{assert_close, gpu};
+use ivmp::geometry::rig::Rig;
+use ivmp::model::arch::Variant;
+use ivmp::model::config::{CAMERAS, ModelConfig, PAST_FRAMES};
+use ivmp::model::cpu;
+use ivmp::model::net::{FrameInput, Mode, Net};
+use ivmp::model::weights::Weights;
+use ivmp::ops::warp::Se2;
+use ivmp::util::Rng;
+
+struct Seq {
+    images: Vec<Vec<Vec<u8>>>,
+    flows: Vec<Vec<f32>>,
+    poses: Vec<Se2>,
+}
+
+fn sequence(cfg: &ModelConfig, frames: usize, seed: u64) -> Seq {
+    let mut rng = Rng::new(seed);
+    let n = cfg.image_w * cfg.image_h;
+    let images = (0..frames)
+        .map(|_| {
+            (0..CAMERAS)
+                .map(|_| (0..n * 3).map(|_| rng.int(0, 255) as u8).collect())
+                .collect()
+        })
+        .collect();
+    let flows = (0..frames)
+        .map(|_| rng.vec(CAMERAS * n * 2, -3.0, 3.0))
+        .collect();
+    let poses = (0..frames)
+        .map(|i| Se2 {
+            x: 1.3 * i as f32,
+            y: 0.2 * i as f32,
+            yaw: 0.03 * i as f32,
+        })
+        .collect();
+    Seq {
+        images,
+        flows,
+        poses,
+    }
+}
+
+fn frame<'a>(s: &'a Seq, cfg: &ModelConfig, i: usize, flow: bool) -> FrameInput<'a> {
+    FrameInput {
+        images: std::array::from_fn(|c| s.images[i][c].as_slice()),
+        width: cfg.image_w,
+        height: cfg.image_h,
+        pose: s.poses[i],
+        flow: flow.then(|| s.flows[i].as_slice()),
+    }
+}
+
+/// The five frames ending at `t`, the oldest repeated while the sequence is shorter.
+fn window<'a>(
+    s: &'a Seq,
+    cfg: &ModelConfig,
+    t: usize,
+    flow: bool,
+) -> [FrameInput<'a>; PAST_FRAMES] {
+    std::array::from_fn(|k| frame(s, cfg, (t + k).saturating_sub(PAST_FRAMES - 1), flow))
+}
+
+fn gpu_vs_cpu(variant: Variant) {
+    let cfg = ModelConfig::small();
+    let rig = Rig::nuscenes_like(cfg.image_w as u32, cfg.image_h as u32);
+    let w = Weights::random(&cfg, variant, 42);
+    let seq = sequence(&cfg, PAST_FRAMES, 7);
+    let frames = window(&seq, &cfg, PAST_FRAMES - 1, variant.has_flow());
+    let ego = [0.0, 0.0, 0.0, 0.01, 8.0, 0.3];
+    let mut net = Net::build(gpu(), &w, &rig, Mode::Full, cfg.image_w, cfg.image_h, false).unwrap();
+    net.run(&frames, ego).unwrap();
+    let want = cpu::forward(&w, &rig, &frames, ego).unwrap();
+    let got = net.logits().unwrap();
+    let scale = want.logits.iter().fold(0f32, |m, v| m.max(v.abs()));
+    assert!(scale > 1e-3, "degenerate logits");
+    assert_close(
+        &format!("{} logits", variant.name()),
+        got,
+        &want.logits,
+        1e-3,
+        1e-3,
+    );
+    assert_close(
+        &format!("{} maps", variant.name()),
+        net.maps().unwrap(),
+        &want.maps,
+        1e-4,
+        1e-3,
+    );
+    if let Some(t) = net.il_trajectory().unwrap() {
+        assert_close("il trajectory", t, want.il.as_ref().unwrap(), 1e-3, 1e-3);
+    }
+}
+
+#[test]
+fn student_gpu_forward_matches_cpu_reference() {
+    gpu_vs_cpu(Variant::Student);
+}
+
+#[test]
+fn teacher_gpu_forward_matches_cpu_reference() {
+    gpu_vs_cpu(Variant::Teacher);
+}
+
+#[test]
+fn il_gpu_forward_matches_cpu_reference() {
+    gpu_vs_cpu(Variant::Il);
+}
+
+#[test]
+fn streaming_equals_full_recompute_at_every_frame() {
+    let cfg = ModelConfig::small();
+    let rig = Rig::nuscenes_like(cfg.image_w as u32, cfg.image_h as u32);
+    for variant in [Variant::Student, Variant::Teacher] {
+        let w = Weights::random(&cfg, variant, 5);
+        let seq = sequence(&cfg, 8, 9);
+        let mut stream = Net::build(
+            gpu(),
+            &w,
+            &rig,
+            Mode::Streaming,
+            cfg.image_w,
+            cfg.image_h,
+            false,
+        )
+        .unwrap();
+        let mut full =
+            Net::build(gpu(), &w, &rig, Mode::Full, cfg.image_w, cfg.image_h, false).unwrap();
+        let ego = [0.0; 6];
+        for t in 0..8 {
+            if t == 6 {
+                // A scene cut: both restart their history here.
+                stream.reset();
+            }
+            let start = if t >= 6 { 6 } else { 0 };
+            stream
+                .run(&[frame(&seq, &cfg, t, variant.has_flow())], ego)
+                .unwrap();
+            let win: [FrameInput; PAST_FRAMES] = std::array::from_fn(|k| {
+                let i = (t + k).saturating_sub(PAST_FRAMES - 1).max(start);
+                frame(&seq, &cfg, i, variant.has_flow())
+            });
+            full.run(&win, ego).unwrap();
+            assert_close(
+                &format!("{} frame {t}", variant.name()),
+                stream.logits().unwrap(),
+                full.logits().unwrap(),
+                1e-4,
+                1e-4,
+            );
+        }
+    }
+}
+
+fn write_tmp(name: &str, bytes: &[u8]) -> std::path::PathBuf {
+    let p = std::env::temp_dir().join(format!(
+        "ivmp-test-{}-{name}.safetensors",
+        std::process::id()
+    ));
+    std::fs::write(&p, bytes).unwrap();
+    p
+}
+
+#[test]
+fn weights_round_trip_and_hostile_files_are_clear_errors() {
+    let cfg = ModelConfig::small();
+    let w = Weights::random(&cfg, Variant::Student, 3);
+    let bytes = w.to_bytes().unwrap();
+    let back = Weights::from_bytes(&bytes, std::path::Path::new("mem")).unwrap();
+    assert_eq!(back.tensors, w.tensors);
+    assert_eq!(back.hash(), w.hash());
+
+    let err = |mutate: &dyn Fn(&mut Weights)| {
+        let mut m = w.clone();
+        mutate(&mut m);
+        let p = write_tmp("m", &m.to_bytes().unwrap());
+        let e = Weights::load(&p).unwrap_err().to_string();
+        let _ = std::fs::remove_file(&p);
+        e
+    };
+    let e = err(&|m| {
+        m.tensors.remove("bev.fusion.d1.conv.weight");
+    });
+    assert!(
+        e.contains("missing tensor \"bev.fusion.d1.conv.weight\"") && e.contains("[16, 160, 3, 3]"),
+        "{e}"
+    );
+    let e = err(&|m| {
+        m.tensors.get_mut("backbone.head.bias").unwrap().0 = vec![63];
+        m.tensors.get_mut("backbone.head.bias").unwrap().1.pop();
+    });
+    assert!(
+        e.contains("\"backbone.head.bias\": expected shape [64], found [63]"),
+        "{e}"
+    );
+    let e = err(&|m| {
+        m.tensors.get_mut("bev.u.conv2.weight").unwrap().1[3] = f32::NAN;
+    });
+    assert!(
+        e.contains("non-finite") && e.contains("bev.u.conv2.weight"),
+        "{e}"
+    );
+    let e = err(&|m| {
+        m.tensors
+            .insert("extra.weight".into(), (vec![2], vec![0.0, 1.0]));
+        m.tensors.remove("planner.w_lane");
+    });
+    assert!(
+        e.contains("unexpected tensor \"extra.weight\"")
+            && e.contains("missing tensor \"planner.w_lane\""),
+        "{e}"
+    );
+    // Truncated file.
+    let p = write_tmp("trunc", &bytes[..bytes.len() / 2]);
+    let e = Weights::load(&p).unwrap_err().to_string();
+    assert!(
+        e.contains("not a valid safetensors file") && e.contains(&p.display().to_string()),
+        "{e}"
+    );
+    let _ = std::fs::remove_file(&p);
+    // Wrong dtype: an f16 tensor where f32 is expected.
+    let mut views: Vec<(String, safetensors::tensor::TensorView)> = Vec::new();
+    let half = vec![0u8; 2 * 3];
+    views.push((
+        "planner.w_map".into(),
+        safetensors::tensor::TensorView::new(safetensors::tensor::Dtype::F16, vec![3], &half)
+            .unwrap(),
+    ));
+    let mut md = std::collections::HashMap::new();
+    md.insert("config".to_string(), serde_json::to_string(&cfg).unwrap());
+    md.insert("variant".to_string(), "ivmp-s".to_string());
+    let b = safetensors::serialize(views, Some(md)).unwrap();
+    let e = Weights::from_bytes(&b, std::path::Path::new("f16.safetensors"))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("dtype F16, expected F32"), "{e}");
+    // No metadata at all.
+    let e = Weights::from_bytes(
+        &safetensors::serialize(
+            Vec::<(String, safetensors::tensor::TensorView)>::new(),
+            None,
+        )
+        .unwrap(),
+        std::path::Path::new("x"),
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("no `config`"), "{e}");
+}
