@@ -15,6 +15,11 @@ struct SoftmaxParams {
     out_off: u32,
 }
 
+// outer_div and len as specialisation constants: a division by a constant is a multiply and a
+// shift, a division by a uniform value is scalarised per lane on llvmpipe.
+override OUTER_DIV: u32 = 1u;
+override LEN: u32 = 2u;
+
 @group(0) @binding(0) var<uniform> sm: SoftmaxParams;
 @group(0) @binding(1) var<storage, read_write> sm_x: array<f32>;
 @group(0) @binding(2) var<storage, read_write> sm_y: array<f32>;
@@ -23,17 +28,17 @@ struct SoftmaxParams {
 fn softmax(@builtin(global_invocation_id) gid: vec3<u32>) {
     let o = gid.x + gid.y * 65535u * 64u;
     if (o >= sm.outer) { return; }
-    let base = (o / sm.outer_div) * sm.stride1 + (o % sm.outer_div) * sm.stride0;
+    let base = (o / OUTER_DIV) * sm.stride1 + (o % OUTER_DIV) * sm.stride0;
     var m = -3.4028235e38;
-    for (var a = 0u; a < sm.len; a++) {
+    for (var a = 0u; a < LEN; a++) {
         m = max(m, sm_x[sm.in_off + base + a * sm.axis_stride]);
     }
     var s = 0.0;
-    for (var a = 0u; a < sm.len; a++) {
+    for (var a = 0u; a < LEN; a++) {
         s += exp(sm_x[sm.in_off + base + a * sm.axis_stride] - m);
     }
     let inv = 1.0 / s;
-    for (var a = 0u; a < sm.len; a++) {
+    for (var a = 0u; a < LEN; a++) {
         let v = exp(sm_x[sm.in_off + base + a * sm.axis_stride] - m) * inv;
         sm_y[sm.out_off + base + a * sm.axis_stride] = v;
     }

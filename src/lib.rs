@@ -5,7 +5,9 @@
 pub mod bench;
 pub mod cli;
 pub mod data;
+pub mod engine;
 pub mod error;
+pub mod eval;
 pub mod geometry;
 pub mod gpu;
 pub mod model;

@@ -2,6 +2,7 @@
 //! paired with an FMA roofline run right before it (this machine's speed swings; a fraction of
 //! peak is only meaningful against a peak measured at the same moment).
 
+pub mod frame;
 pub mod kernels;
 pub mod planner;
 pub mod splat;

@@ -1,6 +1,7 @@
 //! Command-line interface: `ivmp info`, `ivmp bench kernels`, `ivmp demo`, `ivmp dataset`, `ivmp sim`.
 
 mod dataset;
+mod model;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
@@ -44,6 +45,19 @@ enum Cmd {
         #[command(subcommand)]
         what: dataset::SimCmd,
     },
+    /// Run one sample's five-frame window: the eleven maps as PNG plus JSON.
+    Run {
+        #[arg(long)]
+        weights: std::path::PathBuf,
+        #[arg(long)]
+        data: std::path::PathBuf,
+        #[arg(long, default_value_t = 0)]
+        index: usize,
+        #[arg(long)]
+        out: std::path::PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
     /// Drive a built-in scene with the shipped student and write pictures (not yet available).
     Demo {
         #[arg(long, default_value = "demo-out")]
@@ -68,6 +82,16 @@ enum BenchCmd {
         #[arg(long, default_value_t = 15)]
         samples: usize,
     },
+    /// Per-frame latency of S and T, streaming and full, small and paper configs.
+    Frame {
+        #[arg(long)]
+        json: bool,
+        #[arg(long, default_value_t = 5)]
+        samples: usize,
+        /// Comma-separated configs.
+        #[arg(long, default_value = "small,paper")]
+        configs: String,
+    },
     /// Planner: sampling, cost + argmin on the GPU and the CPU reference, N = 1024/4096/16384.
     Planner {
         #[arg(long)]
@@ -91,10 +115,18 @@ pub fn main() -> Result<()> {
         Cmd::Info { json } => {
             let g = gpu(&cli.adapter)?;
             let s = g.summary();
+            let models = model::model_summary()?;
+            let embedded = crate::engine::embedded_weights().ok().map(|w| {
+                serde_json::json!({ "variant": w.variant.name(), "hash": format!("{:016x}", w.hash()) })
+            });
             if json {
                 println!(
                     "{}",
-                    serde_json::to_string_pretty(&serde_json::json!({ "adapter": s }))?
+                    serde_json::to_string_pretty(&serde_json::json!({
+                        "adapter": s,
+                        "models": models,
+                        "embedded_weights": embedded,
+                    }))?
                 );
             } else {
                 println!("adapter:  {} ({}, {})", s.name, s.device_type, s.backend);
@@ -116,7 +148,22 @@ pub fn main() -> Result<()> {
                     s.max_compute_workgroup_storage_size >> 10,
                     s.max_compute_invocations_per_workgroup
                 );
+                model::print_model_summary(&models);
+                match &embedded {
+                    Some(e) => println!("embedded weights: {} (hash {})", e["variant"], e["hash"]),
+                    None => println!("embedded weights: none (not trained yet)"),
+                }
             }
+        }
+        Cmd::Run {
+            weights,
+            data,
+            index,
+            out,
+            json,
+        } => {
+            let g = gpu(&cli.adapter)?;
+            model::run(&g, &weights, &data, index, &out, json)?;
         }
         Cmd::Bench { what } => match what {
             BenchCmd::Kernels { json, samples } => {
@@ -139,6 +186,27 @@ pub fn main() -> Result<()> {
                     println!("{}", serde_json::to_string_pretty(&r)?);
                 } else {
                     print!("{}", crate::bench::splat::table(&r));
+                }
+            }
+            BenchCmd::Frame {
+                json,
+                samples,
+                configs,
+            } => {
+                let g = gpu(&cli.adapter)?;
+                let cfgs = configs
+                    .split(',')
+                    .map(|n| crate::model::config::ModelConfig::by_name(n.trim()))
+                    .collect::<crate::Result<Vec<_>>>()?;
+                let r = crate::bench::frame::run(&g, &cfgs, samples.max(1), |what| {
+                    if !json {
+                        eprintln!("  bench frame {what}");
+                    }
+                })?;
+                if json {
+                    println!("{}", serde_json::to_string_pretty(&r)?);
+                } else {
+                    print!("{}", crate::bench::frame::table(&r));
                 }
             }
             BenchCmd::Planner { json, samples } => {

@@ -105,6 +105,8 @@ pub struct GraphBuilder {
     pub software: bool,
     /// The adapter has SHADER_FLOAT32_ATOMIC (f32 scatter-add available).
     pub f32_atomics: bool,
+    /// FLOPs (2 per multiply-add) of the heavy nodes added so far, for `ivmp info` / benches.
+    pub flops: u64,
 }
 
 fn add_tensor(

@@ -19,6 +19,8 @@ use crate::ops::softmax::{self, SoftmaxParams};
 use crate::ops::splat::{self, FeatLayout, SplatHandles, SplatMode};
 use crate::ops::warp::{self, Se2, WarpParams};
 use crate::ops::{Act, View};
+use crate::plan::route::Route;
+use crate::plan::{Plan, PlannerConfig, PlannerNodes, State};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Mode {
@@ -363,6 +365,9 @@ pub struct Net {
     pub logits: TensorId,
     pub maps: TensorId,
     pub il: Option<(TensorId, TensorId)>,
+    planner: Option<PlannerNodes>,
+    /// Multiply-add FLOPs (2 per MAC) of one call, counted while building.
+    pub flops: u64,
     frames_seen: usize,
 }
 
@@ -377,6 +382,60 @@ impl Net {
         src_h: usize,
         profile: bool,
     ) -> Result<Net> {
+        Self::build_with_planner(gpu, weights, rig, mode, src_w, src_h, profile, None)
+    }
+
+    /// Like [`Net::build`], with the planner appended to the same graph (reading M on the GPU:
+    /// one submit and one readback per frame for maps and plan together).
+    #[allow(clippy::too_many_arguments)]
+    pub fn build_with_planner(
+        gpu: &Gpu,
+        weights: &Weights,
+        rig: &Rig,
+        mode: Mode,
+        src_w: usize,
+        src_h: usize,
+        profile: bool,
+        planner: Option<&PlannerConfig>,
+    ) -> Result<Net> {
+        let (g, make) = Self::assemble(
+            GraphBuilder::for_gpu(gpu),
+            weights,
+            rig,
+            mode,
+            src_w,
+            src_h,
+            planner,
+        )?;
+        let graph = g.build(gpu, BuildOptions { profile })?;
+        Ok(make(graph))
+    }
+
+    /// FLOPs of one call of this network (no GPU needed).
+    pub fn flops(weights: &Weights, rig: &Rig, mode: Mode) -> Result<u64> {
+        let cfg = &weights.config;
+        let (g, _) = Self::assemble(
+            GraphBuilder::new(),
+            weights,
+            rig,
+            mode,
+            cfg.image_w,
+            cfg.image_h,
+            None,
+        )?;
+        Ok(g.flops)
+    }
+
+    #[allow(clippy::type_complexity)]
+    fn assemble(
+        g0: GraphBuilder,
+        weights: &Weights,
+        rig: &Rig,
+        mode: Mode,
+        src_w: usize,
+        src_h: usize,
+        planner: Option<&PlannerConfig>,
+    ) -> Result<(GraphBuilder, Box<dyn FnOnce(Graph) -> Net>)> {
         let arch = weights.arch();
         let cfg = arch.cfg.clone();
         let variant = weights.variant;
@@ -390,10 +449,7 @@ impl Net {
                 format!("{} cameras, the model takes {CAMERAS}", rig.len()),
             ));
         }
-        let mut b = Builder {
-            g: GraphBuilder::for_gpu(gpu),
-            w: weights,
-        };
+        let mut b = Builder { g: g0, w: weights };
         let images = b.g.input("images", &[n * src_w * src_h], DType::U32)?;
         let x = b.tensor("x", [n, cfg.image_h, cfg.image_w, 3])?;
         for i in 0..n {
@@ -500,8 +556,25 @@ impl Net {
         } else {
             None
         };
-        let graph = b.g.build(gpu, BuildOptions { profile })?;
-        Ok(Net {
+        let planner = match planner {
+            Some(pc) => {
+                if pc.cost.grid != cfg.output {
+                    return Err(Error::param(
+                        "planner.cost.grid",
+                        "must equal the model's output grid",
+                    ));
+                }
+                Some(PlannerNodes::add(
+                    &mut b.g,
+                    maps,
+                    pc,
+                    &weights.cost_weights()?,
+                )?)
+            }
+            None => None,
+        };
+        let flops = b.g.flops;
+        let make = move |graph: Graph| Net {
             graph,
             mode,
             variant,
@@ -515,8 +588,11 @@ impl Net {
             logits,
             maps,
             il,
+            planner,
+            flops,
             frames_seen: 0,
-        })
+        };
+        Ok((b.g, Box::new(make)))
     }
 
     /// Forgets the temporal history (streaming); the next frame starts a new sequence.
@@ -574,6 +650,24 @@ impl Net {
             }
         }
         Ok(())
+    }
+
+    /// [`Net::run`] plus the planner in the same submit (built with `build_with_planner`).
+    pub fn run_and_plan(
+        &mut self,
+        frames: &[FrameInput],
+        ego: &State,
+        route: &Route,
+    ) -> Result<Plan> {
+        let Some(p) = self.planner.as_mut() else {
+            return Err(Error::param(
+                "planner",
+                "this network was built without the planner",
+            ));
+        };
+        p.prepare(&self.graph, ego, route)?;
+        self.run(frames, ego.to_array())?;
+        self.planner.as_ref().expect("planner").decode(&self.graph)
     }
 
     /// Streaming: one new frame. Full: exactly five frames, oldest first.

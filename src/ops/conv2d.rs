@@ -320,6 +320,7 @@ impl Conv2d {
             pad0: 0,
         };
         let zgroups = if dw { cblocks } else { self.groups * cblocks };
+        g.flops += 2 * self.macs(x.n, x.h, x.w);
         let kernel = if dw {
             Kernel::Conv2dDepthwise
         } else {

@@ -98,6 +98,7 @@ pub fn add(
         ..Default::default()
     };
     let resc = if res.is_some() { 1.0 } else { 0.0 };
+    g.flops += 2 * (m * c.cin * c.cout) as u64;
     let node = match variant {
         GemmVariant::Register { tm, tc4 } => {
             let tiles = m.div_ceil(tm);

@@ -1,0 +1,3 @@
+//! Evaluation helpers: pictures of predicted maps, metrics.
+
+pub mod picture;
