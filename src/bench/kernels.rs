@@ -6,6 +6,7 @@ use serde::Serialize;
 use crate::error::Result;
 use crate::gpu::{BuildOptions, DType, Gpu, Graph, GraphBuilder};
 use crate::ops::conv2d::{Conv2d, Tile};
+use crate::ops::flow::FlowEstimator;
 use crate::ops::gemm::{self, GemmVariant};
 use crate::ops::preprocess::{self, Crop, PreprocessParams};
 use crate::ops::resample::Resample;
@@ -351,6 +352,31 @@ fn cases(gpu: &Gpu, rng: &mut Rng) -> Result<Vec<Case>> {
                 let y = out_nhwc(g, "y", [4, h, w, c])?;
                 warp::add(g, "warp", x, y, m)?;
                 Ok(vec![(x.t, 4 * h * w * c)])
+            },
+            rng,
+        )?);
+    }
+    {
+        // Teacher input: flow between two frames of the six cameras (small config shape).
+        let (n, h, w, c) = (6, 64, 176, 3);
+        let est = FlowEstimator::default();
+        let (flops, bytes) = est.cost(n, h, w, c);
+        v.push(simple_case(
+            gpu,
+            "optical_flow",
+            format!(
+                "2 x {n}x{h}x{w}x{c} -> {n}x{h}x{w}x2, {} levels x {} it",
+                est.level_sizes(h, w).len(),
+                est.iterations
+            ),
+            flops,
+            bytes,
+            |g| {
+                let a = input_nhwc(g, "prev", [n, h, w, c])?;
+                let b = input_nhwc(g, "cur", [n, h, w, c])?;
+                let y = out_nhwc(g, "flow", [n, h, w, 2])?;
+                est.add(g, "flow", a, b, y)?;
+                Ok(vec![(a.t, n * h * w * c), (b.t, n * h * w * c)])
             },
             rng,
         )?);

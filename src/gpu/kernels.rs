@@ -29,10 +29,11 @@ pub enum Family {
     PlanMaps,
     PlanCost,
     PlanSelect,
+    Flow,
 }
 
 impl Family {
-    pub const ALL: [Family; 14] = [
+    pub const ALL: [Family; 15] = [
         Family::Splat,
         Family::SplatAtomic,
         Family::PlanSample,
@@ -47,6 +48,7 @@ impl Family {
         Family::Softmax,
         Family::Preprocess,
         Family::Warp,
+        Family::Flow,
     ];
 
     pub fn name(self) -> &'static str {
@@ -65,6 +67,7 @@ impl Family {
             Family::PlanMaps => "plan_maps",
             Family::PlanCost => "plan_cost",
             Family::PlanSelect => "plan_select",
+            Family::Flow => "flow",
         }
     }
 
@@ -85,6 +88,7 @@ impl Family {
             Family::PlanMaps => family_source!("plan_maps.wgsl"),
             Family::PlanCost => family_source!("plan_cost.wgsl"),
             Family::PlanSelect => family_source!("plan_select.wgsl"),
+            Family::Flow => family_source!("flow.wgsl"),
         }
     }
 }
@@ -139,10 +143,22 @@ pub enum Kernel {
     PlanCost,
     /// keys, costs, traj, flags, out
     PlanSelect,
+    /// x (view), pyr
+    FlowGrey,
+    /// fine pyr level, coarse pyr level
+    FlowDown,
+    /// coarse flow (view), flow (view)
+    FlowUpsample,
+    /// pyr level, flow (view), products
+    FlowProducts,
+    /// products, row sums
+    FlowBoxH,
+    /// row sums, flow (view)
+    FlowSolve,
 }
 
 impl Kernel {
-    pub const ALL: [Kernel; 23] = [
+    pub const ALL: [Kernel; 29] = [
         Kernel::SplatGather,
         Kernel::SplatScatterFixed,
         Kernel::SplatResolveFixed,
@@ -166,6 +182,12 @@ impl Kernel {
         Kernel::Softmax,
         Kernel::Preprocess,
         Kernel::BevWarp,
+        Kernel::FlowGrey,
+        Kernel::FlowDown,
+        Kernel::FlowUpsample,
+        Kernel::FlowProducts,
+        Kernel::FlowBoxH,
+        Kernel::FlowSolve,
     ];
 
     pub fn family(self) -> Family {
@@ -187,6 +209,12 @@ impl Kernel {
             Kernel::PlanMaps => Family::PlanMaps,
             Kernel::PlanCost => Family::PlanCost,
             Kernel::PlanSelect => Family::PlanSelect,
+            Kernel::FlowGrey
+            | Kernel::FlowDown
+            | Kernel::FlowUpsample
+            | Kernel::FlowProducts
+            | Kernel::FlowBoxH
+            | Kernel::FlowSolve => Family::Flow,
         }
     }
 
@@ -215,6 +243,12 @@ impl Kernel {
             Kernel::PlanMaps => "plan_maps",
             Kernel::PlanCost => "plan_cost",
             Kernel::PlanSelect => "plan_select",
+            Kernel::FlowGrey => "flow_grey",
+            Kernel::FlowDown => "flow_down",
+            Kernel::FlowUpsample => "flow_upsample",
+            Kernel::FlowProducts => "flow_products",
+            Kernel::FlowBoxH => "flow_box_h",
+            Kernel::FlowSolve => "flow_solve",
         }
     }
 
@@ -228,11 +262,17 @@ impl Kernel {
             | Kernel::Preprocess
             | Kernel::BevWarp
             | Kernel::SplatResolveFixed
-            | Kernel::PlanSample => 2,
+            | Kernel::PlanSample
+            | Kernel::FlowGrey
+            | Kernel::FlowDown
+            | Kernel::FlowUpsample
+            | Kernel::FlowBoxH
+            | Kernel::FlowSolve => 2,
             Kernel::SeScale
             | Kernel::SplatScatterF32
             | Kernel::SplatClearView
-            | Kernel::PlanMaps => 3,
+            | Kernel::PlanMaps
+            | Kernel::FlowProducts => 3,
             Kernel::SplatGather => 4,
             Kernel::Conv2d
             | Kernel::Conv2dDepthwise
@@ -267,6 +307,12 @@ impl Kernel {
             Kernel::PlanMaps => "MapsParams",
             Kernel::PlanCost => "CostParams",
             Kernel::PlanSelect => "SelectParams",
+            Kernel::FlowGrey
+            | Kernel::FlowDown
+            | Kernel::FlowUpsample
+            | Kernel::FlowProducts
+            | Kernel::FlowBoxH
+            | Kernel::FlowSolve => "FlowParams",
         }
     }
 }

@@ -3,6 +3,7 @@
 //! repacked here.
 
 pub mod conv2d;
+pub mod flow;
 pub mod gemm;
 pub mod preprocess;
 pub mod resample;
