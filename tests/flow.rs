@@ -323,3 +323,81 @@ fn rejects_bad_shapes_and_params() {
     assert!(bad.add(&mut g, "of3", av, av, ov).is_err());
     assert!(est.add(&mut g, "of4", av, av, ov).is_ok());
 }
+
+/// Cost report (not a check): ms per frame for six cameras at the small and paper sizes.
+/// `cargo test --release --test flow flow_timing -- --ignored --nocapture`
+#[test]
+#[ignore]
+fn flow_timing() {
+    let gpu = gpu();
+    eprintln!("adapter: {}", gpu.summary().name);
+    let est = FlowEstimator::default();
+    for (h, w) in [(64usize, 176usize), (128, 352)] {
+        let n = 6;
+        let mut g = GraphBuilder::for_gpu(gpu);
+        let a = g.input("prev", &[n, h, w, 3], DType::F32).unwrap();
+        let b = g.input("cur", &[n, h, w, 3], DType::F32).unwrap();
+        let o = g.transient("flow", &[n, h, w, 2]).unwrap();
+        g.output(o);
+        let (av, bv, ov) = (
+            View::of(&g, a).unwrap(),
+            View::of(&g, b).unwrap(),
+            View::of(&g, o).unwrap(),
+        );
+        est.add(&mut g, "of", av, bv, ov).unwrap();
+        let mut graph = g.build(gpu, BuildOptions::default()).unwrap();
+        let mut rng = Rng::new(1);
+        graph.write(a, &rng.vec(n * h * w * 3, 0.0, 1.0)).unwrap();
+        graph.write(b, &rng.vec(n * h * w * 3, 0.0, 1.0)).unwrap();
+        graph.run().unwrap();
+        let mut ms: Vec<f64> = (0..7)
+            .map(|_| graph.run_repeated(3).unwrap().as_secs_f64() * 1e3 / 3.0)
+            .collect();
+        ms.sort_by(f64::total_cmp);
+        let (fl, by) = est.cost(n, h, w, 3);
+        eprintln!(
+            "{n} x {h}x{w}: {:.2} ms per frame (median of 7), {} dispatches, {:.0} MFLOP, {:.0} MB",
+            ms[3],
+            est.dispatches(h, w),
+            fl / 1e6,
+            by / 1e6
+        );
+    }
+}
+
+/// Parameter sweep on the world pairs (not a check).
+#[test]
+#[ignore]
+fn flow_sweep() {
+    let pairs: Vec<_> = [(77u64, TownFamily::Grid), (5, TownFamily::Downtown)]
+        .iter()
+        .map(|&(s, f)| world_pair(s, f, 0.1))
+        .collect();
+    for (it, r, lam) in [
+        (5, 3, 1e-5),
+        (10, 3, 1e-5),
+        (5, 2, 1e-5),
+        (5, 4, 1e-5),
+        (5, 3, 1e-4),
+        (5, 3, 1e-3),
+        (8, 4, 1e-4),
+    ] {
+        let est = FlowEstimator {
+            iterations: it,
+            radius: r,
+            lambda: lam,
+            ..Default::default()
+        };
+        let mut line = format!("it {it} r {r} lambda {lam}:");
+        for (prev, cur, gt, valid) in &pairs {
+            let mask: Vec<bool> = valid
+                .iter()
+                .enumerate()
+                .map(|(p, &v)| v && gt.data[2 * p].hypot(gt.data[2 * p + 1]) <= 16.0)
+                .collect();
+            let flow = run_gpu(&est, prev, cur, 0);
+            line += &format!(" {:.3}", mean_epe(&flow, gt, Some(&mask)).0);
+        }
+        eprintln!("{line}");
+    }
+}
