@@ -254,3 +254,13 @@ fn weights_round_trip_and_hostile_files_are_clear_errors() {
     .to_string();
     assert!(e.contains("no `config`"), "{e}");
 }
+
+#[test]
+fn weights_readme_is_current() {
+    let doc =
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/weights/README.md")).unwrap();
+    assert!(
+        doc == ivmp::model::arch::schema_markdown(),
+        "weights/README.md is stale: cargo run --release -- weights-doc > weights/README.md"
+    );
+}

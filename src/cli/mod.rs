@@ -45,6 +45,8 @@ enum Cmd {
         #[command(subcommand)]
         what: dataset::SimCmd,
     },
+    /// Print the weight schema as markdown (weights/README.md).
+    WeightsDoc,
     /// Run one sample's five-frame window: the eleven maps as PNG plus JSON.
     Run {
         #[arg(long)]
@@ -155,6 +157,7 @@ pub fn main() -> Result<()> {
                 }
             }
         }
+        Cmd::WeightsDoc => print!("{}", crate::model::arch::schema_markdown()),
         Cmd::Run {
             weights,
             data,

@@ -83,8 +83,14 @@ pub fn add(
         }
     }
     g.node(
-        NodeDesc::new(name, Kernel::Softmax, &p, vec![x, y], flat_dispatch(p.outer as usize, 64))
-            .with_constants(&[("OUTER_DIV", p.outer_div as f64), ("LEN", p.len as f64)]),
+        NodeDesc::new(
+            name,
+            Kernel::Softmax,
+            &p,
+            vec![x, y],
+            flat_dispatch(p.outer as usize, 64),
+        )
+        .with_constants(&[("OUTER_DIV", p.outer_div as f64), ("LEN", p.len as f64)]),
     )
 }
 
