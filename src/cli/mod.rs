@@ -60,10 +60,18 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
-    /// Drive a built-in scene with the shipped student and write pictures (not yet available).
+    /// Drive a built-in scene with the shipped student and write pictures.
     Demo {
         #[arg(long, default_value = "demo-out")]
         out: std::path::PathBuf,
+        /// Weights file (default: the student embedded in the binary).
+        #[arg(long)]
+        weights: Option<std::path::PathBuf>,
+        #[arg(long, default_value_t = 7)]
+        seed: u64,
+        /// Closed-loop seconds after the 2 s history.
+        #[arg(long, default_value_t = 6.0)]
+        seconds: f32,
     },
 }
 
@@ -228,11 +236,24 @@ pub fn main() -> Result<()> {
         },
         Cmd::Dataset { what } => dataset::run_dataset(what)?,
         Cmd::Sim { what } => dataset::run_sim(what)?,
-        Cmd::Demo { .. } => {
-            anyhow::bail!(
-                "`ivmp demo` is not available yet: it needs the trained model, the planner and \
-                 the synthetic world (open issues). `ivmp info` and `ivmp bench kernels` work."
-            );
+        Cmd::Demo {
+            out,
+            weights,
+            seed,
+            seconds,
+        } => {
+            let w = match weights {
+                Some(p) => crate::model::weights::Weights::load(&p)?,
+                None => crate::engine::embedded_weights()?,
+            };
+            let s = crate::eval::demo::run(crate::eval::demo::DemoOptions {
+                out: out.clone(),
+                seed,
+                seconds,
+                weights: w,
+            })?;
+            println!("{}", crate::eval::demo::describe(&s));
+            println!("pictures and costs.json in {}", out.display());
         }
     }
     Ok(())

@@ -1,3 +1,4 @@
 //! Evaluation helpers: pictures of predicted maps, metrics.
 
+pub mod demo;
 pub mod picture;

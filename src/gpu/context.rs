@@ -36,6 +36,11 @@ pub fn ensure_lp_threads() -> LpThreads {
             unsafe { std::env::set_var("LP_NUM_THREADS", n.to_string()) };
             LP_SET.store(true, std::sync::atomic::Ordering::SeqCst);
         }
+        if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
+            // The Vulkan loader prints a warning without it; any writable folder silences it.
+            // SAFETY: as above, before the first instance.
+            unsafe { std::env::set_var("XDG_RUNTIME_DIR", std::env::temp_dir()) };
+        }
     });
     LpThreads {
         value: std::env::var("LP_NUM_THREADS").ok(),

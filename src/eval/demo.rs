@@ -1,0 +1,329 @@
+//! `ivmp demo`: a built-in scene (seeded synthetic town with traffic) driven for a few seconds
+//! by a network + planner + controller through the public `Engine` API. Writes the six-camera
+//! mosaic, a strip per planning frame (ground truth t0, predicted maps t0 / +1 / +2 / +3 / +5 s
+//! with the chosen trajectory and the runners-up), an animated GIF of the strips, and the cost
+//! breakdown of every plan as JSON; returns a short summary.
+
+use std::path::{Path, PathBuf};
+
+use image::{Rgb, RgbImage};
+use serde::Serialize;
+
+use crate::engine::{Engine, EngineOptions, Frame, StepOutput};
+use crate::error::{Error, Result};
+use crate::eval::picture;
+use crate::geometry::rig::Rig;
+use crate::model::weights::Weights;
+use crate::ops::warp::Se2;
+use crate::plan::controller::{Bicycle, Controller, ControllerConfig, Reference, Vehicle};
+use crate::plan::route::Route;
+use crate::plan::{PlannerConfig, State};
+use crate::sim::render::Environment;
+use crate::sim::town::TownFamily;
+use crate::sim::{EgoControl, World, WorldParams, mosaic};
+
+pub struct DemoOptions {
+    pub out: PathBuf,
+    pub seed: u64,
+    /// Closed-loop seconds after the 2 s history.
+    pub seconds: f32,
+    pub weights: Weights,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct PlanRecord {
+    pub time: f64,
+    pub fallback: Option<String>,
+    pub chosen: crate::plan::cost::CostTerms,
+    pub runners_up: Vec<crate::plan::cost::CostTerms>,
+    pub plan_end: [f32; 2],
+    pub frame_ms: f64,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct DemoSummary {
+    pub variant: String,
+    pub weights_trained: String,
+    pub plans: usize,
+    pub fallbacks: usize,
+    pub collisions: usize,
+    pub off_road_ticks: usize,
+    pub distance_m: f32,
+    pub median_frame_ms: f64,
+    pub files: Vec<String>,
+    pub records: Vec<PlanRecord>,
+}
+
+fn to_ego(pose: &Se2, pts: &[glam::Vec2]) -> Vec<[f32; 2]> {
+    let inv = pose.inverse();
+    pts.iter().map(|p| inv.apply([p.x, p.y])).collect()
+}
+
+fn strip(
+    out: &StepOutput,
+    gt: &RgbImage,
+    grid: &crate::ops::warp::BevGrid,
+    route: &[[f32; 2]],
+) -> RgbImage {
+    let mut imgs = vec![gt.clone()];
+    let chosen: Vec<[f32; 2]> = std::iter::once([0.0, 0.0])
+        .chain(out.plan.states.iter().map(|s| [s.x, s.y]))
+        .collect();
+    for t in [0usize, 2, 4, 6, 10] {
+        let mut m = picture::maps_image(&out.maps, grid, t);
+        picture::draw_path(&mut m, grid, route, [80, 200, 80]);
+        for c in &out.top_k {
+            let p: Vec<[f32; 2]> = std::iter::once([0.0, 0.0])
+                .chain(c.trajectory.states.iter().map(|s| [s.x, s.y]))
+                .collect();
+            picture::draw_path(&mut m, grid, &p, [255, 160, 40]);
+        }
+        picture::draw_path(&mut m, grid, &chosen, [255, 255, 255]);
+        // The ego box at the origin.
+        let c = grid.to_cell([0.0, 0.0]);
+        for dy in -4i32..=4 {
+            for dx in -2i32..=2 {
+                let (x, y) = (c[0] as i32 + dx, c[1] as i32 + dy);
+                if x >= 0 && y >= 0 && (x as u32) < m.width() && (y as u32) < m.height() {
+                    m.put_pixel(x as u32, y as u32, Rgb([255, 0, 255]));
+                }
+            }
+        }
+        imgs.push(m);
+    }
+    picture::hstack(&imgs)
+}
+
+fn save(img: &RgbImage, p: &Path, files: &mut Vec<String>) -> Result<()> {
+    img.save(p).map_err(|e| Error::File {
+        path: p.to_path_buf(),
+        reason: e.to_string(),
+    })?;
+    files.push(p.display().to_string());
+    Ok(())
+}
+
+pub fn run(opts: DemoOptions) -> Result<DemoSummary> {
+    std::fs::create_dir_all(&opts.out).map_err(|e| Error::Io {
+        path: opts.out.clone(),
+        source: e,
+    })?;
+    let cfg = opts.weights.config.clone();
+    let (w, h) = (cfg.image_w, cfg.image_h);
+    let rig = Rig::nuscenes_like(w as u32, h as u32);
+    let variant = opts.weights.variant.name().to_string();
+    let trained = opts
+        .weights
+        .metadata
+        .get("trained")
+        .cloned()
+        .unwrap_or_else(|| "yes".into());
+    let mut engine = Engine::new(EngineOptions {
+        gpu: Default::default(),
+        weights: Some(opts.weights),
+        rig: rig.clone(),
+        image_width: w,
+        image_height: h,
+        planner: PlannerConfig::default(),
+        profile: false,
+    })?;
+    let grid = cfg.output;
+    let mut world = World::new(WorldParams::new(opts.seed, TownFamily::Grid, 0.7));
+    let env = Environment::sample(opts.seed);
+    world.step(2.0, None);
+    let threads = std::thread::available_parallelism().map_or(2, |n| n.get());
+    let ctrl_cfg = ControllerConfig::default();
+    let mut controller = Controller::new(ctrl_cfg, Bicycle::default())?;
+    let ticks = (0.5 * controller.cfg.rate_hz).round() as usize;
+    let mut files = Vec::new();
+    let mut records = Vec::new();
+    let mut strips = Vec::new();
+    let (mut collisions, mut off_road, mut fallbacks) = (0, 0, 0);
+    let start = world.ego_pose();
+    let mut prev = world.snapshot();
+    let history = 4;
+    let total = history + (opts.seconds / 0.5).ceil() as usize;
+    let mut last_frames = Vec::new();
+    let mut times = Vec::new();
+    for k in 0..total {
+        let frames = world.render(&rig, Some(&prev), &env, threads);
+        let pose = world.ego_pose();
+        let es = world.ego_state();
+        let route_pts = to_ego(&pose, &world.route_ahead(1.0, 80.0));
+        let route = Route {
+            centre: if route_pts.len() >= 2 {
+                route_pts.clone()
+            } else {
+                vec![[0.0, 0.0], [50.0, 0.0]]
+            },
+            lane_width: 3.5,
+            lanes_left: 0,
+            lanes_right: 0,
+            speed: 8.0,
+        };
+        let ego = State {
+            x: 0.0,
+            y: 0.0,
+            heading: 0.0,
+            curvature: es.curvature,
+            speed: es.speed,
+            accel: es.accel,
+        };
+        let out = engine.step(&Frame {
+            images: std::array::from_fn(|c| frames[c].rgb.as_slice()),
+            width: w,
+            height: h,
+            stamp: world.time,
+            ego_pose: pose,
+            ego_state: ego,
+            route: &route,
+            flow: None,
+        })?;
+        times.push(out.wall_ms);
+        prev = world.snapshot();
+        if k < history {
+            // Fill the temporal history while the expert drives.
+            world.step(0.5, None);
+            last_frames = frames;
+            continue;
+        }
+        if out.fallback.is_some() {
+            fallbacks += 1;
+        }
+        let gt = picture::labels_image(&world.labels(&grid).bits, &grid, 0);
+        let s = strip(&out, &gt, &grid, &route_pts);
+        save(
+            &s,
+            &opts.out.join(format!("plan_{:02}.png", k - history)),
+            &mut files,
+        )?;
+        strips.push(s);
+        records.push(PlanRecord {
+            time: world.time,
+            fallback: out.fallback.clone(),
+            chosen: out.explanation,
+            runners_up: out.top_k.iter().map(|c| c.costs).collect(),
+            plan_end: [out.plan.states[9].x, out.plan.states[9].y],
+            frame_ms: out.wall_ms,
+        });
+        // Track the plan for 0.5 s at the controller rate.
+        let reference = Reference::from_plan(&ego, &out.plan);
+        controller.reset();
+        for i in 0..ticks {
+            let p = world.ego_pose();
+            let rel = pose.inverse().compose(&p);
+            let v = Vehicle {
+                x: rel.x,
+                y: rel.y,
+                heading: rel.yaw,
+                speed: world.ego_state().speed,
+                steer: 0.0,
+            };
+            let cmd = controller.command(&v, &reference, i as f32 * controller.dt());
+            let curvature = cmd.steer.tan() / controller.vehicle.wheelbase;
+            world.step(
+                controller.dt(),
+                Some(EgoControl {
+                    accel: cmd.accel,
+                    curvature,
+                }),
+            );
+            if world.ego_collision().is_some() {
+                collisions += 1;
+            }
+            if world.ego_off_road() {
+                off_road += 1;
+            }
+        }
+        last_frames = frames;
+    }
+    let end = world.ego_pose();
+    // Camera mosaic of the last frame with the current labels and the route.
+    let lm = world.labels(&crate::sim::labels::DEFAULT_GRID);
+    let route_now = to_ego(&end, &world.route_ahead(1.0, 40.0));
+    let m = mosaic::mosaic(
+        &last_frames,
+        &lm,
+        &crate::sim::labels::DEFAULT_GRID,
+        &route_now,
+    );
+    save(&m, &opts.out.join("cameras.png"), &mut files)?;
+    // Animated GIF of the strips.
+    let gif_path = opts.out.join("plans.gif");
+    {
+        let f = std::fs::File::create(&gif_path).map_err(|e| Error::Io {
+            path: gif_path.clone(),
+            source: e,
+        })?;
+        let mut enc = image::codecs::gif::GifEncoder::new_with_speed(f, 10);
+        enc.set_repeat(image::codecs::gif::Repeat::Infinite)
+            .map_err(|e| Error::File {
+                path: gif_path.clone(),
+                reason: e.to_string(),
+            })?;
+        for s in &strips {
+            let rgba = image::DynamicImage::ImageRgb8(s.clone()).to_rgba8();
+            let frame =
+                image::Frame::from_parts(rgba, 0, 0, image::Delay::from_numer_denom_ms(500, 1));
+            enc.encode_frame(frame).map_err(|e| Error::File {
+                path: gif_path.clone(),
+                reason: e.to_string(),
+            })?;
+        }
+    }
+    files.push(gif_path.display().to_string());
+    let summary = DemoSummary {
+        variant,
+        weights_trained: trained,
+        plans: records.len(),
+        fallbacks,
+        collisions,
+        off_road_ticks: off_road,
+        distance_m: ((end.x - start.x).powi(2) + (end.y - start.y).powi(2)).sqrt(),
+        median_frame_ms: crate::util::median(&times),
+        files,
+        records,
+    };
+    let js =
+        serde_json::to_string_pretty(&summary).map_err(|e| Error::param("json", e.to_string()))?;
+    let p = opts.out.join("costs.json");
+    std::fs::write(&p, js).map_err(|e| Error::Io { path: p, source: e })?;
+    Ok(summary)
+}
+
+/// One paragraph a person can read: what the car saw and why it chose its plans.
+pub fn describe(s: &DemoSummary) -> String {
+    let mut why = [0f32; 5];
+    for r in &s.records {
+        let c = &r.chosen;
+        why[0] += c.vehicle + c.pedestrian;
+        why[1] += c.non_drivable;
+        why[2] += c.route;
+        why[3] += c.lane_change;
+        why[4] += c.comfort_lon + c.comfort_lat + c.comfort_jerk + c.comfort_curvature;
+    }
+    let names = [
+        "obstacles",
+        "off-road",
+        "route distance",
+        "lane changes",
+        "comfort",
+    ];
+    let top = (0..5)
+        .max_by(|&a, &b| why[a].total_cmp(&why[b]))
+        .unwrap_or(0);
+    format!(
+        "{} ({}) drove {:.1} m in {} plans ({} safe-stop fallbacks), {} collision ticks, {} off-road ticks; \
+         median frame {:.0} ms. The largest share of the chosen plans' cost was {}: the planner \
+         traded it against the other terms (per-plan breakdown in costs.json).",
+        s.variant,
+        s.weights_trained,
+        s.distance_m,
+        s.plans,
+        s.fallbacks,
+        s.collisions,
+        s.off_road_ticks,
+        s.median_frame_ms,
+        names[top]
+    )
+}
