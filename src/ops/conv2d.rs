@@ -164,6 +164,8 @@ impl Conv2d {
             }
         };
         if software {
+            // 16 invocations per workgroup measured best on llvmpipe (8: 46 %, 16: 52 %, 32:
+            // 48 % of the FMA peak for the 3x3 160 -> 64 conv, examples/tile_sweep.rs).
             let tp = if ow > 8 {
                 16
             } else if ow > 4 {
@@ -171,7 +173,7 @@ impl Conv2d {
             } else {
                 4
             };
-            Tile { tp, tc4, wg: 8 }
+            Tile { tp, tc4, wg: 16 }
         } else {
             Tile {
                 tp: 4,

@@ -104,7 +104,7 @@ pub fn add(
             let tiles = m.div_ceil(tm);
             p.tiles_w = tiles as u32;
             p.cblocks = (c4 / tc4) as u32;
-            let wg = 8;
+            let wg = 16;
             NodeDesc::new(
                 name,
                 Kernel::GemmReg,
