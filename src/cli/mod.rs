@@ -45,6 +45,18 @@ enum Cmd {
         #[command(subcommand)]
         what: dataset::SimCmd,
     },
+    /// Open-loop evaluation on a data set split: IoU per class, L2, collisions, latency.
+    Eval {
+        #[arg(long)]
+        data: std::path::PathBuf,
+        /// Comma-separated weights files.
+        #[arg(long)]
+        weights: String,
+        #[arg(long, default_value_t = usize::MAX)]
+        samples: usize,
+        #[arg(long)]
+        json: bool,
+    },
     /// Print the weight schema as markdown (weights/README.md).
     WeightsDoc,
     /// Run one sample's five-frame window: the eleven maps as PNG plus JSON.
@@ -163,6 +175,36 @@ pub fn main() -> Result<()> {
                     Some(e) => println!("embedded weights: {} (hash {})", e["variant"], e["hash"]),
                     None => println!("embedded weights: none (not trained yet)"),
                 }
+            }
+        }
+        Cmd::Eval {
+            data,
+            weights,
+            samples,
+            json,
+        } => {
+            let g = gpu(&cli.adapter)?;
+            let ds = crate::data::Dataset::open(&data)?;
+            let mut reports = Vec::new();
+            for p in weights.split(',') {
+                let w = crate::model::weights::Weights::load(std::path::Path::new(p.trim()))?;
+                reports.push(crate::eval::open_loop::evaluate(
+                    &g,
+                    &w,
+                    &ds,
+                    samples,
+                    p.trim(),
+                )?);
+            }
+            if json {
+                println!(
+                    "{}",
+                    serde_json::to_string_pretty(
+                        &serde_json::json!({ "adapter": g.info.name, "reports": reports })
+                    )?
+                );
+            } else {
+                print!("{}", crate::eval::open_loop::table(&reports, &g.info.name));
             }
         }
         Cmd::WeightsDoc => print!("{}", crate::model::arch::schema_markdown()),

@@ -1,4 +1,6 @@
 //! Evaluation helpers: pictures of predicted maps, metrics.
 
 pub mod demo;
+pub mod metrics;
+pub mod open_loop;
 pub mod picture;

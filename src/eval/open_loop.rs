@@ -1,0 +1,235 @@
+//! `ivmp eval`: open-loop evaluation of a network + planner on a data set split: BEV IoU per
+//! class at t0 and per future step, L2 to the expert at 1..5 s (at-step and mean-up-to),
+//! collision rate of the plan against ground-truth future occupancy (ego box rotated by heading;
+//! steps where the expert itself collides excluded), off-drivable rate, per-frame latency.
+
+use serde::Serialize;
+
+use crate::data::Dataset;
+use crate::error::Result;
+use crate::eval::metrics::{self, IouAcc};
+use crate::gpu::Gpu;
+use crate::model::arch::{PLAN_STEPS, STATE};
+use crate::model::config::{CAMERAS, CLASS_NAMES, CLASSES, FUTURE_MAPS, PAST_FRAMES};
+use crate::model::net::{FrameInput, Mode, Net};
+use crate::model::weights::Weights;
+use crate::plan::route::Route;
+use crate::plan::{PlannerConfig, State};
+
+/// Ego box used for collision / off-road checks (the world's ego: 4.6 x 1.9 m).
+pub const EGO_LENGTH: f32 = 4.6;
+pub const EGO_WIDTH: f32 = 1.9;
+
+#[derive(Clone, Debug, Serialize)]
+pub struct EvalReport {
+    pub variant: String,
+    pub weights: String,
+    pub samples: usize,
+    /// Per class (drivable, lane_divider, vehicle, pedestrian) and mean, at t0.
+    pub iou_t0: Vec<(String, f64)>,
+    /// [step][class] IoU, steps t0 .. t0 + 5 s.
+    pub iou_per_step: Vec<Vec<f64>>,
+    pub iou_all_steps: Vec<(String, f64)>,
+    /// L2 (m) at 1..5 s, "at the step" convention.
+    pub l2_at: [f64; 5],
+    /// L2 (m) at 1..5 s, "mean up to the step" convention.
+    pub l2_upto: [f64; 5],
+    /// Share of (sample, step) pairs where the plan's box overlaps a GT vehicle/pedestrian.
+    pub collision_rate: f64,
+    pub off_drivable_rate: f64,
+    pub fallback_rate: f64,
+    pub median_ms_full: f64,
+}
+
+fn mean(v: &[f64]) -> f64 {
+    let f: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
+    if f.is_empty() {
+        f64::NAN
+    } else {
+        f.iter().sum::<f64>() / f.len() as f64
+    }
+}
+
+pub fn evaluate(
+    gpu: &Gpu,
+    w: &Weights,
+    ds: &Dataset,
+    max_samples: usize,
+    name: &str,
+) -> Result<EvalReport> {
+    let cfg = w.config.clone();
+    let (iw, ih) = (ds.meta.image_width as usize, ds.meta.image_height as usize);
+    let mut pc = PlannerConfig::default();
+    pc.cost.grid = cfg.output;
+    let mut net = Net::build_with_planner(gpu, w, &ds.rig, Mode::Full, iw, ih, false, Some(&pc))?;
+    let grid = cfg.output;
+    let cells = grid.rows * grid.cols;
+    let mut iou = IouAcc::new();
+    let (mut l2a, mut l2u) = ([0f64; 5], [0f64; 5]);
+    let (mut n, mut coll, mut coll_n, mut off, mut fallbacks) =
+        (0usize, 0usize, 0usize, 0usize, 0usize);
+    let mut times = Vec::new();
+    'outer: for si in 0..ds.num_sequences() {
+        let seq = ds.sequence(si)?;
+        for j in 0..seq.num_samples() {
+            if n >= max_samples {
+                break 'outer;
+            }
+            let s = seq.sample(j)?;
+            let t0 = seq.meta.samples[j];
+            let flows: Vec<Vec<f32>> = if w.variant.has_flow() {
+                (t0 + 1 - PAST_FRAMES..=t0)
+                    .map(|f| {
+                        let mut v = Vec::with_capacity(CAMERAS * iw * ih * 2);
+                        for c in 0..CAMERAS {
+                            let (fl, ok) = seq.flow(f, c)?;
+                            for (p, o) in fl.iter().zip(&ok) {
+                                v.extend_from_slice(if *o { p } else { &[0.0, 0.0] });
+                            }
+                        }
+                        Ok(v)
+                    })
+                    .collect::<Result<_>>()?
+            } else {
+                Vec::new()
+            };
+            let frames: Vec<FrameInput> = (0..PAST_FRAMES)
+                .map(|k| FrameInput {
+                    images: std::array::from_fn(|c| s.images[k][c].as_slice()),
+                    width: iw,
+                    height: ih,
+                    pose: s.past_poses[k],
+                    flow: flows.get(k).map(|f| f.as_slice()),
+                })
+                .collect();
+            let ego = State {
+                x: 0.0,
+                y: 0.0,
+                heading: 0.0,
+                curvature: s.ego.curvature,
+                speed: s.ego.speed,
+                accel: s.ego.accel,
+            };
+            let route = Route {
+                centre: s.route.clone(),
+                lane_width: 3.5,
+                lanes_left: 0,
+                lanes_right: 0,
+                speed: 8.0,
+            };
+            let t = std::time::Instant::now();
+            let plan = net.run_and_plan(&frames, &ego, &route)?;
+            times.push(t.elapsed().as_secs_f64() * 1e3);
+            fallbacks += plan.fallback.is_some() as usize;
+            iou.add(net.maps()?, &s.labels.bits, cells);
+            // IL: its own regressed trajectory is what it drives.
+            let traj: Vec<[f32; 3]> = match net.il_trajectory()? {
+                Some(t) => (0..PLAN_STEPS)
+                    .map(|k| [t[k * STATE], t[k * STATE + 1], t[k * STATE + 2]])
+                    .collect(),
+                None => plan
+                    .chosen
+                    .trajectory
+                    .states
+                    .iter()
+                    .map(|s| [s.x, s.y, s.heading])
+                    .collect(),
+            };
+            let xy: Vec<[f32; 2]> = traj.iter().map(|s| [s[0], s[1]]).collect();
+            let exp: Vec<[f32; 2]> = s.future.iter().map(|f| [f[0], f[1]]).collect();
+            let (a, u) = metrics::l2_at_seconds(&metrics::l2_per_step(&xy, &exp));
+            for i in 0..5 {
+                l2a[i] += a[i] as f64;
+                l2u[i] += u[i] as f64;
+            }
+            let expert3: Vec<[f32; 3]> = s.future.iter().map(|f| [f[0], f[1], f[2]]).collect();
+            for class in [2usize, 3] {
+                let ph = metrics::hits(&grid, &s.labels.bits, &traj, class, EGO_LENGTH, EGO_WIDTH);
+                let eh = metrics::hits(
+                    &grid,
+                    &s.labels.bits,
+                    &expert3,
+                    class,
+                    EGO_LENGTH,
+                    EGO_WIDTH,
+                );
+                for (p, e) in ph.iter().zip(&eh) {
+                    if !e {
+                        coll_n += 1;
+                        coll += *p as usize;
+                    }
+                }
+            }
+            off += metrics::off_drivable(&grid, &s.labels.bits, &traj, EGO_LENGTH, EGO_WIDTH)
+                .iter()
+                .filter(|&&b| b)
+                .count();
+            n += 1;
+        }
+    }
+    let nf = n.max(1) as f64;
+    let mut iou_t0: Vec<(String, f64)> = (0..CLASSES)
+        .map(|c| (CLASS_NAMES[c].to_string(), iou.iou(0, c)))
+        .collect();
+    let m0 = mean(&iou_t0.iter().map(|x| x.1).collect::<Vec<_>>());
+    iou_t0.push(("mean".into(), m0));
+    let mut iou_all: Vec<(String, f64)> = (0..CLASSES)
+        .map(|c| (CLASS_NAMES[c].to_string(), iou.iou_all(c)))
+        .collect();
+    let ma = mean(&iou_all.iter().map(|x| x.1).collect::<Vec<_>>());
+    iou_all.push(("mean".into(), ma));
+    Ok(EvalReport {
+        variant: w.variant.name().into(),
+        weights: name.into(),
+        samples: n,
+        iou_t0,
+        iou_per_step: (0..FUTURE_MAPS)
+            .map(|t| (0..CLASSES).map(|c| iou.iou(t, c)).collect())
+            .collect(),
+        iou_all_steps: iou_all,
+        l2_at: l2a.map(|v| v / nf),
+        l2_upto: l2u.map(|v| v / nf),
+        collision_rate: coll as f64 / coll_n.max(1) as f64,
+        off_drivable_rate: off as f64 / (nf * PLAN_STEPS as f64),
+        fallback_rate: fallbacks as f64 / nf,
+        median_ms_full: crate::util::median(&times),
+    })
+}
+
+pub fn table(rs: &[EvalReport], adapter: &str) -> String {
+    let mut s = format!("adapter: {adapter}\n\nIoU at t0 (all 11 steps in brackets)\n");
+    s += &format!("{:<11} {:>7} ", "variant", "samples");
+    for c in CLASS_NAMES.iter().chain(std::iter::once(&"mean")) {
+        s += &format!("{:>16} ", c);
+    }
+    s += "\n";
+    for r in rs {
+        s += &format!("{:<11} {:>7} ", r.variant, r.samples);
+        for (a, b) in r.iou_t0.iter().zip(&r.iou_all_steps) {
+            s += &format!("{:>7.3} ({:>6.3}) ", a.1, b.1);
+        }
+        s += "\n";
+    }
+    s += "\nL2 to the expert (m): at the step | mean up to the step, 1..5 s\n";
+    for r in rs {
+        s += &format!(
+            "{:<11} {} | {}   collisions {:.3}, off-drivable {:.3}, fallbacks {:.3}, {:.0} ms/sample (full)\n",
+            r.variant,
+            r.l2_at
+                .iter()
+                .map(|v| format!("{v:5.2}"))
+                .collect::<Vec<_>>()
+                .join(" "),
+            r.l2_upto
+                .iter()
+                .map(|v| format!("{v:5.2}"))
+                .collect::<Vec<_>>()
+                .join(" "),
+            r.collision_rate,
+            r.off_drivable_rate,
+            r.fallback_rate,
+            r.median_ms_full
+        );
+    }
+    s
+}
