@@ -14,7 +14,7 @@ use crate::gpu::graph::NodeTiming;
 use crate::gpu::{Gpu, GpuOptions};
 use crate::model::arch::{PLAN_STEPS, STATE, Variant};
 use crate::model::config::CAMERAS;
-use crate::model::net::{FrameInput, Mode, Net};
+use crate::model::net::{FlowSource, FrameInput, Mode, Net};
 use crate::model::weights::Weights;
 use crate::ops::warp::Se2;
 use crate::plan::route::Route;
@@ -49,7 +49,8 @@ pub struct Frame<'a> {
     pub ego_state: State,
     /// Lane centre to follow, in the ego frame.
     pub route: &'a Route,
-    /// Teacher only: optical flow t-1 -> t per camera `[6, H, W, 2]` at network resolution.
+    /// Unused (the engine's teacher estimates its flow on the GPU); kept for stacks that
+    /// bring their own flow to `Net` directly.
     pub flow: Option<&'a [f32]>,
 }
 
@@ -98,7 +99,13 @@ impl Engine {
         };
         let mut planner = opts.planner;
         planner.cost.grid = weights.config.output;
-        let net = Net::build_with_planner(
+        // The teacher computes its optical flow on the GPU from consecutive frames.
+        let flow = if weights.variant.has_flow() {
+            FlowSource::Estimator(crate::ops::flow::FlowEstimator::default())
+        } else {
+            FlowSource::Host
+        };
+        let net = Net::build_full(
             &gpu,
             &weights,
             &opts.rig,
@@ -107,6 +114,7 @@ impl Engine {
             opts.image_height,
             opts.profile,
             Some(&planner),
+            flow,
         )?;
         Ok(Engine {
             gpu,

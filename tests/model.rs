@@ -264,3 +264,78 @@ fn weights_readme_is_current() {
         "weights/README.md is stale: cargo run --release -- weights-doc > weights/README.md"
     );
 }
+
+#[test]
+fn teacher_with_the_wgsl_flow_estimator_matches_host_flow_from_its_cpu_reference() {
+    use ivmp::model::net::FlowSource;
+    use ivmp::ops::HostTensor;
+    use ivmp::ops::flow::FlowEstimator;
+    use ivmp::ops::preprocess::{self, Crop, PreprocessParams};
+    let cfg = ModelConfig::small();
+    let rig = Rig::nuscenes_like(cfg.image_w as u32, cfg.image_h as u32);
+    let w = Weights::random(&cfg, Variant::Teacher, 8);
+    let seq = sequence(&cfg, 3, 4);
+    let (iw, ih) = (cfg.image_w, cfg.image_h);
+    let est = FlowEstimator::default();
+    let mut gpu_flow = Net::build_full(
+        gpu(),
+        &w,
+        &rig,
+        Mode::Streaming,
+        iw,
+        ih,
+        false,
+        None,
+        FlowSource::Estimator(est),
+    )
+    .unwrap();
+    let mut host_flow = Net::build(gpu(), &w, &rig, Mode::Streaming, iw, ih, false).unwrap();
+    let probe = ivmp::ops::View {
+        t: ivmp::gpu::TensorId(0),
+        n: 1,
+        h: ih,
+        w: iw,
+        c_total: 3,
+        c_off: 0,
+        c: 3,
+    };
+    let pre = |i: usize| -> HostTensor {
+        let mut data = Vec::new();
+        for c in 0..CAMERAS {
+            let p = PreprocessParams::new(
+                iw,
+                ih,
+                0,
+                0,
+                Crop {
+                    x: 0.0,
+                    y: 0.0,
+                    w: iw as f32,
+                    h: ih as f32,
+                },
+                probe,
+            );
+            data.extend(preprocess::cpu(&seq.images[i][c], &p).data);
+        }
+        HostTensor::from_vec(CAMERAS, ih, iw, 3, data)
+    };
+    let mut prev = HostTensor::zeros(CAMERAS, ih, iw, 3);
+    for t in 0..3 {
+        let cur = pre(t);
+        let flow = est.cpu(&prev, &cur).unwrap();
+        let mut f = frame(&seq, &cfg, t, true);
+        f.flow = Some(&flow.data);
+        host_flow.run(&[f], [0.0; 6]).unwrap();
+        gpu_flow
+            .run(&[frame(&seq, &cfg, t, false)], [0.0; 6])
+            .unwrap();
+        assert_close(
+            &format!("frame {t}"),
+            gpu_flow.logits().unwrap(),
+            host_flow.logits().unwrap(),
+            2e-3,
+            2e-3,
+        );
+        prev = cur;
+    }
+}

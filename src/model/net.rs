@@ -6,7 +6,7 @@
 use crate::error::{Error, Result};
 use crate::geometry::frustum::PillarIndex;
 use crate::geometry::rig::Rig;
-use crate::gpu::{BuildOptions, DType, Gpu, Graph, GraphBuilder, NodeId, TensorId};
+use crate::gpu::{BuildOptions, DType, Gpu, Graph, GraphBuilder, NodeDesc, NodeId, TensorId};
 use crate::model::arch::{Arch, PLAN_STEPS, S_CHANNELS, STATE, Variant};
 use crate::model::config::{CAMERAS, CLASSES, FUTURE_MAPS, PAST_FRAMES};
 use crate::model::temporal::Temporal;
@@ -28,6 +28,17 @@ pub enum Mode {
     Streaming,
     /// All five frames recomputed per call.
     Full,
+}
+
+/// Where the teacher's optical flow comes from.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum FlowSource {
+    /// `FrameInput::flow` from the host (ground truth in the synthetic world, or any estimator).
+    Host,
+    /// The WGSL coarse-to-fine Lucas-Kanade estimator between the previous and the current
+    /// frame's preprocessed images (streaming only; the first frame after a reset compares
+    /// against the previous sequence's last images, or zeros).
+    Estimator(crate::ops::flow::FlowEstimator),
 }
 
 /// One frame of camera input: six RGB8 images of `width x height` (camera order of the rig).
@@ -398,6 +409,32 @@ impl Net {
         profile: bool,
         planner: Option<&PlannerConfig>,
     ) -> Result<Net> {
+        Self::build_full(
+            gpu,
+            weights,
+            rig,
+            mode,
+            src_w,
+            src_h,
+            profile,
+            planner,
+            FlowSource::Host,
+        )
+    }
+
+    /// Everything configurable: also where the teacher's optical flow comes from.
+    #[allow(clippy::too_many_arguments)]
+    pub fn build_full(
+        gpu: &Gpu,
+        weights: &Weights,
+        rig: &Rig,
+        mode: Mode,
+        src_w: usize,
+        src_h: usize,
+        profile: bool,
+        planner: Option<&PlannerConfig>,
+        flow_source: FlowSource,
+    ) -> Result<Net> {
         let (g, make) = Self::assemble(
             GraphBuilder::for_gpu(gpu),
             weights,
@@ -406,6 +443,7 @@ impl Net {
             src_w,
             src_h,
             planner,
+            flow_source,
         )?;
         let graph = g.build(gpu, BuildOptions { profile })?;
         Ok(make(graph))
@@ -422,6 +460,7 @@ impl Net {
             cfg.image_w,
             cfg.image_h,
             None,
+            FlowSource::Host,
         )?;
         Ok(g.flops)
     }
@@ -435,6 +474,7 @@ impl Net {
         src_w: usize,
         src_h: usize,
         planner: Option<&PlannerConfig>,
+        flow_source: FlowSource,
     ) -> Result<(GraphBuilder, Box<dyn FnOnce(Graph) -> Net>)> {
         let arch = weights.arch();
         let cfg = arch.cfg.clone();
@@ -466,14 +506,52 @@ impl Net {
         let cs = arch.feat_channels(variant);
         let feat = b.tensor("feat", [n, fh, fw, cs])?;
         b.backbone(&arch, x, feat)?;
-        let flow = if variant.has_flow() {
-            let f =
-                b.g.input("flow", &[n, cfg.image_h, cfg.image_w, 2], DType::F32)?;
-            let fv = View::of(&b.g, f)?;
-            b.flow_branch(&arch, fv, feat)?;
-            Some(f)
-        } else {
-            None
+        let flow = match (variant.has_flow(), flow_source) {
+            (false, _) => None,
+            (true, FlowSource::Host) => {
+                let f =
+                    b.g.input("flow", &[n, cfg.image_h, cfg.image_w, 2], DType::F32)?;
+                let fv = View::of(&b.g, f)?;
+                b.flow_branch(&arch, fv, feat)?;
+                Some(f)
+            }
+            (true, FlowSource::Estimator(est)) => {
+                if mode != Mode::Streaming {
+                    return Err(Error::param(
+                        "flow source",
+                        "the WGSL flow estimator needs the previous frame: streaming mode only",
+                    ));
+                }
+                // The previous frame's preprocessed images stay on the GPU; the estimator
+                // compares them with this frame's, then this frame's are kept for the next.
+                let len = n * cfg.image_h * cfg.image_w * 3;
+                let prev =
+                    b.g.persistent("x.prev", &[n, cfg.image_h, cfg.image_w, 3], None)?;
+                let pv = View::of(&b.g, prev)?;
+                let f = b.tensor("flow", [n, cfg.image_h, cfg.image_w, 2])?;
+                est.add(&mut b.g, "flow.est", pv, x, f)?;
+                if len % 4 != 0 {
+                    return Err(Error::param(
+                        "flow source",
+                        "image tensor not a multiple of 4 floats",
+                    ));
+                }
+                let p = crate::ops::roofline::RooflineParams {
+                    n: (len / 4) as u32,
+                    iters: 0,
+                    seed: 0.0,
+                    pad0: 0,
+                };
+                b.g.node(NodeDesc::new(
+                    "x.keep",
+                    crate::gpu::Kernel::Copy,
+                    &p,
+                    vec![x.t, prev],
+                    crate::gpu::flat_dispatch(len / 4, 64),
+                ))?;
+                b.flow_branch(&arch, f, feat)?;
+                None
+            }
         };
         softmax::add(
             &mut b.g,
