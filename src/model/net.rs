@@ -465,7 +465,7 @@ impl Net {
         Ok(g.flops)
     }
 
-    #[allow(clippy::type_complexity)]
+    #[allow(clippy::type_complexity, clippy::too_many_arguments)]
     fn assemble(
         g0: GraphBuilder,
         weights: &Weights,
@@ -530,7 +530,7 @@ impl Net {
                 let pv = View::of(&b.g, prev)?;
                 let f = b.tensor("flow", [n, cfg.image_h, cfg.image_w, 2])?;
                 est.add(&mut b.g, "flow.est", pv, x, f)?;
-                if len % 4 != 0 {
+                if !len.is_multiple_of(4) {
                     return Err(Error::param(
                         "flow source",
                         "image tensor not a multiple of 4 floats",
