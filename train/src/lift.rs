@@ -1,0 +1,149 @@
+//! Lift-splat and the SE(2) warps as fixed sparse gathers (differentiable in the features):
+//! depth `[30, D, fh, fw]` x context `[30, C, fh, fw]` -> per-frame pillars `[5 * P, C]`
+//! (pillar sum of pi_d * f, the runtime's `PillarIndex`) -> warped into the current ego frame
+//! by bilinear 4-tap gathers with precomputed weights (`ops::warp::cpu`, zero outside) ->
+//! F_b `[1, 5C, X', Y']` (block k = frame k, oldest first).
+
+use std::sync::Arc;
+
+use anyhow::Result;
+use burn::tensor::{Device, IndexingUpdateOp, Int, Tensor, TensorData};
+use ivmp::geometry::frustum::PillarIndex;
+use ivmp::geometry::rig::Rig;
+use ivmp::model::config::{CAMERAS, ModelConfig, PAST_FRAMES};
+use ivmp::ops::warp::{self, BevGrid, Se2};
+
+/// The rig-dependent part (the pillar index as flat gather/scatter indices for five frames).
+pub struct LiftIndex {
+    /// Per point: index into the flattened depth `[30 * fh * fw * D]`.
+    depth_idx: Tensor<1, Int>,
+    /// Per point: pixel row of the flattened context `[30 * fh * fw, C]`.
+    pix_idx: Tensor<1, Int>,
+    /// Per point: destination pillar row in `[5 * P, C]`.
+    pillar_idx: Tensor<1, Int>,
+    pub points: usize,
+    grid: BevGrid,
+    bins: usize,
+    channels: usize,
+}
+
+fn ints(v: Vec<i64>, dev: &Device) -> Tensor<1, Int> {
+    let n = v.len();
+    Tensor::from_data(TensorData::new(v, [n]), dev)
+}
+
+impl LiftIndex {
+    pub fn new(rig: &Rig, cfg: &ModelConfig, dev: &Device) -> Result<LiftIndex> {
+        let lift = cfg.lift();
+        let index: Arc<PillarIndex> = PillarIndex::cached(rig, &lift)?;
+        let per_frame = CAMERAS * lift.feat_h() * lift.feat_w();
+        let d = cfg.depth_bins;
+        let mut depth_idx = Vec::new();
+        let mut pix_idx = Vec::new();
+        let mut pillar_idx = Vec::new();
+        for k in 0..PAST_FRAMES {
+            for p in 0..index.pillars {
+                let (e0, e1) = (index.offsets[p] as usize, index.offsets[p + 1] as usize);
+                for &e in &index.entries[e0..e1] {
+                    // Same packing as `ivmp::geometry::frustum` (pixel << 8 | bin).
+                    let (pix, bin) = ((e >> 8) as usize, (e & 0xff) as usize);
+                    let g = k * per_frame + pix;
+                    depth_idx.push((g * d + bin) as i64);
+                    pix_idx.push(g as i64);
+                    pillar_idx.push((k * index.pillars + p) as i64);
+                }
+            }
+        }
+        Ok(LiftIndex {
+            points: depth_idx.len(),
+            depth_idx: ints(depth_idx, dev),
+            pix_idx: ints(pix_idx, dev),
+            pillar_idx: ints(pillar_idx, dev),
+            grid: lift.grid,
+            bins: d,
+            channels: cfg.channels,
+        })
+    }
+
+    /// Adds the warps of one window (world poses, oldest first).
+    pub fn plan(self: &Arc<Self>, poses: &[Se2], dev: &Device) -> LiftPlan {
+        let g = self.grid;
+        let p = g.rows * g.cols;
+        let cur = poses[PAST_FRAMES - 1];
+        let mut idx = vec![0i64; PAST_FRAMES * p * 4];
+        let mut wts = vec![0f32; PAST_FRAMES * p * 4];
+        for (k, pose) in poses.iter().enumerate() {
+            let m = warp::warp_matrix(&g, &pose.inverse().compose(&cur));
+            for oy in 0..g.rows {
+                for ox in 0..g.cols {
+                    // The arithmetic of `ops::warp::cpu`, tap by tap.
+                    let (cx, cy) = (ox as f32 + 0.5, oy as f32 + 0.5);
+                    let sx = m[0] * cx + m[1] * cy + m[2] - 0.5;
+                    let sy = m[3] * cx + m[4] * cy + m[5] - 0.5;
+                    let (fx, fy) = (sx.floor(), sy.floor());
+                    let (tx, ty) = (sx - fx, sy - fy);
+                    let (x0, y0) = (fx as i64, fy as i64);
+                    let o = (k * p + oy * g.cols + ox) * 4;
+                    let mut t = 0;
+                    for (yy, wy) in [(y0, 1.0 - ty), (y0 + 1, ty)] {
+                        for (xx, wx) in [(x0, 1.0 - tx), (x0 + 1, tx)] {
+                            let inside = yy >= 0
+                                && (yy as usize) < g.rows
+                                && xx >= 0
+                                && (xx as usize) < g.cols;
+                            if inside && wx * wy != 0.0 {
+                                idx[o + t] = (k * p) as i64 + yy * g.cols as i64 + xx;
+                                wts[o + t] = wx * wy;
+                            }
+                            t += 1;
+                        }
+                    }
+                }
+            }
+        }
+        let n = wts.len();
+        LiftPlan {
+            index: self.clone(),
+            warp_idx: ints(idx, dev),
+            warp_w: Tensor::from_data(TensorData::new(wts, [n, 1]), dev),
+        }
+    }
+}
+
+/// One window's lift + warps.
+pub struct LiftPlan {
+    index: Arc<LiftIndex>,
+    warp_idx: Tensor<1, Int>,
+    /// `[5 * P * 4, 1]` bilinear weights (0 for taps outside the grid).
+    warp_w: Tensor<2>,
+}
+
+impl LiftPlan {
+    /// depth `[30, D, fh, fw]`, ctx `[30, C, fh, fw]` -> F_b `[1, 5C, X', Y']`.
+    pub fn apply(&self, depth: Tensor<4>, ctx: Tensor<4>) -> Tensor<4> {
+        let ix = &self.index;
+        let [n, d, fh, fw] = depth.dims();
+        let c = ix.channels;
+        debug_assert_eq!(d, ix.bins);
+        let dev = depth.device();
+        let depth = depth.permute([0, 2, 3, 1]).reshape([n * fh * fw * d]);
+        let ctx = ctx.permute([0, 2, 3, 1]).reshape([n * fh * fw, c]);
+        let pi = depth.select(0, ix.depth_idx.clone());
+        let f = ctx.select(0, ix.pix_idx.clone());
+        let pts = f * pi.unsqueeze_dim::<2>(1);
+        let g = ix.grid;
+        let p = g.rows * g.cols;
+        let bev = Tensor::<2>::zeros([PAST_FRAMES * p, c], &dev).select_assign(
+            0,
+            ix.pillar_idx.clone(),
+            pts,
+            IndexingUpdateOp::Add,
+        );
+        let taps = bev.select(0, self.warp_idx.clone()) * self.warp_w.clone();
+        taps.reshape([PAST_FRAMES * p, 4, c])
+            .sum_dim(1)
+            .reshape([PAST_FRAMES, g.rows, g.cols, c])
+            .permute([0, 3, 1, 2])
+            .reshape([1, PAST_FRAMES * c, g.rows, g.cols])
+    }
+}

@@ -1,0 +1,534 @@
+//! The IVMP networks (S, T, IL) as burn modules, built by walking `ivmp::model::arch::Arch`
+//! with the runtime schema's tensor names: images `[30, 3, H, W]` (5 frames x 6 cameras,
+//! NCHW) (+ flow `[30, 2, H, W]`) -> F_b `[1, 5C, X', Y']` -> logits S `[11, 8, X, Y]` ->
+//! maps M `[11, 8, X, Y]` (+ IL trajectory `[1, 60]`). Import from / export to
+//! `ivmp::model::weights::Weights` (OIHW convs, BN as weight/bias/running_mean/running_var).
+//! Mirrors `ivmp::model::cpu::forward` layer by layer.
+
+use std::collections::BTreeMap;
+
+use anyhow::{Context, Result, anyhow, bail};
+use burn::module::{Module, Param, RunningState};
+use burn::nn::conv::{Conv2d, Conv2dConfig};
+use burn::nn::{BatchNorm, BatchNormConfig, PaddingConfig2d};
+use burn::tensor::activation::{relu, sigmoid, silu, softmax};
+use burn::tensor::module::{avg_pool2d, interpolate};
+use burn::tensor::ops::{AvgPoolOptions, InterpolateMode, InterpolateOptions};
+use burn::tensor::{Device, Tensor, TensorData};
+use ivmp::model::arch::{Arch, MbBlock, PLAN_STEPS, S_CHANNELS, STATE};
+use ivmp::model::config::{CLASSES, FUTURE_MAPS};
+use ivmp::model::weights::Weights;
+
+use crate::lift::LiftPlan;
+
+/// Reads tensor `name` of `w` as a burn tensor of rank `D` with its schema shape.
+fn tensor<const D: usize>(w: &Weights, name: &str, dev: &Device) -> Result<Tensor<D>> {
+    let (shape, data) = w
+        .tensors
+        .get(name)
+        .ok_or_else(|| anyhow!("weights lack tensor {name:?}"))?;
+    if shape.len() != D {
+        bail!(
+            "tensor {name:?} has rank {} where {D} is needed",
+            shape.len()
+        );
+    }
+    Ok(Tensor::from_data(
+        TensorData::new(data.clone(), shape.clone()),
+        dev,
+    ))
+}
+
+fn values<const D: usize>(t: &Tensor<D>) -> Vec<f32> {
+    t.to_data()
+        .convert::<f32>()
+        .as_slice::<f32>()
+        .expect("f32 tensor")
+        .to_vec()
+}
+
+/// Collects (name -> shape, data) when exporting.
+type Sink = BTreeMap<String, (Vec<usize>, Vec<f32>)>;
+
+fn put<const D: usize>(out: &mut Sink, name: &str, t: &Tensor<D>) {
+    out.insert(name.to_string(), (t.dims().to_vec(), values(t)));
+}
+
+/// Geometry of one conv: "same" padding `dil * (k - 1) / 2`, as the runtime's `Conv2d::new`.
+#[derive(Clone, Copy)]
+struct Spec {
+    cin: usize,
+    cout: usize,
+    k: usize,
+    stride: usize,
+    dil: usize,
+    groups: usize,
+}
+
+fn spec(cin: usize, cout: usize, k: usize) -> Spec {
+    Spec {
+        cin,
+        cout,
+        k,
+        stride: 1,
+        dil: 1,
+        groups: 1,
+    }
+}
+
+impl Spec {
+    fn stride(mut self, s: usize) -> Self {
+        self.stride = s;
+        self
+    }
+    fn dil(mut self, d: usize) -> Self {
+        self.dil = d;
+        self
+    }
+    fn groups(mut self, g: usize) -> Self {
+        self.groups = g;
+        self
+    }
+    fn conv(self, w: &Weights, wname: &str, bname: Option<&str>, dev: &Device) -> Result<Conv2d> {
+        let p = self.dil * (self.k - 1) / 2;
+        let mut c = Conv2dConfig::new([self.cin, self.cout], [self.k, self.k])
+            .with_stride([self.stride, self.stride])
+            .with_dilation([self.dil, self.dil])
+            .with_groups(self.groups)
+            .with_padding(PaddingConfig2d::Explicit(p, p, p, p))
+            .with_bias(bname.is_some())
+            .init(dev);
+        c.weight = Param::from_tensor(tensor::<4>(w, wname, dev)?);
+        if let Some(b) = bname {
+            c.bias = Some(Param::from_tensor(tensor::<1>(w, b, dev)?));
+        }
+        Ok(c)
+    }
+}
+
+/// A conv with its own bias (`{name}.weight`, `{name}.bias`).
+fn conv_b(w: &Weights, name: &str, s: Spec, dev: &Device) -> Result<Conv2d> {
+    s.conv(
+        w,
+        &format!("{name}.weight"),
+        Some(&format!("{name}.bias")),
+        dev,
+    )
+}
+
+fn put_conv_b(out: &mut Sink, name: &str, c: &Conv2d) {
+    put(out, &format!("{name}.weight"), &c.weight.val());
+    if let Some(b) = &c.bias {
+        put(out, &format!("{name}.bias"), &b.val());
+    }
+}
+
+/// conv (no bias) + BatchNorm: `{name}.conv.weight`, `{name}.bn.{weight,bias,running_*}`.
+#[derive(Module, Debug)]
+pub struct ConvBn {
+    pub conv: Conv2d,
+    pub bn: BatchNorm,
+}
+
+impl ConvBn {
+    fn load(w: &Weights, name: &str, s: Spec, dev: &Device) -> Result<ConvBn> {
+        let conv = s.conv(w, &format!("{name}.conv.weight"), None, dev)?;
+        let mut bn = BatchNormConfig::new(s.cout)
+            .with_epsilon(ivmp::model::arch::BN_EPS as f64)
+            .init(dev);
+        // burn calls the affine parameters gamma/beta; the runtime schema uses PyTorch's names.
+        bn.gamma = Param::from_tensor(tensor::<1>(w, &format!("{name}.bn.weight"), dev)?);
+        bn.beta = Param::from_tensor(tensor::<1>(w, &format!("{name}.bn.bias"), dev)?);
+        bn.running_mean =
+            RunningState::new(tensor::<1>(w, &format!("{name}.bn.running_mean"), dev)?);
+        bn.running_var = RunningState::new(tensor::<1>(w, &format!("{name}.bn.running_var"), dev)?);
+        Ok(ConvBn { conv, bn })
+    }
+    fn export(&self, out: &mut Sink, name: &str) {
+        put(out, &format!("{name}.conv.weight"), &self.conv.weight.val());
+        put(out, &format!("{name}.bn.weight"), &self.bn.gamma.val());
+        put(out, &format!("{name}.bn.bias"), &self.bn.beta.val());
+        put(
+            out,
+            &format!("{name}.bn.running_mean"),
+            &self.bn.running_mean.value(),
+        );
+        put(
+            out,
+            &format!("{name}.bn.running_var"),
+            &self.bn.running_var.value(),
+        );
+    }
+    fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        self.bn.forward(self.conv.forward(x))
+    }
+}
+
+/// One MBConv block (expand 1x1, depthwise kxk, SE, project 1x1; residual when the shape
+/// is kept).
+#[derive(Module, Debug)]
+pub struct MbConv {
+    pub expand: Option<ConvBn>,
+    pub dw: ConvBn,
+    pub se_fc1: Conv2d,
+    pub se_fc2: Conv2d,
+    pub project: ConvBn,
+}
+
+impl MbConv {
+    fn load(w: &Weights, p: &str, b: &MbBlock, dev: &Device) -> Result<MbConv> {
+        let m = b.mid();
+        Ok(MbConv {
+            expand: if b.expand != 1 {
+                Some(ConvBn::load(
+                    w,
+                    &format!("{p}.expand"),
+                    spec(b.cin, m, 1),
+                    dev,
+                )?)
+            } else {
+                None
+            },
+            dw: ConvBn::load(
+                w,
+                &format!("{p}.dw"),
+                spec(m, m, b.k).stride(b.stride).groups(m),
+                dev,
+            )?,
+            se_fc1: conv_b(w, &format!("{p}.se.fc1"), spec(m, b.se_hidden, 1), dev)?,
+            se_fc2: conv_b(w, &format!("{p}.se.fc2"), spec(b.se_hidden, m, 1), dev)?,
+            project: ConvBn::load(w, &format!("{p}.project"), spec(m, b.cout, 1), dev)?,
+        })
+    }
+    fn export(&self, out: &mut Sink, p: &str) {
+        if let Some(e) = &self.expand {
+            e.export(out, &format!("{p}.expand"));
+        }
+        self.dw.export(out, &format!("{p}.dw"));
+        put_conv_b(out, &format!("{p}.se.fc1"), &self.se_fc1);
+        put_conv_b(out, &format!("{p}.se.fc2"), &self.se_fc2);
+        self.project.export(out, &format!("{p}.project"));
+    }
+    fn forward(&self, x: Tensor<4>, residual: bool) -> Tensor<4> {
+        let e = match &self.expand {
+            Some(c) => silu(c.forward(x.clone())),
+            None => x.clone(),
+        };
+        let d = silu(self.dw.forward(e));
+        // SE: spatial mean -> 1x1 -> SiLU -> 1x1 -> sigmoid gate per channel.
+        let s = d.clone().mean_dims(&[2, 3]);
+        let s = sigmoid(self.se_fc2.forward(silu(self.se_fc1.forward(s))));
+        let y = self.project.forward(d * s);
+        if residual { y + x } else { y }
+    }
+}
+
+/// The IL head's linear layers, PyTorch layout `[out, in]`.
+#[derive(Module, Debug)]
+pub struct Linear {
+    pub weight: Param<Tensor<2>>,
+    pub bias: Param<Tensor<1>>,
+}
+
+impl Linear {
+    fn load(w: &Weights, name: &str, dev: &Device) -> Result<Linear> {
+        Ok(Linear {
+            weight: Param::from_tensor(tensor::<2>(w, &format!("{name}.weight"), dev)?),
+            bias: Param::from_tensor(tensor::<1>(w, &format!("{name}.bias"), dev)?),
+        })
+    }
+    fn export(&self, out: &mut Sink, name: &str) {
+        put(out, &format!("{name}.weight"), &self.weight.val());
+        put(out, &format!("{name}.bias"), &self.bias.val());
+    }
+    /// `[n, in]` -> `[n, out]`.
+    fn forward(&self, x: Tensor<2>) -> Tensor<2> {
+        x.matmul(self.weight.val().transpose()) + self.bias.val().unsqueeze_dim(0)
+    }
+}
+
+#[derive(Module, Debug)]
+pub struct IlHead {
+    pub conv1: Conv2d,
+    pub conv2: Conv2d,
+    pub conv3: Conv2d,
+    pub fc1: Linear,
+    pub fc2: Linear,
+}
+
+/// The planner's learned cost weights w (`planner.*`).
+#[derive(Module, Debug)]
+pub struct PlannerW {
+    pub w_map: Param<Tensor<1>>,
+    pub w_route: Param<Tensor<1>>,
+    pub w_lane: Param<Tensor<1>>,
+    pub w_comfort: Param<Tensor<1>>,
+}
+
+impl PlannerW {
+    /// The nine weights in feature order: vehicle, pedestrian, non-drivable, route, lane,
+    /// lon, lat, jerk, curvature (`[9]`).
+    pub fn vector(&self) -> Tensor<1> {
+        Tensor::cat(
+            vec![
+                self.w_map.val(),
+                self.w_route.val(),
+                self.w_lane.val(),
+                self.w_comfort.val(),
+            ],
+            0,
+        )
+    }
+}
+
+/// Every trainable tensor of one variant.
+#[derive(Module, Debug)]
+pub struct IvmpNet {
+    pub stem: ConvBn,
+    pub blocks: Vec<MbConv>,
+    pub head: Conv2d,
+    pub flow: Vec<ConvBn>,
+    pub flow_mix: Option<Conv2d>,
+    pub fusion_d1: ConvBn,
+    pub fusion_d2: ConvBn,
+    pub init_conv: ConvBn,
+    pub init_conv1: Conv2d,
+    pub init_conv2: Conv2d,
+    pub u_reduce: Conv2d,
+    pub u_conv1: Conv2d,
+    pub u_conv2: Conv2d,
+    pub il: Option<IlHead>,
+    pub planner: PlannerW,
+}
+
+/// What one forward produces.
+pub struct Output {
+    /// F_b `[1, 5C, X', Y']`.
+    pub fb: Tensor<4>,
+    /// S `[11, 8, X, Y]`.
+    pub logits: Tensor<4>,
+    /// IL trajectory `[1, 60]`.
+    pub il: Option<Tensor<2>>,
+}
+
+/// One window's network inputs on the device.
+pub struct Input {
+    /// `[30, 3, H, W]`, normalised as the runtime's preprocess.
+    pub images: Tensor<4>,
+    /// `[30, 2, H, W]` optical flow (teacher only).
+    pub flow: Option<Tensor<4>>,
+    /// Ego state at t0 in its own frame `[1, 6]` (IL head input).
+    pub ego: Tensor<2>,
+}
+
+impl IvmpNet {
+    /// Builds the variant's modules from `w` (checked against the schema first).
+    pub fn from_weights(w: &Weights, dev: &Device) -> Result<IvmpNet> {
+        // Validate names and shapes the same way the runtime does.
+        let bytes = w.to_bytes().context("serialising weights")?;
+        Weights::from_bytes(&bytes, std::path::Path::new("<import>"))
+            .context("weights do not match the schema")?;
+        let arch = w.arch();
+        let c = arch.cfg.channels;
+        let blocks = arch
+            .blocks
+            .iter()
+            .enumerate()
+            .map(|(i, b)| MbConv::load(w, &format!("backbone.blocks.{i}"), b, dev))
+            .collect::<Result<Vec<_>>>()?;
+        let (mut flow, mut flow_mix) = (Vec::new(), None);
+        if w.variant.has_flow() {
+            let mut cin = 2;
+            for (i, &co) in arch.flow.iter().enumerate() {
+                flow.push(ConvBn::load(
+                    w,
+                    &format!("flow.conv{}", i + 1),
+                    spec(cin, co, 3).stride(2),
+                    dev,
+                )?);
+                cin = co;
+            }
+            flow_mix = Some(conv_b(w, "flow.mix", spec(c + cin, c, 1), dev)?);
+        }
+        let (ff, hid) = (arch.ff(), arch.hidden);
+        let il = if w.variant.has_il() {
+            let ic = arch.il_conv;
+            Some(IlHead {
+                conv1: conv_b(w, "il.conv1", spec(S_CHANNELS, ic, 3).stride(2), dev)?,
+                conv2: conv_b(w, "il.conv2", spec(ic, ic, 3).stride(2), dev)?,
+                conv3: conv_b(w, "il.conv3", spec(ic, ic, 3).stride(2), dev)?,
+                fc1: Linear::load(w, "il.fc1", dev)?,
+                fc2: Linear::load(w, "il.fc2", dev)?,
+            })
+        } else {
+            None
+        };
+        Ok(IvmpNet {
+            stem: ConvBn::load(w, "backbone.stem", spec(3, arch.stem, 3).stride(2), dev)?,
+            blocks,
+            head: conv_b(
+                w,
+                "backbone.head",
+                spec(arch.last_channels(), arch.head_out(), 1),
+                dev,
+            )?,
+            flow,
+            flow_mix,
+            fusion_d1: ConvBn::load(w, "bev.fusion.d1", spec(arch.fb(), arch.fusion, 3), dev)?,
+            fusion_d2: ConvBn::load(
+                w,
+                "bev.fusion.d2",
+                spec(arch.fb(), arch.fusion, 3).dil(2),
+                dev,
+            )?,
+            init_conv: ConvBn::load(w, "bev.init.conv", spec(ff, hid, 3), dev)?,
+            init_conv1: conv_b(w, "bev.init.conv1", spec(hid, S_CHANNELS, 3), dev)?,
+            init_conv2: conv_b(w, "bev.init.conv2", spec(S_CHANNELS, S_CHANNELS, 1), dev)?,
+            u_reduce: conv_b(w, "bev.u.reduce", spec(ff + S_CHANNELS, hid, 1), dev)?,
+            u_conv1: conv_b(w, "bev.u.conv1", spec(hid, S_CHANNELS, 3), dev)?,
+            u_conv2: conv_b(w, "bev.u.conv2", spec(S_CHANNELS, S_CHANNELS, 1), dev)?,
+            il,
+            planner: PlannerW {
+                w_map: Param::from_tensor(tensor::<1>(w, "planner.w_map", dev)?),
+                w_route: Param::from_tensor(tensor::<1>(w, "planner.w_route", dev)?),
+                w_lane: Param::from_tensor(tensor::<1>(w, "planner.w_lane", dev)?),
+                w_comfort: Param::from_tensor(tensor::<1>(w, "planner.w_comfort", dev)?),
+            },
+        })
+    }
+
+    /// The runtime weights of this net; `like` gives config, variant and metadata.
+    pub fn to_weights(&self, like: &Weights) -> Result<Weights> {
+        let mut t = Sink::new();
+        self.stem.export(&mut t, "backbone.stem");
+        for (i, b) in self.blocks.iter().enumerate() {
+            b.export(&mut t, &format!("backbone.blocks.{i}"));
+        }
+        put_conv_b(&mut t, "backbone.head", &self.head);
+        for (i, f) in self.flow.iter().enumerate() {
+            f.export(&mut t, &format!("flow.conv{}", i + 1));
+        }
+        if let Some(m) = &self.flow_mix {
+            put_conv_b(&mut t, "flow.mix", m);
+        }
+        self.fusion_d1.export(&mut t, "bev.fusion.d1");
+        self.fusion_d2.export(&mut t, "bev.fusion.d2");
+        self.init_conv.export(&mut t, "bev.init.conv");
+        put_conv_b(&mut t, "bev.init.conv1", &self.init_conv1);
+        put_conv_b(&mut t, "bev.init.conv2", &self.init_conv2);
+        put_conv_b(&mut t, "bev.u.reduce", &self.u_reduce);
+        put_conv_b(&mut t, "bev.u.conv1", &self.u_conv1);
+        put_conv_b(&mut t, "bev.u.conv2", &self.u_conv2);
+        if let Some(il) = &self.il {
+            put_conv_b(&mut t, "il.conv1", &il.conv1);
+            put_conv_b(&mut t, "il.conv2", &il.conv2);
+            put_conv_b(&mut t, "il.conv3", &il.conv3);
+            il.fc1.export(&mut t, "il.fc1");
+            il.fc2.export(&mut t, "il.fc2");
+        }
+        put(&mut t, "planner.w_map", &self.planner.w_map.val());
+        put(&mut t, "planner.w_route", &self.planner.w_route.val());
+        put(&mut t, "planner.w_lane", &self.planner.w_lane.val());
+        put(&mut t, "planner.w_comfort", &self.planner.w_comfort.val());
+        let w = Weights {
+            config: like.config.clone(),
+            variant: like.variant,
+            tensors: t,
+            metadata: like.metadata.clone(),
+        };
+        // The export must be exactly the schema.
+        Weights::from_bytes(&w.to_bytes()?, std::path::Path::new("<export>"))
+            .context("exported weights do not match the runtime schema")?;
+        Ok(w)
+    }
+
+    /// Exports an inference snapshot (what a checkpoint holds).
+    pub fn valid_weights(&self, like: &Weights) -> Result<Weights> {
+        self.valid().to_weights(like)
+    }
+
+    /// Per-camera features: `[n, 3, H, W]` (+ flow) -> (depth distribution `[n, D, fh, fw]`,
+    /// context `[n, C, fh, fw]`).
+    pub fn features(
+        &self,
+        arch: &Arch,
+        x: Tensor<4>,
+        flow: Option<Tensor<4>>,
+    ) -> Result<(Tensor<4>, Tensor<4>)> {
+        let mut cur = silu(self.stem.forward(x));
+        for (b, m) in arch.blocks.iter().zip(&self.blocks) {
+            cur = m.forward(cur, b.residual());
+        }
+        let head = self.head.forward(cur);
+        let (d, c) = (arch.cfg.depth_bins, arch.cfg.channels);
+        let depth = softmax(head.clone().narrow(1, 0, d), 1);
+        let mut ctx = head.narrow(1, d, c);
+        if let Some(mix) = &self.flow_mix {
+            let mut f = flow.ok_or_else(|| anyhow!("the teacher needs optical flow input"))?;
+            for l in &self.flow {
+                f = silu(l.forward(f));
+            }
+            ctx = mix.forward(Tensor::cat(vec![ctx, f], 1));
+        }
+        Ok((depth, ctx))
+    }
+
+    /// The full five-frame forward; `plan` holds the lift and warp gathers of this window.
+    pub fn forward(&self, arch: &Arch, input: &Input, plan: &LiftPlan) -> Result<Output> {
+        let (depth, ctx) = self.features(arch, input.images.clone(), input.flow.clone())?;
+        let fb = plan.apply(depth, ctx);
+        let d1 = relu(self.fusion_d1.forward(fb.clone()));
+        let d2 = relu(self.fusion_d2.forward(fb.clone()));
+        let ff = Tensor::cat(vec![d1, d2], 1);
+        let up = |x: Tensor<4>| {
+            interpolate(
+                x,
+                // burn's default is align_corners = true; the runtime (and PyTorch) use false.
+                InterpolateOptions::new(InterpolateMode::Bilinear)
+                    .with_align_corners(false)
+                    .with_scale_factor([2.0, 2.0]),
+            )
+        };
+        let h0 = relu(self.init_conv.forward(ff.clone()));
+        let mut s = vec![
+            self.init_conv2
+                .forward(relu(self.init_conv1.forward(up(h0)))),
+        ];
+        for _ in 1..FUTURE_MAPS {
+            let prev = s.last().expect("S_t0").clone();
+            let down = avg_pool2d(
+                prev.clone(),
+                AvgPoolOptions::new([2, 2]).with_stride([2, 2]),
+            );
+            let r = self
+                .u_reduce
+                .forward(Tensor::cat(vec![ff.clone(), down], 1));
+            let next = prev + self.u_conv2.forward(relu(self.u_conv1.forward(up(r))));
+            s.push(next);
+        }
+        let logits = Tensor::cat(s, 0);
+        let il = match &self.il {
+            Some(h) => {
+                let m = maps(logits.clone());
+                let x = relu(h.conv1.forward(m));
+                let x = relu(h.conv2.forward(x));
+                let x = relu(h.conv3.forward(x));
+                let pooled = x
+                    .mean_dims(&[2, 3])
+                    .reshape([1, FUTURE_MAPS * arch.il_conv]);
+                let inp = Tensor::cat(vec![pooled, input.ego.clone()], 1);
+                let t = h.fc2.forward(relu(h.fc1.forward(inp)));
+                debug_assert_eq!(t.dims(), [1, PLAN_STEPS * STATE]);
+                Some(t)
+            }
+            None => None,
+        };
+        Ok(Output { fb, logits, il })
+    }
+}
+
+/// Per-class two-way softmax: S `[11, 8, X, Y]` -> M `[11, 8, X, Y]` (channel 2c = class c).
+pub fn maps(logits: Tensor<4>) -> Tensor<4> {
+    let [n, ch, h, w] = logits.dims();
+    softmax(logits.reshape([n, CLASSES, 2, h, w]), 2).reshape([n, ch, h, w])
+}
