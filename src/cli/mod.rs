@@ -57,6 +57,27 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// Closed-loop driving benchmark in the synthetic world (`drive merge` combines shards).
+    #[command(args_conflicts_with_subcommands = true)]
+    Drive {
+        #[command(subcommand)]
+        merge: Option<DriveCmd>,
+        #[arg(long, default_value_t = 10)]
+        episodes: usize,
+        /// seen or unseen town families.
+        #[arg(long, default_value = "seen")]
+        towns: String,
+        /// A weights file, or `constant-velocity`.
+        #[arg(long, default_value = "constant-velocity")]
+        variant: String,
+        #[arg(long, default_value_t = 1000)]
+        seed: u64,
+        /// Run episodes i, i+n, i+2n, ... as `i/n` (array jobs).
+        #[arg(long, default_value = "0/1")]
+        shard: String,
+        #[arg(long)]
+        json: bool,
+    },
     /// Print the weight schema as markdown (weights/README.md).
     WeightsDoc,
     /// Run one sample's five-frame window: the eleven maps as PNG plus JSON.
@@ -85,6 +106,12 @@ enum Cmd {
         #[arg(long, default_value_t = 6.0)]
         seconds: f32,
     },
+}
+
+#[derive(Subcommand)]
+enum DriveCmd {
+    /// Combine `ivmp drive --json` shard outputs (files) into one report.
+    Merge { files: Vec<std::path::PathBuf> },
 }
 
 #[derive(Subcommand)]
@@ -205,6 +232,66 @@ pub fn main() -> Result<()> {
                 );
             } else {
                 print!("{}", crate::eval::open_loop::table(&reports, &g.info.name));
+            }
+        }
+        Cmd::Drive {
+            merge: Some(DriveCmd::Merge { files }),
+            ..
+        } => {
+            let mut parts = Vec::new();
+            for f in &files {
+                let s = std::fs::read_to_string(f)
+                    .with_context(|| format!("reading {}", f.display()))?;
+                parts.push(
+                    serde_json::from_str::<crate::eval::drive::DriveReport>(&s)
+                        .with_context(|| format!("{} is not a drive report", f.display()))?,
+                );
+            }
+            println!(
+                "{}",
+                serde_json::to_string_pretty(&crate::eval::drive::DriveReport::merge(parts))?
+            );
+        }
+        Cmd::Drive {
+            merge: None,
+            episodes,
+            towns,
+            variant,
+            seed,
+            shard,
+            json,
+        } => {
+            anyhow::ensure!(
+                towns == "seen" || towns == "unseen",
+                "--towns {towns:?}: seen or unseen"
+            );
+            let (i, n) = shard
+                .split_once('/')
+                .and_then(|(a, b)| Some((a.parse::<usize>().ok()?, b.parse::<usize>().ok()?)))
+                .filter(|(i, n)| *n > 0 && i < n)
+                .with_context(|| format!("--shard {shard:?}: expected i/n with i < n"))?;
+            use crate::eval::drive::{Driver, Policy};
+            let (policy, cfg, name) = if variant == "constant-velocity" {
+                (
+                    Policy::ConstantVelocity,
+                    crate::model::config::ModelConfig::small(),
+                    variant.clone(),
+                )
+            } else {
+                let w = crate::model::weights::Weights::load(std::path::Path::new(&variant))?;
+                let cfg = w.config.clone();
+                let name = w.variant.name().to_string();
+                (Policy::Net(Box::new(Driver::engine(w)?)), cfg, name)
+            };
+            let mut driver = Driver::new(policy, &cfg, seed)?;
+            let r = crate::eval::drive::run(&mut driver, &name, &towns, episodes, seed, (i, n))?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                println!(
+                    "{} in {} towns: {} episodes, success rate {:.3}, right-lane rate {:.3}, failures {:?}",
+                    r.variant, r.towns, r.episodes, r.success_rate, r.right_lane_rate, r.failures
+                );
             }
         }
         Cmd::WeightsDoc => print!("{}", crate::model::arch::schema_markdown()),

@@ -9,18 +9,14 @@ use std::path::{Path, PathBuf};
 use image::{Rgb, RgbImage};
 use serde::Serialize;
 
-use crate::engine::{Engine, EngineOptions, Frame, StepOutput};
+use crate::engine::StepOutput;
 use crate::error::{Error, Result};
+use crate::eval::drive::{Driver, Policy};
 use crate::eval::picture;
-use crate::geometry::rig::Rig;
 use crate::model::weights::Weights;
 use crate::ops::warp::Se2;
-use crate::plan::controller::{Bicycle, Controller, ControllerConfig, Reference, Vehicle};
-use crate::plan::route::Route;
-use crate::plan::{PlannerConfig, State};
-use crate::sim::render::Environment;
 use crate::sim::town::TownFamily;
-use crate::sim::{EgoControl, World, WorldParams, mosaic};
+use crate::sim::{World, WorldParams, mosaic};
 
 pub struct DemoOptions {
     pub out: PathBuf,
@@ -46,6 +42,7 @@ pub struct DemoSummary {
     pub weights_trained: String,
     pub plans: usize,
     pub fallbacks: usize,
+    /// Planning periods with a collision / an off-road moment.
     pub collisions: usize,
     pub off_road_ticks: usize,
     pub distance_m: f32,
@@ -109,8 +106,6 @@ pub fn run(opts: DemoOptions) -> Result<DemoSummary> {
         source: e,
     })?;
     let cfg = opts.weights.config.clone();
-    let (w, h) = (cfg.image_w, cfg.image_h);
-    let rig = Rig::nuscenes_like(w as u32, h as u32);
     let variant = opts.weights.variant.name().to_string();
     let trained = opts
         .weights
@@ -118,80 +113,34 @@ pub fn run(opts: DemoOptions) -> Result<DemoSummary> {
         .get("trained")
         .cloned()
         .unwrap_or_else(|| "yes".into());
-    let mut engine = Engine::new(EngineOptions {
-        gpu: Default::default(),
-        weights: Some(opts.weights),
-        rig: rig.clone(),
-        image_width: w,
-        image_height: h,
-        planner: PlannerConfig::default(),
-        profile: false,
-    })?;
+    let engine = Driver::engine(opts.weights)?;
+    let mut driver = Driver::new(Policy::Net(Box::new(engine)), &cfg, opts.seed)?;
     let grid = cfg.output;
     let mut world = World::new(WorldParams::new(opts.seed, TownFamily::Grid, 0.7));
-    let env = Environment::sample(opts.seed);
-    world.step(2.0, None);
-    let threads = std::thread::available_parallelism().map_or(2, |n| n.get());
-    let ctrl_cfg = ControllerConfig::default();
-    let mut controller = Controller::new(ctrl_cfg, Bicycle::default())?;
-    let ticks = (0.5 * controller.cfg.rate_hz).round() as usize;
+    world.step(1.0, None);
     let mut files = Vec::new();
     let mut records = Vec::new();
     let mut strips = Vec::new();
     let (mut collisions, mut off_road, mut fallbacks) = (0, 0, 0);
     let start = world.ego_pose();
-    let mut prev = world.snapshot();
     let history = 4;
     let total = history + (opts.seconds / 0.5).ceil() as usize;
     let mut last_frames = Vec::new();
     let mut times = Vec::new();
     for k in 0..total {
-        let frames = world.render(&rig, Some(&prev), &env, threads);
-        let pose = world.ego_pose();
-        let es = world.ego_state();
-        let route_pts = to_ego(&pose, &world.route_ahead(1.0, 80.0));
-        let route = Route {
-            centre: if route_pts.len() >= 2 {
-                route_pts.clone()
-            } else {
-                vec![[0.0, 0.0], [50.0, 0.0]]
-            },
-            lane_width: 3.5,
-            lanes_left: 0,
-            lanes_right: 0,
-            speed: 8.0,
-        };
-        let ego = State {
-            x: 0.0,
-            y: 0.0,
-            heading: 0.0,
-            curvature: es.curvature,
-            speed: es.speed,
-            accel: es.accel,
-        };
-        let out = engine.step(&Frame {
-            images: std::array::from_fn(|c| frames[c].rgb.as_slice()),
-            width: w,
-            height: h,
-            stamp: world.time,
-            ego_pose: pose,
-            ego_state: ego,
-            route: &route,
-            flow: None,
-        })?;
+        let labels_now = world.labels(&grid);
+        let t = driver.tick(&mut world, k < history)?;
+        let out = t.out.expect("a network policy returns its output");
         times.push(out.wall_ms);
-        prev = world.snapshot();
+        last_frames = t.frames;
         if k < history {
-            // Fill the temporal history while the expert drives.
-            world.step(0.5, None);
-            last_frames = frames;
             continue;
         }
-        if out.fallback.is_some() {
-            fallbacks += 1;
-        }
-        let gt = picture::labels_image(&world.labels(&grid).bits, &grid, 0);
-        let s = strip(&out, &gt, &grid, &route_pts);
+        fallbacks += out.fallback.is_some() as usize;
+        collisions += t.collided as usize;
+        off_road += t.off_road as usize;
+        let gt = picture::labels_image(&labels_now.bits, &grid, 0);
+        let s = strip(&out, &gt, &grid, &t.route_ego);
         save(
             &s,
             &opts.out.join(format!("plan_{:02}.png", k - history)),
@@ -206,36 +155,6 @@ pub fn run(opts: DemoOptions) -> Result<DemoSummary> {
             plan_end: [out.plan.states[9].x, out.plan.states[9].y],
             frame_ms: out.wall_ms,
         });
-        // Track the plan for 0.5 s at the controller rate.
-        let reference = Reference::from_plan(&ego, &out.plan);
-        controller.reset();
-        for i in 0..ticks {
-            let p = world.ego_pose();
-            let rel = pose.inverse().compose(&p);
-            let v = Vehicle {
-                x: rel.x,
-                y: rel.y,
-                heading: rel.yaw,
-                speed: world.ego_state().speed,
-                steer: 0.0,
-            };
-            let cmd = controller.command(&v, &reference, i as f32 * controller.dt());
-            let curvature = cmd.steer.tan() / controller.vehicle.wheelbase;
-            world.step(
-                controller.dt(),
-                Some(EgoControl {
-                    accel: cmd.accel,
-                    curvature,
-                }),
-            );
-            if world.ego_collision().is_some() {
-                collisions += 1;
-            }
-            if world.ego_off_road() {
-                off_road += 1;
-            }
-        }
-        last_frames = frames;
     }
     let end = world.ego_pose();
     // Camera mosaic of the last frame with the current labels and the route.

@@ -1,6 +1,7 @@
 //! Evaluation helpers: pictures of predicted maps, metrics.
 
 pub mod demo;
+pub mod drive;
 pub mod metrics;
 pub mod open_loop;
 pub mod picture;
