@@ -40,7 +40,7 @@ fn run(policy: Policy, seed: u64, density: f32) -> ivmp::eval::drive::EpisodeRes
 
 #[test]
 fn a_car_that_stops_times_out() {
-    let r = run(Policy::Fixed(fixed(0.0, 0.0)), 3, 0.0);
+    let r = run(Policy::Fixed(Box::new(fixed(0.0, 0.0))), 3, 0.0);
     assert_eq!(r.reason, "timeout", "{r:?}");
     assert!(!r.success);
 }
@@ -48,7 +48,7 @@ fn a_car_that_stops_times_out() {
 #[test]
 fn a_hard_turn_leaves_the_road() {
     // To the right: the road edge (lane + shoulder) is nearer than the 4 m route deviation.
-    let r = run(Policy::Fixed(fixed(8.0, -0.25)), 3, 0.0);
+    let r = run(Policy::Fixed(Box::new(fixed(8.0, -0.25))), 3, 0.0);
     assert_eq!(r.reason, "off_road", "{r:?}");
 }
 
@@ -58,14 +58,14 @@ fn driving_blind_into_dense_traffic_collides_deterministically() {
     // first turn. The same seed gives the same result twice.
     let mut found = None;
     for seed in 0..12u64 {
-        let r = run(Policy::Fixed(fixed(12.0, 0.0)), seed, 1.5);
+        let r = run(Policy::Fixed(Box::new(fixed(12.0, 0.0))), seed, 1.5);
         if r.reason == "collision" {
             found = Some((seed, r));
             break;
         }
     }
     let (seed, r) = found.expect("some seed collides");
-    let again = run(Policy::Fixed(fixed(12.0, 0.0)), seed, 1.5);
+    let again = run(Policy::Fixed(Box::new(fixed(12.0, 0.0))), seed, 1.5);
     assert_eq!(
         (r.reason.as_str(), r.seconds),
         (again.reason.as_str(), again.seconds)

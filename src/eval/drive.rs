@@ -33,7 +33,7 @@ pub enum Policy {
     /// Keep the current speed and heading: a straight constant-velocity trajectory.
     ConstantVelocity,
     /// Track the same ego-frame trajectory every period (scripted tests of the episode rules).
-    Fixed(Trajectory),
+    Fixed(Box<Trajectory>),
 }
 
 /// Perceive -> plan -> track, 0.5 s per call.
@@ -153,7 +153,7 @@ impl Driver {
                 let plan = out.il.unwrap_or(out.plan);
                 (Some(out), plan)
             }
-            Policy::Fixed(traj) => (None, *traj),
+            Policy::Fixed(traj) => (None, **traj),
             Policy::ConstantVelocity => {
                 let v = es.speed;
                 let states = std::array::from_fn(|k| State {
