@@ -107,7 +107,28 @@ pub fn footprint_cells(
     cells
 }
 
-/// Per step 1..10: whether the ego box at `traj[k]` overlaps label class `class` at step k + 1.
+/// Per step 1..10: whether any footprint cell of the ego box at `traj[k]` satisfies `bad` on
+/// the label bits of step k + 1.
+fn footprint_any(
+    grid: &BevGrid,
+    bits: &[u8],
+    traj: &[[f32; 3]],
+    length: f32,
+    width: f32,
+    bad: impl Fn(u8) -> bool,
+) -> Vec<bool> {
+    let cells = grid.rows * grid.cols;
+    traj.iter()
+        .enumerate()
+        .map(|(k, s)| {
+            footprint_cells(grid, s[0], s[1], s[2], length, width)
+                .iter()
+                .any(|&(r, q)| bad(bits[(k + 1) * cells + r * grid.cols + q]))
+        })
+        .collect()
+}
+
+/// Per step: whether the ego box overlaps label class `class`.
 pub fn hits(
     grid: &BevGrid,
     bits: &[u8],
@@ -116,15 +137,7 @@ pub fn hits(
     length: f32,
     width: f32,
 ) -> Vec<bool> {
-    let cells = grid.rows * grid.cols;
-    traj.iter()
-        .enumerate()
-        .map(|(k, s)| {
-            footprint_cells(grid, s[0], s[1], s[2], length, width)
-                .iter()
-                .any(|&(r, q)| bits[(k + 1) * cells + r * grid.cols + q] & (1 << class) != 0)
-        })
-        .collect()
+    footprint_any(grid, bits, traj, length, width, |b| b & (1 << class) != 0)
 }
 
 /// Per step: whether any footprint cell is outside the drivable label (class 0).
@@ -135,15 +148,7 @@ pub fn off_drivable(
     length: f32,
     width: f32,
 ) -> Vec<bool> {
-    let cells = grid.rows * grid.cols;
-    traj.iter()
-        .enumerate()
-        .map(|(k, s)| {
-            footprint_cells(grid, s[0], s[1], s[2], length, width)
-                .iter()
-                .any(|&(r, q)| bits[(k + 1) * cells + r * grid.cols + q] & 1 == 0)
-        })
-        .collect()
+    footprint_any(grid, bits, traj, length, width, |b| b & 1 == 0)
 }
 
 #[cfg(test)]
