@@ -9,37 +9,6 @@
 //   error). `splat_resolve_fixed` converts the accumulators into the BEV view.
 // `splat_clear`: zeroes a range of words (accumulators, counts, flag) before a scatter.
 
-struct SplatParams {
-    pillars: u32,
-    c: u32,
-    bins: u32,
-    feat_cs: u32,
-    depth_off: u32,
-    ctx_off: u32,
-    out_cs: u32,
-    out_co: u32,
-    // Scatter only:
-    cams: u32,
-    fh: u32,
-    fw: u32,
-    stride: u32,
-    rows: u32,
-    cols: u32,
-    max_per_pillar: u32,
-    clear_words: u32,
-    depth_start: f32,
-    depth_step: f32,
-    x_max: f32,
-    y_max: f32,
-    cell: f32,
-    z_min: f32,
-    z_max: f32,
-    scale: f32,
-    max_abs: f32,
-    pad0: u32,
-    pad1: u32,
-    pad2: u32,
-}
 
 @group(0) @binding(0) var<uniform> sp: SplatParams;
 
@@ -101,23 +70,7 @@ const FLAG_PILLAR_COUNT: u32 = 2u;
 
 // Pillar of point (cam, i, j, bin), or 0xffffffff when outside the bounds.
 fn point_pillar(cam: u32, i: u32, j: u32, bin: u32) -> u32 {
-    let u = (f32(j) + 0.5) * f32(sp.stride);
-    let v = (f32(i) + 0.5) * f32(sp.stride);
-    let d = sp.depth_start + f32(bin) * sp.depth_step;
-    let q = vec3<f32>(u, v, 1.0);
-    let r0 = s_rig[cam * 4u];
-    let r1 = s_rig[cam * 4u + 1u];
-    let r2 = s_rig[cam * 4u + 2u];
-    let t = s_rig[cam * 4u + 3u];
-    let p = d * vec3<f32>(dot(r0.xyz, q), dot(r1.xyz, q), dot(r2.xyz, q)) + t.xyz;
-    if (!(p.z >= sp.z_min && p.z < sp.z_max)) { return 0xffffffffu; }
-    let col = (sp.y_max - p.y) / sp.cell;
-    let row = (sp.x_max - p.x) / sp.cell;
-    if (!(col >= 0.0 && row >= 0.0)) { return 0xffffffffu; }
-    let ci = u32(floor(col));
-    let ri = u32(floor(row));
-    if (ci >= sp.cols || ri >= sp.rows) { return 0xffffffffu; }
-    return ri * sp.cols + ci;
+    return splat_pillar(sp, s_rig[cam * 4u], s_rig[cam * 4u + 1u], s_rig[cam * 4u + 2u], s_rig[cam * 4u + 3u], i, j, bin);
 }
 
 @compute @workgroup_size(64)

@@ -287,6 +287,8 @@ fn params_structs_match_naga_layouts() {
     check_layout::<PreprocessParams>(Family::Preprocess).unwrap();
     check_layout::<WarpParams>(Family::Warp).unwrap();
     check_layout::<RooflineParams>(Family::Roofline).unwrap();
+    check_layout::<ivmp::ops::splat::SplatParams>(Family::Splat).unwrap();
+    check_layout::<ivmp::ops::splat::SplatParams>(Family::SplatAtomic).unwrap();
     for k in Kernel::ALL {
         assert!(
             k.family()
