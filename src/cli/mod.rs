@@ -78,6 +78,23 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// Open-loop evaluation + closed-loop benchmark of the given weights into a markdown report.
+    Report {
+        #[arg(long)]
+        data: std::path::PathBuf,
+        /// Comma-separated weights files.
+        #[arg(long)]
+        weights: String,
+        #[arg(long, default_value_t = 500)]
+        samples: usize,
+        /// Episodes per variant (half seen, half unseen towns).
+        #[arg(long, default_value_t = 100)]
+        episodes: usize,
+        #[arg(long, default_value_t = 1000)]
+        seed: u64,
+        #[arg(long, default_value = "report")]
+        out: std::path::PathBuf,
+    },
     /// Print the weight schema as markdown (weights/README.md).
     WeightsDoc,
     /// Run one sample's five-frame window: the eleven maps as PNG plus JSON.
@@ -293,6 +310,28 @@ pub fn main() -> Result<()> {
                     r.variant, r.towns, r.episodes, r.success_rate, r.right_lane_rate, r.failures
                 );
             }
+        }
+        Cmd::Report {
+            data,
+            weights,
+            samples,
+            episodes,
+            seed,
+            out,
+        } => {
+            let g = gpu(&cli.adapter)?;
+            let ws: Vec<&std::path::Path> = weights
+                .split(',')
+                .map(|p| std::path::Path::new(p.trim()))
+                .collect();
+            let opts = crate::eval::report::ReportOptions {
+                data: &data,
+                weights: ws,
+                samples,
+                episodes,
+                seed,
+            };
+            print!("{}", crate::eval::report::run(&g, &opts, &out)?);
         }
         Cmd::WeightsDoc => print!("{}", crate::model::arch::schema_markdown()),
         Cmd::Run {

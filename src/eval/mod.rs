@@ -5,3 +5,4 @@ pub mod drive;
 pub mod metrics;
 pub mod open_loop;
 pub mod picture;
+pub mod report;
