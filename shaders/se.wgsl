@@ -55,12 +55,12 @@ fn se_squeeze(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_i
 
 @compute @workgroup_size(64)
 fn se_scale(@builtin(global_invocation_id) gid: vec3<u32>) {
-    // bindings 1 (x), 2 (s), 3 (y) for this entry point.
-    let i = gid.x + gid.y * 65535u * 64u;
-    if (i >= sp.n * sp.hw * sp.c) { return; }
-    let c = i % sp.c;
-    let pix = i / sp.c;
-    let img = pix / sp.hw;
+    // bindings 1 (x), 2 (s), 3 (y) for this entry point. gid = (channel, pixel, image): no
+    // runtime division per element (scalarised on llvmpipe).
+    let c = gid.x;
+    if (c >= sp.c) { return; }
+    let img = gid.z;
+    let pix = img * sp.hw + gid.y;
     se_b1[pix * sp.out_cs + sp.out_co + c] = se_x[pix * sp.in_cs + sp.in_co + c] * se_w1[img * sp.c + c];
 }
 

@@ -3,7 +3,7 @@
 //! as in PyTorch's SE blocks (reduce / expand 1x1 convs).
 
 use crate::error::{Error, Result};
-use crate::gpu::{GraphBuilder, Kernel, NodeDesc, TensorId, flat_dispatch};
+use crate::gpu::{GraphBuilder, Kernel, NodeDesc, TensorId};
 use crate::gpu_params;
 use crate::ops::{HostTensor, View};
 
@@ -65,6 +65,12 @@ pub fn add(
     if (y.n, y.h, y.w, y.c) != (x.n, x.h, x.w, x.c) {
         return Err(Error::node(name, "SE output view must match its input"));
     }
+    if x.h * x.w > 65535 {
+        return Err(Error::node(
+            name,
+            format!("{}x{} pixels exceed one dispatch dimension", x.h, x.w),
+        ));
+    }
     let w1 = g.persistent(&format!("{name}.fc1.weight"), &[hidden * c], Some(w.w1))?;
     let b1 = g.persistent(&format!("{name}.fc1.bias"), &[hidden], Some(w.b1))?;
     let w2 = g.persistent(&format!("{name}.fc2.weight"), &[c * hidden], Some(w.w2))?;
@@ -92,7 +98,7 @@ pub fn add(
         Kernel::SeScale,
         &p,
         vec![x.t, s, y.t],
-        flat_dispatch(x.n * x.h * x.w * c, 64),
+        [crate::gpu::groups(c, 64), (x.h * x.w) as u32, x.n as u32],
     ))?;
     Ok(s)
 }
