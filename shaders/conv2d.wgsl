@@ -84,23 +84,31 @@ fn load_w(i: u32) -> mat4x4<f32> {
     return w;
 }
 
-fn store_px(pix: u32, cbase: u32, c_end: u32, bofs: u32, a: mat4x4<f32>) {
-    for (var j = 0u; j < TC4; j++) {
-        let c0 = cbase + 4u * j;
-        if (c0 >= c_end) { break; }
-        let cvalid = min(4u, c_end - c0);
-        var v = activate4(a[j] + bias[bofs + j], ACT);
-        if (RES != 0u) {
-            let rb = pix * p.res_cs + p.res_co + c0;
-            for (var k = 0u; k < 4u; k++) {
-                if (k < cvalid) { v[k] += res[rb + k]; }
-            }
-        }
-        let ob = pix * p.out_cs + p.out_co + c0;
-        for (var k = 0u; k < 4u; k++) {
-            if (k < cvalid) { y[ob + k] = v[k]; }
+fn store4(pix: u32, c0: u32, c_end: u32, v_in: vec4<f32>) {
+    let cvalid = min(4u, c_end - c0);
+    var v = activate4(v_in, ACT);
+    let rb = pix * p.res_cs + p.res_co + c0;
+    let ob = pix * p.out_cs + p.out_co + c0;
+    // Full vec4 (the common case, uniform across lanes): straight-line loads and stores.
+    if (cvalid == 4u) {
+        if (RES != 0u) { v += vec4<f32>(res[rb], res[rb + 1u], res[rb + 2u], res[rb + 3u]); }
+        y[ob] = v.x; y[ob + 1u] = v.y; y[ob + 2u] = v.z; y[ob + 3u] = v.w;
+        return;
+    }
+    for (var k = 0u; k < 4u; k++) {
+        if (k < cvalid) {
+            if (RES != 0u) { v[k] += res[rb + k]; }
+            y[ob + k] = v[k];
         }
     }
+}
+
+fn store_px(pix: u32, cbase: u32, c_end: u32, bofs: u32, a: mat4x4<f32>) {
+    // Constant column indices (TC4 guards fold away): no dynamic indexing of the tile.
+    store4(pix, cbase, c_end, a[0] + bias[bofs]);
+    if (TC4 > 1u && cbase + 4u < c_end) { store4(pix, cbase + 4u, c_end, a[1] + bias[bofs + 1u]); }
+    if (TC4 > 2u && cbase + 8u < c_end) { store4(pix, cbase + 8u, c_end, a[2] + bias[bofs + 2u]); }
+    if (TC4 > 2u && cbase + 12u < c_end) { store4(pix, cbase + 12u, c_end, a[3] + bias[bofs + 3u]); }
 }
 
 fn tap(rowbase: u32, ox: u32, kx: u32, cin_off: u32) -> u32 {

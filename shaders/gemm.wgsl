@@ -44,15 +44,19 @@ override WG: u32 = 8u;
 fn store_row(row: u32, c0: u32, v_in: vec4<f32>) {
     let cvalid = min(4u, p.cout_g - c0);
     var v = activate4(v_in + bias[c0 / 4u], ACT);
-    if (RES != 0u) {
-        let rb = row * p.res_cs + p.res_co + c0;
-        for (var k = 0u; k < 4u; k++) {
-            if (k < cvalid) { v[k] += res[rb + k]; }
-        }
-    }
+    let rb = row * p.res_cs + p.res_co + c0;
     let ob = row * p.out_cs + p.out_co + c0;
+    // Full vec4 (the common case, uniform across lanes): straight-line loads and stores.
+    if (cvalid == 4u) {
+        if (RES != 0u) { v += vec4<f32>(res[rb], res[rb + 1u], res[rb + 2u], res[rb + 3u]); }
+        y[ob] = v.x; y[ob + 1u] = v.y; y[ob + 2u] = v.z; y[ob + 3u] = v.w;
+        return;
+    }
     for (var k = 0u; k < 4u; k++) {
-        if (k < cvalid) { y[ob + k] = v[k]; }
+        if (k < cvalid) {
+            if (RES != 0u) { v[k] += res[rb + k]; }
+            y[ob + k] = v[k];
+        }
     }
 }
 
@@ -82,11 +86,12 @@ fn load_w(i: u32) -> mat4x4<f32> {
 }
 
 fn store_rows(row: u32, cb: u32, a: mat4x4<f32>) {
-    for (var j = 0u; j < TC4; j++) {
-        let c0 = (cb * TC4 + j) * 4u;
-        if (c0 >= p.cout_g) { break; }
-        store_row(row, c0, a[j]);
-    }
+    // Constant column indices (TC4 guards fold away): no dynamic indexing of the tile.
+    let c0 = cb * TC4 * 4u;
+    store_row(row, c0, a[0]);
+    if (TC4 > 1u && c0 + 4u < p.cout_g) { store_row(row, c0 + 4u, a[1]); }
+    if (TC4 > 2u && c0 + 8u < p.cout_g) { store_row(row, c0 + 8u, a[2]); }
+    if (TC4 > 2u && c0 + 12u < p.cout_g) { store_row(row, c0 + 12u, a[3]); }
 }
 
 @compute @workgroup_size(WG)
