@@ -306,10 +306,10 @@ impl Default for Lambdas {
     fn default() -> Self {
         Lambdas {
             m: 1.0,
-            p: 0.01,
+            p: 0.001,
             d: 1.0,
             dm: 1.0,
-            dp: 0.01,
+            dp: 0.001,
             df: 1.0,
             il: 0.1,
         }
