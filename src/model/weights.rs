@@ -14,8 +14,8 @@ use crate::model::arch::{Arch, BN_EPS, Variant};
 use crate::model::config::ModelConfig;
 use crate::util::Rng;
 
-/// The default student weights, embedded in the binary (present once trained and committed).
-pub const EMBEDDED_STUDENT: Option<&[u8]> = None;
+/// The default student weights (`weights/ivmp-s.safetensors`), embedded in the binary.
+pub const EMBEDDED_STUDENT: Option<&[u8]> = Some(include_bytes!("../../weights/ivmp-s.safetensors"));
 
 /// One network's parameters, keyed by schema name.
 #[derive(Clone, Debug)]
