@@ -32,7 +32,14 @@ fn main() {
     for x in t.iter().take(12) {
         println!("{:>8.2} {}", x.ms, x.name);
     }
-    for x in net.graph.timings().iter().filter(|x| x.name.starts_with("bev.step3") || x.name.starts_with("backbone.blocks.1")) { println!("detail {:>8.2} {}", x.ms, x.name); }
+    for x in net
+        .graph
+        .timings()
+        .iter()
+        .filter(|x| x.name.starts_with("bev.step3") || x.name.starts_with("backbone.blocks.1"))
+    {
+        println!("detail {:>8.2} {}", x.ms, x.name);
+    }
     let mut g: Vec<_> = groups.into_iter().collect();
     g.sort_by(|a, b| b.1.total_cmp(&a.1));
     for (k, v) in g.iter().take(12) {

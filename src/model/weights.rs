@@ -15,7 +15,8 @@ use crate::model::config::ModelConfig;
 use crate::util::Rng;
 
 /// The default student weights (`weights/ivmp-s.safetensors`), embedded in the binary.
-pub const EMBEDDED_STUDENT: Option<&[u8]> = Some(include_bytes!("../../weights/ivmp-s.safetensors"));
+pub const EMBEDDED_STUDENT: Option<&[u8]> =
+    Some(include_bytes!("../../weights/ivmp-s.safetensors"));
 
 /// One network's parameters, keyed by schema name.
 #[derive(Clone, Debug)]
