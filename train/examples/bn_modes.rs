@@ -24,7 +24,7 @@ fn main() -> Result<()> {
         let mut row = Vec::new();
         for (net, dev, ix) in [(&inf, &s.idev, &s.ilift), (&trn, &s.dev, &s.lift)] {
             let out = net.forward(&s.arch, &win.input(&s.cfg, dev)?, &ix.plan(&win.poses, dev))?;
-            let lm = loss::map_ce(out.logits.clone(), win.label_tensor(dev));
+            let lm = loss::map_ce(out.logits.clone(), win.label_tensor(dev), [1.0; 4]);
             let p = loss::class_probs(out.logits).narrow(1, 0, 1);
             row.push((
                 lm.into_scalar::<f32>(),

@@ -27,12 +27,20 @@ fn pair_log_probs(logits: Tensor<4>) -> (Tensor<4>, Tensor<4>) {
     (pos, neg)
 }
 
-/// L_M: mean over maps, classes and cells of -[y log p + (1 - y) log(1 - p)]; `target`
-/// `[11, 4, X, Y]` holds probabilities (0/1 labels, or the teacher's p for L_DM).
-pub fn map_ce(logits: Tensor<4>, target: Tensor<4>) -> Tensor<1> {
+/// L_M: mean over maps, classes and cells of -[a_c y log p + (1 - y) log(1 - p)]; `target`
+/// `[11, 4, X, Y]` holds probabilities (0/1 labels, or the teacher's p for L_DM). `pos_weight`
+/// a_c (one per class) counters the rarity of vehicles, pedestrians and dividers (FIERY weights
+/// its vehicle class the same way); all ones is the paper's plain eq. 3.
+pub fn map_ce(logits: Tensor<4>, target: Tensor<4>, pos_weight: [f32; CLASSES]) -> Tensor<1> {
     let (pos, neg) = pair_log_probs(logits);
     let one = target.ones_like();
-    (target.clone() * pos + (one - target) * neg).mean().neg()
+    let a = Tensor::<4>::from_data(
+        TensorData::new(pos_weight.to_vec(), [1, CLASSES, 1, 1]),
+        &target.device(),
+    );
+    (target.clone() * pos * a + (one - target) * neg)
+        .mean()
+        .neg()
 }
 
 /// Class probabilities p `[11, 4, X, Y]` of S (the teacher's soft targets for L_DM).
@@ -352,7 +360,22 @@ mod tests {
         );
         let y = Tensor::<4>::from_data(TensorData::new(vec![1.0, 0.0, 1.0, 0.3], [1, 4, 1, 1]), &d);
         let want = (-(0.75f32.ln()) - 0.5f32.ln() - 0.25f32.ln() - 0.5f32.ln()) / 4.0;
-        close(v1(map_ce(logits.clone(), y))[0], want, 1e-6);
+        close(
+            v1(map_ce(logits.clone(), y.clone(), [1.0; 4]))[0],
+            want,
+            1e-6,
+        );
+        // Positive weights scale only the y log p terms.
+        let want_w = (-2.0 * 0.75f32.ln()
+            - 0.5f32.ln()
+            - 3.0 * 0.25f32.ln()
+            - (0.3 * 5.0 * 0.5f32.ln() + 0.7 * 0.5f32.ln()))
+            / 4.0;
+        close(
+            v1(map_ce(logits.clone(), y, [2.0, 7.0, 3.0, 5.0]))[0],
+            want_w,
+            1e-6,
+        );
         let p = class_probs(logits).to_data().convert::<f32>();
         let p = p.as_slice::<f32>().unwrap();
         for (a, b) in p.iter().zip([0.75, 0.5, 0.25, 0.5]) {

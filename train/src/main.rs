@@ -196,6 +196,12 @@ fn main() -> Result<()> {
     );
     bar.set_position(start as u64);
     let mut last_ckpt = Instant::now();
+    // Early stop: the validation score is the mean IoU over the four classes; the run keeps
+    // the weights of its best validation (`<stem>.best.safetensors`) and ships those.
+    let best_path = log_dir.join(format!("{stem}.best.safetensors"));
+    let mut best: Option<(f32, usize)> = None;
+    let mut stale = 0usize;
+    let mut last_step = tc.steps;
     let save = |net: &IvmpNet, steps: usize, path: &Path| -> Result<()> {
         let mut w = net.valid_weights(&like)?;
         w.metadata.insert("steps".into(), steps.to_string());
@@ -230,6 +236,18 @@ fn main() -> Result<()> {
             } else {
                 bar.println(msg);
             }
+            let score = r.iou.iter().sum::<f32>() / r.iou.len() as f32;
+            if best.is_none_or(|(b, _)| score > b) {
+                best = Some((score, step + 1));
+                stale = 0;
+                save(&net, step + 1, &best_path)?;
+            } else {
+                stale += 1;
+            }
+            if tc.patience > 0 && stale >= tc.patience {
+                last_step = step + 1;
+                eprintln!("early stop at step {last_step}: no better validation in {stale} checks");
+            }
         } else {
             vals.push_str(",,,,");
         }
@@ -256,6 +274,9 @@ fn main() -> Result<()> {
                 g("total")
             );
         }
+        if last_step != tc.steps {
+            break;
+        }
         if last_ckpt.elapsed().as_secs_f64() > tc.checkpoint_minutes * 60.0 {
             save(&net, step + 1, &ckpt)?;
             util::loss_png(&csv_path, &png_path)?;
@@ -263,13 +284,25 @@ fn main() -> Result<()> {
         }
     }
     bar.finish();
-    save(&net, tc.steps, &ckpt)?;
-    save(&net, tc.steps, &a.out)?;
+    save(&net, last_step, &ckpt)?;
+    match best {
+        Some((score, at)) => {
+            let mut w = Weights::load(&best_path)?;
+            w.metadata
+                .insert("trained_steps".into(), last_step.to_string());
+            w.metadata
+                .insert("val_mean_iou".into(), format!("{score:.4}"));
+            w.save(&a.out)
+                .with_context(|| format!("saving {}", a.out.display()))?;
+            eprintln!("best validation (mean IoU {score:.4}) at step {at} of {last_step}");
+        }
+        None => save(&net, last_step, &a.out)?,
+    }
     util::loss_png(&csv_path, &png_path)?;
     eprintln!(
         "wrote {} ({} steps), log {}, curve {}",
         a.out.display(),
-        tc.steps,
+        last_step,
         csv_path.display(),
         png_path.display()
     );

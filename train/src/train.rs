@@ -41,6 +41,17 @@ pub struct TrainConfig {
     pub val_every: usize,
     pub val_samples: usize,
     pub checkpoint_minutes: f64,
+    /// Positive-class weights of L_M and L_DM per class (drivable, lane divider, vehicle,
+    /// pedestrian); files without it mean all ones (eq. 3 as printed).
+    #[serde(default = "unit_weights")]
+    pub class_pos_weight: [f32; 4],
+    /// Early stop after this many validations without a better mean IoU (0: never).
+    #[serde(default)]
+    pub patience: usize,
+}
+
+fn unit_weights() -> [f32; 4] {
+    [1.0; 4]
 }
 
 impl Default for TrainConfig {
@@ -56,6 +67,8 @@ impl Default for TrainConfig {
             val_every: 300,
             val_samples: 16,
             checkpoint_minutes: 5.0,
+            class_pos_weight: [1.0; 4],
+            patience: 0,
         }
     }
 }
@@ -163,7 +176,7 @@ pub fn loss(
     let out: Output = net.forward(&s.arch, &input, &plan)?;
     let mut parts = Parts::new();
     let labels = win.label_tensor(dev);
-    let lm = loss::map_ce(out.logits.clone(), labels);
+    let lm = loss::map_ce(out.logits.clone(), labels, s.tc.class_pos_weight);
     parts.insert("L_M", scalar(&lm));
     let mut total = lm.mul_scalar(l.m);
     if s.variant == Variant::Il {
@@ -185,7 +198,7 @@ pub fn loss(
         let tplan = s.ilift.plan(&win.poses, &s.idev);
         let tout = t.net.forward(&t.arch, &tin, &tplan)?;
         let tprobs = to_dev(loss::class_probs(tout.logits.clone()), dev);
-        let ldm = loss::map_ce(out.logits.clone(), tprobs);
+        let ldm = loss::map_ce(out.logits.clone(), tprobs, s.tc.class_pos_weight);
         let ldf = loss::feature_l1(out.fb.clone(), to_dev(tout.fb, dev));
         // L_DP: only when the teacher's plan is closer to the human's than the student's.
         let tmaps = to_dev(model::maps(tout.logits), dev);
