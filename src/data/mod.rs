@@ -543,23 +543,32 @@ impl Sequence {
     /// Sample `j` of this sequence (reads 30 images, 6 flows, 6 depths, 1 label PNG).
     pub fn sample(&self, j: usize) -> Result<Sample> {
         let t0 = self.meta.samples[j];
-        let mut images = Vec::with_capacity(PAST_FRAMES);
+        let mut s = self.sample_meta(j)?;
         for f in t0 + 1 - PAST_FRAMES..=t0 {
-            images.push(
+            s.images.push(
                 (0..NUM_CAMERAS)
                     .map(|c| self.image(f, c))
                     .collect::<Result<Vec<_>>>()?,
             );
         }
-        let mut flow = Vec::new();
-        let mut flow_valid = Vec::new();
-        let mut depth = Vec::new();
         for c in 0..NUM_CAMERAS {
             let (f, v) = self.flow(t0, c)?;
-            flow.push(f);
-            flow_valid.push(v);
-            depth.push(self.depth(t0, c)?);
+            s.flow.push(f);
+            s.flow_valid.push(v);
+            s.depth.push(self.depth(t0, c)?);
         }
+        Ok(s)
+    }
+
+    /// Sample `j` without its pixels (images, flow and depth empty): poses, ego state, expert
+    /// future, route and labels, for readers that stream the frames themselves.
+    pub fn sample_meta(&self, j: usize) -> Result<Sample> {
+        let t0 = *self.meta.samples.get(j).ok_or_else(|| {
+            file_err(
+                &self.dir,
+                format!("sample {j} of {} does not exist", self.meta.samples.len()),
+            )
+        })?;
         let fr = &self.meta.frames;
         let pose0 = fr[t0].ego.pose();
         let future = (t0 + 1..=t0 + FUTURE_STEPS)
@@ -588,7 +597,7 @@ impl Sequence {
             .map(|p| to_ego(&pose0, *p))
             .collect();
         Ok(Sample {
-            images,
+            images: Vec::new(),
             width: self.width,
             height: self.height,
             past_poses: (t0 + 1 - PAST_FRAMES..=t0)
@@ -598,9 +607,9 @@ impl Sequence {
             future,
             route,
             labels: self.labels(t0)?,
-            flow,
-            flow_valid,
-            depth,
+            flow: Vec::new(),
+            flow_valid: Vec::new(),
+            depth: Vec::new(),
         })
     }
 }

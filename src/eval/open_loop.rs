@@ -38,7 +38,7 @@ pub struct EvalReport {
     pub collision_rate: f64,
     pub off_drivable_rate: f64,
     pub fallback_rate: f64,
-    pub median_ms_full: f64,
+    pub median_ms_streaming: f64,
 }
 
 fn mean(v: &[f64]) -> f64 {
@@ -61,7 +61,11 @@ pub fn evaluate(
     let (iw, ih) = (ds.meta.image_width as usize, ds.meta.image_height as usize);
     let mut pc = PlannerConfig::default();
     pc.cost.grid = cfg.output;
-    let mut net = Net::build_with_planner(gpu, w, &ds.rig, Mode::Full, iw, ih, false, Some(&pc))?;
+    // Streaming, as a vehicle runs it: the samples of one sequence are consecutive frames, so
+    // each frame goes through the backbone once and every sample t0 is scored when its frame
+    // arrives (streaming equals full recompute; tests/model.rs).
+    let mut net =
+        Net::build_with_planner(gpu, w, &ds.rig, Mode::Streaming, iw, ih, false, Some(&pc))?;
     let grid = cfg.output;
     let cells = grid.rows * grid.cols;
     let mut iou = IouAcc::new();
@@ -71,37 +75,45 @@ pub fn evaluate(
     let mut times = Vec::new();
     'outer: for si in 0..ds.num_sequences() {
         let seq = ds.sequence(si)?;
-        for j in 0..seq.num_samples() {
+        let Some(&first) = seq.meta.samples.first() else {
+            continue;
+        };
+        net.reset();
+        let mut next = 0usize;
+        for f in first + 1 - PAST_FRAMES..=*seq.meta.samples.last().unwrap_or(&first) {
             if n >= max_samples {
                 break 'outer;
             }
-            let s = seq.sample(j)?;
-            let t0 = seq.meta.samples[j];
-            let flows: Vec<Vec<f32>> = if w.variant.has_flow() {
-                (t0 + 1 - PAST_FRAMES..=t0)
-                    .map(|f| {
-                        let mut v = Vec::with_capacity(CAMERAS * iw * ih * 2);
-                        for c in 0..CAMERAS {
-                            let (fl, ok) = seq.flow(f, c)?;
-                            for (p, o) in fl.iter().zip(&ok) {
-                                v.extend_from_slice(if *o { p } else { &[0.0, 0.0] });
-                            }
-                        }
-                        Ok(v)
-                    })
-                    .collect::<Result<_>>()?
+            let images = (0..CAMERAS)
+                .map(|c| seq.image(f, c))
+                .collect::<Result<Vec<_>>>()?;
+            let flow: Option<Vec<f32>> = if w.variant.has_flow() {
+                let mut v = Vec::with_capacity(CAMERAS * iw * ih * 2);
+                for c in 0..CAMERAS {
+                    let (fl, ok) = seq.flow(f, c)?;
+                    for (p, o) in fl.iter().zip(&ok) {
+                        v.extend_from_slice(if *o { p } else { &[0.0, 0.0] });
+                    }
+                }
+                Some(v)
             } else {
-                Vec::new()
+                None
             };
-            let frames: Vec<FrameInput> = (0..PAST_FRAMES)
-                .map(|k| FrameInput {
-                    images: std::array::from_fn(|c| s.images[k][c].as_slice()),
-                    width: iw,
-                    height: ih,
-                    pose: s.past_poses[k],
-                    flow: flows.get(k).map(|f| f.as_slice()),
-                })
-                .collect();
+            let input = FrameInput {
+                images: std::array::from_fn(|c| images[c].as_slice()),
+                width: iw,
+                height: ih,
+                pose: seq.meta.frames[f].ego.pose(),
+                flow: flow.as_deref(),
+            };
+            if seq.meta.samples.get(next) != Some(&f) {
+                // Warm-up frame of the ring buffer (no sample ends here).
+                let e = seq.meta.frames[f].ego;
+                net.run(&[input], [0.0, 0.0, 0.0, e.curvature, e.speed, e.accel])?;
+                continue;
+            }
+            let s = seq.sample_meta(next)?;
+            next += 1;
             let ego = State {
                 x: 0.0,
                 y: 0.0,
@@ -118,7 +130,7 @@ pub fn evaluate(
                 speed: 8.0,
             };
             let t = std::time::Instant::now();
-            let plan = net.run_and_plan(&frames, &ego, &route)?;
+            let plan = net.run_and_plan(&[input], &ego, &route)?;
             times.push(t.elapsed().as_secs_f64() * 1e3);
             fallbacks += plan.fallback.is_some() as usize;
             iou.add(net.maps()?, &s.labels.bits, cells);
@@ -192,7 +204,7 @@ pub fn evaluate(
         collision_rate: coll as f64 / coll_n.max(1) as f64,
         off_drivable_rate: off as f64 / (nf * PLAN_STEPS as f64),
         fallback_rate: fallbacks as f64 / nf,
-        median_ms_full: crate::util::median(&times),
+        median_ms_streaming: crate::util::median(&times),
     })
 }
 
@@ -213,7 +225,7 @@ pub fn table(rs: &[EvalReport], adapter: &str) -> String {
     s += "\nL2 to the expert (m): at the step | mean up to the step, 1..5 s\n";
     for r in rs {
         s += &format!(
-            "{:<11} {} | {}   collisions {:.3}, off-drivable {:.3}, fallbacks {:.3}, {:.0} ms/sample (full)\n",
+            "{:<11} {} | {}   collisions {:.3}, off-drivable {:.3}, fallbacks {:.3}, {:.0} ms/frame (streaming)\n",
             r.variant,
             r.l2_at
                 .iter()
@@ -228,7 +240,7 @@ pub fn table(rs: &[EvalReport], adapter: &str) -> String {
             r.collision_rate,
             r.off_drivable_rate,
             r.fallback_rate,
-            r.median_ms_full
+            r.median_ms_streaming
         );
     }
     s
