@@ -3,6 +3,12 @@
 //! network and the planner in one submit, and returns the eleven maps, the plan with the cost of
 //! every term (the explanation), the runners-up and the fallback reason when the safe stop was
 //! returned. Nothing is allocated on the GPU per frame.
+//!
+//! Input policy (docs/reliability.md): malformed input is a typed error naming the field and
+//! leaves the engine's state untouched. A camera that delivers no image (an empty slice) for one
+//! frame is replaced by its last image; a second drop in a row drives the flagged safe stop
+//! (`FallbackReason::CameraDropped`). A GPU failure (lost device, failed readback) is an error
+//! from `step`; the engine then refuses frames until `recover` rebuilds it.
 
 use std::path::PathBuf;
 
@@ -17,10 +23,12 @@ use crate::model::config::CAMERAS;
 use crate::model::net::{FlowSource, FrameInput, Mode, Net};
 use crate::model::weights::Weights;
 use crate::ops::warp::Se2;
+use crate::plan::fallback::FallbackReason;
 use crate::plan::route::Route;
 use crate::plan::{Candidate, Plan, PlannerConfig, State, Trajectory};
 
 /// How to build an engine.
+#[derive(Clone)]
 pub struct EngineOptions {
     pub gpu: GpuOptions,
     /// The network weights; `None` loads `weights/ivmp-s.safetensors` embedded in the binary.
@@ -35,9 +43,41 @@ pub struct EngineOptions {
     pub profile: bool,
 }
 
+/// Physical limits of the ego state `step` accepts (beyond them the input is a sensor fault).
+pub const MAX_SPEED: f32 = 70.0;
+pub const MIN_SPEED: f32 = -10.0;
+pub const MAX_ABS_ACCEL: f32 = 20.0;
+pub const MAX_ABS_CURVATURE: f32 = 1.0;
+/// Fastest plausible ego motion between frames (m/s); a faster pose jump needs `reset()`.
+pub const MAX_POSE_SPEED: f64 = 100.0;
+
+/// Device faults `Engine::inject_fault` can cause (tests of the failure path).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Fault {
+    /// `wgpu::Device::destroy`: every later GPU call fails and the device-lost callback fires.
+    DeviceLost,
+    /// The readback buffer is destroyed, so the next frame's `map_async` fails.
+    MapFailure,
+}
+
+/// The six camera images of a frame from a slice of any length, or an error naming the count.
+pub fn camera_images<'a>(images: &[&'a [u8]]) -> Result<[&'a [u8]; CAMERAS]> {
+    images.try_into().map_err(|_| {
+        Error::param(
+            "images",
+            format!(
+                "expected {CAMERAS} cameras ({}), found {}",
+                crate::geometry::CAMERA_NAMES.join(", "),
+                images.len()
+            ),
+        )
+    })
+}
+
 /// One frame of input.
 pub struct Frame<'a> {
-    /// Six RGB8 images (`width * height * 3` bytes each), rig camera order.
+    /// Six RGB8 images (`width * height * 3` bytes each), rig camera order. An empty slice
+    /// marks a dropped frame of that camera (see the module's policy).
     pub images: [&'a [u8]; CAMERAS],
     pub width: usize,
     pub height: usize,
@@ -65,6 +105,8 @@ pub struct StepOutput {
     pub top_k: Vec<Candidate>,
     /// `Some(reason)` when the safe stop was returned.
     pub fallback: Option<String>,
+    /// Cameras whose dropped frame was replaced by their last image this step.
+    pub reused_cameras: Vec<String>,
     /// IL variant only: the regressed trajectory.
     pub il: Option<Trajectory>,
     pub timings: Vec<NodeTiming>,
@@ -74,7 +116,15 @@ pub struct StepOutput {
 pub struct Engine {
     gpu: Gpu,
     net: Net,
+    opts: EngineOptions,
     last_stamp: Option<f64>,
+    last_pose: Option<Se2>,
+    /// Each camera's last delivered image (reused once when it drops a frame).
+    last_images: Vec<Vec<u8>>,
+    /// Consecutive dropped frames per camera.
+    dropped: [u32; CAMERAS],
+    /// Set by a GPU failure: the engine refuses frames until `recover`.
+    failed: Option<String>,
     pub variant: Variant,
     pub weights_hash: u64,
 }
@@ -91,13 +141,32 @@ pub fn embedded_weights() -> Result<Weights> {
 }
 
 impl Engine {
-    pub fn new(opts: EngineOptions) -> Result<Engine> {
-        let gpu = Gpu::new(&opts.gpu)?;
-        let weights = match opts.weights {
+    pub fn new(mut opts: EngineOptions) -> Result<Engine> {
+        let weights = match opts.weights.take() {
             Some(w) => w,
             None => embedded_weights()?,
         };
-        let mut planner = opts.planner;
+        let (gpu, net) = Self::build(&opts, &weights)?;
+        let variant = weights.variant;
+        let weights_hash = weights.hash();
+        opts.weights = Some(weights);
+        Ok(Engine {
+            gpu,
+            net,
+            last_stamp: None,
+            last_pose: None,
+            last_images: vec![Vec::new(); CAMERAS],
+            dropped: [0; CAMERAS],
+            failed: None,
+            variant,
+            weights_hash,
+            opts,
+        })
+    }
+
+    fn build(opts: &EngineOptions, weights: &Weights) -> Result<(Gpu, Net)> {
+        let gpu = Gpu::new(&opts.gpu)?;
+        let mut planner = opts.planner.clone();
         planner.cost.grid = weights.config.output;
         // The teacher computes its optical flow on the GPU from consecutive frames.
         let flow = if weights.variant.has_flow() {
@@ -107,7 +176,7 @@ impl Engine {
         };
         let net = Net::build_full(
             &gpu,
-            &weights,
+            weights,
             &opts.rig,
             Mode::Streaming,
             opts.image_width,
@@ -116,13 +185,39 @@ impl Engine {
             Some(&planner),
             flow,
         )?;
-        Ok(Engine {
-            gpu,
-            net,
-            last_stamp: None,
-            variant: weights.variant,
-            weights_hash: weights.hash(),
-        })
+        Ok((gpu, net))
+    }
+
+    /// Rebuilds the device and the network after a GPU failure (or at any time); the temporal
+    /// history starts again as after `reset`.
+    pub fn recover(&mut self) -> Result<()> {
+        let weights = self.opts.weights.as_ref().expect("weights kept since new");
+        let (gpu, net) = Self::build(&self.opts, weights)?;
+        self.gpu = gpu;
+        self.net = net;
+        self.failed = None;
+        self.reset();
+        Ok(())
+    }
+
+    /// Test hook: makes the device fail the way a driver can (see `Fault`).
+    #[doc(hidden)]
+    pub fn inject_fault(&mut self, fault: Fault) {
+        match fault {
+            Fault::DeviceLost => self.gpu.device.destroy(),
+            Fault::MapFailure => self.net.graph.inject_map_failure(),
+        }
+    }
+
+    /// `Some(reason)` after a GPU failure, until `recover`.
+    pub fn failure(&self) -> Option<&str> {
+        self.failed.as_deref()
+    }
+
+    /// Bytes of GPU memory the engine's frame graph holds (arena + persistent).
+    pub fn gpu_bytes(&self) -> u64 {
+        let (a, p) = self.net.graph.memory_bytes();
+        a + p
     }
 
     pub fn gpu(&self) -> &Gpu {
@@ -133,6 +228,11 @@ impl Engine {
     pub fn reset(&mut self) {
         self.net.reset();
         self.last_stamp = None;
+        self.last_pose = None;
+        for i in &mut self.last_images {
+            i.clear();
+        }
+        self.dropped = [0; CAMERAS];
     }
 
     fn validate(&self, f: &Frame) -> Result<()> {
@@ -157,26 +257,84 @@ impl Engine {
         if !(p.x.is_finite() && p.y.is_finite() && p.yaw.is_finite()) {
             return Err(Error::param("ego_pose", format!("non-finite pose {p:?}")));
         }
-        if !f.ego_state.is_finite() {
+        if let (Some(q), Some(last)) = (self.last_pose, self.last_stamp) {
+            let dist = (((p.x - q.x) as f64).powi(2) + ((p.y - q.y) as f64).powi(2)).sqrt();
+            let v = dist / (f.stamp - last);
+            if v > MAX_POSE_SPEED {
+                return Err(Error::param(
+                    "ego_pose",
+                    format!(
+                        "moved {dist:.1} m in {:.3} s ({v:.0} m/s > {MAX_POSE_SPEED}); call \
+                         reset() after a relocalisation",
+                        f.stamp - last
+                    ),
+                ));
+            }
+        }
+        let e = &f.ego_state;
+        if !e.is_finite() {
             return Err(Error::param(
                 "ego_state",
                 format!("non-finite state {:?}", f.ego_state),
             ));
         }
+        let range = |name: &str, v: f32, lo: f32, hi: f32| {
+            if v < lo || v > hi {
+                Err(Error::param(
+                    format!("ego_state.{name}"),
+                    format!("{v} is outside [{lo}, {hi}]"),
+                ))
+            } else {
+                Ok(())
+            }
+        };
+        // The state is in the ego's own frame: its position and heading are zero by definition.
+        range("x", e.x, -1e-3, 1e-3)?;
+        range("y", e.y, -1e-3, 1e-3)?;
+        range("heading", e.heading, -1e-3, 1e-3)?;
+        range("speed", e.speed, MIN_SPEED, MAX_SPEED)?;
+        range("accel", e.accel, -MAX_ABS_ACCEL, MAX_ABS_ACCEL)?;
+        range(
+            "curvature",
+            e.curvature,
+            -MAX_ABS_CURVATURE,
+            MAX_ABS_CURVATURE,
+        )?;
         if f.route.centre.len() < 2 || f.route.centre.iter().flatten().any(|v| !v.is_finite()) {
             return Err(Error::param("route", "needs at least two finite points"));
         }
+        if !(f.route.lane_width.is_finite() && f.route.lane_width > 0.0) {
+            return Err(Error::param(
+                "route.lane_width",
+                format!("{} is not a positive width", f.route.lane_width),
+            ));
+        }
+        let (w, h) = (self.opts.image_width, self.opts.image_height);
+        if (f.width, f.height) != (w, h) {
+            return Err(Error::param(
+                "images",
+                format!(
+                    "frame is {}x{}, the engine was built for {w}x{h} (EngineOptions)",
+                    f.width, f.height
+                ),
+            ));
+        }
         for (cam, img) in f.images.iter().enumerate() {
-            if img.len() != f.width * f.height * 3 || f.width == 0 || f.height == 0 {
+            let name = crate::geometry::CAMERA_NAMES[cam];
+            if img.is_empty() {
+                if self.last_images[cam].is_empty() {
+                    return Err(Error::param(
+                        "images",
+                        format!("camera {name} dropped its frame and has no earlier one to reuse"),
+                    ));
+                }
+            } else if img.len() != w * h * 3 {
                 return Err(Error::param(
                     "images",
                     format!(
-                        "camera {}: {} bytes for {}x{} RGB8 (expected {})",
-                        crate::geometry::CAMERA_NAMES[cam],
+                        "camera {name}: {} bytes for {w}x{h} RGB8 (expected {})",
                         img.len(),
-                        f.width,
-                        f.height,
-                        f.width * f.height * 3
+                        w * h * 3
                     ),
                 ));
             }
@@ -186,27 +344,78 @@ impl Engine {
 
     /// One frame through the network and the planner.
     pub fn step(&mut self, f: &Frame) -> Result<StepOutput> {
+        if let Some(why) = &self.failed {
+            return Err(Error::gpu(
+                "engine",
+                format!("an earlier GPU failure ({why}) left the engine unusable; call recover()"),
+            ));
+        }
         self.validate(f)?;
         let t0 = std::time::Instant::now();
+        let mut dropped = self.dropped;
+        for (c, img) in f.images.iter().enumerate() {
+            dropped[c] = if img.is_empty() { dropped[c] + 1 } else { 0 };
+        }
+        let last = &self.last_images;
+        let images: [&[u8]; CAMERAS] = std::array::from_fn(|c| {
+            if f.images[c].is_empty() {
+                last[c].as_slice()
+            } else {
+                f.images[c]
+            }
+        });
         let input = FrameInput {
-            images: f.images,
+            images,
             width: f.width,
             height: f.height,
             pose: f.ego_pose,
             flow: f.flow,
         };
-        let plan: Plan = self.net.run_and_plan(&[input], &f.ego_state, f.route)?;
+        let run = self.net.run_and_plan(&[input], &f.ego_state, f.route);
+        let mut plan: Plan = match run {
+            Ok(p) => p,
+            Err(e) => {
+                if matches!(e, Error::Gpu { .. }) {
+                    self.failed = Some(e.to_string());
+                }
+                return Err(e);
+            }
+        };
+        // The frame ran: commit the new state.
         self.last_stamp = Some(f.stamp);
+        self.last_pose = Some(f.ego_pose);
+        self.dropped = dropped;
+        for (c, img) in f.images.iter().enumerate() {
+            if !img.is_empty() {
+                self.last_images[c].clear();
+                self.last_images[c].extend_from_slice(img);
+            }
+        }
+        if let Some((cam, &n)) = dropped.iter().enumerate().max_by_key(|(_, n)| **n)
+            && n >= 2
+        {
+            plan.force_fallback(FallbackReason::CameraDropped {
+                camera: cam as u32,
+                frames: n,
+            });
+        }
         let il = self
             .net
             .il_trajectory()?
             .map(|t| Trajectory::from_slice(&t[..PLAN_STEPS * STATE]));
+        let reused: Vec<String> = dropped
+            .iter()
+            .enumerate()
+            .filter(|(_, n)| **n == 1)
+            .map(|(c, _)| crate::geometry::CAMERA_NAMES[c].to_string())
+            .collect();
         Ok(StepOutput {
             maps: self.net.maps()?.to_vec(),
             plan: plan.chosen.trajectory,
             explanation: plan.chosen.costs,
             top_k: plan.runners_up.clone(),
             fallback: plan.fallback.map(|r| format!("{r:?}")),
+            reused_cameras: reused,
             il,
             timings: self.net.graph.timings().to_vec(),
             wall_ms: t0.elapsed().as_secs_f64() * 1e3,

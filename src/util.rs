@@ -47,3 +47,27 @@ pub fn median(v: &[f64]) -> f64 {
         0.5 * (s[n / 2 - 1] + s[n / 2])
     }
 }
+
+/// FNV-1a, 64 bit: the hash of weights files and of frame outputs (stable across runs and
+/// machines, no dependency).
+#[derive(Clone, Copy, Debug)]
+pub struct Fnv(pub u64);
+
+impl Default for Fnv {
+    fn default() -> Self {
+        Fnv(0xcbf2_9ce4_8422_2325)
+    }
+}
+
+impl Fnv {
+    pub fn write(&mut self, bytes: &[u8]) -> &mut Self {
+        for &b in bytes {
+            self.0 ^= b as u64;
+            self.0 = self.0.wrapping_mul(0x0100_0000_01b3);
+        }
+        self
+    }
+    pub fn write_f32(&mut self, v: &[f32]) -> &mut Self {
+        self.write(bytemuck::cast_slice(v))
+    }
+}

@@ -5,6 +5,7 @@
 pub mod frame;
 pub mod kernels;
 pub mod planner;
+pub mod soak;
 pub mod splat;
 
 use crate::error::Result;

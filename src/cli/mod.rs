@@ -166,6 +166,22 @@ enum BenchCmd {
         #[arg(long, default_value_t = 15)]
         samples: usize,
     },
+    /// Soak: drive the world for N frames through the whole pipeline; frame times, resident
+    /// memory, GPU bytes, errors and per-frame output hashes.
+    Soak {
+        #[arg(long, default_value_t = 10000)]
+        frames: usize,
+        #[arg(long)]
+        json: bool,
+        /// Weights file (default: the embedded student).
+        #[arg(long)]
+        weights: Option<std::path::PathBuf>,
+        #[arg(long, default_value_t = 7000)]
+        seed: u64,
+        /// Write `frame hash` per line here (determinism checks across processes).
+        #[arg(long)]
+        hashes: Option<std::path::PathBuf>,
+    },
 }
 
 fn gpu(adapter: &Option<String>) -> Result<Gpu> {
@@ -399,6 +415,68 @@ pub fn main() -> Result<()> {
                     println!("{}", serde_json::to_string_pretty(&r)?);
                 } else {
                     print!("{}", crate::bench::planner::table(&r));
+                }
+            }
+            BenchCmd::Soak {
+                frames,
+                json,
+                weights,
+                seed,
+                hashes,
+            } => {
+                let w = match weights {
+                    Some(p) => crate::model::weights::Weights::load(&p)?,
+                    None => crate::engine::embedded_weights()?,
+                };
+                let mut file = match &hashes {
+                    Some(p) => Some(std::io::BufWriter::new(
+                        std::fs::File::create(p)
+                            .with_context(|| format!("creating {}", p.display()))?,
+                    )),
+                    None => None,
+                };
+                let bar = indicatif::ProgressBar::new(frames as u64);
+                let r = crate::bench::soak::run(
+                    GpuOptions {
+                        adapter: cli.adapter.clone(),
+                    },
+                    w,
+                    frames,
+                    seed,
+                    file.as_mut().map(|f| f as &mut dyn std::io::Write),
+                    |n| bar.set_position(n as u64),
+                )?;
+                bar.finish_and_clear();
+                if let Some(mut f) = file {
+                    std::io::Write::flush(&mut f)?;
+                }
+                if json {
+                    println!("{}", serde_json::to_string_pretty(&r)?);
+                } else {
+                    println!(
+                        "{} frames ({} episodes) on {}: {} errors, step median {:.1} ms, p99 {:.1} ms; \
+                         RSS {} KiB after warm-up, {} KiB final ({:+.2} %), peak {} KiB; GPU buffers {} B; last hash {}",
+                        r.frames,
+                        r.episodes,
+                        r.adapter,
+                        r.errors,
+                        r.median_ms,
+                        r.p99_ms,
+                        r.rss_after_warmup_kib,
+                        r.rss_final_kib,
+                        r.rss_growth_percent,
+                        r.rss_peak_kib,
+                        r.gpu_buffer_bytes,
+                        r.last_hash
+                    );
+                }
+                if r.errors > 0 {
+                    anyhow::bail!(
+                        "{} of {} frames failed; first: {}",
+                        r.errors,
+                        r.frames,
+                        r.first_error.unwrap_or_default()
+                    );
                 }
             }
         },

@@ -137,11 +137,6 @@ fn write_json<T: Serialize>(path: &Path, v: &T) -> Result<()> {
     std::fs::write(path, s).map_err(io(path))
 }
 
-fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T> {
-    let s = std::fs::read_to_string(path).map_err(io(path))?;
-    serde_json::from_str(&s).map_err(|e| file_err(path, format!("invalid JSON: {e}")))
-}
-
 fn save_png(
     path: &Path,
     w: u32,
@@ -386,17 +381,54 @@ pub struct Sample {
     pub depth: Vec<Vec<f32>>,
 }
 
-fn load_png(path: &Path) -> Result<image::DynamicImage> {
-    image::open(path).map_err(|e| file_err(path, format!("cannot read PNG: {e}")))
+/// Label maps from the bytes of a label PNG (`cols` wide, `11 * rows` high, 8-bit grey, bits
+/// 0..3 = the four classes).
+pub fn decode_labels(bytes: &[u8], grid: &BevGrid, path: &Path) -> Result<LabelMaps> {
+    let steps = FUTURE_STEPS + 1;
+    let want = (grid.cols, grid.rows * steps);
+    // Check the header's size before decoding, so a hostile file cannot ask for a huge buffer.
+    let reader =
+        image::ImageReader::with_format(std::io::Cursor::new(bytes), image::ImageFormat::Png);
+    let (w, h) = reader
+        .into_dimensions()
+        .map_err(|e| file_err(path, format!("cannot read PNG: {e}")))?;
+    if (w as usize, h as usize) != want {
+        return Err(file_err(
+            path,
+            format!("{w}x{h} label image, expected {}x{}", want.0, want.1),
+        ));
+    }
+    let img = image::load_from_memory_with_format(bytes, image::ImageFormat::Png)
+        .map_err(|e| file_err(path, format!("cannot read PNG: {e}")))?;
+    match img {
+        image::DynamicImage::ImageLuma8(b) => {
+            let bits = b.into_raw();
+            if bits.iter().any(|v| *v > 15) {
+                return Err(file_err(path, "label values use bits beyond the 4 classes"));
+            }
+            Ok(LabelMaps {
+                steps,
+                rows: grid.rows,
+                cols: grid.cols,
+                bits,
+            })
+        }
+        _ => Err(file_err(path, "expected an 8-bit grey PNG")),
+    }
 }
 
-impl Dataset {
-    pub fn open(dir: &Path) -> Result<Dataset> {
-        let meta: DatasetMeta = read_json(&dir.join("dataset.json"))?;
-        let p = dir.join("dataset.json");
+fn parse_json<T: for<'de> Deserialize<'de>>(bytes: &[u8], path: &Path) -> Result<T> {
+    serde_json::from_slice(bytes).map_err(|e| file_err(path, format!("invalid JSON: {e}")))
+}
+
+impl DatasetMeta {
+    /// `dataset.json` from its bytes, checked: format and version, 5 past / 10 future frames, a
+    /// sane grid and image size, sequence names that stay inside the data set's folder.
+    pub fn parse(bytes: &[u8], path: &Path) -> Result<DatasetMeta> {
+        let meta: DatasetMeta = parse_json(bytes, path)?;
         if meta.format != FORMAT || meta.version != VERSION {
             return Err(file_err(
-                &p,
+                path,
                 format!(
                     "format {} v{} is not {FORMAT} v{VERSION}",
                     meta.format, meta.version
@@ -404,8 +436,84 @@ impl Dataset {
             ));
         }
         if meta.past_frames != PAST_FRAMES || meta.future_steps != FUTURE_STEPS {
-            return Err(file_err(&p, "past_frames/future_steps differ from 5/10"));
+            return Err(file_err(path, "past_frames/future_steps differ from 5/10"));
         }
+        let g = &meta.grid;
+        if !(g.cell.is_finite() && g.cell > 0.0 && g.x_max.is_finite() && g.y_max.is_finite())
+            || g.rows == 0
+            || g.cols == 0
+            || g.rows > 4096
+            || g.cols > 4096
+        {
+            return Err(file_err(
+                path,
+                format!("grid {g:?} is not a usable BEV grid"),
+            ));
+        }
+        let (w, h) = (meta.image_width, meta.image_height);
+        if w == 0 || h == 0 || w > 8192 || h > 8192 {
+            return Err(file_err(
+                path,
+                format!("image size {w}x{h} is out of range"),
+            ));
+        }
+        for e in &meta.sequences {
+            let plain = !e.name.is_empty()
+                && e.name != ".."
+                && e.name != "."
+                && !e.name.contains(['/', '\\', '\0']);
+            if !plain {
+                return Err(file_err(
+                    path,
+                    format!("sequence name {:?} is not a plain folder name", e.name),
+                ));
+            }
+        }
+        Ok(meta)
+    }
+}
+
+impl SequenceMeta {
+    /// `sequence.json` from its bytes, checked: finite ego states, a route of >= 2 finite points,
+    /// and every sample's t0 with five past and ten future frames inside the sequence.
+    pub fn parse(bytes: &[u8], path: &Path) -> Result<SequenceMeta> {
+        let meta: SequenceMeta = parse_json(bytes, path)?;
+        for (i, f) in meta.frames.iter().enumerate() {
+            if !(f.ego.to_array().iter().all(|v| v.is_finite()) && f.time.is_finite()) {
+                return Err(file_err(
+                    path,
+                    format!("frame {i}: non-finite ego state or time"),
+                ));
+            }
+        }
+        if meta.route.len() < 2 || meta.route.iter().flatten().any(|v| !v.is_finite()) {
+            return Err(file_err(path, "route needs at least two finite points"));
+        }
+        for (j, &t0) in meta.samples.iter().enumerate() {
+            if t0 + 1 < PAST_FRAMES || t0 + FUTURE_STEPS >= meta.frames.len() {
+                return Err(file_err(
+                    path,
+                    format!(
+                        "sample {j}: t0 = {t0} needs frames {}..={} of {}",
+                        (t0 + 1).saturating_sub(PAST_FRAMES),
+                        t0 + FUTURE_STEPS,
+                        meta.frames.len()
+                    ),
+                ));
+            }
+        }
+        Ok(meta)
+    }
+}
+
+fn load_png(path: &Path) -> Result<image::DynamicImage> {
+    image::open(path).map_err(|e| file_err(path, format!("cannot read PNG: {e}")))
+}
+
+impl Dataset {
+    pub fn open(dir: &Path) -> Result<Dataset> {
+        let p = dir.join("dataset.json");
+        let meta = DatasetMeta::parse(&std::fs::read(&p).map_err(io(&p))?, &p)?;
         let rig = Rig::load(&dir.join("rig.json"))?;
         if rig.image_size() != (meta.image_width, meta.image_height) {
             return Err(file_err(
@@ -425,7 +533,8 @@ impl Dataset {
     pub fn sequence(&self, i: usize) -> Result<Sequence> {
         let e = &self.meta.sequences[i];
         let dir = self.dir.join(&e.name);
-        let meta: SequenceMeta = read_json(&dir.join("sequence.json"))?;
+        let p = dir.join("sequence.json");
+        let meta = SequenceMeta::parse(&std::fs::read(&p).map_err(io(&p))?, &p)?;
         Ok(Sequence {
             dir,
             meta,
@@ -508,36 +617,7 @@ impl Sequence {
     /// Label maps of the sample whose t0 is frame `t0`.
     pub fn labels(&self, t0: usize) -> Result<LabelMaps> {
         let p = self.dir.join("labels").join(format!("{t0:06}.png"));
-        let img = load_png(&p)?;
-        let steps = FUTURE_STEPS + 1;
-        if (img.width() as usize, img.height() as usize) != (self.grid.cols, self.grid.rows * steps)
-        {
-            return Err(file_err(
-                &p,
-                format!(
-                    "{}x{} label image, expected {}x{}",
-                    img.width(),
-                    img.height(),
-                    self.grid.cols,
-                    self.grid.rows * steps
-                ),
-            ));
-        }
-        match img {
-            image::DynamicImage::ImageLuma8(b) => {
-                let bits = b.into_raw();
-                if bits.iter().any(|v| *v > 15) {
-                    return Err(file_err(&p, "label values use bits beyond the 4 classes"));
-                }
-                Ok(LabelMaps {
-                    steps,
-                    rows: self.grid.rows,
-                    cols: self.grid.cols,
-                    bits,
-                })
-            }
-            _ => Err(file_err(&p, "expected an 8-bit grey PNG")),
-        }
+        decode_labels(&std::fs::read(&p).map_err(io(&p))?, &self.grid, &p)
     }
 
     /// Sample `j` of this sequence (reads 30 images, 6 flows, 6 depths, 1 label PNG).
@@ -563,6 +643,17 @@ impl Sequence {
     /// Sample `j` without its pixels (images, flow and depth empty): poses, ego state, expert
     /// future, route and labels, for readers that stream the frames themselves.
     pub fn sample_meta(&self, j: usize) -> Result<Sample> {
+        let t0 = *self.meta.samples.get(j).ok_or_else(|| {
+            file_err(
+                &self.dir,
+                format!("sample {j} of {} does not exist", self.meta.samples.len()),
+            )
+        })?;
+        self.sample_with_labels(j, self.labels(t0)?)
+    }
+
+    /// `sample_meta` with the labels given (the parsers' fuzz entry point).
+    pub fn sample_with_labels(&self, j: usize, labels: LabelMaps) -> Result<Sample> {
         let t0 = *self.meta.samples.get(j).ok_or_else(|| {
             file_err(
                 &self.dir,
@@ -606,7 +697,7 @@ impl Sequence {
             ego: fr[t0].ego,
             future,
             route,
-            labels: self.labels(t0)?,
+            labels,
             flow: Vec::new(),
             flow_valid: Vec::new(),
             depth: Vec::new(),

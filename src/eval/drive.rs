@@ -91,9 +91,14 @@ impl Driver {
 
     /// A network policy from weights (the engine is built once and reused across episodes).
     pub fn engine(weights: Weights) -> Result<Engine> {
+        Self::engine_on(weights, Default::default())
+    }
+
+    /// The same on a chosen adapter.
+    pub fn engine_on(weights: Weights, gpu: crate::gpu::GpuOptions) -> Result<Engine> {
         let cfg = weights.config.clone();
         Engine::new(EngineOptions {
-            gpu: Default::default(),
+            gpu,
             weights: Some(weights),
             rig: Rig::nuscenes_like(cfg.image_w as u32, cfg.image_h as u32),
             image_width: cfg.image_w,

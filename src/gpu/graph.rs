@@ -1009,6 +1009,13 @@ impl Graph {
         self.nodes.iter().map(|n| n.name.as_str())
     }
 
+    /// Test hook (fault injection): destroys the readback buffer, so the next `run` fails the
+    /// way a failed `map_async` does.
+    #[doc(hidden)]
+    pub fn inject_map_failure(&self) {
+        self.staging.destroy();
+    }
+
     /// Bytes of GPU memory held: (arena, persistent).
     pub fn memory_bytes(&self) -> (u64, u64) {
         (

@@ -269,16 +269,10 @@ impl Weights {
 
     /// FNV-1a hash of the serialised tensors (shown by `ivmp info`).
     pub fn hash(&self) -> u64 {
-        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+        let mut h = crate::util::Fnv::default();
         for (n, (_, d)) in &self.tensors {
-            for b in n
-                .bytes()
-                .chain(bytemuck::cast_slice::<f32, u8>(d).iter().copied())
-            {
-                h ^= b as u64;
-                h = h.wrapping_mul(0x0100_0000_01b3);
-            }
+            h.write(n.as_bytes()).write_f32(d);
         }
-        h
+        h.0
     }
 }

@@ -16,6 +16,9 @@ pub enum FallbackReason {
     AllBlocked { p_block: f32 },
     /// The best cost exceeds the configured ceiling.
     CostAboveThreshold { best: f32, threshold: f32 },
+    /// Camera `camera` (rig order) delivered no image for `frames` frames in a row (the engine's
+    /// dropped-frame policy: the first drop reuses the last image, a second one stops).
+    CameraDropped { camera: u32, frames: u32 },
 }
 
 /// What selection counted.

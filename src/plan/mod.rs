@@ -145,9 +145,21 @@ pub struct Plan {
     pub runners_up: Vec<Candidate>,
     pub fallback: Option<FallbackReason>,
     pub stats: SelectionStats,
+    /// Sample 0, the safe stop, scored like every other sample (what a fallback drives).
+    pub safe_stop: Candidate,
 }
 
 impl Plan {
+    /// Drive the safe stop for a reason found outside the planner (e.g. a camera that stopped
+    /// delivering frames); the argmin moves to the head of the runners-up.
+    pub fn force_fallback(&mut self, reason: FallbackReason) {
+        if self.fallback.is_none() {
+            self.runners_up.insert(0, self.chosen);
+        }
+        self.chosen = self.safe_stop;
+        self.fallback = Some(reason);
+    }
+
     pub fn trajectory(&self) -> &Trajectory {
         &self.chosen.trajectory
     }
@@ -315,12 +327,14 @@ impl PlannerNodes {
                 runners_up: ranked,
                 fallback: fb,
                 stats,
+                safe_stop: safe,
             },
             None => Plan {
                 chosen: ranked[0],
                 runners_up: ranked[1..].to_vec(),
                 fallback: None,
                 stats,
+                safe_stop: safe,
             },
         })
     }

@@ -1,0 +1,185 @@
+//! `ivmp bench soak`: drives the synthetic world for N frames through the whole pipeline (world
+//! render -> Engine::step -> controller), episode after episode, and reports frame times
+//! (median, p99), resident memory (after warm-up, peak, final), GPU buffer bytes, errors and the
+//! hash of every frame's outputs (maps and plan bits), for leak and determinism checks.
+
+use std::io::Write;
+
+use serde::Serialize;
+
+use crate::error::{Error, Result};
+use crate::eval::drive::{self, Driver, MAX_DEVIATION, Policy, TIMEOUT};
+use crate::model::weights::Weights;
+use crate::sim::{World, WorldParams};
+use crate::util::Fnv;
+
+/// Frame at which resident memory is taken as the post-warm-up baseline.
+pub const WARMUP_FRAMES: usize = 1000;
+
+#[derive(Clone, Debug, Serialize)]
+pub struct SoakReport {
+    pub adapter: String,
+    pub weights_hash: String,
+    pub frames: usize,
+    pub episodes: usize,
+    pub errors: usize,
+    pub first_error: Option<String>,
+    /// `Engine::step` wall time (network + planner, one submit).
+    pub median_ms: f64,
+    pub p99_ms: f64,
+    /// Whole tick: world render + step + controller.
+    pub median_tick_ms: f64,
+    /// Resident set (KiB) after frame `min(WARMUP_FRAMES, frames)`, at the end, and the peak.
+    pub rss_after_warmup_kib: u64,
+    pub rss_final_kib: u64,
+    pub rss_peak_kib: u64,
+    /// (final - after warm-up) / after warm-up, in percent.
+    pub rss_growth_percent: f64,
+    pub gpu_buffer_bytes: u64,
+    /// Hash of the last frame's maps and plan.
+    pub last_hash: String,
+    pub fallbacks: usize,
+}
+
+/// (VmRSS, VmHWM) in KiB from /proc/self/status; zeros where there is no procfs.
+pub fn rss_kib() -> (u64, u64) {
+    let Ok(s) = std::fs::read_to_string("/proc/self/status") else {
+        return (0, 0);
+    };
+    let field = |k: &str| {
+        s.lines()
+            .find(|l| l.starts_with(k))
+            .and_then(|l| l.split_whitespace().nth(1))
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(0)
+    };
+    (field("VmRSS:"), field("VmHWM:"))
+}
+
+/// Hash of one frame's outputs: the maps' and the plan's bits.
+pub fn frame_hash(out: &crate::engine::StepOutput) -> u64 {
+    let mut h = Fnv::default();
+    h.write_f32(&out.maps);
+    for s in &out.plan.states {
+        h.write_f32(&s.to_array());
+    }
+    if let Some(r) = &out.fallback {
+        h.write(r.as_bytes());
+    }
+    h.0
+}
+
+fn percentile(v: &[f64], q: f64) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    s[((s.len() - 1) as f64 * q).round() as usize]
+}
+
+/// Runs `frames` frames; `hashes` receives one `frame hash` line per frame.
+pub fn run(
+    gpu: crate::gpu::GpuOptions,
+    weights: Weights,
+    frames: usize,
+    seed: u64,
+    mut hashes: Option<&mut dyn Write>,
+    mut progress: impl FnMut(usize),
+) -> Result<SoakReport> {
+    let cfg = weights.config.clone();
+    let weights_hash = format!("{:016x}", weights.hash());
+    let engine = Driver::engine_on(weights, gpu)?;
+    let adapter = engine.gpu().info.name.clone();
+    let mut driver = Driver::new(Policy::Net(Box::new(engine)), &cfg, seed)?;
+    let (mut step_ms, mut tick_ms) = (Vec::with_capacity(frames), Vec::with_capacity(frames));
+    let (mut errors, mut first_error, mut fallbacks) = (0usize, None, 0usize);
+    let (mut episodes, mut n) = (0usize, 0usize);
+    let (mut rss_warm, mut rss_max, mut last_hash) = (0u64, 0u64, 0u64);
+    while n < frames {
+        let params = WorldParams::new(
+            seed + episodes as u64,
+            drive::family("seen", episodes as u64),
+            0.6,
+        );
+        let mut world = World::new(params);
+        driver.reset();
+        world.step(1.0, None);
+        episodes += 1;
+        let mut t_sim = 0f32;
+        // Expert-driven history frames first, then the planner drives (as `ivmp drive`).
+        let mut k = 0usize;
+        while n < frames {
+            let expert = k < 4;
+            k += 1;
+            let t0 = std::time::Instant::now();
+            let tick = match driver.tick(&mut world, expert) {
+                Ok(t) => t,
+                Err(e) => {
+                    errors += 1;
+                    first_error.get_or_insert_with(|| e.to_string());
+                    n += 1;
+                    break;
+                }
+            };
+            tick_ms.push(t0.elapsed().as_secs_f64() * 1e3);
+            n += 1;
+            if let Some(out) = &tick.out {
+                step_ms.push(out.wall_ms);
+                fallbacks += out.fallback.is_some() as usize;
+                last_hash = frame_hash(out);
+                if let Some(w) = hashes.as_mut() {
+                    writeln!(w, "{n} {last_hash:016x}").map_err(|e| Error::Io {
+                        path: "soak hashes".into(),
+                        source: e,
+                    })?;
+                }
+            }
+            let rss = rss_kib().0;
+            rss_max = rss_max.max(rss);
+            if n == WARMUP_FRAMES.min(frames) {
+                rss_warm = rss;
+            }
+            progress(n);
+            if expert {
+                continue;
+            }
+            t_sim += drive::PLAN_DT;
+            if tick.collided
+                || tick.off_road
+                || tick.deviation > MAX_DEVIATION
+                || world.goal_reached()
+                || t_sim >= TIMEOUT
+            {
+                break;
+            }
+        }
+    }
+    let (rss_final, rss_peak) = rss_kib();
+    let gpu_buffer_bytes = match &driver.policy {
+        Policy::Net(e) => e.gpu_bytes(),
+        _ => 0,
+    };
+    Ok(SoakReport {
+        adapter,
+        weights_hash,
+        frames: n,
+        episodes,
+        errors,
+        first_error,
+        median_ms: crate::util::median(&step_ms),
+        p99_ms: percentile(&step_ms, 0.99),
+        median_tick_ms: crate::util::median(&tick_ms),
+        rss_after_warmup_kib: rss_warm,
+        rss_final_kib: rss_final,
+        rss_peak_kib: rss_peak.max(rss_max),
+        rss_growth_percent: if rss_warm > 0 {
+            (rss_final as f64 - rss_warm as f64) / rss_warm as f64 * 100.0
+        } else {
+            f64::NAN
+        },
+        gpu_buffer_bytes,
+        last_hash: format!("{last_hash:016x}"),
+        fallbacks,
+    })
+}
