@@ -83,7 +83,7 @@ enum Cmd {
         #[arg(long)]
         data: std::path::PathBuf,
         /// Comma-separated weights files.
-        #[arg(long)]
+        #[arg(long, default_value = "")]
         weights: String,
         #[arg(long, default_value_t = 500)]
         samples: usize,
@@ -94,6 +94,12 @@ enum Cmd {
         seed: u64,
         #[arg(long, default_value = "report")]
         out: std::path::PathBuf,
+        /// Comma-separated `ivmp eval --json` files to use instead of evaluating.
+        #[arg(long)]
+        eval_json: Option<String>,
+        /// Comma-separated (merged) `ivmp drive --json` files to use instead of driving.
+        #[arg(long)]
+        drive_json: Option<String>,
     },
     /// Print the weight schema as markdown (weights/README.md).
     WeightsDoc,
@@ -334,18 +340,30 @@ pub fn main() -> Result<()> {
             episodes,
             seed,
             out,
+            eval_json,
+            drive_json,
         } => {
             let g = gpu(&cli.adapter)?;
             let ws: Vec<&std::path::Path> = weights
                 .split(',')
+                .filter(|p| !p.trim().is_empty())
                 .map(|p| std::path::Path::new(p.trim()))
                 .collect();
+            let list = |s: &Option<String>| -> Vec<std::path::PathBuf> {
+                s.iter()
+                    .flat_map(|s| s.split(','))
+                    .filter(|p| !p.trim().is_empty())
+                    .map(|p| std::path::PathBuf::from(p.trim()))
+                    .collect()
+            };
             let opts = crate::eval::report::ReportOptions {
                 data: &data,
                 weights: ws,
                 samples,
                 episodes,
                 seed,
+                eval_json: list(&eval_json),
+                drive_json: list(&drive_json),
             };
             print!("{}", crate::eval::report::run(&g, &opts, &out)?);
         }

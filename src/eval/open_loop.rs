@@ -20,7 +20,7 @@ use crate::plan::{PlannerConfig, State};
 pub const EGO_LENGTH: f32 = 4.6;
 pub const EGO_WIDTH: f32 = 1.9;
 
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, serde::Deserialize)]
 pub struct EvalReport {
     pub variant: String,
     pub weights: String,

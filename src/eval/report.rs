@@ -20,6 +20,137 @@ pub struct ReportOptions<'a> {
     pub samples: usize,
     pub episodes: usize,
     pub seed: u64,
+    /// Precomputed `ivmp eval --json` outputs: used instead of running the evaluation.
+    pub eval_json: Vec<std::path::PathBuf>,
+    /// Precomputed (merged) `ivmp drive --json` outputs: used instead of driving.
+    pub drive_json: Vec<std::path::PathBuf>,
+}
+
+fn read_json<T: for<'de> serde::Deserialize<'de>>(p: &Path) -> Result<T> {
+    let s = std::fs::read_to_string(p).map_err(|e| Error::Io {
+        path: p.to_path_buf(),
+        source: e,
+    })?;
+    serde_json::from_str(&s).map_err(|e| Error::File {
+        path: p.to_path_buf(),
+        reason: format!("not the expected JSON report: {e}"),
+    })
+}
+
+#[derive(serde::Deserialize)]
+struct EvalFile {
+    adapter: String,
+    reports: Vec<EvalReport>,
+}
+
+/// One of the paper's claims checked on the measured numbers.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct Claim {
+    pub claim: String,
+    /// `None`: a variant it needs was not measured.
+    pub holds: Option<bool>,
+    pub detail: String,
+}
+
+fn by_variant<'a>(rs: &'a [EvalReport], v: &str) -> Option<&'a EvalReport> {
+    rs.iter().find(|r| r.variant == v)
+}
+
+fn mean_iou(r: &EvalReport) -> f64 {
+    r.iou_all_steps.last().map_or(f64::NAN, |x| x.1)
+}
+
+fn mean_l2(r: &EvalReport) -> f64 {
+    r.l2_upto.iter().sum::<f64>() / r.l2_upto.len() as f64
+}
+
+/// The paper's ordering claims on this benchmark: T >= S > S-ND > IL on mean IoU (over classes
+/// and steps) and on L2 (mean of the 1..5 s "mean up to the step" values, lower is better);
+/// S faster than T; IVMP's closed-loop SR and RL above IL and constant velocity.
+pub fn claims(evals: &[EvalReport], drives: &[DriveReport]) -> Vec<Claim> {
+    let order = ["ivmp-t", "ivmp-s", "ivmp-s-nd", "ivmp-il"];
+    let mut out = Vec::new();
+    let chain = |name: &str, f: &dyn Fn(&EvalReport) -> f64, higher: bool| -> Claim {
+        let vals: Vec<Option<f64>> = order.iter().map(|v| by_variant(evals, v).map(f)).collect();
+        let detail = order
+            .iter()
+            .zip(&vals)
+            .map(|(v, x)| match x {
+                Some(x) => format!("{v} {x:.3}"),
+                None => format!("{v} -"),
+            })
+            .collect::<Vec<_>>()
+            .join(", ");
+        let holds = if vals.iter().all(|v| v.is_some()) {
+            let v: Vec<f64> = vals.iter().map(|v| v.unwrap()).collect();
+            let better = |a: f64, b: f64, strict: bool| {
+                if higher {
+                    if strict { a > b } else { a >= b }
+                } else if strict {
+                    a < b
+                } else {
+                    a <= b
+                }
+            };
+            Some(better(v[0], v[1], false) && better(v[1], v[2], true) && better(v[2], v[3], true))
+        } else {
+            None
+        };
+        Claim {
+            claim: format!("T >= S > S-ND > IL on {name}"),
+            holds,
+            detail,
+        }
+    };
+    out.push(chain("mean IoU", &mean_iou, true));
+    out.push(chain("L2", &mean_l2, false));
+    let (s, t) = (by_variant(evals, "ivmp-s"), by_variant(evals, "ivmp-t"));
+    out.push(Claim {
+        claim: "S is faster than T (streaming frame)".into(),
+        holds: s
+            .zip(t)
+            .map(|(s, t)| s.median_ms_streaming < t.median_ms_streaming),
+        detail: format!(
+            "S {:.0} ms, T {:.0} ms",
+            s.map_or(f64::NAN, |r| r.median_ms_streaming),
+            t.map_or(f64::NAN, |r| r.median_ms_streaming)
+        ),
+    });
+    // Closed loop: episodes pooled over seen and unseen towns per variant.
+    let pooled = |v: &str| -> Option<(f64, f64)> {
+        let ds: Vec<&DriveReport> = drives.iter().filter(|d| d.variant == v).collect();
+        let n: usize = ds.iter().map(|d| d.episodes).sum();
+        (n > 0).then(|| {
+            let sr = ds
+                .iter()
+                .map(|d| d.success_rate as f64 * d.episodes as f64)
+                .sum::<f64>();
+            let rl = ds
+                .iter()
+                .map(|d| d.right_lane_rate as f64 * d.episodes as f64)
+                .sum::<f64>();
+            (sr / n as f64, rl / n as f64)
+        })
+    };
+    for (i, metric) in ["success rate", "right-lane rate"].iter().enumerate() {
+        let get = |v: &str| pooled(v).map(|p| if i == 0 { p.0 } else { p.1 });
+        let ivmp = get("ivmp-s");
+        let others = [get("ivmp-il"), get("constant-velocity")];
+        out.push(Claim {
+            claim: format!("IVMP (S) closed-loop {metric} above IL and constant velocity"),
+            holds: match (ivmp, others) {
+                (Some(a), [Some(b), Some(c)]) => Some(a > b && a > c),
+                _ => None,
+            },
+            detail: format!(
+                "S {}, IL {}, CV {}",
+                ivmp.map_or("-".into(), |v| format!("{v:.3}")),
+                others[0].map_or("-".into(), |v| format!("{v:.3}")),
+                others[1].map_or("-".into(), |v| format!("{v:.3}"))
+            ),
+        });
+    }
+    out
 }
 
 /// L2 (mean up to the step) against the horizon, one line per variant.
@@ -69,18 +200,37 @@ pub fn run(gpu: &Gpu, opts: &ReportOptions, out: &Path) -> Result<String> {
         path: out.to_path_buf(),
         source: e,
     })?;
-    let ds = Dataset::open(opts.data)?;
     let mut evals = Vec::new();
     let mut drives: Vec<DriveReport> = Vec::new();
-    for p in &opts.weights {
+    let mut adapter = gpu.info.name.clone();
+    for p in &opts.eval_json {
+        let f: EvalFile = read_json(p)?;
+        adapter = f.adapter;
+        evals.extend(f.reports);
+    }
+    for p in &opts.drive_json {
+        drives.push(read_json(p)?);
+    }
+    let (run_eval, run_drive) = (opts.eval_json.is_empty(), opts.drive_json.is_empty());
+    let ds = if run_eval {
+        Some(Dataset::open(opts.data)?)
+    } else {
+        None
+    };
+    for p in opts.weights.iter().filter(|_| run_eval || run_drive) {
         let w = Weights::load(p)?;
-        evals.push(open_loop::evaluate(
-            gpu,
-            &w,
-            &ds,
-            opts.samples,
-            &p.display().to_string(),
-        )?);
+        if let Some(ds) = &ds {
+            evals.push(open_loop::evaluate(
+                gpu,
+                &w,
+                ds,
+                opts.samples,
+                &p.display().to_string(),
+            )?);
+        }
+        if !run_drive {
+            continue;
+        }
         for towns in ["seen", "unseen"] {
             let cfg = w.config.clone();
             let mut d = Driver::new(
@@ -98,7 +248,7 @@ pub fn run(gpu: &Gpu, opts: &ReportOptions, out: &Path) -> Result<String> {
             )?);
         }
     }
-    for towns in ["seen", "unseen"] {
+    for towns in ["seen", "unseen"].iter().filter(|_| run_drive) {
         let mut d = Driver::new(Policy::ConstantVelocity, &ModelConfig::small(), opts.seed)?;
         drives.push(drive::run(
             &mut d,
@@ -114,22 +264,100 @@ pub fn run(gpu: &Gpu, opts: &ReportOptions, out: &Path) -> Result<String> {
         path: plot.clone(),
         reason: e.to_string(),
     })?;
+    let samples = evals.iter().map(|r| r.samples).min().unwrap_or(0);
+    let episodes: usize = drives
+        .iter()
+        .filter(|d| d.variant == "ivmp-s")
+        .map(|d| d.episodes)
+        .sum();
     let mut md = format!(
-        "# ivmp report\n\nAdapter: {}. Data: {} ({} samples evaluated per variant). Closed loop: {} episodes per variant, half in unseen towns, seeds from {}.\n\n## Open loop\n\n```\n{}```\n\n![L2 against horizon](l2_horizon.png)\n\n## Closed loop\n\n| variant | towns | episodes | success rate | right-lane rate | failures |\n|---|---|---|---|---|---|\n",
-        gpu.info.name,
+        "# ivmp report\n\nAdapter: {adapter}. Open loop: {} ({samples} test samples per variant, never seen in training). Closed loop: {episodes} episodes for the student, half in unseen towns.\n\n## Open loop\n\n```\n{}```\n\n![L2 against horizon](l2_horizon.png)\n\n## Closed loop\n\n",
         opts.data.display(),
-        opts.samples,
-        opts.episodes,
-        opts.seed,
-        open_loop::table(&evals, &gpu.info.name)
+        open_loop::table(&evals, &adapter)
     );
+    if drives.is_empty() {
+        md += "Not run for this report.\n";
+    } else {
+        md += "| variant | towns | episodes | success rate | right-lane rate | failures |\n|---|---|---|---|---|---|\n";
+    }
     for d in &drives {
         md += &format!(
             "| {} | {} | {} | {:.3} | {:.3} | {:?} |\n",
             d.variant, d.towns, d.episodes, d.success_rate, d.right_lane_rate, d.failures
         );
     }
+    md += "\n## The paper's claims on this benchmark\n\n| claim | holds | measured |\n|---|---|---|\n";
+    for c in claims(&evals, &drives) {
+        let h = match c.holds {
+            Some(true) => "yes",
+            Some(false) => "no",
+            None => "not measured",
+        };
+        md += &format!("| {} | {h} | {} |\n", c.claim, c.detail);
+    }
     let p = out.join("report.md");
     std::fs::write(&p, &md).map_err(|e| Error::Io { path: p, source: e })?;
     Ok(md)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn eval(variant: &str, iou: f64, l2: f64, ms: f64) -> EvalReport {
+        EvalReport {
+            variant: variant.into(),
+            weights: String::new(),
+            samples: 500,
+            iou_t0: vec![("mean".into(), iou)],
+            iou_per_step: Vec::new(),
+            iou_all_steps: vec![("mean".into(), iou)],
+            l2_at: [l2; 5],
+            l2_upto: [l2; 5],
+            collision_rate: 0.0,
+            off_drivable_rate: 0.0,
+            fallback_rate: 0.0,
+            median_ms_streaming: ms,
+        }
+    }
+
+    fn drive(variant: &str, towns: &str, sr: f32, n: usize) -> DriveReport {
+        DriveReport {
+            variant: variant.into(),
+            towns: towns.into(),
+            episodes: n,
+            success_rate: sr,
+            right_lane_rate: sr,
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn claims_follow_the_measured_numbers() {
+        let evals = vec![
+            eval("ivmp-t", 0.5, 1.0, 300.0),
+            eval("ivmp-s", 0.4, 1.2, 200.0),
+            eval("ivmp-s-nd", 0.3, 1.5, 200.0),
+            eval("ivmp-il", 0.2, 2.0, 190.0),
+        ];
+        let drives = vec![
+            drive("ivmp-s", "seen", 0.75, 50),
+            drive("ivmp-s", "unseen", 0.25, 50),
+            drive("ivmp-il", "seen", 0.5, 50),
+            drive("ivmp-il", "unseen", 0.5, 50),
+            drive("constant-velocity", "seen", 0.1, 100),
+        ];
+        let c = claims(&evals, &drives);
+        assert_eq!(c[0].holds, Some(true), "{:?}", c[0]);
+        assert_eq!(c[1].holds, Some(true), "{:?}", c[1]);
+        assert_eq!(c[2].holds, Some(true), "{:?}", c[2]);
+        // Pooled SR: S 0.5 vs IL 0.5 is not "above".
+        assert_eq!(c[3].holds, Some(false), "{:?}", c[3]);
+        // S-ND better than S on IoU breaks the chain; a missing variant is "not measured".
+        let mut e2 = evals.clone();
+        e2[2] = eval("ivmp-s-nd", 0.45, 1.5, 200.0);
+        assert_eq!(claims(&e2, &drives)[0].holds, Some(false));
+        assert_eq!(claims(&evals[..3], &drives)[0].holds, None);
+        assert_eq!(claims(&evals, &[])[3].holds, None);
+    }
 }
