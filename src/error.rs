@@ -46,6 +46,29 @@ pub enum Error {
     #[error("{path}: {reason}")]
     File { path: PathBuf, reason: String },
 
+    #[error("nuScenes table missing: {path}")]
+    NuscenesMissingTable { path: PathBuf },
+
+    #[error(
+        "nuScenes table {table}, record {record}: field {field} = {token:?} resolves to no record of {target}"
+    )]
+    NuscenesForeignKey {
+        table: String,
+        record: String,
+        field: String,
+        token: String,
+        target: String,
+    },
+
+    #[error("nuScenes image missing: {path}")]
+    NuscenesMissingImage { path: PathBuf },
+
+    #[error("nuScenes sample {sample}: camera {camera} has no key frame")]
+    NuscenesMissingCamera { camera: String, sample: String },
+
+    #[error("nuScenes: {reason}")]
+    Nuscenes { reason: String },
+
     #[error("I/O error on {path}: {source}")]
     Io {
         path: PathBuf,

@@ -35,7 +35,7 @@ enum Cmd {
         #[command(subcommand)]
         what: BenchCmd,
     },
-    /// Synthetic data sets: generate, check.
+    /// Data sets: generate, check, import-nuscenes, export-nuscenes.
     Dataset {
         #[command(subcommand)]
         what: dataset::DatasetCmd,

@@ -3,6 +3,9 @@
 //! JSON) and a sample is a window into it: 5 past frames + 10 future steps, with 11 label maps
 //! [11][rows][cols] (bit c = class c) in one PNG per sample. `generate` writes it, `Dataset` /
 //! `Sequence` read it lazily (one sequence, one frame at a time) and `check` validates all files.
+//! `nuscenes` imports nuScenes recordings into this format and exports it in nuScenes' schema.
+
+pub mod nuscenes;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -86,13 +89,33 @@ pub struct FrameMeta {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct SequenceMeta {
     pub name: String,
-    pub world: WorldParams,
-    pub environment: Environment,
+    /// The world that made this drive (its town regenerates from it); absent for recordings.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub world: Option<WorldParams>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub environment: Option<Environment>,
     pub frames: Vec<FrameMeta>,
     /// The route (world frame), a point every metre.
     pub route: Vec<[f32; 2]>,
     /// Frame index of t0 for each sample.
     pub samples: Vec<usize>,
+    /// Where an imported drive came from; absent for generated ones.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub source: Option<SourceInfo>,
+}
+
+/// The recording an imported sequence was read from.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SourceInfo {
+    /// "nuscenes".
+    pub dataset: String,
+    /// e.g. "v1.0-mini".
+    pub version: String,
+    pub scene_token: String,
+    pub scene_name: String,
+    pub location: String,
+    /// The nuScenes sample token of each frame.
+    pub sample_tokens: Vec<String>,
 }
 
 /// Options of `generate`.
@@ -132,12 +155,12 @@ fn file_err(path: &Path, reason: impl Into<String>) -> Error {
     }
 }
 
-fn write_json<T: Serialize>(path: &Path, v: &T) -> Result<()> {
+pub(crate) fn write_json<T: Serialize>(path: &Path, v: &T) -> Result<()> {
     let s = serde_json::to_string(v).map_err(|e| file_err(path, e.to_string()))?;
     std::fs::write(path, s).map_err(io(path))
 }
 
-fn save_png(
+pub(crate) fn save_png(
     path: &Path,
     w: u32,
     h: u32,
@@ -187,11 +210,11 @@ fn write_camera(dir: &Path, name: &str, f: &CameraFrame) -> Result<()> {
     )
 }
 
-fn to_ego(t0: &Se2, p: [f32; 2]) -> [f32; 2] {
+pub(crate) fn to_ego(t0: &Se2, p: [f32; 2]) -> [f32; 2] {
     t0.inverse().apply(p)
 }
 
-fn wrap(a: f32) -> f32 {
+pub(crate) fn wrap(a: f32) -> f32 {
     (a + std::f32::consts::PI).rem_euclid(std::f32::consts::TAU) - std::f32::consts::PI
 }
 
@@ -322,8 +345,8 @@ fn write_drive(
         .collect();
     let meta = SequenceMeta {
         name: name.to_string(),
-        world: wp,
-        environment: env,
+        world: Some(wp),
+        environment: Some(env),
         frames: snaps
             .into_iter()
             .enumerate()
@@ -336,6 +359,7 @@ fn write_drive(
             .collect(),
         route,
         samples,
+        source: None,
     };
     write_json(&dir.join("sequence.json"), &meta)?;
     Ok(meta)
