@@ -751,3 +751,83 @@ fn import_resizes_images_and_scales_intrinsics() {
     );
     let _ = std::fs::remove_dir_all(&out);
 }
+
+/// nuScenes-style input: 16:9 JPEG images of another size with their own intrinsics are
+/// decoded, resized to the width, cropped from the top, and the intrinsics follow.
+#[test]
+fn jpeg_16_9_cameras_are_resized_and_cropped_from_the_top() {
+    let (_, ns) = fixture();
+    let root = tmp("jpeg");
+    copy_dir(ns, &root);
+    let (w, h) = (320u32, 180u32);
+    // Red encodes the column, green the row (in units of 2 pixels: JPEG keeps smooth ramps).
+    let img = image::RgbImage::from_fn(w, h, |x, y| {
+        image::Rgb([(x * 255 / w) as u8, (y * 255 / h) as u8, 90])
+    });
+    let t = nuscenes::load_tables(&root, VERSION).unwrap();
+    edit_table(&root, "sample_data", |v| {
+        for sd in v.iter_mut().filter(|sd| sd["fileformat"] == "png") {
+            let old = root.join(sd["filename"].as_str().unwrap());
+            std::fs::remove_file(&old).unwrap();
+            let name = sd["filename"].as_str().unwrap().replace(".png", ".jpg");
+            img.save(root.join(&name)).unwrap();
+            sd["filename"] = Value::String(name);
+            sd["fileformat"] = Value::String("jpg".into());
+            sd["width"] = w.into();
+            sd["height"] = h.into();
+        }
+    });
+    let cams: Vec<String> = t
+        .sensor
+        .iter()
+        .filter(|s| s.modality == "camera")
+        .map(|s| s.token.clone())
+        .collect();
+    edit_table(&root, "calibrated_sensor", |v| {
+        for cs in v.iter_mut() {
+            if cams.iter().any(|c| cs["sensor_token"] == c.as_str()) {
+                cs["camera_intrinsic"] =
+                    serde_json::json!([[200.0, 0.0, 159.5], [0.0, 200.0, 89.5], [0.0, 0.0, 1.0]]);
+            }
+        }
+    });
+    let out = tmp("jpeg_out");
+    let sum = nuscenes::import(&root, &out, &import_opts(), |_, _| {}).unwrap();
+    assert!(sum.resized);
+    data::check(&out).unwrap();
+    let ds = Dataset::open(&out).unwrap();
+    // s = 176 / 320 = 0.55: 99 rows, the top 35 cropped; centres at +0.5 in the project.
+    let k = ds.rig.cameras[2].intrinsics;
+    assert_eq!((k.width, k.height), (176, 64));
+    assert!(
+        (k.fx - 110.0).abs() < 1e-3 && (k.fy - 110.0).abs() < 1e-3,
+        "{k:?}"
+    );
+    assert!(
+        (k.cx - 88.0).abs() < 1e-3 && (k.cy - (90.0 * 0.55 - 35.0)).abs() < 1e-3,
+        "{k:?}"
+    );
+    let seq = ds.sequence(0).unwrap();
+    let px = seq.image(0, 0).unwrap();
+    for (x, y) in [(10u32, 0u32), (100, 30), (170, 63)] {
+        let i = ((y * 176 + x) * 3) as usize;
+        // The source pixel under this one: ((x, y + 35) + 0.5) / 0.55 - 0.5.
+        let (sx, sy) = (
+            (x as f32 + 0.5) / 0.55 - 0.5,
+            (y as f32 + 35.5) / 0.55 - 0.5,
+        );
+        let (r, g) = (sx * 255.0 / w as f32, sy * 255.0 / h as f32);
+        assert!(
+            (px[i] as f32 - r).abs() < 6.0,
+            "red at {x},{y}: {} vs {r}",
+            px[i]
+        );
+        assert!(
+            (px[i + 1] as f32 - g).abs() < 6.0,
+            "green at {x},{y}: {} vs {g}",
+            px[i + 1]
+        );
+    }
+    let _ = std::fs::remove_dir_all(&root);
+    let _ = std::fs::remove_dir_all(&out);
+}

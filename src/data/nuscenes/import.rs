@@ -103,10 +103,14 @@ struct DividerIn {
     line_token: String,
 }
 
-/// A map's label geometry in global coordinates, each shape with its bounding box.
+/// A polygon as rings of global points (exterior first, then holes).
+pub type Rings = Vec<Vec<[f64; 2]>>;
+
+/// A map's label geometry in global coordinates, each shape with its bounding box
+/// [x_min, y_min, x_max, y_max].
 pub struct MapLayers {
-    /// Drivable polygons: rings (exterior first, then holes).
-    pub drivable: Vec<(Vec<Vec<[f64; 2]>>, [f64; 4])>,
+    /// Drivable polygons.
+    pub drivable: Vec<(Rings, [f64; 4])>,
     /// Road and lane dividers as polylines.
     pub dividers: Vec<(Vec<[f64; 2]>, [f64; 4])>,
 }
@@ -237,7 +241,7 @@ impl MapLayers {
             if !hit(b, 0.0) {
                 continue;
             }
-            let rings: Vec<Vec<[f64; 2]>> = rings
+            let rings: Rings = rings
                 .iter()
                 .map(|r| r.iter().map(to_cell).collect())
                 .collect();
@@ -987,4 +991,76 @@ pub fn read_splits(path: &Path) -> Result<BTreeMap<String, Vec<String>>> {
             format!("expected {{\"train\": [scene names], \"val\": [...]}}: {e}"),
         )
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// 2 Hz poses on a circle of radius 20 m driven at 10 m/s (left turn).
+    fn circle() -> Vec<TrackPose> {
+        (0..12)
+            .map(|i| {
+                let t = i as f64 * 0.5;
+                let a = t * 10.0 / 20.0;
+                TrackPose {
+                    t,
+                    x: 20.0 * a.sin(),
+                    y: 20.0 * (1.0 - a.cos()),
+                    yaw: a,
+                }
+            })
+            .collect()
+    }
+
+    #[test]
+    fn kinematics_by_finite_differences() {
+        let k = kinematics(&circle());
+        // Interior poses (the ends are one-sided, and so are their neighbours' accelerations).
+        for v in &k[2..10] {
+            assert!((v[0] - 10.0).abs() < 0.15, "speed {v:?}");
+            assert!((v[1] - 0.05).abs() < 0.002, "curvature {v:?}");
+            assert!(v[2].abs() < 0.05, "accel {v:?}");
+        }
+    }
+
+    #[test]
+    fn route_follows_arcs_between_key_frames() {
+        let r = route_of(&circle());
+        assert!(r.len() > 50);
+        for p in &r {
+            let d = (p[0] as f64).hypot(p[1] as f64 - 20.0);
+            assert!((d - 20.0).abs() < 0.01, "{p:?} is {d} m from the centre");
+        }
+    }
+
+    #[test]
+    fn fit_scales_to_the_width_and_crops_the_top() {
+        let f = fit(1600, 900, 176, 64);
+        assert_eq!((f.rh, f.top), (99, 35));
+        assert!((f.sx - 0.11).abs() < 1e-6 && (f.sy - 0.11).abs() < 1e-6);
+        // Too short: padded equally above and below.
+        assert_eq!(fit(1600, 400, 176, 64).top, -10);
+    }
+
+    #[test]
+    fn static_layer_fills_polygons_and_divider_bands() {
+        let sq = vec![[0.0, -2.0], [10.0, -2.0], [10.0, 2.0], [0.0, 2.0]];
+        let m = MapLayers {
+            drivable: vec![(vec![sq.clone()], bbox(sq.iter()))],
+            dividers: vec![(vec![[0.0, 0.0], [10.0, 0.0]], [0.0, 0.0, 10.0, 0.0])],
+        };
+        let g = labels::DEFAULT_GRID;
+        let st = m.static_layer(&g, &Se2::IDENTITY);
+        let at = |x: f32, y: f32| {
+            let [q, r] = g.to_cell([x, y]);
+            st[r as usize * g.cols + q as usize]
+        };
+        assert_eq!(at(5.1, 1.6), DRIVABLE);
+        assert_eq!(at(5.1, 0.1), DRIVABLE | LANE_DIVIDER);
+        assert_eq!(at(-1.0, 0.1), 0);
+        assert_eq!(at(5.1, 2.4), 0);
+        // 10 m x 4 m at 0.5 m cells: 20 x 8 cells.
+        assert_eq!(st.iter().filter(|b| **b & DRIVABLE != 0).count(), 160);
+    }
 }
