@@ -831,3 +831,17 @@ fn jpeg_16_9_cameras_are_resized_and_cropped_from_the_top() {
     let _ = std::fs::remove_dir_all(&root);
     let _ = std::fs::remove_dir_all(&out);
 }
+
+/// An imported recording has no world to regenerate a town from: export says so, writes nothing.
+#[test]
+fn exporting_an_imported_recording_is_refused() {
+    let (_, ns) = fixture();
+    let back = tmp("reexport_src");
+    nuscenes::import(ns, &back, &import_opts(), |_, _| {}).unwrap();
+    let out = tmp("reexport_out");
+    let e = nuscenes::export(&back, &out, &ExportOptions::default(), |_, _| {}).unwrap_err();
+    assert!(matches!(e, Error::Nuscenes { .. }), "{e}");
+    assert!(e.to_string().contains("world parameters"), "{e}");
+    assert!(!out.exists());
+    let _ = std::fs::remove_dir_all(&back);
+}

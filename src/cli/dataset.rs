@@ -54,7 +54,7 @@ pub enum DatasetCmd {
         #[arg(long)]
         out: PathBuf,
         /// LSS-style split file {"train": [scene names], "val": [...]}: import the scenes of
-        /// --split only.
+        /// --split only (a list named mini_train / mini_val is used when train / val is absent).
         #[arg(long)]
         splits: Option<PathBuf>,
         /// train, val or test: recorded in dataset.json, and the list picked from --splits.
@@ -197,7 +197,11 @@ pub fn run_dataset(cmd: DatasetCmd) -> Result<()> {
                 None => None,
                 Some(p) => {
                     let lists = data::nuscenes::import::read_splits(p)?;
-                    Some(lists.get(&split).cloned().with_context(|| {
+                    // The devkit's own lists for v1.0-mini are named mini_train / mini_val.
+                    let list = lists
+                        .get(&split)
+                        .or_else(|| lists.get(&format!("mini_{split}")));
+                    Some(list.cloned().with_context(|| {
                         format!(
                             "{} has no list {split:?} (it has {:?})",
                             p.display(),
