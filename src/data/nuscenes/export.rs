@@ -120,7 +120,14 @@ pub fn export(
             ))
         })?;
         let town = Town::generate(&wp.town);
-        let scene = seq.meta.name.clone();
+        // Scene names (and so every token) carry the split and seed, so that exports of
+        // different splits can be merged into one version folder without collisions.
+        let scene = format!(
+            "{}-{}-{}",
+            format!("{:?}", ds.meta.split).to_lowercase(),
+            ds.meta.seed,
+            seq.meta.name
+        );
         let location = format!(
             "ivmp-{}-{:016x}",
             format!("{:?}", wp.town.family).to_lowercase(),
