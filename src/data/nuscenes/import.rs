@@ -423,7 +423,16 @@ fn route_of(tr: &[TrackPose]) -> Vec<[f32; 2]> {
         last = Some(*p);
     }
     if pts.len() < 2 {
-        return pts.iter().map(|p| [p.x, p.y]).collect();
+        // An ego that never moves (waiting at a light for the whole scene): the route is the
+        // metre ahead of it, as the format wants at least two points.
+        let Some(p) = tr.first() else {
+            return vec![];
+        };
+        let (s, c) = p.yaw.sin_cos();
+        return vec![
+            [p.x as f32, p.y as f32],
+            [(p.x + c) as f32, (p.y + s) as f32],
+        ];
     }
     crate::sim::town::resample(&pts, 1.0)
         .iter()
@@ -1032,6 +1041,25 @@ mod tests {
             let d = (p[0] as f64).hypot(p[1] as f64 - 20.0);
             assert!((d - 20.0).abs() < 0.01, "{p:?} is {d} m from the centre");
         }
+    }
+
+    #[test]
+    fn a_standing_ego_gets_a_two_point_route() {
+        let still = vec![
+            TrackPose {
+                t: 0.0,
+                x: 3.0,
+                y: 4.0,
+                yaw: std::f64::consts::FRAC_PI_2,
+            };
+            5
+        ];
+        let r = route_of(&still);
+        assert_eq!(r.len(), 2);
+        assert!(
+            (r[1][0] - 3.0).abs() < 1e-6 && (r[1][1] - 5.0).abs() < 1e-6,
+            "{r:?}"
+        );
     }
 
     #[test]
