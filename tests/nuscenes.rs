@@ -845,3 +845,26 @@ fn exporting_an_imported_recording_is_refused() {
     assert!(!out.exists());
     let _ = std::fs::remove_dir_all(&back);
 }
+
+#[test]
+fn tables_from_one_json_object_parse_like_the_folder() {
+    // The fuzz entry point reads the same records and checks the same keys as load_tables.
+    let (_, ns) = fixture();
+    let dir = ns.join(VERSION);
+    let mut obj = serde_json::Map::new();
+    for t in nuscenes::TABLES {
+        let s = std::fs::read_to_string(dir.join(format!("{t}.json"))).unwrap();
+        obj.insert(t.to_string(), serde_json::from_str(&s).unwrap());
+    }
+    let bytes = serde_json::to_vec(&obj).unwrap();
+    assert_eq!(nuscenes::parse_tables(&bytes).unwrap(), load(ns));
+    let mut missing = obj.clone();
+    missing.remove("sensor");
+    let e = nuscenes::parse_tables(&serde_json::to_vec(&missing).unwrap()).unwrap_err();
+    assert!(matches!(e, Error::NuscenesMissingTable { .. }), "{e}");
+    assert!(e.to_string().contains("sensor.json"), "{e}");
+    let mut broken = obj;
+    broken["sample"][0]["scene_token"] = Value::String("f".repeat(32));
+    let e = nuscenes::parse_tables(&serde_json::to_vec(&broken).unwrap()).unwrap_err();
+    assert!(matches!(e, Error::NuscenesForeignKey { .. }), "{e}");
+}

@@ -134,8 +134,13 @@ impl MapLayers {
         if !path.is_file() {
             return Err(file_err(path, "map expansion file missing"));
         }
-        let s = std::fs::read_to_string(path).map_err(io(path))?;
-        let m: MapIn = serde_json::from_str(&s)
+        let s = std::fs::read(path).map_err(io(path))?;
+        Self::parse(&s, path)
+    }
+
+    /// A map expansion JSON from its bytes (`path` names it in errors).
+    pub fn parse(bytes: &[u8], path: &Path) -> Result<MapLayers> {
+        let m: MapIn = serde_json::from_slice(bytes)
             .map_err(|e| file_err(path, format!("not a nuScenes map expansion: {e}")))?;
         let nodes: HashMap<&str, [f64; 2]> = m
             .node

@@ -121,6 +121,41 @@ pub fn load_tables(root: &Path, version: &str) -> Result<Tables> {
     Ok(t)
 }
 
+/// The 13 tables from one JSON object `{"attribute": [...], ..., "visibility": [...]}` (the
+/// fuzz entry point of the table reader: the same record parsing and foreign-key check as
+/// `load_tables`, without the file system).
+pub fn parse_tables(bytes: &[u8]) -> Result<Tables> {
+    let v: serde_json::Map<String, serde_json::Value> = serde_json::from_slice(bytes)
+        .map_err(|e| nusc(format!("not a JSON object of tables: {e}")))?;
+    fn take<T: for<'de> serde::Deserialize<'de>>(
+        v: &serde_json::Map<String, serde_json::Value>,
+        name: &str,
+    ) -> Result<Vec<T>> {
+        let t = v.get(name).ok_or_else(|| Error::NuscenesMissingTable {
+            path: format!("{name}.json").into(),
+        })?;
+        serde_json::from_value(t.clone())
+            .map_err(|e| nusc(format!("not a list of {name} records: {e}")))
+    }
+    let t = Tables {
+        attribute: take(&v, "attribute")?,
+        calibrated_sensor: take(&v, "calibrated_sensor")?,
+        category: take(&v, "category")?,
+        ego_pose: take(&v, "ego_pose")?,
+        instance: take(&v, "instance")?,
+        log: take(&v, "log")?,
+        map: take(&v, "map")?,
+        sample: take(&v, "sample")?,
+        sample_annotation: take(&v, "sample_annotation")?,
+        sample_data: take(&v, "sample_data")?,
+        scene: take(&v, "scene")?,
+        sensor: take(&v, "sensor")?,
+        visibility: take(&v, "visibility")?,
+    };
+    check_foreign_keys(&t)?;
+    Ok(t)
+}
+
 /// Checks that every foreign key of every table resolves (prev/next may be ""); the error
 /// names the table, the record, the field and the token.
 pub fn check_foreign_keys(t: &Tables) -> Result<()> {
