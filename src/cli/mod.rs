@@ -462,7 +462,16 @@ pub fn main() -> Result<()> {
                     frames,
                     seed,
                     file.as_mut().map(|f| f as &mut dyn std::io::Write),
-                    |n| bar.set_position(n as u64),
+                    |n| {
+                        bar.set_position(n as u64);
+                        // A log line every 1000 frames, so a cut soak still shows its trend.
+                        if n % 1000 == 0 {
+                            let (rss, peak) = crate::bench::soak::rss_kib();
+                            bar.suspend(|| {
+                                eprintln!("soak frame {n}: RSS {rss} KiB (peak {peak} KiB)")
+                            });
+                        }
+                    },
                 )?;
                 bar.finish_and_clear();
                 if let Some(mut f) = file {
