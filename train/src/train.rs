@@ -41,8 +41,8 @@ pub struct TrainConfig {
     pub val_every: usize,
     pub val_samples: usize,
     pub checkpoint_minutes: f64,
-    /// Positive-class weights of L_M and L_DM per class (drivable, lane divider, vehicle,
-    /// pedestrian); files without it mean all ones (eq. 3 as printed).
+    /// Positive-class weights of L_M per class (drivable, lane divider, vehicle, pedestrian);
+    /// files without it mean all ones (eq. 3 as printed). L_DM is never weighted.
     #[serde(default = "unit_weights")]
     pub class_pos_weight: [f32; 4],
     /// Early stop after this many validations without a better mean IoU (0: never).
@@ -198,7 +198,9 @@ pub fn loss(
         let tplan = s.ilift.plan(&win.poses, &s.idev);
         let tout = t.net.forward(&t.arch, &tin, &tplan)?;
         let tprobs = to_dev(loss::class_probs(tout.logits.clone()), dev);
-        let ldm = loss::map_ce(out.logits.clone(), tprobs, s.tc.class_pos_weight);
+        // Unweighted: the teacher's probabilities already carry the class weighting it was
+        // trained with; weighting its soft targets again inflates the student's rare classes.
+        let ldm = loss::map_ce(out.logits.clone(), tprobs, [1.0; 4]);
         let ldf = loss::feature_l1(out.fb.clone(), to_dev(tout.fb, dev));
         // L_DP: only when the teacher's plan is closer to the human's than the student's.
         let tmaps = to_dev(model::maps(tout.logits), dev);
