@@ -38,6 +38,9 @@ pub struct EvalReport {
     pub collision_rate: f64,
     pub off_drivable_rate: f64,
     pub fallback_rate: f64,
+    /// Fallbacks by reason (the `FallbackReason` variant's name).
+    #[serde(default)]
+    pub fallback_reasons: std::collections::BTreeMap<String, usize>,
     pub median_ms_streaming: f64,
 }
 
@@ -73,6 +76,7 @@ pub fn evaluate(
     let (mut n, mut coll, mut coll_n, mut off, mut fallbacks) =
         (0usize, 0usize, 0usize, 0usize, 0usize);
     let mut times = Vec::new();
+    let mut reasons = std::collections::BTreeMap::new();
     'outer: for si in 0..ds.num_sequences() {
         let seq = ds.sequence(si)?;
         let Some(&first) = seq.meta.samples.first() else {
@@ -132,7 +136,12 @@ pub fn evaluate(
             let t = std::time::Instant::now();
             let plan = net.run_and_plan(&[input], &ego, &route)?;
             times.push(t.elapsed().as_secs_f64() * 1e3);
-            fallbacks += plan.fallback.is_some() as usize;
+            if let Some(r) = &plan.fallback {
+                fallbacks += 1;
+                let name = format!("{r:?}");
+                let name = name.split([' ', '{']).next().unwrap_or("").to_string();
+                *reasons.entry(name).or_insert(0usize) += 1;
+            }
             iou.add(net.maps()?, &s.labels.bits, cells);
             // IL: its own regressed trajectory is what it drives.
             let traj: Vec<[f32; 3]> = match net.il_trajectory()? {
@@ -204,6 +213,7 @@ pub fn evaluate(
         collision_rate: coll as f64 / coll_n.max(1) as f64,
         off_drivable_rate: off as f64 / (nf * PLAN_STEPS as f64),
         fallback_rate: fallbacks as f64 / nf,
+        fallback_reasons: reasons,
         median_ms_streaming: crate::util::median(&times),
     })
 }
@@ -242,6 +252,12 @@ pub fn table(rs: &[EvalReport], adapter: &str) -> String {
             r.fallback_rate,
             r.median_ms_streaming
         );
+    }
+    if rs.iter().any(|r| !r.fallback_reasons.is_empty()) {
+        s += "\nFallbacks by reason\n";
+        for r in rs {
+            s += &format!("{:<11} {:?}\n", r.variant, r.fallback_reasons);
+        }
     }
     s
 }

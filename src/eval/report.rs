@@ -286,7 +286,7 @@ pub fn run(gpu: &Gpu, opts: &ReportOptions, out: &Path) -> Result<String> {
             d.variant, d.towns, d.episodes, d.success_rate, d.right_lane_rate, d.failures
         );
     }
-    md += "\n## The paper's claims on this benchmark\n\n| claim | holds | measured |\n|---|---|---|\n";
+    md += "\n## The paper's claims on this benchmark\n\nLatency: `ivmp eval` feeds the teacher the data set's ground-truth optical flow, so its frame time excludes flow estimation; the Engine's teacher adds the WGSL estimator (about 73 ms per frame on lavapipe, docs/flow.md). Frame times measured with other work on the machine are upper bounds.\n\n| claim | holds | measured |\n|---|---|---|\n";
     for c in claims(&evals, &drives) {
         let h = match c.holds {
             Some(true) => "yes",
@@ -317,6 +317,7 @@ mod tests {
             collision_rate: 0.0,
             off_drivable_rate: 0.0,
             fallback_rate: 0.0,
+            fallback_reasons: Default::default(),
             median_ms_streaming: ms,
         }
     }
