@@ -111,7 +111,7 @@ pub fn claims(evals: &[EvalReport], drives: &[DriveReport]) -> Vec<Claim> {
             .zip(t)
             .map(|(s, t)| s.median_ms_streaming < t.median_ms_streaming),
         detail: format!(
-            "S {:.0} ms, T {:.0} ms",
+            "S {:.0} ms, T {:.0} ms (medians of the eval runs; a same-run ratio is `ivmp bench frame`)",
             s.map_or(f64::NAN, |r| r.median_ms_streaming),
             t.map_or(f64::NAN, |r| r.median_ms_streaming)
         ),
