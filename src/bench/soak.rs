@@ -35,6 +35,13 @@ pub struct SoakReport {
     pub rss_peak_kib: u64,
     /// (final - after warm-up) / after warm-up, in percent.
     pub rss_growth_percent: f64,
+    /// Resident set between episodes (the last world dropped, the next not built): the first
+    /// boundary after `WARMUP_FRAMES` and the one after the last frame. Unlike the per-frame
+    /// figures these do not swing with the size of the current town and its traffic, so they
+    /// are the leak check.
+    pub rss_between_episodes_warm_kib: u64,
+    pub rss_between_episodes_final_kib: u64,
+    pub rss_between_episodes_growth_percent: f64,
     pub gpu_buffer_bytes: u64,
     /// Hash of the last frame's maps and plan.
     pub last_hash: String,
@@ -96,7 +103,11 @@ pub fn run(
     let (mut errors, mut first_error, mut fallbacks) = (0usize, None, 0usize);
     let (mut episodes, mut n) = (0usize, 0usize);
     let (mut rss_warm, mut rss_max, mut last_hash) = (0u64, 0u64, 0u64);
+    let mut boundary_warm = 0u64;
     while n < frames {
+        if boundary_warm == 0 && n >= WARMUP_FRAMES.min(frames) {
+            boundary_warm = rss_kib().0;
+        }
         let params = WorldParams::new(
             seed + episodes as u64,
             drive::family("seen", episodes as u64),
@@ -155,7 +166,11 @@ pub fn run(
             }
         }
     }
+    // Every world is dropped here: the between-episodes figure after the last frame.
     let (rss_final, rss_peak) = rss_kib();
+    if boundary_warm == 0 {
+        boundary_warm = rss_final;
+    }
     let gpu_buffer_bytes = match &driver.policy {
         Policy::Net(e) => e.gpu_bytes(),
         _ => 0,
@@ -178,6 +193,11 @@ pub fn run(
         } else {
             f64::NAN
         },
+        rss_between_episodes_warm_kib: boundary_warm,
+        rss_between_episodes_final_kib: rss_final,
+        rss_between_episodes_growth_percent: (rss_final as f64 - boundary_warm as f64)
+            / boundary_warm.max(1) as f64
+            * 100.0,
         gpu_buffer_bytes,
         last_hash: format!("{last_hash:016x}"),
         fallbacks,

@@ -482,7 +482,7 @@ pub fn main() -> Result<()> {
                 } else {
                     println!(
                         "{} frames ({} episodes) on {}: {} errors, step median {:.1} ms, p99 {:.1} ms; \
-                         RSS {} KiB after warm-up, {} KiB final ({:+.2} %), peak {} KiB; GPU buffers {} B; last hash {}",
+                         RSS {} KiB after warm-up, {} KiB final ({:+.2} %), peak {} KiB; between episodes {} -> {} KiB ({:+.2} %); GPU buffers {} B; last hash {}",
                         r.frames,
                         r.episodes,
                         r.adapter,
@@ -493,6 +493,9 @@ pub fn main() -> Result<()> {
                         r.rss_final_kib,
                         r.rss_growth_percent,
                         r.rss_peak_kib,
+                        r.rss_between_episodes_warm_kib,
+                        r.rss_between_episodes_final_kib,
+                        r.rss_between_episodes_growth_percent,
                         r.gpu_buffer_bytes,
                         r.last_hash
                     );
