@@ -5,29 +5,15 @@
 
 mod common;
 
-use ivmp::engine::{Engine, EngineOptions, Fault, Frame, StepOutput, camera_images};
-use ivmp::geometry::rig::Rig;
-use ivmp::model::arch::Variant;
+use ivmp::engine::{Engine, Fault, Frame, StepOutput, camera_images};
 use ivmp::model::config::ModelConfig;
-use ivmp::model::weights::Weights;
 use ivmp::ops::warp::Se2;
+use ivmp::plan::State;
 use ivmp::plan::route::Route;
-use ivmp::plan::{PlannerConfig, State};
 use ivmp::util::Rng;
 
 fn engine() -> Engine {
-    let _ = common::gpu(); // sets XDG_RUNTIME_DIR before the engine's own instance
-    let cfg = ModelConfig::small();
-    Engine::new(EngineOptions {
-        gpu: Default::default(),
-        weights: Some(Weights::random(&cfg, Variant::Student, 11)),
-        rig: Rig::nuscenes_like(cfg.image_w as u32, cfg.image_h as u32),
-        image_width: cfg.image_w,
-        image_height: cfg.image_h,
-        planner: PlannerConfig::default(),
-        profile: false,
-    })
-    .unwrap()
+    common::engine(11)
 }
 
 /// Seeded random RGB8 images of frame `k` for the six cameras.

@@ -36,9 +36,8 @@ pub struct SoakReport {
     /// (final - after warm-up) / after warm-up, in percent.
     pub rss_growth_percent: f64,
     /// Resident set between episodes (the last world dropped, the next not built): the first
-    /// boundary after `WARMUP_FRAMES` and the one after the last frame. Unlike the per-frame
-    /// figures these do not swing with the size of the current town and its traffic, so they
-    /// are the leak check.
+    /// boundary after `WARMUP_FRAMES` and the one after the last frame. They leave out the
+    /// current town and its traffic, but not pages the allocator kept after freeing them.
     pub rss_between_episodes_warm_kib: u64,
     pub rss_between_episodes_final_kib: u64,
     pub rss_between_episodes_growth_percent: f64,

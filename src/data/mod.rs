@@ -141,14 +141,14 @@ impl Default for GenOptions {
     }
 }
 
-fn io(path: &Path) -> impl FnOnce(std::io::Error) -> Error + '_ {
+pub(crate) fn io(path: &Path) -> impl FnOnce(std::io::Error) -> Error + '_ {
     move |source| Error::Io {
         path: path.to_path_buf(),
         source,
     }
 }
 
-fn file_err(path: &Path, reason: impl Into<String>) -> Error {
+pub(crate) fn file_err(path: &Path, reason: impl Into<String>) -> Error {
     Error::File {
         path: path.to_path_buf(),
         reason: reason.into(),

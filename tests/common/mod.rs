@@ -32,3 +32,23 @@ pub fn assert_close(what: &str, got: &[f32], want: &[f32], atol: f32, rtol: f32)
         );
     }
 }
+
+/// An engine on the small config with seeded random student weights.
+pub fn engine(seed: u64) -> ivmp::engine::Engine {
+    let _ = gpu(); // sets XDG_RUNTIME_DIR before the engine's own instance
+    let cfg = ivmp::model::config::ModelConfig::small();
+    ivmp::engine::Engine::new(ivmp::engine::EngineOptions {
+        gpu: Default::default(),
+        weights: Some(ivmp::model::weights::Weights::random(
+            &cfg,
+            ivmp::model::arch::Variant::Student,
+            seed,
+        )),
+        rig: ivmp::geometry::rig::Rig::nuscenes_like(cfg.image_w as u32, cfg.image_h as u32),
+        image_width: cfg.image_w,
+        image_height: cfg.image_h,
+        planner: ivmp::plan::PlannerConfig::default(),
+        profile: false,
+    })
+    .unwrap()
+}
