@@ -41,6 +41,9 @@ pub struct SoakReport {
     pub rss_between_episodes_warm_kib: u64,
     pub rss_between_episodes_final_kib: u64,
     pub rss_between_episodes_growth_percent: f64,
+    /// Live heap bytes (`heap_live_bytes`) at the same two episode boundaries: the leak check.
+    pub heap_between_episodes_warm_bytes: Option<u64>,
+    pub heap_between_episodes_final_bytes: Option<u64>,
     pub gpu_buffer_bytes: u64,
     /// Hash of the last frame's maps and plan.
     pub last_hash: String,
@@ -60,6 +63,38 @@ pub fn rss_kib() -> (u64, u64) {
             .unwrap_or(0)
     };
     (field("VmRSS:"), field("VmHWM:"))
+}
+
+/// Bytes the allocator has handed out and not had back (glibc `mallinfo2`: `uordblks` +
+/// `hblkhd`), or `None` off glibc. Unlike the resident set this falls when memory is freed, so
+/// it tells a leak from pages the allocator keeps.
+pub fn heap_live_bytes() -> Option<u64> {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        #[repr(C)]
+        struct Mallinfo2 {
+            arena: usize,
+            ordblks: usize,
+            smblks: usize,
+            hblks: usize,
+            hblkhd: usize,
+            usmblks: usize,
+            fsmblks: usize,
+            uordblks: usize,
+            fordblks: usize,
+            keepcost: usize,
+        }
+        unsafe extern "C" {
+            fn mallinfo2() -> Mallinfo2;
+        }
+        // SAFETY: glibc's mallinfo2 takes no arguments and returns the struct by value.
+        let m = unsafe { mallinfo2() };
+        Some((m.uordblks + m.hblkhd) as u64)
+    }
+    #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+    {
+        None
+    }
 }
 
 /// Hash of one frame's outputs: the maps' and the plan's bits.
@@ -103,9 +138,11 @@ pub fn run(
     let (mut episodes, mut n) = (0usize, 0usize);
     let (mut rss_warm, mut rss_max, mut last_hash) = (0u64, 0u64, 0u64);
     let mut boundary_warm = 0u64;
+    let mut heap_warm = None;
     while n < frames {
         if boundary_warm == 0 && n >= WARMUP_FRAMES.min(frames) {
             boundary_warm = rss_kib().0;
+            heap_warm = heap_live_bytes();
         }
         let params = WorldParams::new(
             seed + episodes as u64,
@@ -167,8 +204,10 @@ pub fn run(
     }
     // Every world is dropped here: the between-episodes figure after the last frame.
     let (rss_final, rss_peak) = rss_kib();
+    let heap_final = heap_live_bytes();
     if boundary_warm == 0 {
         boundary_warm = rss_final;
+        heap_warm = heap_final;
     }
     let gpu_buffer_bytes = match &driver.policy {
         Policy::Net(e) => e.gpu_bytes(),
@@ -197,6 +236,8 @@ pub fn run(
         rss_between_episodes_growth_percent: (rss_final as f64 - boundary_warm as f64)
             / boundary_warm.max(1) as f64
             * 100.0,
+        heap_between_episodes_warm_bytes: heap_warm,
+        heap_between_episodes_final_bytes: heap_final,
         gpu_buffer_bytes,
         last_hash: format!("{last_hash:016x}"),
         fallbacks,
