@@ -324,14 +324,7 @@ fn write_drive(
     for t0 in PAST_FRAMES - 1..PAST_FRAMES - 1 + n_samples {
         let refs: Vec<&Snapshot> = snaps[t0..=t0 + FUTURE_STEPS].iter().collect();
         let lm = labels::sample_labels(&world.town, &opt.grid, &snaps[t0].ego.pose(), &refs);
-        let path = dir.join("labels").join(format!("{t0:06}.png"));
-        save_png(
-            &path,
-            lm.cols as u32,
-            (lm.rows * lm.steps) as u32,
-            &lm.bits,
-            image::ExtendedColorType::L8,
-        )?;
+        save_labels(&dir.join("labels").join(format!("{t0:06}.png")), &lm)?;
         samples.push(t0);
         progress(samples.len());
     }
@@ -403,6 +396,17 @@ pub struct Sample {
     pub flow_valid: Vec<Vec<bool>>,
     /// Per camera, metric depth at t0 (0 = sky).
     pub depth: Vec<Vec<f32>>,
+}
+
+/// Writes label maps as the label PNG that `decode_labels` reads.
+pub(crate) fn save_labels(path: &Path, lm: &LabelMaps) -> Result<()> {
+    save_png(
+        path,
+        lm.cols as u32,
+        (lm.rows * lm.steps) as u32,
+        &lm.bits,
+        image::ExtendedColorType::L8,
+    )
 }
 
 /// Label maps from the bytes of a label PNG (`cols` wide, `11 * rows` high, 8-bit grey, bits

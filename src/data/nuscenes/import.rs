@@ -930,13 +930,7 @@ pub fn import(
                 cols: opt.grid.cols,
                 bits,
             };
-            save_png(
-                &sdir.join("labels").join(format!("{t0:06}.png")),
-                lm.cols as u32,
-                (lm.rows * lm.steps) as u32,
-                &lm.bits,
-                image::ExtendedColorType::L8,
-            )?;
+            crate::data::save_labels(&sdir.join("labels").join(format!("{t0:06}.png")), &lm)?;
             samples.push(t0);
         }
         let meta = SequenceMeta {
