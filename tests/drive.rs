@@ -71,3 +71,68 @@ fn driving_blind_into_dense_traffic_collides_deterministically() {
         (again.reason.as_str(), again.seconds)
     );
 }
+
+#[test]
+fn merge_combines_shards_and_refuses_mixed_benchmarks() {
+    use ivmp::eval::drive::{DriveReport, EpisodeResult};
+    let ep = |seed: u64, success: bool| EpisodeResult {
+        seed,
+        family: "Grid".into(),
+        success,
+        reason: if success { "goal" } else { "collision" }.into(),
+        seconds: 10.0,
+        right_lane_rate: 0.5,
+    };
+    let shard = |variant: &str, towns: &str, eps: Vec<EpisodeResult>| {
+        DriveReport::from_results(variant, towns, eps)
+    };
+    let a = shard("ivmp-s", "seen", vec![ep(0, true), ep(2, false)]);
+    let b = shard("ivmp-s", "seen", vec![ep(1, false), ep(2, false)]);
+    let m = DriveReport::merge(vec![a.clone(), b]).unwrap();
+    assert_eq!(m.episodes, 3, "the shared seed 2 counts once");
+    assert!((m.success_rate - 1.0 / 3.0).abs() < 1e-6);
+    assert_eq!(m.failures.get("collision"), Some(&2));
+    let other = shard("ivmp-t", "seen", vec![ep(1, true)]);
+    let e = DriveReport::merge(vec![a.clone(), other]).unwrap_err();
+    assert!(e.to_string().contains("ivmp-t"), "{e}");
+    let unseen = shard("ivmp-s", "unseen", vec![ep(1, true)]);
+    assert!(DriveReport::merge(vec![a.clone(), unseen]).is_err());
+    let clash = shard("ivmp-s", "seen", vec![ep(0, false)]);
+    let e = DriveReport::merge(vec![a, clash]).unwrap_err();
+    assert!(e.to_string().contains("seed 0"), "{e}");
+    assert!(DriveReport::merge(Vec::new()).is_err());
+}
+
+#[test]
+fn latency_bench_times_every_variant_on_the_same_frames() {
+    use ivmp::eval::latency;
+    use ivmp::model::arch::Variant;
+    use ivmp::model::weights::Weights;
+    let cfg = ModelConfig::small();
+    let ws = || {
+        vec![
+            Weights::random(&cfg, Variant::Student, 1),
+            Weights::random(&cfg, Variant::Teacher, 1),
+        ]
+    };
+    let e = latency::run(Default::default(), ws(), 0, 1, |_| {}).unwrap_err();
+    assert!(e.to_string().contains("frames"), "{e}");
+    let e = latency::run(Default::default(), Vec::new(), 2, 1, |_| {}).unwrap_err();
+    assert!(e.to_string().contains("weights"), "{e}");
+    let mut frames = 0;
+    let r = latency::run(Default::default(), ws(), 2, 1, |n| frames = n).unwrap();
+    assert_eq!(r.frames, 2);
+    assert_eq!(
+        frames,
+        latency::WARMUP + 2,
+        "warm-up frames are driven, not timed"
+    );
+    let names: Vec<&str> = r.rows.iter().map(|r| r.variant.as_str()).collect();
+    assert_eq!(names, ["ivmp-s", "ivmp-t"]);
+    for row in &r.rows {
+        assert!(
+            row.median_ms > 0.0 && row.p90_ms >= row.median_ms,
+            "{row:?}"
+        );
+    }
+}

@@ -279,6 +279,17 @@ fn two_processes_give_identical_output_hashes_for_every_frame() {
     assert_eq!(a, b, "per-frame hashes differ between processes");
     assert_eq!(ra["errors"], 0);
     assert_eq!(ra["last_hash"], rb["last_hash"]);
+    // Trimming only hands pages back: the trimmed resident set is never above the raw one.
+    let (raw, trimmed) = (
+        ra["rss_between_episodes_final_kib"].as_u64().unwrap(),
+        ra["rss_trimmed_between_episodes_final_kib"]
+            .as_u64()
+            .unwrap(),
+    );
+    assert!(
+        trimmed > 0 && trimmed <= raw,
+        "trimmed {trimmed} KiB vs raw {raw} KiB"
+    );
     // `ivmp info` names the same embedded weights hash the soak ran.
     let info = std::process::Command::new(env!("CARGO_BIN_EXE_ivmp"))
         .args(["info", "--json"])

@@ -41,6 +41,11 @@ pub struct SoakReport {
     pub rss_between_episodes_warm_kib: u64,
     pub rss_between_episodes_final_kib: u64,
     pub rss_between_episodes_growth_percent: f64,
+    /// The resident set at the same two boundaries right after `trim_heap` has handed the
+    /// allocator's free pages back to the kernel: what the process really holds there.
+    pub rss_trimmed_between_episodes_warm_kib: u64,
+    pub rss_trimmed_between_episodes_final_kib: u64,
+    pub rss_trimmed_between_episodes_growth_percent: f64,
     /// Live heap bytes (`heap_live_bytes`) at the same two episode boundaries: the leak check.
     pub heap_between_episodes_warm_bytes: Option<u64>,
     pub heap_between_episodes_final_bytes: Option<u64>,
@@ -97,6 +102,39 @@ pub fn heap_live_bytes() -> Option<u64> {
     }
 }
 
+/// Hands the allocator's free pages back to the kernel (glibc `malloc_trim(0)`, every arena);
+/// false off glibc. Resident memory read after it counts what is held, not what was once used.
+pub fn trim_heap() -> bool {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        unsafe extern "C" {
+            fn malloc_trim(pad: usize) -> i32;
+        }
+        // SAFETY: glibc's malloc_trim only releases free memory; it takes a padding in bytes.
+        unsafe { malloc_trim(0) };
+        true
+    }
+    #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+    {
+        false
+    }
+}
+
+/// (resident KiB, resident KiB after `trim_heap`, live heap bytes) at an episode boundary.
+fn boundary_sample() -> (u64, u64, Option<u64>) {
+    let rss = rss_kib().0;
+    let heap = heap_live_bytes();
+    trim_heap();
+    (rss, rss_kib().0, heap)
+}
+
+fn growth_percent(from: u64, to: u64) -> f64 {
+    if from == 0 {
+        return f64::NAN;
+    }
+    (to as f64 - from as f64) / from as f64 * 100.0
+}
+
 /// Hash of one frame's outputs: the maps' and the plan's bits.
 pub fn frame_hash(out: &crate::engine::StepOutput) -> u64 {
     let mut h = Fnv::default();
@@ -137,12 +175,10 @@ pub fn run(
     let (mut errors, mut first_error, mut fallbacks) = (0usize, None, 0usize);
     let (mut episodes, mut n) = (0usize, 0usize);
     let (mut rss_warm, mut rss_max, mut last_hash) = (0u64, 0u64, 0u64);
-    let mut boundary_warm = 0u64;
-    let mut heap_warm = None;
+    let mut boundary_warm = None;
     while n < frames {
-        if boundary_warm == 0 && n >= WARMUP_FRAMES.min(frames) {
-            boundary_warm = rss_kib().0;
-            heap_warm = heap_live_bytes();
+        if boundary_warm.is_none() && n >= WARMUP_FRAMES.min(frames) {
+            boundary_warm = Some(boundary_sample());
         }
         let params = WorldParams::new(
             seed + episodes as u64,
@@ -203,12 +239,10 @@ pub fn run(
         }
     }
     // Every world is dropped here: the between-episodes figure after the last frame.
-    let (rss_final, rss_peak) = rss_kib();
-    let heap_final = heap_live_bytes();
-    if boundary_warm == 0 {
-        boundary_warm = rss_final;
-        heap_warm = heap_final;
-    }
+    let rss_peak = rss_kib().1;
+    let last = boundary_sample();
+    let (rss_final, trimmed_final, heap_final) = last;
+    let (boundary_warm, trimmed_warm, heap_warm) = boundary_warm.unwrap_or(last);
     let gpu_buffer_bytes = match &driver.policy {
         Policy::Net(e) => e.gpu_bytes(),
         _ => 0,
@@ -226,16 +260,13 @@ pub fn run(
         rss_after_warmup_kib: rss_warm,
         rss_final_kib: rss_final,
         rss_peak_kib: rss_peak.max(rss_max),
-        rss_growth_percent: if rss_warm > 0 {
-            (rss_final as f64 - rss_warm as f64) / rss_warm as f64 * 100.0
-        } else {
-            f64::NAN
-        },
+        rss_growth_percent: growth_percent(rss_warm, rss_final),
         rss_between_episodes_warm_kib: boundary_warm,
         rss_between_episodes_final_kib: rss_final,
-        rss_between_episodes_growth_percent: (rss_final as f64 - boundary_warm as f64)
-            / boundary_warm.max(1) as f64
-            * 100.0,
+        rss_between_episodes_growth_percent: growth_percent(boundary_warm, rss_final),
+        rss_trimmed_between_episodes_warm_kib: trimmed_warm,
+        rss_trimmed_between_episodes_final_kib: trimmed_final,
+        rss_trimmed_between_episodes_growth_percent: growth_percent(trimmed_warm, trimmed_final),
         heap_between_episodes_warm_bytes: heap_warm,
         heap_between_episodes_final_bytes: heap_final,
         gpu_buffer_bytes,

@@ -100,6 +100,12 @@ enum Cmd {
         /// Comma-separated (merged) `ivmp drive --json` files to use instead of driving.
         #[arg(long)]
         drive_json: Option<String>,
+        /// An `ivmp bench engine --json` file to use instead of measuring the deployed latency.
+        #[arg(long)]
+        engine_json: Option<std::path::PathBuf>,
+        /// Timed frames per variant when the report measures the latency (0: skip).
+        #[arg(long, default_value_t = 40)]
+        latency_frames: usize,
     },
     /// Print the weight schema as markdown (weights/README.md).
     WeightsDoc,
@@ -163,6 +169,21 @@ enum BenchCmd {
         /// Comma-separated configs.
         #[arg(long, default_value = "small,paper")]
         configs: String,
+    },
+    /// Deployed latency: `Engine::step` of several weights (default: seeded S and T of the small
+    /// config) on the same world frames, interleaved in one run; the teacher's includes its
+    /// GPU optical flow.
+    Engine {
+        #[arg(long)]
+        json: bool,
+        /// Timed frames per variant.
+        #[arg(long, default_value_t = 40)]
+        frames: usize,
+        /// Comma-separated weights files of one config.
+        #[arg(long)]
+        weights: Option<String>,
+        #[arg(long, default_value_t = 7000)]
+        seed: u64,
     },
     /// Planner: sampling, cost + argmin on the GPU and the CPU reference, N = 1024/4096/16384.
     Planner {
@@ -288,7 +309,7 @@ pub fn main() -> Result<()> {
             }
             println!(
                 "{}",
-                serde_json::to_string_pretty(&crate::eval::drive::DriveReport::merge(parts))?
+                serde_json::to_string_pretty(&crate::eval::drive::DriveReport::merge(parts)?)?
             );
         }
         Cmd::Drive {
@@ -342,6 +363,8 @@ pub fn main() -> Result<()> {
             out,
             eval_json,
             drive_json,
+            engine_json,
+            latency_frames,
         } => {
             let g = gpu(&cli.adapter)?;
             let ws: Vec<&std::path::Path> = weights
@@ -364,6 +387,8 @@ pub fn main() -> Result<()> {
                 seed,
                 eval_json: list(&eval_json),
                 drive_json: list(&drive_json),
+                engine_json,
+                latency_frames,
             };
             print!("{}", crate::eval::report::run(&g, &opts, &out)?);
         }
@@ -420,6 +445,44 @@ pub fn main() -> Result<()> {
                     println!("{}", serde_json::to_string_pretty(&r)?);
                 } else {
                     print!("{}", crate::bench::frame::table(&r));
+                }
+            }
+            BenchCmd::Engine {
+                json,
+                frames,
+                weights,
+                seed,
+            } => {
+                use crate::model::weights::Weights;
+                let ws = match weights {
+                    Some(list) => list
+                        .split(',')
+                        .map(|p| Weights::load(std::path::Path::new(p.trim())))
+                        .collect::<crate::Result<Vec<_>>>()?,
+                    None => {
+                        let cfg = crate::model::config::ModelConfig::small();
+                        use crate::model::arch::Variant;
+                        [Variant::Student, Variant::Teacher]
+                            .iter()
+                            .map(|&v| Weights::random(&cfg, v, 1))
+                            .collect()
+                    }
+                };
+                let bar = indicatif::ProgressBar::new(frames as u64);
+                let r = crate::eval::latency::run(
+                    GpuOptions {
+                        adapter: cli.adapter.clone(),
+                    },
+                    ws,
+                    frames,
+                    seed,
+                    |n| bar.set_position(n as u64),
+                )?;
+                bar.finish_and_clear();
+                if json {
+                    println!("{}", serde_json::to_string_pretty(&r)?);
+                } else {
+                    print!("{}", crate::eval::latency::table(&r));
                 }
             }
             BenchCmd::Planner { json, samples } => {
@@ -482,7 +545,7 @@ pub fn main() -> Result<()> {
                 } else {
                     println!(
                         "{} frames ({} episodes) on {}: {} errors, step median {:.1} ms, p99 {:.1} ms; \
-                         RSS {} KiB after warm-up, {} KiB final ({:+.2} %), peak {} KiB; between episodes {} -> {} KiB ({:+.2} %); GPU buffers {} B; last hash {}",
+                         RSS {} KiB after warm-up, {} KiB final ({:+.2} %), peak {} KiB; between episodes {} -> {} KiB ({:+.2} %), trimmed {} -> {} KiB ({:+.2} %); GPU buffers {} B; last hash {}",
                         r.frames,
                         r.episodes,
                         r.adapter,
@@ -496,6 +559,9 @@ pub fn main() -> Result<()> {
                         r.rss_between_episodes_warm_kib,
                         r.rss_between_episodes_final_kib,
                         r.rss_between_episodes_growth_percent,
+                        r.rss_trimmed_between_episodes_warm_kib,
+                        r.rss_trimmed_between_episodes_final_kib,
+                        r.rss_trimmed_between_episodes_growth_percent,
                         r.gpu_buffer_bytes,
                         r.last_hash
                     );

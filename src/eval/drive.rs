@@ -8,7 +8,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::engine::{Engine, EngineOptions, Frame, StepOutput};
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::geometry::rig::Rig;
 use crate::model::weights::Weights;
 use crate::ops::warp::Se2;
@@ -220,7 +220,7 @@ impl Driver {
     }
 }
 
-#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeResult {
     pub seed: u64,
     pub family: String,
@@ -315,14 +315,42 @@ impl DriveReport {
         }
     }
 
-    /// Combines shards of the same variant and towns (`ivmp drive merge`).
-    pub fn merge(parts: Vec<DriveReport>) -> DriveReport {
-        let variant = parts.first().map(|p| p.variant.clone()).unwrap_or_default();
-        let towns = parts.first().map(|p| p.towns.clone()).unwrap_or_default();
+    /// Combines shards of the same variant and towns (`ivmp drive merge`). Shards of different
+    /// variants or towns, or two shards that disagree on one seed's episode, are an error: a
+    /// merged report must describe one benchmark.
+    pub fn merge(parts: Vec<DriveReport>) -> Result<DriveReport> {
+        let Some(first) = parts.first() else {
+            return Err(Error::param("drive merge", "no shard reports given"));
+        };
+        let (variant, towns) = (first.variant.clone(), first.towns.clone());
+        if let Some(p) = parts
+            .iter()
+            .find(|p| p.variant != variant || p.towns != towns)
+        {
+            return Err(Error::param(
+                "drive merge",
+                format!(
+                    "shards of different benchmarks: {variant:?} in {towns:?} towns and {:?} in {:?} towns",
+                    p.variant, p.towns
+                ),
+            ));
+        }
         let mut all: Vec<EpisodeResult> = parts.into_iter().flat_map(|p| p.results).collect();
         all.sort_by_key(|r| r.seed);
+        if let Some(w) = all
+            .windows(2)
+            .find(|w| w[0].seed == w[1].seed && w[0] != w[1])
+        {
+            return Err(Error::param(
+                "drive merge",
+                format!(
+                    "two shards disagree on episode seed {}: {:?} vs {:?}",
+                    w[0].seed, w[0].reason, w[1].reason
+                ),
+            ));
+        }
         all.dedup_by_key(|r| r.seed);
-        DriveReport::from_results(&variant, &towns, all)
+        Ok(DriveReport::from_results(&variant, &towns, all))
     }
 }
 

@@ -2,6 +2,7 @@
 
 pub mod demo;
 pub mod drive;
+pub mod latency;
 pub mod metrics;
 pub mod open_loop;
 pub mod picture;

@@ -9,6 +9,7 @@ use image::{Rgb, RgbImage};
 use crate::data::Dataset;
 use crate::error::{Error, Result};
 use crate::eval::drive::{self, DriveReport, Driver, Policy};
+use crate::eval::latency::{self, EngineReport};
 use crate::eval::open_loop::{self, EvalReport};
 use crate::gpu::Gpu;
 use crate::model::config::ModelConfig;
@@ -24,6 +25,11 @@ pub struct ReportOptions<'a> {
     pub eval_json: Vec<std::path::PathBuf>,
     /// Precomputed (merged) `ivmp drive --json` outputs: used instead of driving.
     pub drive_json: Vec<std::path::PathBuf>,
+    /// A precomputed `ivmp bench engine --json` output: the deployed latency of the variants,
+    /// interleaved in one run. Without it the report measures it when S and T weights are given.
+    pub engine_json: Option<std::path::PathBuf>,
+    /// Timed frames per variant when the report measures the latency itself.
+    pub latency_frames: usize,
 }
 
 fn read_json<T: for<'de> serde::Deserialize<'de>>(p: &Path) -> Result<T> {
@@ -66,8 +72,13 @@ fn mean_l2(r: &EvalReport) -> f64 {
 
 /// The paper's ordering claims on this benchmark: T >= S > S-ND > IL on mean IoU (over classes
 /// and steps) and on L2 (mean of the 1..5 s "mean up to the step" values, lower is better);
-/// S faster than T; IVMP's closed-loop SR and RL above IL and constant velocity.
-pub fn claims(evals: &[EvalReport], drives: &[DriveReport]) -> Vec<Claim> {
+/// S faster than T (the deployed `Engine::step`, interleaved in one run, where `engine` is
+/// given; else the eval medians); IVMP's closed-loop SR and RL above IL and constant velocity.
+pub fn claims(
+    evals: &[EvalReport],
+    drives: &[DriveReport],
+    engine: Option<&EngineReport>,
+) -> Vec<Claim> {
     let order = ["ivmp-t", "ivmp-s", "ivmp-s-nd", "ivmp-il"];
     let mut out = Vec::new();
     let chain = |name: &str, f: &dyn Fn(&EvalReport) -> f64, higher: bool| -> Claim {
@@ -104,17 +115,33 @@ pub fn claims(evals: &[EvalReport], drives: &[DriveReport]) -> Vec<Claim> {
     };
     out.push(chain("mean IoU", &mean_iou, true));
     out.push(chain("L2", &mean_l2, false));
-    let (s, t) = (by_variant(evals, "ivmp-s"), by_variant(evals, "ivmp-t"));
-    out.push(Claim {
-        claim: "S is faster than T (streaming frame)".into(),
-        holds: s
-            .zip(t)
-            .map(|(s, t)| s.median_ms_streaming < t.median_ms_streaming),
-        detail: format!(
-            "S {:.0} ms, T {:.0} ms (medians of the eval runs; a same-run ratio is `ivmp bench frame`)",
-            s.map_or(f64::NAN, |r| r.median_ms_streaming),
-            t.map_or(f64::NAN, |r| r.median_ms_streaming)
-        ),
+    let deployed = engine.and_then(|e| e.row("ivmp-s").zip(e.row("ivmp-t")).map(|st| (e, st)));
+    out.push(match deployed {
+        Some((e, (s, t))) => Claim {
+            claim: "S is faster than T (streaming frame)".into(),
+            holds: Some(s.median_ms < t.median_ms),
+            detail: format!(
+                "S {:.0} ms, T {:.0} ms, T/S {:.2} (`Engine::step` medians over {} frames each, interleaved in one run; T includes its optical flow)",
+                s.median_ms,
+                t.median_ms,
+                t.median_ms / s.median_ms,
+                e.frames
+            ),
+        },
+        None => {
+            let (s, t) = (by_variant(evals, "ivmp-s"), by_variant(evals, "ivmp-t"));
+            Claim {
+                claim: "S is faster than T (streaming frame)".into(),
+                holds: s
+                    .zip(t)
+                    .map(|(s, t)| s.median_ms_streaming < t.median_ms_streaming),
+                detail: format!(
+                    "S {:.0} ms, T {:.0} ms (medians of separate eval runs, T fed ground-truth flow; a same-run ratio is `ivmp bench engine`)",
+                    s.map_or(f64::NAN, |r| r.median_ms_streaming),
+                    t.map_or(f64::NAN, |r| r.median_ms_streaming)
+                ),
+            }
+        }
     });
     // Closed loop: episodes pooled over seen and unseen towns per variant.
     let pooled = |v: &str| -> Option<(f64, f64)> {
@@ -211,7 +238,28 @@ pub fn run(gpu: &Gpu, opts: &ReportOptions, out: &Path) -> Result<String> {
     for p in &opts.drive_json {
         drives.push(read_json(p)?);
     }
+    let mut engine = match &opts.engine_json {
+        Some(p) => Some(read_json::<EngineReport>(p)?),
+        None => None,
+    };
     let (run_eval, run_drive) = (opts.eval_json.is_empty(), opts.drive_json.is_empty());
+    if engine.is_none() && opts.latency_frames > 0 {
+        let ws = opts
+            .weights
+            .iter()
+            .map(|p| Weights::load(p))
+            .collect::<Result<Vec<_>>>()?;
+        let has = |v: &str| ws.iter().any(|w| w.variant.name() == v);
+        if has("ivmp-s") && has("ivmp-t") {
+            engine = Some(latency::run(
+                Default::default(),
+                ws,
+                opts.latency_frames,
+                opts.seed,
+                |_| {},
+            )?);
+        }
+    }
     let ds = if run_eval {
         Some(Dataset::open(opts.data)?)
     } else {
@@ -286,8 +334,28 @@ pub fn run(gpu: &Gpu, opts: &ReportOptions, out: &Path) -> Result<String> {
             d.variant, d.towns, d.episodes, d.success_rate, d.right_lane_rate, d.failures
         );
     }
-    md += "\n## The paper's claims on this benchmark\n\nLatency: `ivmp eval` feeds the teacher the data set's ground-truth optical flow, so its frame time excludes flow estimation; the Engine's teacher adds the WGSL estimator (about 73 ms per frame on lavapipe, docs/flow.md). Frame times measured with other work on the machine are upper bounds.\n\n| claim | holds | measured |\n|---|---|---|\n";
-    for c in claims(&evals, &drives) {
+    md += "\n## Deployed latency\n\n";
+    match &engine {
+        Some(e) => {
+            md += &format!(
+                "`Engine::step` (preprocess, network, the teacher's WGSL optical flow, planner, readback) on the same world frames, the variants interleaved frame by frame in one run on {}, {} config, {} timed frames each. The ratio holds under the machine's load at that moment; the absolute times only for this adapter.\n\n| variant | median ms | p90 ms | vs S |\n|---|---|---|---|\n",
+                e.adapter, e.config, e.frames
+            );
+            let s_ms = e.row("ivmp-s").map(|r| r.median_ms);
+            for r in &e.rows {
+                md += &format!(
+                    "| {} | {:.1} | {:.1} | {} |\n",
+                    r.variant,
+                    r.median_ms,
+                    r.p90_ms,
+                    s_ms.map_or("-".into(), |s| format!("{:.2}x", r.median_ms / s))
+                );
+            }
+        }
+        None => md += "Not measured for this report (`ivmp bench engine`).\n",
+    }
+    md += "\n## The paper's claims on this benchmark\n\nThe open-loop table's frame times come from `ivmp eval`, which feeds the teacher the data set's ground-truth optical flow, so they exclude flow estimation; the deployed latency above includes it. Frame times measured with other work on the machine are upper bounds.\n\n| claim | holds | measured |\n|---|---|---|\n";
+    for c in claims(&evals, &drives, engine.as_ref()) {
         let h = match c.holds {
             Some(true) => "yes",
             Some(false) => "no",
@@ -348,7 +416,7 @@ mod tests {
             drive("ivmp-il", "unseen", 0.5, 50),
             drive("constant-velocity", "seen", 0.1, 100),
         ];
-        let c = claims(&evals, &drives);
+        let c = claims(&evals, &drives, None);
         assert_eq!(c[0].holds, Some(true), "{:?}", c[0]);
         assert_eq!(c[1].holds, Some(true), "{:?}", c[1]);
         assert_eq!(c[2].holds, Some(true), "{:?}", c[2]);
@@ -357,8 +425,22 @@ mod tests {
         // S-ND better than S on IoU breaks the chain; a missing variant is "not measured".
         let mut e2 = evals.clone();
         e2[2] = eval("ivmp-s-nd", 0.45, 1.5, 200.0);
-        assert_eq!(claims(&e2, &drives)[0].holds, Some(false));
-        assert_eq!(claims(&evals[..3], &drives)[0].holds, None);
-        assert_eq!(claims(&evals, &[])[3].holds, None);
+        assert_eq!(claims(&e2, &drives, None)[0].holds, Some(false));
+        assert_eq!(claims(&evals[..3], &drives, None)[0].holds, None);
+        assert_eq!(claims(&evals, &[], None)[3].holds, None);
+        // A same-run deployed latency overrides the eval medians: here T is the faster one.
+        let row = |v: &str, ms: f64| latency::EngineRow {
+            variant: v.into(),
+            weights_hash: String::new(),
+            median_ms: ms,
+            p90_ms: ms,
+        };
+        let e = EngineReport {
+            adapter: "test".into(),
+            config: "small".into(),
+            frames: 10,
+            rows: vec![row("ivmp-s", 300.0), row("ivmp-t", 250.0)],
+        };
+        assert_eq!(claims(&evals, &drives, Some(&e))[2].holds, Some(false));
     }
 }
