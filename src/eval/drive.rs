@@ -134,14 +134,7 @@ impl Driver {
             lanes_right: 0,
             speed: 8.0,
         };
-        let ego = State {
-            x: 0.0,
-            y: 0.0,
-            heading: 0.0,
-            curvature: es.curvature,
-            speed: es.speed,
-            accel: es.accel,
-        };
+        let ego = es.in_own_frame();
         let (out, plan) = match &mut self.policy {
             Policy::Net(engine) => {
                 let out = engine.step(&Frame {

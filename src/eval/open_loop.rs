@@ -13,8 +13,8 @@ use crate::model::arch::{PLAN_STEPS, STATE};
 use crate::model::config::{CAMERAS, CLASS_NAMES, CLASSES, FUTURE_MAPS, PAST_FRAMES};
 use crate::model::net::{FrameInput, Mode, Net};
 use crate::model::weights::Weights;
+use crate::plan::PlannerConfig;
 use crate::plan::route::Route;
-use crate::plan::{PlannerConfig, State};
 
 /// Ego box used for collision / off-road checks (the world's ego: 4.6 x 1.9 m).
 pub const EGO_LENGTH: f32 = 4.6;
@@ -118,14 +118,7 @@ pub fn evaluate(
             }
             let s = seq.sample_meta(next)?;
             next += 1;
-            let ego = State {
-                x: 0.0,
-                y: 0.0,
-                heading: 0.0,
-                curvature: s.ego.curvature,
-                speed: s.ego.speed,
-                accel: s.ego.accel,
-            };
+            let ego = s.ego.in_own_frame();
             let route = Route {
                 centre: s.route.clone(),
                 lane_width: 3.5,

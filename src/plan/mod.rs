@@ -53,6 +53,26 @@ pub struct State {
 pub type EgoState = State;
 
 impl State {
+    /// The pose part (x, y, heading) as a rigid transform.
+    pub fn pose(&self) -> crate::ops::warp::Se2 {
+        crate::ops::warp::Se2 {
+            x: self.x,
+            y: self.y,
+            yaw: self.heading,
+        }
+    }
+    pub fn pos(&self) -> glam::Vec2 {
+        glam::Vec2::new(self.x, self.y)
+    }
+    /// The same dynamics (curvature, speed, accel) at the origin of its own frame: s_t0.
+    pub fn in_own_frame(&self) -> State {
+        State {
+            x: 0.0,
+            y: 0.0,
+            heading: 0.0,
+            ..*self
+        }
+    }
     /// The ego at the origin of its own frame, moving along +x.
     pub fn at_speed(speed: f32) -> State {
         State {

@@ -77,49 +77,9 @@ impl AgentState {
     }
 }
 
-/// The ego state vector in the fixed order [x, y, heading, curvature, speed, accel].
-#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
-pub struct EgoState {
-    pub x: f32,
-    pub y: f32,
-    pub heading: f32,
-    pub curvature: f32,
-    pub speed: f32,
-    pub accel: f32,
-}
-
-impl EgoState {
-    pub fn to_array(&self) -> [f32; 6] {
-        [
-            self.x,
-            self.y,
-            self.heading,
-            self.curvature,
-            self.speed,
-            self.accel,
-        ]
-    }
-    pub fn from_array(a: [f32; 6]) -> Self {
-        EgoState {
-            x: a[0],
-            y: a[1],
-            heading: a[2],
-            curvature: a[3],
-            speed: a[4],
-            accel: a[5],
-        }
-    }
-    pub fn pose(&self) -> crate::ops::warp::Se2 {
-        crate::ops::warp::Se2 {
-            x: self.x,
-            y: self.y,
-            yaw: self.heading,
-        }
-    }
-    pub fn pos(&self) -> Vec2 {
-        Vec2::new(self.x, self.y)
-    }
-}
+/// The ego state [x, y, heading, curvature, speed, accel]: the planner's state type, so the
+/// world, the data set and the engine speak one state.
+pub use crate::plan::EgoState;
 
 /// Ego box size (m): a mid-size car; the ego origin is the box centre on the ground.
 pub const EGO_LENGTH: f32 = 4.6;
