@@ -34,6 +34,16 @@ impl Rng {
 }
 
 /// Median of a non-empty slice (mean of the two middle values for even lengths).
+/// The sample at quantile `q` (nearest rank, 0..=1); NaN for no samples.
+pub fn percentile(v: &[f64], q: f64) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    s[((s.len() - 1) as f64 * q).round() as usize]
+}
+
 pub fn median(v: &[f64]) -> f64 {
     let mut s = v.to_vec();
     s.sort_by(|a, b| a.total_cmp(b));

@@ -148,15 +148,6 @@ pub fn frame_hash(out: &crate::engine::StepOutput) -> u64 {
     h.0
 }
 
-fn percentile(v: &[f64], q: f64) -> f64 {
-    if v.is_empty() {
-        return f64::NAN;
-    }
-    let mut s = v.to_vec();
-    s.sort_by(f64::total_cmp);
-    s[((s.len() - 1) as f64 * q).round() as usize]
-}
-
 /// Runs `frames` frames; `hashes` receives one `frame hash` line per frame.
 pub fn run(
     gpu: crate::gpu::GpuOptions,
@@ -255,7 +246,7 @@ pub fn run(
         errors,
         first_error,
         median_ms: crate::util::median(&step_ms),
-        p99_ms: percentile(&step_ms, 0.99),
+        p99_ms: crate::util::percentile(&step_ms, 0.99),
         median_tick_ms: crate::util::median(&tick_ms),
         rss_after_warmup_kib: rss_warm,
         rss_final_kib: rss_final,

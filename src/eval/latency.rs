@@ -10,7 +10,7 @@ use crate::error::{Error, Result};
 use crate::eval::drive::{self, Driver, Policy};
 use crate::model::weights::Weights;
 use crate::sim::{World, WorldParams};
-use crate::util::median;
+use crate::util::{median, percentile};
 
 /// Frames of each world before timing starts (the streaming ring fills, pipelines compile).
 pub const WARMUP: usize = 5;
@@ -39,14 +39,6 @@ impl EngineReport {
     pub fn row(&self, variant: &str) -> Option<&EngineRow> {
         self.rows.iter().find(|r| r.variant == variant)
     }
-}
-
-fn p90(v: &[f64]) -> f64 {
-    let mut s = v.to_vec();
-    s.sort_by(f64::total_cmp);
-    s.get(((s.len().max(1) - 1) as f64 * 0.9).round() as usize)
-        .copied()
-        .unwrap_or(f64::NAN)
 }
 
 /// Steps every weights' engine on the same frames, round robin, until `frames` are timed each.
@@ -135,7 +127,7 @@ pub fn run(
             variant,
             weights_hash,
             median_ms: median(v),
-            p90_ms: p90(v),
+            p90_ms: percentile(v, 0.9),
         })
         .collect();
     Ok(EngineReport {
