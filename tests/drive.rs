@@ -46,6 +46,27 @@ fn a_car_that_stops_times_out() {
 }
 
 #[test]
+fn the_expert_reaches_the_goal_in_time() {
+    // The benchmark's goal must be reachable: the privileged expert gets there well inside the
+    // timeout in seen and unseen towns with the benchmark's traffic.
+    use ivmp::eval::drive::{TIMEOUT, episode, family};
+    let mut d = Driver::new(Policy::Expert, &ModelConfig::small(), 1).unwrap();
+    for (seed, towns) in [(1000, "seen"), (1001, "seen"), (1000, "unseen")] {
+        let r = episode(&mut d, seed, family(towns, seed)).unwrap();
+        assert!(
+            r.success && r.reason == "goal",
+            "{towns} seed {seed}: {r:?}"
+        );
+        assert!(r.seconds < TIMEOUT, "{r:?}");
+        assert!(r.right_lane_rate > 0.9, "{r:?}");
+    }
+    assert!(
+        GOAL_DISTANCE < 8.0 * TIMEOUT,
+        "the goal is within reach at 8 m/s"
+    );
+}
+
+#[test]
 fn a_hard_turn_leaves_the_road() {
     // To the right: the road edge (lane + shoulder) is nearer than the 4 m route deviation.
     let r = run(Policy::Fixed(Box::new(fixed(8.0, -0.25))), 3, 0.0);

@@ -222,7 +222,7 @@ pub fn run(
             if tick.collided
                 || tick.off_road
                 || tick.deviation > MAX_DEVIATION
-                || world.goal_reached()
+                || drive::goal_reached(&world)
                 || t_sim >= TIMEOUT
             {
                 break;

@@ -67,7 +67,7 @@ enum Cmd {
         /// seen or unseen town families.
         #[arg(long, default_value = "seen")]
         towns: String,
-        /// A weights file, or `constant-velocity`.
+        /// A weights file, `constant-velocity`, or `expert` (the world's privileged driver).
         #[arg(long, default_value = "constant-velocity")]
         variant: String,
         #[arg(long, default_value_t = 1000)]
@@ -331,9 +331,14 @@ pub fn main() -> Result<()> {
                 .filter(|(i, n)| *n > 0 && i < n)
                 .with_context(|| format!("--shard {shard:?}: expected i/n with i < n"))?;
             use crate::eval::drive::{Driver, Policy};
-            let (policy, cfg, name) = if variant == "constant-velocity" {
+            let baseline = match variant.as_str() {
+                "constant-velocity" => Some(Policy::ConstantVelocity),
+                "expert" => Some(Policy::Expert),
+                _ => None,
+            };
+            let (policy, cfg, name) = if let Some(policy) = baseline {
                 (
-                    Policy::ConstantVelocity,
+                    policy,
                     crate::model::config::ModelConfig::small(),
                     variant.clone(),
                 )

@@ -1,8 +1,8 @@
 //! Closed-loop driving in the synthetic world (`ivmp drive`, and the loop under `ivmp demo`):
 //! every 0.5 s the cameras are rendered, the network + planner plan through the `Engine` (or a
 //! baseline plans), and the controller tracks the plan at its rate while traffic reacts.
-//! An episode succeeds when the goal is reached before the timeout with no collision, no
-//! off-road and no route deviation above `MAX_DEVIATION`; the right-lane rate is the share of
+//! An episode succeeds when the goal (`GOAL_DISTANCE` along the route) is reached before the
+//! timeout with no collision, no off-road and no route deviation above `MAX_DEVIATION`; the right-lane rate is the share of
 //! ticks within half a lane of the route's lane centre (a lane of the route's direction).
 
 use serde::{Deserialize, Serialize};
@@ -23,6 +23,15 @@ use crate::sim::{EgoControl, Snapshot, World, WorldParams};
 pub const MAX_DEVIATION: f32 = 4.0;
 /// Episode timeout (simulated seconds after the 2 s history).
 pub const TIMEOUT: f32 = 40.0;
+/// The goal: this far along the route from the start (m). The world's route runs on past it
+/// (the planner always has a route ahead), and the expert reaches it well inside `TIMEOUT`
+/// (its success rate is a row of the benchmark).
+pub const GOAL_DISTANCE: f32 = 100.0;
+
+/// Whether the ego has driven `GOAL_DISTANCE` along its route (or reached the route's end).
+pub fn goal_reached(world: &World) -> bool {
+    world.ego.s >= GOAL_DISTANCE || world.goal_reached()
+}
 /// Planning period (s).
 pub const PLAN_DT: f32 = 0.5;
 
@@ -34,6 +43,9 @@ pub enum Policy {
     ConstantVelocity,
     /// Track the same ego-frame trajectory every period (scripted tests of the episode rules).
     Fixed(Box<Trajectory>),
+    /// The world's privileged expert drives (it sees every agent): the benchmark's upper bound
+    /// and the check that its goal can be reached in time.
+    Expert,
 }
 
 /// Perceive -> plan -> track, 0.5 s per call.
@@ -50,6 +62,7 @@ pub struct Driver {
 
 /// What one planning step saw and did.
 pub struct Tick {
+    /// The six rendered cameras (empty for the baselines, which plan without them).
     pub frames: Vec<CameraFrame>,
     pub out: Option<StepOutput>,
     pub route_ego: Vec<[f32; 2]>,
@@ -119,7 +132,11 @@ impl Driver {
     /// One planning period. With `expert` the world's expert drives (history frames) but the
     /// network still sees the frame.
     pub fn tick(&mut self, world: &mut World, expert: bool) -> Result<Tick> {
-        let frames = world.render(&self.rig, self.prev.as_ref(), &self.env, self.threads);
+        // Baselines plan without cameras: rendering for them would only cost time.
+        let frames = match self.policy {
+            Policy::Net(_) => world.render(&self.rig, self.prev.as_ref(), &self.env, self.threads),
+            _ => Vec::new(),
+        };
         let pose = world.ego_pose();
         let es = world.ego_state();
         let route_ego = to_ego(&pose, &world.route_ahead(1.0, 80.0));
@@ -152,6 +169,7 @@ impl Driver {
                 (Some(out), plan)
             }
             Policy::Fixed(traj) => (None, **traj),
+            Policy::Expert => (None, Trajectory::default()),
             Policy::ConstantVelocity => {
                 let v = es.speed;
                 let states = std::array::from_fn(|k| State {
@@ -180,27 +198,27 @@ impl Driver {
         let reference = Reference::from_plan(&ego, &plan);
         self.controller.reset();
         let n = (PLAN_DT * self.controller.cfg.rate_hz).round() as usize;
+        let privileged = matches!(self.policy, Policy::Expert);
         for i in 0..n {
-            let p = world.ego_pose();
-            let rel = pose.inverse().compose(&p);
-            let v = Vehicle {
-                x: rel.x,
-                y: rel.y,
-                heading: rel.yaw,
-                speed: world.ego_state().speed,
-                steer: 0.0,
-            };
-            let cmd = self
-                .controller
-                .command(&v, &reference, i as f32 * self.controller.dt());
-            let curvature = cmd.steer.tan() / self.controller.vehicle.wheelbase;
-            world.step(
-                self.controller.dt(),
-                Some(EgoControl {
+            let control = (!privileged).then(|| {
+                let p = world.ego_pose();
+                let rel = pose.inverse().compose(&p);
+                let v = Vehicle {
+                    x: rel.x,
+                    y: rel.y,
+                    heading: rel.yaw,
+                    speed: world.ego_state().speed,
+                    steer: 0.0,
+                };
+                let cmd = self
+                    .controller
+                    .command(&v, &reference, i as f32 * self.controller.dt());
+                EgoControl {
                     accel: cmd.accel,
-                    curvature,
-                }),
-            );
+                    curvature: cmd.steer.tan() / self.controller.vehicle.wheelbase,
+                }
+            });
+            world.step(self.controller.dt(), control);
             t.collided |= world.ego_collision().is_some();
             t.off_road |= world.ego_off_road();
             let now = world.ego_pose();
@@ -262,7 +280,7 @@ pub fn episode_in(driver: &mut Driver, seed: u64, params: WorldParams) -> Result
         if t.deviation > MAX_DEVIATION {
             break "route_deviation";
         }
-        if world.goal_reached() {
+        if goal_reached(&world) {
             break "goal";
         }
         if t_sim >= TIMEOUT {
