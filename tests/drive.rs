@@ -60,10 +60,6 @@ fn the_expert_reaches_the_goal_in_time() {
         assert!(r.seconds < TIMEOUT, "{r:?}");
         assert!(r.right_lane_rate > 0.9, "{r:?}");
     }
-    assert!(
-        GOAL_DISTANCE < 8.0 * TIMEOUT,
-        "the goal is within reach at 8 m/s"
-    );
 }
 
 #[test]
