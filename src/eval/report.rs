@@ -144,21 +144,7 @@ pub fn claims(
         }
     });
     // Closed loop: episodes pooled over seen and unseen towns per variant.
-    let pooled = |v: &str| -> Option<(f64, f64)> {
-        let ds: Vec<&DriveReport> = drives.iter().filter(|d| d.variant == v).collect();
-        let n: usize = ds.iter().map(|d| d.episodes).sum();
-        (n > 0).then(|| {
-            let sr = ds
-                .iter()
-                .map(|d| d.success_rate as f64 * d.episodes as f64)
-                .sum::<f64>();
-            let rl = ds
-                .iter()
-                .map(|d| d.right_lane_rate as f64 * d.episodes as f64)
-                .sum::<f64>();
-            (sr / n as f64, rl / n as f64)
-        })
-    };
+    let pooled = |v: &str| pooled(drives, v).map(|p| (p.1, p.2));
     for (i, metric) in ["success rate", "right-lane rate"].iter().enumerate() {
         let get = |v: &str| pooled(v).map(|p| if i == 0 { p.0 } else { p.1 });
         let ivmp = get("ivmp-s");
@@ -178,6 +164,26 @@ pub fn claims(
         });
     }
     out
+}
+
+/// (episodes, success rate, right-lane rate) of one variant over all its reports (seen and
+/// unseen towns), weighted by episodes; `None` if it was not driven.
+fn pooled(drives: &[DriveReport], variant: &str) -> Option<(usize, f64, f64)> {
+    let ds: Vec<&DriveReport> = drives.iter().filter(|d| d.variant == variant).collect();
+    let n: usize = ds.iter().map(|d| d.episodes).sum();
+    let weighted = |f: &dyn Fn(&DriveReport) -> f32| {
+        ds.iter()
+            .map(|d| f(d) as f64 * d.episodes as f64)
+            .sum::<f64>()
+            / n as f64
+    };
+    (n > 0).then(|| {
+        (
+            n,
+            weighted(&|d| d.success_rate),
+            weighted(&|d| d.right_lane_rate),
+        )
+    })
 }
 
 /// L2 (mean up to the step) against the horizon, one line per variant.
@@ -326,13 +332,33 @@ pub fn run(gpu: &Gpu, opts: &ReportOptions, out: &Path) -> Result<String> {
     if drives.is_empty() {
         md += "Not run for this report.\n";
     } else {
-        md += "| variant | towns | episodes | success rate | right-lane rate | failures |\n|---|---|---|---|---|---|\n";
+        md += &format!(
+            "An episode succeeds when the ego has driven {} m along its route within {} s (after a 2 s history driven by the expert) with no collision, no off-road and no route deviation above {} m; traffic density 0.6; episode i uses seed {}+i. `expert` is the world's privileged driver (it sees every agent): the benchmark's upper bound. `constant-velocity` keeps its speed and heading.\n\n| variant | towns | episodes | success rate | right-lane rate | failures |\n|---|---|---|---|---|---|\n",
+            drive::GOAL_DISTANCE,
+            drive::TIMEOUT,
+            drive::MAX_DEVIATION,
+            opts.seed
+        );
     }
     for d in &drives {
         md += &format!(
             "| {} | {} | {} | {:.3} | {:.3} | {:?} |\n",
             d.variant, d.towns, d.episodes, d.success_rate, d.right_lane_rate, d.failures
         );
+    }
+    let mut variants: Vec<&str> = Vec::new();
+    for d in &drives {
+        if !variants.contains(&d.variant.as_str()) {
+            variants.push(&d.variant);
+        }
+    }
+    if !variants.is_empty() {
+        md += "\nSeen and unseen towns pooled:\n\n| variant | episodes | success rate | right-lane rate |\n|---|---|---|---|\n";
+    }
+    for v in variants {
+        if let Some((n, sr, rl)) = pooled(&drives, v) {
+            md += &format!("| {v} | {n} | {sr:.3} | {rl:.3} |\n");
+        }
     }
     md += "\n## Deployed latency\n\n";
     match &engine {
