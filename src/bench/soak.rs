@@ -42,7 +42,9 @@ pub struct SoakReport {
     pub rss_between_episodes_final_kib: u64,
     pub rss_between_episodes_growth_percent: f64,
     /// The resident set at the same two boundaries right after `trim_heap` has handed the
-    /// allocator's free pages back to the kernel: what the process really holds there.
+    /// allocator's free pages back to the kernel: what the process really holds there. The
+    /// raw figures are read before each trim; the per-frame figures after the first boundary
+    /// follow one trim (the allocator takes the pages back within a few hundred frames).
     pub rss_trimmed_between_episodes_warm_kib: u64,
     pub rss_trimmed_between_episodes_final_kib: u64,
     pub rss_trimmed_between_episodes_growth_percent: f64,
