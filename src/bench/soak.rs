@@ -44,7 +44,7 @@ pub struct SoakReport {
     /// The resident set at the same two boundaries right after `trim_heap` has handed the
     /// allocator's free pages back to the kernel: what the process really holds there. The
     /// raw figures are read before each trim; the per-frame figures after the first boundary
-    /// follow one trim (the allocator takes the pages back within a few hundred frames).
+    /// follow one trim (which may lower them by a few MB).
     pub rss_trimmed_between_episodes_warm_kib: u64,
     pub rss_trimmed_between_episodes_final_kib: u64,
     pub rss_trimmed_between_episodes_growth_percent: f64,
