@@ -45,9 +45,10 @@ pub struct SoakReport {
     /// allocator's free pages back to the kernel: what the process really holds there. The
     /// raw figures are read before each trim; the per-frame figures after the first boundary
     /// follow one trim (which may lower them by a few MB).
-    pub rss_trimmed_between_episodes_warm_kib: u64,
-    pub rss_trimmed_between_episodes_final_kib: u64,
-    pub rss_trimmed_between_episodes_growth_percent: f64,
+    /// `None` with `trim` off (`--no-trim`): the per-frame figures then follow no trim at all.
+    pub rss_trimmed_between_episodes_warm_kib: Option<u64>,
+    pub rss_trimmed_between_episodes_final_kib: Option<u64>,
+    pub rss_trimmed_between_episodes_growth_percent: Option<f64>,
     /// Live heap bytes (`heap_live_bytes`) at the same two episode boundaries: the leak check.
     pub heap_between_episodes_warm_bytes: Option<u64>,
     pub heap_between_episodes_final_bytes: Option<u64>,
@@ -122,12 +123,13 @@ pub fn trim_heap() -> bool {
     }
 }
 
-/// (resident KiB, resident KiB after `trim_heap`, live heap bytes) at an episode boundary.
-fn boundary_sample() -> (u64, u64, Option<u64>) {
+/// (resident KiB, resident KiB after `trim_heap` if `trim`, live heap bytes) at an episode
+/// boundary.
+fn boundary_sample(trim: bool) -> (u64, Option<u64>, Option<u64>) {
     let rss = rss_kib().0;
     let heap = heap_live_bytes();
-    trim_heap();
-    (rss, rss_kib().0, heap)
+    let trimmed = (trim && trim_heap()).then(|| rss_kib().0);
+    (rss, trimmed, heap)
 }
 
 fn growth_percent(from: u64, to: u64) -> f64 {
@@ -150,12 +152,14 @@ pub fn frame_hash(out: &crate::engine::StepOutput) -> u64 {
     h.0
 }
 
-/// Runs `frames` frames; `hashes` receives one `frame hash` line per frame.
+/// Runs `frames` frames; `hashes` receives one `frame hash` line per frame. With `trim` the
+/// two episode-boundary samples also read resident memory after `trim_heap`.
 pub fn run(
     gpu: crate::gpu::GpuOptions,
     weights: Weights,
     frames: usize,
     seed: u64,
+    trim: bool,
     mut hashes: Option<&mut dyn Write>,
     mut progress: impl FnMut(usize),
 ) -> Result<SoakReport> {
@@ -171,7 +175,7 @@ pub fn run(
     let mut boundary_warm = None;
     while n < frames {
         if boundary_warm.is_none() && n >= WARMUP_FRAMES.min(frames) {
-            boundary_warm = Some(boundary_sample());
+            boundary_warm = Some(boundary_sample(trim));
         }
         let params = WorldParams::new(
             seed + episodes as u64,
@@ -233,7 +237,7 @@ pub fn run(
     }
     // Every world is dropped here: the between-episodes figure after the last frame.
     let rss_peak = rss_kib().1;
-    let last = boundary_sample();
+    let last = boundary_sample(trim);
     let (rss_final, trimmed_final, heap_final) = last;
     let (boundary_warm, trimmed_warm, heap_warm) = boundary_warm.unwrap_or(last);
     let gpu_buffer_bytes = match &driver.policy {
@@ -259,7 +263,9 @@ pub fn run(
         rss_between_episodes_growth_percent: growth_percent(boundary_warm, rss_final),
         rss_trimmed_between_episodes_warm_kib: trimmed_warm,
         rss_trimmed_between_episodes_final_kib: trimmed_final,
-        rss_trimmed_between_episodes_growth_percent: growth_percent(trimmed_warm, trimmed_final),
+        rss_trimmed_between_episodes_growth_percent: trimmed_warm
+            .zip(trimmed_final)
+            .map(|(a, b)| growth_percent(a, b)),
         heap_between_episodes_warm_bytes: heap_warm,
         heap_between_episodes_final_bytes: heap_final,
         gpu_buffer_bytes,

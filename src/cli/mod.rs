@@ -208,6 +208,10 @@ enum BenchCmd {
         /// Write `frame hash` per line here (determinism checks across processes).
         #[arg(long)]
         hashes: Option<std::path::PathBuf>,
+        /// Do not hand free heap pages back at the two episode-boundary samples (no trimmed
+        /// figures; the per-frame resident memory then follows no trim).
+        #[arg(long)]
+        no_trim: bool,
     },
 }
 
@@ -509,6 +513,7 @@ pub fn main() -> Result<()> {
                 weights,
                 seed,
                 hashes,
+                no_trim,
             } => {
                 let w = match weights {
                     Some(p) => crate::model::weights::Weights::load(&p)?,
@@ -529,6 +534,7 @@ pub fn main() -> Result<()> {
                     w,
                     frames,
                     seed,
+                    !no_trim,
                     file.as_mut().map(|f| f as &mut dyn std::io::Write),
                     |n| {
                         bar.set_position(n as u64);
@@ -550,7 +556,7 @@ pub fn main() -> Result<()> {
                 } else {
                     println!(
                         "{} frames ({} episodes) on {}: {} errors, step median {:.1} ms, p99 {:.1} ms; \
-                         RSS {} KiB after warm-up, {} KiB final ({:+.2} %), peak {} KiB; between episodes {} -> {} KiB ({:+.2} %), trimmed {} -> {} KiB ({:+.2} %); GPU buffers {} B; last hash {}",
+                         RSS {} KiB after warm-up, {} KiB final ({:+.2} %), peak {} KiB; between episodes {} -> {} KiB ({:+.2} %), {}; GPU buffers {} B; last hash {}",
                         r.frames,
                         r.episodes,
                         r.adapter,
@@ -564,9 +570,15 @@ pub fn main() -> Result<()> {
                         r.rss_between_episodes_warm_kib,
                         r.rss_between_episodes_final_kib,
                         r.rss_between_episodes_growth_percent,
-                        r.rss_trimmed_between_episodes_warm_kib,
-                        r.rss_trimmed_between_episodes_final_kib,
-                        r.rss_trimmed_between_episodes_growth_percent,
+                        match (
+                            r.rss_trimmed_between_episodes_warm_kib,
+                            r.rss_trimmed_between_episodes_final_kib,
+                            r.rss_trimmed_between_episodes_growth_percent,
+                        ) {
+                            (Some(a), Some(b), Some(g)) =>
+                                format!("trimmed {a} -> {b} KiB ({g:+.2} %)"),
+                            _ => "not trimmed".into(),
+                        },
                         r.gpu_buffer_bytes,
                         r.last_hash
                     );
