@@ -166,10 +166,11 @@ impl Driver {
                 })?;
                 // IL drives its regressed trajectory with the same controller.
                 let plan = out.il.unwrap_or(out.plan);
-                (Some(out), plan)
+                (Some(out), Some(plan))
             }
-            Policy::Fixed(traj) => (None, **traj),
-            Policy::Expert => (None, Trajectory::default()),
+            Policy::Fixed(traj) => (None, Some(**traj)),
+            // The world's expert drives itself: there is no plan to track.
+            Policy::Expert => (None, None),
             Policy::ConstantVelocity => {
                 let v = es.speed;
                 let states = std::array::from_fn(|k| State {
@@ -177,7 +178,7 @@ impl Driver {
                     speed: v,
                     ..State::default()
                 });
-                (None, Trajectory { states })
+                (None, Some(Trajectory { states }))
             }
         };
         self.prev = Some(world.snapshot());
@@ -195,12 +196,11 @@ impl Driver {
             world.step(PLAN_DT, None);
             return Ok(t);
         }
-        let reference = Reference::from_plan(&ego, &plan);
+        let reference = plan.map(|p| Reference::from_plan(&ego, &p));
         self.controller.reset();
         let n = (PLAN_DT * self.controller.cfg.rate_hz).round() as usize;
-        let privileged = matches!(self.policy, Policy::Expert);
         for i in 0..n {
-            let control = (!privileged).then(|| {
+            let control = reference.as_ref().map(|reference| {
                 let p = world.ego_pose();
                 let rel = pose.inverse().compose(&p);
                 let v = Vehicle {
@@ -212,7 +212,7 @@ impl Driver {
                 };
                 let cmd = self
                     .controller
-                    .command(&v, &reference, i as f32 * self.controller.dt());
+                    .command(&v, reference, i as f32 * self.controller.dt());
                 EgoControl {
                     accel: cmd.accel,
                     curvature: cmd.steer.tan() / self.controller.vehicle.wheelbase,
