@@ -2,6 +2,9 @@
 
 use ivmp::sim::{TownFamily, World, WorldParams};
 
+#[path = "common/png.rs"]
+mod png;
+
 fn families() -> [TownFamily; 4] {
     [
         TownFamily::Grid,
@@ -306,4 +309,95 @@ fn render_does_not_depend_on_threads() {
     let a = w.render(&rig, Some(&prev), &env, 1);
     let b = w.render(&rig, Some(&prev), &env, 3);
     assert!(a == b);
+}
+
+/// The 16-bit depth and flow PNGs hold, as the PNG spec reads them (big-endian samples,
+/// decoded without the `image` crate), exactly the rendered frame quantised as documented.
+#[test]
+fn written_depth_and_flow_decode_per_spec() {
+    let rig = Rig::nuscenes_like(176, 64);
+    let mut w = World::new(WorldParams::new(5, TownFamily::Suburb, 0.8));
+    w.step(4.0, None);
+    let prev = w.snapshot();
+    w.step(0.5, None);
+    let frames = w.render(&rig, Some(&prev), &Environment::clear(), 2);
+    let dir = std::env::temp_dir().join(format!("ivmp_png_spec_{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let (mut ground, mut moving) = (0usize, 0usize);
+    for (c, f) in frames.iter().enumerate() {
+        let name = format!("cam{c}");
+        data::write_camera(&dir, &name, f).unwrap();
+        let rgb = png::read(&dir.join(format!("{name}.png")));
+        assert_eq!(
+            (rgb.width, rgb.height, rgb.bit_depth, rgb.channels),
+            (176, 64, 8, 3)
+        );
+        assert!(rgb.samples.iter().zip(&f.rgb).all(|(a, b)| *a == *b as u16));
+        let d = png::read(&dir.join(format!("{name}_depth.png")));
+        assert_eq!(
+            (d.width, d.height, d.bit_depth, d.channels),
+            (176, 64, 16, 1)
+        );
+        for (i, (&got, &want)) in d.samples.iter().zip(&f.depth).enumerate() {
+            let want = (want * 100.0).round().clamp(0.0, 65535.0) as u16;
+            assert_eq!(got, want, "camera {c} pixel {i}: depth (cm)");
+        }
+        let fl = png::read(&dir.join(format!("{name}_flow.png")));
+        assert_eq!((fl.bit_depth, fl.channels), (16, 3));
+        for (i, px) in fl.samples.chunks_exact(3).enumerate() {
+            let ok = f.flow_valid[i];
+            assert_eq!(px[2], ok as u16, "camera {c} pixel {i}: flow validity");
+            for k in 0..2 {
+                let v = if ok { f.flow[i][k] } else { 0.0 };
+                let want = (v * 64.0 + 32768.0).round().clamp(0.0, 65535.0) as u16;
+                assert_eq!(px[k], want, "camera {c} pixel {i}: flow component {k}");
+            }
+            moving += (ok && f.flow[i][0].abs() + f.flow[i][1].abs() > 0.5) as usize;
+        }
+        // The bottom row looks at the ground a few metres away, not hundreds.
+        let row = &d.samples[63 * 176..];
+        ground += row.iter().filter(|&&v| v > 100 && v < 2000).count();
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    assert!(
+        ground > 6 * 100,
+        "bottom rows at 1-20 m: {ground} of {}",
+        6 * 176
+    );
+    assert!(moving > 1000, "only {moving} pixels move");
+}
+
+/// `Sequence::image` / `depth` / `flow` return what the files hold as the PNG spec decodes
+/// them; with the test above, they return what was rendered.
+#[test]
+fn sequence_reads_depth_and_flow_as_written() {
+    let dir = std::env::temp_dir().join(format!("ivmp_seq_png_{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    data::generate(&dir, Split::Train, 1, 3, &small_opts(2), |_| {}).unwrap();
+    let ds = data::Dataset::open(&dir).unwrap();
+    let seq = ds.sequence(0).unwrap();
+    let cams = ivmp::geometry::CAMERA_NAMES;
+    for frame in [0, 4] {
+        for (c, cam) in cams.iter().enumerate() {
+            let fdir = dir.join("seq_00000/frames").join(format!("{frame:06}"));
+            let rgb = png::read(&fdir.join(format!("{cam}.png")));
+            let img = seq.image(frame, c).unwrap();
+            assert!(rgb.samples.iter().zip(&img).all(|(a, b)| *a == *b as u16));
+            let d = png::read(&fdir.join(format!("{cam}_depth.png")));
+            let depth = seq.depth(frame, c).unwrap();
+            assert_eq!(depth.len(), d.samples.len());
+            for (i, (got, raw)) in depth.iter().zip(&d.samples).enumerate() {
+                assert_eq!(*got, *raw as f32 / 100.0, "{cam} frame {frame} pixel {i}");
+            }
+            let fl = png::read(&fdir.join(format!("{cam}_flow.png")));
+            let (flow, valid) = seq.flow(frame, c).unwrap();
+            for (i, px) in fl.samples.chunks_exact(3).enumerate() {
+                assert_eq!(valid[i], px[2] != 0, "{cam} frame {frame} pixel {i}");
+                assert_eq!(flow[i][0], (px[0] as f32 - 32768.0) / 64.0);
+                assert_eq!(flow[i][1], (px[1] as f32 - 32768.0) / 64.0);
+            }
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
 }

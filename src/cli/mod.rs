@@ -50,10 +50,14 @@ enum Cmd {
         #[arg(long)]
         data: std::path::PathBuf,
         /// Comma-separated weights files.
-        #[arg(long)]
+        #[arg(long, default_value = "")]
         weights: String,
         #[arg(long, default_value_t = usize::MAX)]
         samples: usize,
+        /// A training split: adds the image-free baseline (its per-cell class frequency,
+        /// thresholds fitted on that split) as a row.
+        #[arg(long)]
+        prior: Option<std::path::PathBuf>,
         #[arg(long)]
         json: bool,
     },
@@ -272,12 +276,23 @@ pub fn main() -> Result<()> {
             data,
             weights,
             samples,
+            prior,
             json,
         } => {
-            let g = gpu(&cli.adapter)?;
+            if weights.trim().is_empty() && prior.is_none() {
+                anyhow::bail!("ivmp eval needs --weights FILES and/or --prior TRAIN_DIR");
+            }
             let ds = crate::data::Dataset::open(&data)?;
+            let prior = match &prior {
+                Some(p) => Some(
+                    crate::eval::prior::Prior::fit(&crate::data::Dataset::open(p)?, usize::MAX)?
+                        .score(&ds, samples)?,
+                ),
+                None => None,
+            };
+            let g = gpu(&cli.adapter)?;
             let mut reports = Vec::new();
-            for p in weights.split(',') {
+            for p in weights.split(',').filter(|p| !p.trim().is_empty()) {
                 let w = crate::model::weights::Weights::load(std::path::Path::new(p.trim()))?;
                 reports.push(crate::eval::open_loop::evaluate(
                     &g,
@@ -291,11 +306,14 @@ pub fn main() -> Result<()> {
                 println!(
                     "{}",
                     serde_json::to_string_pretty(
-                        &serde_json::json!({ "adapter": g.info.name, "reports": reports })
+                        &serde_json::json!({ "adapter": g.info.name, "reports": reports, "prior": prior })
                     )?
                 );
             } else {
-                print!("{}", crate::eval::open_loop::table(&reports, &g.info.name));
+                print!(
+                    "{}",
+                    crate::eval::open_loop::table(&reports, prior.as_ref(), &g.info.name)
+                );
             }
         }
         Cmd::Drive {

@@ -172,8 +172,13 @@ pub(crate) fn save_png(
 }
 
 /// Writes one camera's RGB, depth (u16 centimetres, 0 = sky) and flow (KITTI: u16 RGB,
-/// u = (R - 2^15) / 64, v = (G - 2^15) / 64, B = valid).
-fn write_camera(dir: &Path, name: &str, f: &CameraFrame) -> Result<()> {
+/// u = (R - 2^15) / 64, v = (G - 2^15) / 64, B = valid) as `{name}.png`, `{name}_depth.png`
+/// and `{name}_flow.png` in `dir`.
+///
+/// The 16-bit samples are handed over in native byte order: `image`'s encoder takes `&[u8]`
+/// as native-endian u16 and writes PNG's big-endian itself (pre-swapped bytes come out
+/// swapped twice).
+pub fn write_camera(dir: &Path, name: &str, f: &CameraFrame) -> Result<()> {
     let (w, h) = (f.width as u32, f.height as u32);
     save_png(
         &dir.join(format!("{name}.png")),
@@ -185,7 +190,7 @@ fn write_camera(dir: &Path, name: &str, f: &CameraFrame) -> Result<()> {
     let depth: Vec<u8> = f
         .depth
         .iter()
-        .flat_map(|d| ((d * 100.0).round().clamp(0.0, 65535.0) as u16).to_be_bytes())
+        .flat_map(|d| ((d * 100.0).round().clamp(0.0, 65535.0) as u16).to_ne_bytes())
         .collect();
     save_png(
         &dir.join(format!("{name}_depth.png")),
@@ -196,10 +201,10 @@ fn write_camera(dir: &Path, name: &str, f: &CameraFrame) -> Result<()> {
     )?;
     let mut flow = Vec::with_capacity(f.flow.len() * 6);
     for (fl, ok) in f.flow.iter().zip(&f.flow_valid) {
-        let enc = |x: f32| ((x * 64.0 + 32768.0).round().clamp(0.0, 65535.0) as u16).to_be_bytes();
+        let enc = |x: f32| ((x * 64.0 + 32768.0).round().clamp(0.0, 65535.0) as u16).to_ne_bytes();
         flow.extend_from_slice(&enc(if *ok { fl[0] } else { 0.0 }));
         flow.extend_from_slice(&enc(if *ok { fl[1] } else { 0.0 }));
-        flow.extend_from_slice(&(*ok as u16).to_be_bytes());
+        flow.extend_from_slice(&(*ok as u16).to_ne_bytes());
     }
     save_png(
         &dir.join(format!("{name}_flow.png")),

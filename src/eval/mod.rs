@@ -6,4 +6,5 @@ pub mod latency;
 pub mod metrics;
 pub mod open_loop;
 pub mod picture;
+pub mod prior;
 pub mod report;

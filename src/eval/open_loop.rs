@@ -211,7 +211,12 @@ pub fn evaluate(
     })
 }
 
-pub fn table(rs: &[EvalReport], adapter: &str) -> String {
+/// The open-loop table; `prior` adds the image-free baseline's row to the IoU section.
+pub fn table(
+    rs: &[EvalReport],
+    prior: Option<&crate::eval::prior::PriorReport>,
+    adapter: &str,
+) -> String {
     let mut s = format!("adapter: {adapter}\n\nIoU at t0 (all 11 steps in brackets)\n");
     s += &format!("{:<11} {:>7} ", "variant", "samples");
     for c in CLASS_NAMES.iter().chain(std::iter::once(&"mean")) {
@@ -224,6 +229,9 @@ pub fn table(rs: &[EvalReport], adapter: &str) -> String {
             s += &format!("{:>7.3} ({:>6.3}) ", a.1, b.1);
         }
         s += "\n";
+    }
+    if let Some(p) = prior {
+        s += &p.table_row();
     }
     s += "\nL2 to the expert (m): at the step | mean up to the step, 1..5 s\n";
     for r in rs {

@@ -47,6 +47,8 @@ fn read_json<T: for<'de> serde::Deserialize<'de>>(p: &Path) -> Result<T> {
 struct EvalFile {
     adapter: String,
     reports: Vec<EvalReport>,
+    #[serde(default)]
+    prior: Option<crate::eval::prior::PriorReport>,
 }
 
 /// One of the paper's claims checked on the measured numbers.
@@ -236,10 +238,12 @@ pub fn run(gpu: &Gpu, opts: &ReportOptions, out: &Path) -> Result<String> {
     let mut evals = Vec::new();
     let mut drives: Vec<DriveReport> = Vec::new();
     let mut adapter = gpu.info.name.clone();
+    let mut prior = None;
     for p in &opts.eval_json {
         let f: EvalFile = read_json(p)?;
         adapter = f.adapter;
         evals.extend(f.reports);
+        prior = prior.or(f.prior);
     }
     for p in &opts.drive_json {
         drives.push(read_json(p)?);
@@ -327,7 +331,7 @@ pub fn run(gpu: &Gpu, opts: &ReportOptions, out: &Path) -> Result<String> {
     let mut md = format!(
         "# ivmp report\n\nAdapter: {adapter}. Open loop: {} ({samples} test samples per variant, never seen in training). Closed loop: {episodes} episodes for the student, half in unseen towns.\n\n## Open loop\n\n```\n{}```\n\n![L2 against horizon](l2_horizon.png)\n\n## Closed loop\n\n",
         opts.data.display(),
-        open_loop::table(&evals, &adapter)
+        open_loop::table(&evals, prior.as_ref(), &adapter)
     );
     if drives.is_empty() {
         md += "Not run for this report.\n";

@@ -116,7 +116,7 @@ fn main() -> Result<()> {
         let g = GradientsParams::from_grads(g, &net);
         let t_bwd = t.elapsed().as_secs_f64();
         let t = Instant::now();
-        net = optim.step(tc.lr, net, g);
+        net = optim.step(tc.lr as f32, net, &[g]);
         let t_opt = t.elapsed().as_secs_f64();
         println!(
             "{}: load {t_load:.3} s, forward {t_fwd:.3} s, forward+loss {t_loss:.3} s, backward {t_bwd:.3} s, adamw {t_opt:.3} s",

@@ -26,6 +26,9 @@ pub struct Window {
     pub images: Vec<Vec<Vec<u8>>>,
     /// Per frame, `[6, H, W, 2]` flow t-1 -> t (invalid pixels 0); empty unless loaded.
     pub flows: Vec<Vec<f32>>,
+    /// Per frame, `[6, H, W]` ground-truth depth along the optical axis (m, 0 = sky); empty
+    /// unless loaded (depth supervision).
+    pub depths: Vec<Vec<f32>>,
     pub width: usize,
     pub height: usize,
     pub poses: Vec<Se2>,
@@ -40,8 +43,14 @@ pub struct Window {
 }
 
 impl Window {
-    fn from_sample(s: Sample, flows: Vec<Vec<f32>>, origin: (usize, usize)) -> Window {
+    fn from_sample(
+        s: Sample,
+        flows: Vec<Vec<f32>>,
+        depths: Vec<Vec<f32>>,
+        origin: (usize, usize),
+    ) -> Window {
         Window {
+            depths,
             ego: [0.0, 0.0, 0.0, s.ego.curvature, s.ego.speed, s.ego.accel],
             images: s.images,
             flows,
@@ -68,66 +77,35 @@ impl Window {
 
     /// Burn inputs: images `[30, 3, H, W]`, flow `[30, 2, H, W]` when loaded, ego `[1, 6]`.
     pub fn input(&self, cfg: &ModelConfig, dev: &Device) -> Result<Input> {
-        let (h, w) = (cfg.image_h, cfg.image_w);
-        if (self.width, self.height) != (w, h) {
-            bail!(
-                "images are {}x{}, the network takes {w}x{h} (generate the data at network size)",
-                self.width,
-                self.height
-            );
+        net_input(
+            &self.images,
+            &self.flows,
+            &[self.ego],
+            (self.width, self.height),
+            cfg,
+            dev,
+        )
+    }
+
+    /// Depth-bin targets of the feature pixels (BEVDepth-style): per camera image and feature
+    /// pixel, the nearest surface in its `stride x stride` patch (min of the positive depths),
+    /// as a one-hot over the lift's bins `[30, D, fh, fw]` (frame-major, as the images), and
+    /// the number of pixels with a target. Pixels whose patch is all sky or whose depth falls
+    /// outside the bins (further than half a bin beyond the first or last centre) get none.
+    /// `None` when the depths were not loaded.
+    pub fn depth_target(&self, cfg: &ModelConfig, dev: &Device) -> Option<(Tensor<4>, usize)> {
+        if self.depths.len() != PAST_FRAMES {
+            return None;
         }
-        let probe = View {
-            t: TensorId(0),
-            n: 1,
-            h,
-            w,
-            c_total: 3,
-            c_off: 0,
-            c: 3,
-        };
-        let crop = Crop {
-            x: 0.0,
-            y: 0.0,
-            w: w as f32,
-            h: h as f32,
-        };
-        let p = PreprocessParams::new(w, h, 0, 0, crop, probe);
-        let n = PAST_FRAMES * CAMERAS;
-        let mut data = vec![0f32; n * 3 * h * w];
-        for (k, frame) in self.images.iter().enumerate() {
-            for (c, img) in frame.iter().enumerate() {
-                // The runtime's own CPU reference of preprocessing, then HWC -> CHW.
-                let t = preprocess::cpu(img, &p);
-                let base = (k * CAMERAS + c) * 3 * h * w;
-                for i in 0..h * w {
-                    for ch in 0..3 {
-                        data[base + ch * h * w + i] = t.data[i * 3 + ch];
-                    }
-                }
-            }
-        }
-        let images = Tensor::from_data(TensorData::new(data, [n, 3, h, w]), dev);
-        let flow = if self.flows.len() == PAST_FRAMES {
-            let mut f = vec![0f32; n * 2 * h * w];
-            for (k, fl) in self.flows.iter().enumerate() {
-                for c in 0..CAMERAS {
-                    let base = (k * CAMERAS + c) * 2 * h * w;
-                    for i in 0..h * w {
-                        for ch in 0..2 {
-                            f[base + ch * h * w + i] = fl[(c * h * w + i) * 2 + ch];
-                        }
-                    }
-                }
-            }
-            Some(Tensor::from_data(TensorData::new(f, [n, 2, h, w]), dev))
-        } else {
-            None
-        };
-        Ok(Input {
-            images,
-            flow,
-            ego: Tensor::from_data(TensorData::new(self.ego.to_vec(), [1, 6]), dev),
-        })
+        let (t, n) = depth_onehot(&self.depths, self.width, self.height, cfg);
+        let lift = cfg.lift();
+        let shape = [
+            PAST_FRAMES * CAMERAS,
+            cfg.depth_bins,
+            lift.feat_h(),
+            lift.feat_w(),
+        ];
+        Some((Tensor::from_data(TensorData::new(t, shape), dev), n))
     }
 
     /// Ground truth `[11, 4, X, Y]` (1 = class present).
@@ -150,6 +128,215 @@ impl Window {
             dev,
         )
     }
+}
+
+/// Burn inputs of F frames (`images[frame][camera]` RGB8 at network size, `flows[frame]`
+/// `[6, H, W, 2]` or none) and K ego states: images `[6F, 3, H, W]` normalised by the
+/// runtime's own CPU preprocess, flow `[6F, 2, H, W]`, ego `[K, 6]`.
+fn net_input(
+    images: &[Vec<Vec<u8>>],
+    flows: &[Vec<f32>],
+    egos: &[[f32; 6]],
+    (width, height): (usize, usize),
+    cfg: &ModelConfig,
+    dev: &Device,
+) -> Result<Input> {
+    let (h, w) = (cfg.image_h, cfg.image_w);
+    if (width, height) != (w, h) {
+        bail!(
+            "images are {width}x{height}, the network takes {w}x{h} (generate the data at network size)"
+        );
+    }
+    let probe = View {
+        t: TensorId(0),
+        n: 1,
+        h,
+        w,
+        c_total: 3,
+        c_off: 0,
+        c: 3,
+    };
+    let crop = Crop {
+        x: 0.0,
+        y: 0.0,
+        w: w as f32,
+        h: h as f32,
+    };
+    let p = PreprocessParams::new(w, h, 0, 0, crop, probe);
+    let frames = images.len();
+    let n = frames * CAMERAS;
+    let mut data = vec![0f32; n * 3 * h * w];
+    for (k, frame) in images.iter().enumerate() {
+        for (c, img) in frame.iter().enumerate() {
+            // The runtime's own CPU reference of preprocessing, then HWC -> CHW.
+            let t = preprocess::cpu(img, &p);
+            let base = (k * CAMERAS + c) * 3 * h * w;
+            for i in 0..h * w {
+                for ch in 0..3 {
+                    data[base + ch * h * w + i] = t.data[i * 3 + ch];
+                }
+            }
+        }
+    }
+    let images = Tensor::from_data(TensorData::new(data, [n, 3, h, w]), dev);
+    let flow = if !flows.is_empty() {
+        if flows.len() != frames {
+            bail!("{} flow frames for {frames} image frames", flows.len());
+        }
+        let mut f = vec![0f32; n * 2 * h * w];
+        for (k, fl) in flows.iter().enumerate() {
+            for c in 0..CAMERAS {
+                let base = (k * CAMERAS + c) * 2 * h * w;
+                for i in 0..h * w {
+                    for ch in 0..2 {
+                        f[base + ch * h * w + i] = fl[(c * h * w + i) * 2 + ch];
+                    }
+                }
+            }
+        }
+        Some(Tensor::from_data(TensorData::new(f, [n, 2, h, w]), dev))
+    } else {
+        None
+    };
+    let k = egos.len();
+    Ok(Input {
+        images,
+        flow,
+        ego: Tensor::from_data(
+            TensorData::new(egos.iter().flatten().copied().collect::<Vec<_>>(), [k, 6]),
+            dev,
+        ),
+    })
+}
+
+/// K consecutive windows of one sequence that share their frames: F = K + 4 frames of images
+/// (and flow, depth when loaded), the world poses of the F frames, and per window its targets
+/// (a [`Window`] whose images, flows and depths are empty).
+#[derive(Clone)]
+pub struct Chunk {
+    pub images: Vec<Vec<Vec<u8>>>,
+    pub flows: Vec<Vec<f32>>,
+    pub depths: Vec<Vec<f32>>,
+    pub width: usize,
+    pub height: usize,
+    pub poses: Vec<Se2>,
+    pub wins: Vec<Window>,
+}
+
+impl Chunk {
+    /// The chunk of one window (K = 1).
+    pub fn of(win: &Window) -> Chunk {
+        Chunk {
+            images: win.images.clone(),
+            flows: win.flows.clone(),
+            depths: win.depths.clone(),
+            width: win.width,
+            height: win.height,
+            poses: win.poses.clone(),
+            wins: vec![Window {
+                images: Vec::new(),
+                flows: Vec::new(),
+                depths: Vec::new(),
+                ..win.clone()
+            }],
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.wins.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.wins.is_empty()
+    }
+
+    /// Burn inputs: images `[6F, 3, H, W]`, flow `[6F, 2, H, W]` when loaded, ego `[K, 6]`.
+    pub fn input(&self, cfg: &ModelConfig, dev: &Device) -> Result<Input> {
+        let egos: Vec<[f32; 6]> = self.wins.iter().map(|w| w.ego).collect();
+        net_input(
+            &self.images,
+            &self.flows,
+            &egos,
+            (self.width, self.height),
+            cfg,
+            dev,
+        )
+    }
+
+    /// Depth targets of all F frames `[6F, D, fh, fw]` (see [`Window::depth_target`]).
+    pub fn depth_target(&self, cfg: &ModelConfig, dev: &Device) -> Option<(Tensor<4>, usize)> {
+        if self.depths.len() != self.images.len() {
+            return None;
+        }
+        let (t, n) = depth_onehot(&self.depths, self.width, self.height, cfg);
+        let lift = cfg.lift();
+        let shape = [
+            self.depths.len() * CAMERAS,
+            cfg.depth_bins,
+            lift.feat_h(),
+            lift.feat_w(),
+        ];
+        Some((Tensor::from_data(TensorData::new(t, shape), dev), n))
+    }
+
+    /// Ground truth `[11 K, 4, X, Y]`, t-major like the network's logits.
+    pub fn label_tensor(&self, dev: &Device) -> Tensor<4> {
+        let k = self.wins.len();
+        let parts: Vec<Tensor<4>> = self.wins.iter().map(|w| w.label_tensor(dev)).collect();
+        if k == 1 {
+            return parts.into_iter().next().expect("one window");
+        }
+        let [n, c, h, w] = parts[0].dims();
+        Tensor::stack::<5>(parts, 1).reshape([n * k, c, h, w])
+    }
+}
+
+/// The one-hot depth-bin targets of [`Window::depth_target`] on the host: `depths[frame]` is
+/// `[6, H, W]`; returns `[frames * 6, D, fh, fw]` and the count of pixels with a target.
+pub fn depth_onehot(
+    depths: &[Vec<f32>],
+    width: usize,
+    height: usize,
+    cfg: &ModelConfig,
+) -> (Vec<f32>, usize) {
+    let lift = cfg.lift();
+    let (fh, fw, s, d) = (lift.feat_h(), lift.feat_w(), lift.stride, lift.bins);
+    let mut out = vec![0f32; depths.len() * CAMERAS * d * fh * fw];
+    let mut n = 0;
+    for (k, frame) in depths.iter().enumerate() {
+        for c in 0..CAMERAS {
+            let img = &frame[c * width * height..(c + 1) * width * height];
+            let base = (k * CAMERAS + c) * d * fh * fw;
+            for fy in 0..fh {
+                for fx in 0..fw {
+                    let mut near = f32::INFINITY;
+                    for y in fy * s..((fy + 1) * s).min(height) {
+                        for x in fx * s..((fx + 1) * s).min(width) {
+                            let v = img[y * width + x];
+                            if v > 0.0 && v < near {
+                                near = v;
+                            }
+                        }
+                    }
+                    let bin = ((near - lift.depth_start) / lift.depth_step).round();
+                    if near.is_finite() && bin >= 0.0 && (bin as usize) < d {
+                        out[base + (bin as usize * fh + fy) * fw + fx] = 1.0;
+                        n += 1;
+                    }
+                }
+            }
+        }
+    }
+    (out, n)
+}
+
+/// What [`TrainData::load`] reads besides the images, labels and states.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Load {
+    /// The optical flow of all five frames (teacher, and the student's frozen teacher).
+    pub flow: bool,
+    /// The ground-truth depth of all five frames (depth supervision).
+    pub depth: bool,
 }
 
 /// A dataset opened for training with its list of (sequence, sample) pairs.
@@ -176,16 +363,68 @@ impl TrainData {
 
     /// Loads item `i`; `flow` also reads the optical flow of all five frames (teacher).
     pub fn window(&self, i: usize, flow: bool) -> Result<Window> {
+        self.load(i, Load { flow, depth: false })
+    }
+
+    /// Loads item `i` with what `what` asks for.
+    pub fn load(&self, i: usize, what: Load) -> Result<Window> {
         let (s, j) = self.items[i];
+        let c = self.chunk(s, j, 1, what)?;
+        let win = c.wins.into_iter().next().expect("one window");
+        Ok(Window {
+            images: c.images,
+            flows: c.flows,
+            depths: c.depths,
+            ..win
+        })
+    }
+
+    /// The chunks of up to `k` consecutive samples: (sequence, first sample, length), every
+    /// sample in exactly one chunk, in dataset order.
+    pub fn chunks(&self, k: usize) -> Vec<(usize, usize, usize)> {
+        let mut out = Vec::new();
+        for s in 0..self.ds.num_sequences() {
+            let n = self.ds.meta.sequences[s].samples;
+            let mut j = 0;
+            while j < n {
+                let len = k.max(1).min(n - j);
+                out.push((s, j, len));
+                j += len;
+            }
+        }
+        out
+    }
+
+    /// Loads samples `j0 .. j0 + len` of sequence `s` as one chunk (their t0 must be
+    /// consecutive frames, as `dataset generate` writes them).
+    pub fn chunk(&self, s: usize, j0: usize, len: usize, what: Load) -> Result<Chunk> {
         let seq = self.ds.sequence(s)?;
-        let sample = seq.sample(j)?;
-        let mut flows = Vec::new();
-        if flow {
-            let t0 = seq.meta.samples[j];
-            for f in t0 + 1 - PAST_FRAMES..=t0 {
-                let mut v = Vec::with_capacity(
-                    CAMERAS * sample.width as usize * sample.height as usize * 2,
+        let metas = (j0..j0 + len)
+            .map(|j| seq.sample_meta(j))
+            .collect::<ivmp::Result<Vec<_>>>()?;
+        let t0 = seq.meta.samples[j0];
+        for (i, j) in (j0..j0 + len).enumerate() {
+            if seq.meta.samples[j] != t0 + i {
+                bail!(
+                    "sequence {s}: samples {j0}..{} do not have consecutive t0 frames",
+                    j0 + len
                 );
+            }
+        }
+        let frames: Vec<usize> = (t0 + 1 - PAST_FRAMES..=t0 + len - 1).collect();
+        let images = frames
+            .iter()
+            .map(|&f| {
+                (0..CAMERAS)
+                    .map(|c| seq.image(f, c))
+                    .collect::<ivmp::Result<Vec<_>>>()
+            })
+            .collect::<ivmp::Result<Vec<_>>>()?;
+        let (width, height) = (metas[0].width as usize, metas[0].height as usize);
+        let mut flows = Vec::new();
+        if what.flow {
+            for &f in &frames {
+                let mut v = Vec::with_capacity(CAMERAS * width * height * 2);
                 for c in 0..CAMERAS {
                     let (fl, ok) = seq.flow(f, c)?;
                     for (p, valid) in fl.iter().zip(ok) {
@@ -196,6 +435,31 @@ impl TrainData {
                 flows.push(v);
             }
         }
-        Ok(Window::from_sample(sample, flows, (s, j)))
+        let mut depths = Vec::new();
+        if what.depth {
+            for &f in &frames {
+                let mut v = Vec::with_capacity(CAMERAS * width * height);
+                for c in 0..CAMERAS {
+                    v.extend(seq.depth(f, c)?);
+                }
+                depths.push(v);
+            }
+        }
+        let fr = &seq.meta.frames;
+        let poses = frames.iter().map(|&f| fr[f].ego.pose()).collect();
+        let wins = metas
+            .into_iter()
+            .zip(j0..)
+            .map(|(m, j)| Window::from_sample(m, Vec::new(), Vec::new(), (s, j)))
+            .collect();
+        Ok(Chunk {
+            images,
+            flows,
+            depths,
+            width,
+            height,
+            poses,
+            wins,
+        })
     }
 }

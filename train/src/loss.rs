@@ -43,6 +43,18 @@ pub fn map_ce(logits: Tensor<4>, target: Tensor<4>, pos_weight: [f32; CLASSES]) 
         .neg()
 }
 
+/// Depth supervision (training-only, after BEVDepth): mean over the feature pixels with a
+/// target of -log pi(target bin); `depth` `[30, D, fh, fw]` is the softmax distribution of
+/// the lift, `onehot` the same shape (all zeros where a pixel has no target), `n` the count
+/// of pixels with a target.
+pub fn depth_ce(depth: Tensor<4>, onehot: Tensor<4>, n: usize) -> Tensor<1> {
+    // The softmax is already taken; the floor keeps log finite where a bin underflows.
+    (depth.clamp_min(1e-7).log() * onehot)
+        .sum()
+        .div_scalar(n.max(1) as f32)
+        .neg()
+}
+
 /// Class probabilities p `[11, 4, X, Y]` of S (the teacher's soft targets for L_DM).
 pub fn class_probs(logits: Tensor<4>) -> Tensor<4> {
     pair_log_probs(logits).0.exp()
@@ -308,6 +320,10 @@ pub struct Lambdas {
     pub df: f32,
     /// IL: weight of the trajectory L1 (the maps keep `m`).
     pub il: f32,
+    /// Depth supervision (an addition to the paper, every variant): weight of the depth-bin
+    /// cross entropy; 0 (the default of files without it) turns it off.
+    #[serde(default)]
+    pub depth: f32,
 }
 
 impl Default for Lambdas {
@@ -320,6 +336,7 @@ impl Default for Lambdas {
             dp: 0.001,
             df: 1.0,
             il: 0.1,
+            depth: 0.0,
         }
     }
 }

@@ -12,8 +12,9 @@ use indicatif::{ProgressBar, ProgressStyle};
 use ivmp::model::arch::Variant;
 use ivmp::model::config::ModelConfig;
 use ivmp::model::weights::Weights;
-use ivmp_train::data::TrainData;
+use ivmp_train::data::{Load, TrainData};
 use ivmp_train::model::IvmpNet;
+use ivmp_train::optim::Checkpoint;
 use ivmp_train::train::{self, Setup, Teacher, TrainConfig};
 use ivmp_train::util;
 
@@ -34,9 +35,13 @@ struct Args {
     /// Steps to train (overrides the config file).
     #[arg(long)]
     steps: Option<usize>,
-    /// Continue from a checkpoint written by an earlier run.
-    #[arg(long)]
+    /// Continue a run from its checkpoint (`<stem>.ckpt.safetensors`: weights, AdamW state,
+    /// steps done); the run goes on exactly as if it had not stopped.
+    #[arg(long, conflicts_with = "init")]
     resume: Option<PathBuf>,
+    /// Start from these weights (fresh optimizer, step 0) instead of the seeded random ones.
+    #[arg(long)]
+    init: Option<PathBuf>,
     /// Validation dataset (IoU and L2 every `val_every` steps).
     #[arg(long)]
     val: Option<PathBuf>,
@@ -114,25 +119,29 @@ fn main() -> Result<()> {
     let csv_path = log_dir.join(format!("{stem}.csv"));
     let png_path = log_dir.join(format!("{stem}.loss.png"));
 
-    let (init, start) = match &a.resume {
-        Some(p) => {
-            let w = Weights::load(p)?;
-            if w.variant != variant {
-                bail!(
-                    "{} holds {} weights, not {}",
-                    p.display(),
-                    w.variant.name(),
-                    variant.name()
-                );
-            }
-            let s: usize = w
-                .metadata
-                .get("steps")
-                .and_then(|v| v.parse().ok())
-                .unwrap_or(0);
-            (w, s)
+    let check_variant = |w: &Weights, p: &Path| -> Result<()> {
+        if w.variant != variant {
+            bail!(
+                "{} holds {} weights, not {}",
+                p.display(),
+                w.variant.name(),
+                variant.name()
+            );
         }
-        None => (Weights::random(&cfg, variant, tc.seed), 0),
+        Ok(())
+    };
+    let (init, start, resumed) = match (&a.resume, &a.init) {
+        (Some(p), _) => {
+            let c = Checkpoint::load(p)?;
+            check_variant(&c.weights, p)?;
+            (c.weights.clone(), c.step, Some(c))
+        }
+        (None, Some(p)) => {
+            let w = Weights::load(p)?;
+            check_variant(&w, p)?;
+            (w, 0, None)
+        }
+        (None, None) => (Weights::random(&cfg, variant, tc.seed), 0, None),
     };
     let mut meta = init.metadata.clone();
     meta.insert("trained".into(), "true (ivmp-train)".into());
@@ -149,14 +158,48 @@ fn main() -> Result<()> {
         ..init.clone()
     };
     let mut net = IvmpNet::from_weights(&init, &setup.dev)?;
-    let mut optim = train::optimizer(&tc);
-    let order = util::order(data.items.len(), tc.seed, tc.steps.max(start + 1));
+    if tc.precise_bn_windows > 0 {
+        // The exports recompute the statistics (precise BN), so training leaves the running
+        // ones alone: their update order across worker threads is not deterministic.
+        for bn in net.batch_norms_mut() {
+            bn.momentum = 0.0;
+        }
+    }
+    let load = Load {
+        flow: need_flow,
+        depth: tc.lambdas.depth > 0.0,
+    };
+    let mut optim = match &resumed {
+        Some(c) => c.optim.clone(),
+        None => train::optimizer(&tc),
+    };
+    // Precise BN: a fixed, seeded set of training windows.
+    // Chunks of `chunk` consecutive windows; a step draws `workers` of them. The draw order is
+    // a seeded sequence of epochs, so a step index is the whole data position.
+    let chunks = data.chunks(tc.chunk);
+    let workers = tc.workers.max(1);
+    let load_chunk = |i: usize| {
+        let (s, j, n) = chunks[i];
+        data.chunk(s, j, n, load)
+    };
+    let bn_chunks = util::order(
+        chunks.len(),
+        tc.seed ^ 0xb4,
+        tc.precise_bn_windows.div_ceil(tc.chunk.max(1)),
+    )
+    .into_iter()
+    .map(load_chunk)
+    .collect::<Result<Vec<_>>>()?;
+    let order = util::order(chunks.len(), tc.seed, tc.steps.max(start + 1) * workers);
     let val_wins = match &val {
         Some(v) => (0..v.items.len().min(tc.val_samples))
             .map(|i| {
-                v.window(
+                v.load(
                     i * v.items.len() / tc.val_samples.min(v.items.len()),
-                    variant.has_flow(),
+                    Load {
+                        flow: variant.has_flow(),
+                        depth: true,
+                    },
                 )
             })
             .collect::<Result<Vec<_>>>()?,
@@ -176,6 +219,25 @@ fn main() -> Result<()> {
         return Ok(());
     }
     let new_csv = start == 0 || !csv_path.exists();
+    if !new_csv {
+        // Rows after the checkpoint are redone: drop them so the log has each step once.
+        let text = std::fs::read_to_string(&csv_path)
+            .with_context(|| format!("reading {}", csv_path.display()))?;
+        let keep: Vec<&str> = text
+            .lines()
+            .enumerate()
+            .filter(|(i, l)| {
+                *i == 0
+                    || l.split(',')
+                        .next()
+                        .and_then(|s| s.parse::<usize>().ok())
+                        .is_some_and(|s| s <= start)
+            })
+            .map(|(_, l)| l)
+            .collect();
+        std::fs::write(&csv_path, keep.join("\n") + "\n")
+            .with_context(|| format!("rewriting {}", csv_path.display()))?;
+    }
     let mut csv = std::fs::OpenOptions::new()
         .create(true)
         .append(!new_csv)
@@ -186,7 +248,7 @@ fn main() -> Result<()> {
     if new_csv {
         writeln!(
             csv,
-            "step,seconds,total,L_M,L_P,L_DM,L_DP,L_DF,L_IL,val_iou_drivable,val_iou_lane,val_iou_vehicle,val_iou_pedestrian,val_l2"
+            "step,seconds,total,L_M,L_P,L_DM,L_DP,L_DF,L_IL,L_depth,val_iou_drivable,val_iou_lane,val_iou_vehicle,val_iou_pedestrian,val_l2,val_depth_acc"
         )?;
     }
     let bar = ProgressBar::new(tc.steps as u64);
@@ -199,36 +261,80 @@ fn main() -> Result<()> {
     // Early stop: the validation score is the mean IoU over the four classes; the run keeps
     // the weights of its best validation (`<stem>.best.safetensors`) and ships those.
     let best_path = log_dir.join(format!("{stem}.best.safetensors"));
-    let mut best: Option<(f32, usize)> = None;
-    let mut stale = 0usize;
+    // The early-stop state travels in the checkpoint's metadata ("score,step,stale").
+    let (mut best, mut stale): (Option<(f32, usize)>, usize) = resumed
+        .as_ref()
+        .and_then(|c| c.weights.metadata.get("early_stop"))
+        .and_then(|v| {
+            let f: Vec<&str> = v.split(',').collect();
+            Some((
+                Some((f.first()?.parse().ok()?, f.get(1)?.parse().ok()?)),
+                f.get(2)?.parse().ok()?,
+            ))
+        })
+        .unwrap_or((None, 0));
     let mut last_step = tc.steps;
-    let save = |net: &IvmpNet, steps: usize, path: &Path| -> Result<()> {
+    // An inference export with precise BN statistics when the config asks for them.
+    let export = |net: &IvmpNet, steps: usize| -> Result<(IvmpNet, Weights)> {
+        let net = if bn_chunks.is_empty() {
+            IvmpNet::from_weights(&net.to_weights(&like)?, &setup.dev)?
+        } else {
+            train::precise_bn(&setup, net, &like, &bn_chunks)?
+        };
         let mut w = net.valid_weights(&like)?;
         w.metadata.insert("steps".into(), steps.to_string());
-        w.save(path)
-            .with_context(|| format!("saving {}", path.display()))
+        if !bn_chunks.is_empty() {
+            let n: usize = bn_chunks.iter().map(|c| c.len()).sum();
+            w.metadata
+                .insert("precise_bn_windows".into(), n.to_string());
+        }
+        Ok((net, w))
     };
-    for (step, &item) in order.iter().enumerate().take(tc.steps).skip(start) {
+    let checkpoint = |net: &IvmpNet,
+                      optim: &ivmp_train::optim::AdamW,
+                      steps: usize,
+                      best: Option<(f32, usize)>,
+                      stale: usize|
+     -> Result<()> {
+        let mut w = net.to_weights(&like)?;
+        w.metadata.insert("steps".into(), steps.to_string());
+        if let Some((b, at)) = best {
+            w.metadata
+                .insert("early_stop".into(), format!("{b},{at},{stale}"));
+        }
+        Checkpoint {
+            weights: w,
+            optim: optim.clone(),
+            step: steps,
+        }
+        .save(&ckpt)
+    };
+    for step in start..tc.steps {
         let t0 = Instant::now();
-        let win = data.window(item, need_flow)?;
-        let (n, parts) = train::step(&setup, net, &mut optim, teacher.as_ref(), &win)?;
+        let batch = order[step * workers..(step + 1) * workers]
+            .iter()
+            .map(|&i| load_chunk(i))
+            .collect::<Result<Vec<_>>>()?;
+        let (n, parts) = train::step_chunks(&setup, net, &mut optim, teacher.as_ref(), &batch)?;
         net = n;
         let dt = t0.elapsed().as_secs_f64();
         let mut vals = String::new();
         if !val_wins.is_empty() && ((step + 1) % tc.val_every == 0 || step + 1 == tc.steps) {
-            let r = train::validate(&setup, &net, &val_wins)?;
+            let (vnet, vw) = export(&net, step + 1)?;
+            let r = train::validate(&setup, &vnet, &val_wins)?;
             vals = format!(
-                "{:.4},{:.4},{:.4},{:.4},{:.3}",
-                r.iou[0], r.iou[1], r.iou[2], r.iou[3], r.l2
+                "{:.4},{:.4},{:.4},{:.4},{:.3},{:.4}",
+                r.iou[0], r.iou[1], r.iou[2], r.iou[3], r.l2, r.depth_acc
             );
             let msg = format!(
-                "step {}: val IoU d/l/v/p {:.3}/{:.3}/{:.3}/{:.3}, L2 {:.2} m, w {:?}",
+                "step {}: val IoU d/l/v/p {:.3}/{:.3}/{:.3}/{:.3}, L2 {:.2} m, depth acc {:.3}, w {:?}",
                 step + 1,
                 r.iou[0],
                 r.iou[1],
                 r.iou[2],
                 r.iou[3],
                 r.l2,
+                r.depth_acc,
                 r.w
             );
             if bar.is_hidden() {
@@ -240,7 +346,8 @@ fn main() -> Result<()> {
             if best.is_none_or(|(b, _)| score > b) {
                 best = Some((score, step + 1));
                 stale = 0;
-                save(&net, step + 1, &best_path)?;
+                vw.save(&best_path)
+                    .with_context(|| format!("saving {}", best_path.display()))?;
             } else {
                 stale += 1;
             }
@@ -249,12 +356,12 @@ fn main() -> Result<()> {
                 eprintln!("early stop at step {last_step}: no better validation in {stale} checks");
             }
         } else {
-            vals.push_str(",,,,");
+            vals.push_str(",,,,,");
         }
         let g = |k: &str| parts.get(k).map(|v| format!("{v:.5}")).unwrap_or_default();
         writeln!(
             csv,
-            "{},{dt:.3},{},{},{},{},{},{},{},{vals}",
+            "{},{dt:.3},{},{},{},{},{},{},{},{},{vals}",
             step + 1,
             g("total"),
             g("L_M"),
@@ -262,7 +369,8 @@ fn main() -> Result<()> {
             g("L_DM"),
             g("L_DP"),
             g("L_DF"),
-            g("L_IL")
+            g("L_IL"),
+            g("L_depth")
         )?;
         bar.set_message(format!("loss {} ({dt:.2} s/step)", g("total")));
         bar.inc(1);
@@ -278,13 +386,15 @@ fn main() -> Result<()> {
             break;
         }
         if last_ckpt.elapsed().as_secs_f64() > tc.checkpoint_minutes * 60.0 {
-            save(&net, step + 1, &ckpt)?;
+            csv.flush()?;
+            checkpoint(&net, &optim, step + 1, best, stale)?;
             util::loss_png(&csv_path, &png_path)?;
             last_ckpt = Instant::now();
         }
     }
     bar.finish();
-    save(&net, last_step, &ckpt)?;
+    csv.flush()?;
+    checkpoint(&net, &optim, last_step, best, stale)?;
     match best {
         Some((score, at)) => {
             let mut w = Weights::load(&best_path)?;
@@ -296,7 +406,10 @@ fn main() -> Result<()> {
                 .with_context(|| format!("saving {}", a.out.display()))?;
             eprintln!("best validation (mean IoU {score:.4}) at step {at} of {last_step}");
         }
-        None => save(&net, last_step, &a.out)?,
+        None => export(&net, last_step)?
+            .1
+            .save(&a.out)
+            .with_context(|| format!("saving {}", a.out.display()))?,
     }
     util::loss_png(&csv_path, &png_path)?;
     eprintln!(

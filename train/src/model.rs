@@ -54,6 +54,33 @@ fn put<const D: usize>(out: &mut Sink, name: &str, t: &Tensor<D>) {
     out.insert(name.to_string(), (t.dims().to_vec(), values(t)));
 }
 
+/// Whether dense convs run as matrix products (`crate::conv`); `IVMP_TRAIN_CONV=burn` keeps
+/// burn's own conv kernels everywhere (the reference the profile compares against).
+pub fn matmul_convs() -> bool {
+    static ON: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *ON.get_or_init(|| std::env::var("IVMP_TRAIN_CONV").map_or(true, |v| v != "burn"))
+}
+
+/// One conv of the training graph: dense ones (groups 1) as matrix products, depthwise ones
+/// with burn's kernel, whose depthwise path beats shifted taps (`examples/convbench`).
+fn conv(c: &Conv2d, x: Tensor<4>) -> Tensor<4> {
+    if c.groups == 1 && matmul_convs() {
+        crate::conv::conv2d(
+            x,
+            c.weight.val(),
+            c.bias.as_ref().map(|b| b.val()),
+            crate::conv::ConvGeom {
+                k: c.kernel_size[0],
+                stride: c.stride[0],
+                dil: c.dilation[0],
+                groups: 1,
+            },
+        )
+    } else {
+        c.forward(x)
+    }
+}
+
 /// Geometry of one conv: "same" padding `dil * (k - 1) / 2`, as the runtime's `Conv2d::new`.
 #[derive(Clone, Copy)]
 struct Spec {
@@ -151,16 +178,17 @@ impl ConvBn {
         put(
             out,
             &format!("{name}.bn.running_mean"),
-            &self.bn.running_mean.value(),
+            // `value()` may lag one update behind; a checkpoint needs the latest.
+            &self.bn.running_mean.value_sync(),
         );
         put(
             out,
             &format!("{name}.bn.running_var"),
-            &self.bn.running_var.value(),
+            &self.bn.running_var.value_sync(),
         );
     }
     fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        self.bn.forward(self.conv.forward(x))
+        self.bn.forward(conv(&self.conv, x))
     }
 }
 
@@ -217,7 +245,7 @@ impl MbConv {
         let d = silu(self.dw.forward(e));
         // SE: spatial mean -> 1x1 -> SiLU -> 1x1 -> sigmoid gate per channel.
         let s = d.clone().mean_dims(&[2, 3]);
-        let s = sigmoid(self.se_fc2.forward(silu(self.se_fc1.forward(s))));
+        let s = sigmoid(conv(&self.se_fc2, silu(conv(&self.se_fc1, s))));
         let y = self.project.forward(d * s);
         if residual { y + x } else { y }
     }
@@ -301,7 +329,7 @@ pub struct IvmpNet {
     pub planner: PlannerW,
 }
 
-/// What one forward produces.
+/// What the forward of one window produces.
 pub struct Output {
     /// F_b `[1, 5C, X', Y']`.
     pub fb: Tensor<4>,
@@ -309,19 +337,49 @@ pub struct Output {
     pub logits: Tensor<4>,
     /// IL trajectory `[1, 60]`.
     pub il: Option<Tensor<2>>,
+    /// The lift's depth distribution pi `[30, D, fh, fw]` (set by `forward`; a chunk's is
+    /// in [`ChunkOutput`]).
+    pub depth: Option<Tensor<4>>,
 }
 
-/// One window's network inputs on the device.
+/// What the forward of a chunk produces.
+pub struct ChunkOutput {
+    /// The lift's depth distribution pi `[6F, D, fh, fw]` (depth supervision).
+    pub depth: Tensor<4>,
+    /// Per window, oldest first.
+    pub wins: Vec<Output>,
+}
+
+/// One chunk's network inputs on the device (F frames, K = F - 4 windows).
 pub struct Input {
-    /// `[30, 3, H, W]`, normalised as the runtime's preprocess.
+    /// `[6F, 3, H, W]`, normalised as the runtime's preprocess.
     pub images: Tensor<4>,
-    /// `[30, 2, H, W]` optical flow (teacher only).
+    /// `[6F, 2, H, W]` optical flow (teacher only).
     pub flow: Option<Tensor<4>>,
-    /// Ego state at t0 in its own frame `[1, 6]` (IL head input).
+    /// Ego state at each window's t0 in its own frame `[K, 6]` (IL head input).
     pub ego: Tensor<2>,
 }
 
 impl IvmpNet {
+    /// Every BatchNorm of the net, in a fixed order (precise BN sets their momentum).
+    pub fn batch_norms_mut(&mut self) -> Vec<&mut BatchNorm> {
+        let mut v: Vec<&mut BatchNorm> = vec![&mut self.stem.bn];
+        for b in &mut self.blocks {
+            if let Some(e) = &mut b.expand {
+                v.push(&mut e.bn);
+            }
+            v.push(&mut b.dw.bn);
+            v.push(&mut b.project.bn);
+        }
+        for f in &mut self.flow {
+            v.push(&mut f.bn);
+        }
+        v.push(&mut self.fusion_d1.bn);
+        v.push(&mut self.fusion_d2.bn);
+        v.push(&mut self.init_conv.bn);
+        v
+    }
+
     /// Builds the variant's modules from `w` (checked against the schema first).
     pub fn from_weights(w: &Weights, dev: &Device) -> Result<IvmpNet> {
         // Validate names and shapes the same way the runtime does.
@@ -459,7 +517,7 @@ impl IvmpNet {
         for (b, m) in arch.blocks.iter().zip(&self.blocks) {
             cur = m.forward(cur, b.residual());
         }
-        let head = self.head.forward(cur);
+        let head = conv(&self.head, cur);
         let (d, c) = (arch.cfg.depth_bins, arch.cfg.channels);
         let depth = softmax(head.clone().narrow(1, 0, d), 1);
         let mut ctx = head.narrow(1, d, c);
@@ -468,15 +526,55 @@ impl IvmpNet {
             for l in &self.flow {
                 f = silu(l.forward(f));
             }
-            ctx = mix.forward(Tensor::cat(vec![ctx, f], 1));
+            ctx = conv(mix, Tensor::cat(vec![ctx, f], 1));
         }
         Ok((depth, ctx))
     }
 
-    /// The full five-frame forward; `plan` holds the lift and warp gathers of this window.
+    /// The forward of one window (five frames); `plan` holds its lift and warp gathers.
     pub fn forward(&self, arch: &Arch, input: &Input, plan: &LiftPlan) -> Result<Output> {
+        let mut c = self.forward_chunk(arch, input, plan)?;
+        anyhow::ensure!(
+            c.wins.len() == 1,
+            "forward takes one window, the plan has {}",
+            c.wins.len()
+        );
+        let mut o = c.wins.pop().expect("one window");
+        o.depth = Some(c.depth);
+        Ok(o)
+    }
+
+    /// The forward of a chunk of K windows that share their F = K + 4 frames: every frame
+    /// goes through the backbone and the lift once; the BEV part runs per window (a batch
+    /// of K BEV passes measured slower per window than K single ones on burn's CPU backend,
+    /// and per-window BatchNorm statistics are what deployment sees).
+    pub fn forward_chunk(
+        &self,
+        arch: &Arch,
+        input: &Input,
+        plan: &LiftPlan,
+    ) -> Result<ChunkOutput> {
         let (depth, ctx) = self.features(arch, input.images.clone(), input.flow.clone())?;
-        let fb = plan.apply(depth, ctx);
+        let fbs = plan.apply_windows(depth.clone(), ctx);
+        let k = fbs.len();
+        let wins = fbs
+            .into_iter()
+            .enumerate()
+            .map(|(i, fb)| {
+                let ego = if k == 1 {
+                    input.ego.clone()
+                } else {
+                    input.ego.clone().narrow(0, i, 1)
+                };
+                self.bev(arch, fb, ego)
+            })
+            .collect();
+        Ok(ChunkOutput { depth, wins })
+    }
+
+    /// The BEV part of one window: F_b `[1, 5C, X', Y']` (+ ego `[1, 6]` for IL) -> logits
+    /// (+ IL trajectory).
+    fn bev(&self, arch: &Arch, fb: Tensor<4>, ego: Tensor<2>) -> Output {
         let d1 = relu(self.fusion_d1.forward(fb.clone()));
         let d2 = relu(self.fusion_d2.forward(fb.clone()));
         let ff = Tensor::cat(vec![d1, d2], 1);
@@ -490,40 +588,37 @@ impl IvmpNet {
             )
         };
         let h0 = relu(self.init_conv.forward(ff.clone()));
-        let mut s = vec![
-            self.init_conv2
-                .forward(relu(self.init_conv1.forward(up(h0)))),
-        ];
+        let mut s = vec![conv(&self.init_conv2, relu(conv(&self.init_conv1, up(h0))))];
         for _ in 1..FUTURE_MAPS {
             let prev = s.last().expect("S_t0").clone();
             let down = avg_pool2d(
                 prev.clone(),
                 AvgPoolOptions::new([2, 2]).with_stride([2, 2]),
             );
-            let r = self
-                .u_reduce
-                .forward(Tensor::cat(vec![ff.clone(), down], 1));
-            let next = prev + self.u_conv2.forward(relu(self.u_conv1.forward(up(r))));
+            let r = conv(&self.u_reduce, Tensor::cat(vec![ff.clone(), down], 1));
+            let next = prev + conv(&self.u_conv2, relu(conv(&self.u_conv1, up(r))));
             s.push(next);
         }
         let logits = Tensor::cat(s, 0);
-        let il = match &self.il {
-            Some(h) => {
-                let m = maps(logits.clone());
-                let x = relu(h.conv1.forward(m));
-                let x = relu(h.conv2.forward(x));
-                let x = relu(h.conv3.forward(x));
-                let pooled = x
-                    .mean_dims(&[2, 3])
-                    .reshape([1, FUTURE_MAPS * arch.il_conv]);
-                let inp = Tensor::cat(vec![pooled, input.ego.clone()], 1);
-                let t = h.fc2.forward(relu(h.fc1.forward(inp)));
-                debug_assert_eq!(t.dims(), [1, PLAN_STEPS * STATE]);
-                Some(t)
-            }
-            None => None,
-        };
-        Ok(Output { fb, logits, il })
+        let il = self.il.as_ref().map(|h| {
+            let m = maps(logits.clone());
+            let x = relu(conv(&h.conv1, m));
+            let x = relu(conv(&h.conv2, x));
+            let x = relu(conv(&h.conv3, x));
+            let pooled = x
+                .mean_dims(&[2, 3])
+                .reshape([1, FUTURE_MAPS * arch.il_conv]);
+            let inp = Tensor::cat(vec![pooled, ego], 1);
+            let t = h.fc2.forward(relu(h.fc1.forward(inp)));
+            debug_assert_eq!(t.dims(), [1, PLAN_STEPS * STATE]);
+            t
+        });
+        Output {
+            fb,
+            logits,
+            il,
+            depth: None,
+        }
     }
 }
 

@@ -8,20 +8,21 @@ use std::sync::Arc;
 
 use anyhow::{Context, Result};
 use burn::module::Module;
-use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
+use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor};
 use ivmp::geometry::rig::Rig;
 use ivmp::model::arch::{Arch, Variant};
-use ivmp::model::config::{CLASSES, FUTURE_MAPS, ModelConfig};
+use ivmp::model::config::{CLASSES, FUTURE_MAPS, ModelConfig, PAST_FRAMES};
 use ivmp::plan::cost::CostConfig;
 use ivmp::plan::sampler::SamplerConfig;
 use ivmp::plan::{State, Trajectory};
 use serde::{Deserialize, Serialize};
 
-use crate::data::Window;
+use crate::data::{Chunk, Window};
 use crate::lift::LiftIndex;
 use crate::loss::{self, Lambdas, PlanSet};
-use crate::model::{self, IvmpNet, Output};
+use crate::model::{self, ChunkOutput, IvmpNet};
+use crate::optim::AdamW;
 
 /// Hyper-parameters (committed as `weights/train.json`).
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -48,6 +49,22 @@ pub struct TrainConfig {
     /// Early stop after this many validations without a better mean IoU (0: never).
     #[serde(default)]
     pub patience: usize,
+    /// Precise BN: training windows whose batch statistics are averaged into the BatchNorm
+    /// running statistics before each validation and before the final export (0: keep the
+    /// running averages of training).
+    #[serde(default)]
+    pub precise_bn_windows: usize,
+    /// Windows per chunk: K consecutive samples of a sequence share their K + 4 frames, so
+    /// each frame goes through the backbone and the lift once (1 = one window per chunk).
+    #[serde(default = "one")]
+    pub chunk: usize,
+    /// Chunks per step, each on its own thread; their gradients are averaged.
+    #[serde(default = "one")]
+    pub workers: usize,
+}
+
+fn one() -> usize {
+    1
 }
 
 fn unit_weights() -> [f32; 4] {
@@ -69,6 +86,9 @@ impl Default for TrainConfig {
             checkpoint_minutes: 5.0,
             class_pos_weight: [1.0; 4],
             patience: 0,
+            precise_bn_windows: 0,
+            chunk: 1,
+            workers: 1,
         }
     }
 }
@@ -93,8 +113,9 @@ impl Setup {
     pub fn new(cfg: &ModelConfig, variant: Variant, rig: &Rig, tc: TrainConfig) -> Result<Setup> {
         let idev = Device::flex();
         let dev = Device::flex().autodiff();
-        let lift = Arc::new(LiftIndex::new(rig, cfg, &dev)?);
-        let ilift = Arc::new(LiftIndex::new(rig, cfg, &idev)?);
+        let frames = PAST_FRAMES + tc.chunk.max(1) - 1;
+        let lift = Arc::new(LiftIndex::with_frames(rig, cfg, frames, &dev)?);
+        let ilift = Arc::new(LiftIndex::with_frames(rig, cfg, frames, &idev)?);
         let sampler = SamplerConfig {
             n: tc.plan_samples,
             ..SamplerConfig::default()
@@ -169,55 +190,113 @@ pub fn loss(
     teacher: Option<&Teacher>,
     win: &Window,
 ) -> Result<(Tensor<1>, Parts)> {
+    loss_chunk(s, net, teacher, &Chunk::of(win))
+}
+
+/// The variant's loss on a chunk of K windows that share their frames (autodiff device):
+/// L_M, L_DM, L_DF and depth over the whole chunk, L_P, L_DP and L_IL per window, averaged.
+pub fn loss_chunk(
+    s: &Setup,
+    net: &IvmpNet,
+    teacher: Option<&Teacher>,
+    ch: &Chunk,
+) -> Result<(Tensor<1>, Parts)> {
     let dev = &s.dev;
     let l = &s.tc.lambdas;
-    let input = win.input(&s.cfg, dev)?;
-    let plan = s.lift.plan(&win.poses, dev);
-    let out: Output = net.forward(&s.arch, &input, &plan)?;
+    let k = ch.len();
+    let kf = k as f32;
+    let input = ch.input(&s.cfg, dev)?;
+    let plan = s.lift.plan_chunk(&ch.poses, k, dev);
+    let out: ChunkOutput = net.forward_chunk(&s.arch, &input, &plan)?;
     let mut parts = Parts::new();
-    let labels = win.label_tensor(dev);
-    let lm = loss::map_ce(out.logits.clone(), labels, s.tc.class_pos_weight);
+    let mean = |v: Vec<Tensor<1>>| -> Tensor<1> {
+        v.into_iter()
+            .reduce(|a, b| a + b)
+            .expect("a window")
+            .div_scalar(kf)
+    };
+    let lm = mean(
+        ch.wins
+            .iter()
+            .zip(&out.wins)
+            .map(|(w, o)| {
+                loss::map_ce(o.logits.clone(), w.label_tensor(dev), s.tc.class_pos_weight)
+            })
+            .collect(),
+    );
     parts.insert("L_M", scalar(&lm));
     let mut total = lm.mul_scalar(l.m);
+    if l.depth > 0.0 {
+        let (onehot, n) = ch
+            .depth_target(&s.cfg, dev)
+            .context("depth supervision is on (lambdas.depth > 0) but the window has no depth")?;
+        let ld = loss::depth_ce(out.depth.clone(), onehot, n);
+        parts.insert("L_depth", scalar(&ld));
+        total = total + ld.mul_scalar(l.depth);
+    }
     if s.variant == Variant::Il {
-        let il = loss::il_l1(out.il.clone().context("IL head output")?, &win.future, dev);
+        let il = mean(
+            ch.wins
+                .iter()
+                .zip(&out.wins)
+                .map(|(w, o)| {
+                    Ok(loss::il_l1(
+                        o.il.clone().context("IL head output")?,
+                        &w.future,
+                        dev,
+                    ))
+                })
+                .collect::<Result<Vec<_>>>()?,
+        );
         parts.insert("L_IL", scalar(&il));
         total = total + il.mul_scalar(l.il);
         parts.insert("total", scalar(&total));
         return Ok((total, parts));
     }
-    let ps = s.plan_set(win, dev)?;
-    let maps = model::maps(out.logits.clone());
-    let costs = ps.costs(maps, &net.planner);
-    let lp = ps.max_margin(costs.clone(), ps.human_row());
+    let tout = match s.variant {
+        Variant::Student => {
+            let t = teacher.context("the student needs --teacher weights")?;
+            let tin = ch.input(&s.cfg, &s.idev)?;
+            let tplan = s.ilift.plan_chunk(&ch.poses, k, &s.idev);
+            Some((t, t.net.forward_chunk(&t.arch, &tin, &tplan)?))
+        }
+        _ => None,
+    };
+    let (mut lp, mut ldp, mut ldm, mut ldf) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for (i, (win, o)) in ch.wins.iter().zip(&out.wins).enumerate() {
+        let ps = s.plan_set(win, dev)?;
+        let costs = ps.costs(model::maps(o.logits.clone()), &net.planner);
+        lp.push(ps.max_margin(costs.clone(), ps.human_row()));
+        if let Some((t, tout)) = &tout {
+            let to = &tout.wins[i];
+            let tprobs = to_dev(loss::class_probs(to.logits.clone()), dev);
+            // Unweighted: the teacher's probabilities already carry the class weighting it was
+            // trained with; weighting its soft targets again inflates the student's rare classes.
+            ldm.push(loss::map_ce(o.logits.clone(), tprobs, [1.0; 4]));
+            ldf.push(loss::feature_l1(o.fb.clone(), to_dev(to.fb.clone(), dev)));
+            // L_DP: only when the teacher's plan is closer to the human's than the student's.
+            let tmaps = to_dev(model::maps(to.logits.clone()), dev);
+            let tw = to_dev(t.net.planner.vector(), dev);
+            let tcost = host(
+                &ps.features(tmaps)
+                    .matmul(tw.reshape([loss::FEATURES, 1]))
+                    .reshape([ps.trajs.len()]),
+            );
+            let scost = host(&costs);
+            let human = ps.trajs[ps.human_row()];
+            ldp.push(match (ps.argmin(&scost), ps.argmin(&tcost)) {
+                (Some(si), Some(ti)) if loss::dp_applies(&human, &ps.trajs[si], &ps.trajs[ti]) => {
+                    ps.max_margin(costs, ti)
+                }
+                _ => Tensor::<1>::zeros([1], dev),
+            });
+        }
+    }
+    let lp = mean(lp);
     parts.insert("L_P", scalar(&lp));
     total = total + lp.mul_scalar(l.p);
-    if s.variant == Variant::Student {
-        let t = teacher.context("the student needs --teacher weights")?;
-        let tin = win.input(&s.cfg, &s.idev)?;
-        let tplan = s.ilift.plan(&win.poses, &s.idev);
-        let tout = t.net.forward(&t.arch, &tin, &tplan)?;
-        let tprobs = to_dev(loss::class_probs(tout.logits.clone()), dev);
-        // Unweighted: the teacher's probabilities already carry the class weighting it was
-        // trained with; weighting its soft targets again inflates the student's rare classes.
-        let ldm = loss::map_ce(out.logits.clone(), tprobs, [1.0; 4]);
-        let ldf = loss::feature_l1(out.fb.clone(), to_dev(tout.fb, dev));
-        // L_DP: only when the teacher's plan is closer to the human's than the student's.
-        let tmaps = to_dev(model::maps(tout.logits), dev);
-        let tw = to_dev(t.net.planner.vector(), dev);
-        let tcost = host(
-            &ps.features(tmaps)
-                .matmul(tw.reshape([loss::FEATURES, 1]))
-                .reshape([ps.trajs.len()]),
-        );
-        let scost = host(&costs);
-        let human = ps.trajs[ps.human_row()];
-        let ldp = match (ps.argmin(&scost), ps.argmin(&tcost)) {
-            (Some(si), Some(ti)) if loss::dp_applies(&human, &ps.trajs[si], &ps.trajs[ti]) => {
-                ps.max_margin(costs, ti)
-            }
-            _ => Tensor::<1>::zeros([1], dev),
-        };
+    if tout.is_some() {
+        let (ldm, ldp, ldf) = (mean(ldm), mean(ldp), mean(ldf));
         parts.insert("L_DM", scalar(&ldm));
         parts.insert("L_DP", scalar(&ldp));
         parts.insert("L_DF", scalar(&ldf));
@@ -228,24 +307,91 @@ pub fn loss(
     Ok((total, parts))
 }
 
-/// The optimiser (AdamW, decoupled weight decay).
-pub fn optimizer(tc: &TrainConfig) -> ModuleOptimizer {
-    AdamWConfig::new().with_weight_decay(tc.weight_decay).init()
+/// The optimiser (AdamW, decoupled weight decay; host state, see `optim`).
+pub fn optimizer(tc: &TrainConfig) -> AdamW {
+    AdamW::new(tc.weight_decay)
 }
 
-/// One step: forward, backward, AdamW update. Returns the updated net and the loss parts.
+/// One step on one window: forward, backward, AdamW update. Returns the updated net and
+/// the loss parts.
 pub fn step(
     s: &Setup,
     net: IvmpNet,
-    optim: &mut ModuleOptimizer,
+    optim: &mut AdamW,
     teacher: Option<&Teacher>,
     win: &Window,
 ) -> Result<(IvmpNet, Parts)> {
-    let (total, parts) = loss(s, &net, teacher, win)?;
-    let grads = total.backward();
-    let grads = GradientsParams::from_grads(grads, &net);
-    let net = optim.step(s.tc.lr, net, grads);
+    step_chunks(s, net, optim, teacher, &[Chunk::of(win)])
+}
+
+/// One step on several chunks: each chunk's forward and backward on its own thread (burn's
+/// CPU kernels use about one core each), the gradients averaged in chunk order, one AdamW
+/// update. The loss parts are averaged over the chunks.
+pub fn step_chunks(
+    s: &Setup,
+    net: IvmpNet,
+    optim: &mut AdamW,
+    teacher: Option<&Teacher>,
+    chunks: &[Chunk],
+) -> Result<(IvmpNet, Parts)> {
+    let run = |ch: &Chunk| -> Result<(GradientsParams, Parts)> {
+        let (total, parts) = loss_chunk(s, &net, teacher, ch)?;
+        let grads = total.backward();
+        Ok((GradientsParams::from_grads(grads, &net), parts))
+    };
+    let results: Vec<Result<(GradientsParams, Parts)>> = if chunks.len() == 1 {
+        vec![run(&chunks[0])]
+    } else {
+        std::thread::scope(|sc| {
+            let hs: Vec<_> = chunks.iter().map(|c| sc.spawn(move || run(c))).collect();
+            hs.into_iter()
+                .map(|h| {
+                    h.join()
+                        .unwrap_or_else(|_| Err(anyhow::anyhow!("a training thread panicked")))
+                })
+                .collect()
+        })
+    };
+    let mut grads = Vec::with_capacity(results.len());
+    let mut parts = Parts::new();
+    let n = results.len() as f32;
+    for r in results {
+        let (g, p) = r?;
+        grads.push(g);
+        for (k, v) in p {
+            *parts.entry(k).or_insert(0.0) += v / n;
+        }
+    }
+    let net = optim.step(s.tc.lr as f32, net, &grads);
     Ok((net, parts))
+}
+
+/// Precise BatchNorm statistics: replaces every BN's running mean and variance by the
+/// cumulative average, over `chunks`, of the batch statistics each has in training mode
+/// (the momentum of window k is 1 / (k + 1), as fvcore's `update_bn_stats`), so that
+/// inference normalises as training did instead of by an exponential average that lags the
+/// weights. Returns an independent net; `net` is left as it is. No gradient is taken.
+pub fn precise_bn(
+    s: &Setup,
+    net: &IvmpNet,
+    like: &ivmp::model::weights::Weights,
+    chunks: &[Chunk],
+) -> Result<IvmpNet> {
+    let mut fresh = IvmpNet::from_weights(&net.to_weights(like)?, &s.dev)?;
+    let saved: Vec<f64> = fresh.batch_norms_mut().iter().map(|b| b.momentum).collect();
+    for (k, ch) in chunks.iter().enumerate() {
+        for bn in fresh.batch_norms_mut() {
+            bn.momentum = 1.0 / (k as f64 + 1.0);
+        }
+        let input = ch.input(&s.cfg, &s.dev)?;
+        let plan = s.lift.plan_chunk(&ch.poses, ch.len(), &s.dev);
+        // Forward only: the BN layers update their running statistics as a side effect.
+        let _ = fresh.forward_chunk(&s.arch, &input, &plan)?;
+    }
+    for (bn, m) in fresh.batch_norms_mut().into_iter().zip(saved) {
+        bn.momentum = m;
+    }
+    Ok(fresh)
 }
 
 /// Validation metrics over some windows: IoU per class (p > 0.5, all eleven maps) and the
@@ -255,6 +401,9 @@ pub struct ValReport {
     pub iou: [f32; CLASSES],
     pub l2: f32,
     pub windows: usize,
+    /// Share of the feature pixels with a depth target whose most likely bin is the target
+    /// (NaN when the windows carry no depth).
+    pub depth_acc: f32,
     /// The learned cost weights w (vehicle, pedestrian, non-drivable, route, lane, lon, lat,
     /// jerk, curvature).
     pub w: Vec<f32>,
@@ -266,10 +415,22 @@ pub fn validate(s: &Setup, net: &IvmpNet, wins: &[Window]) -> Result<ValReport> 
     let dev = &s.idev;
     let (mut inter, mut union) = ([0f64; CLASSES], [0f64; CLASSES]);
     let mut l2 = 0f64;
+    let (mut d_hit, mut d_n) = (0usize, 0usize);
     for win in wins {
         let input = win.input(&s.cfg, dev)?;
         let plan = s.ilift.plan(&win.poses, dev);
         let out = net.forward(&s.arch, &input, &plan)?;
+        if let (Some((onehot, n)), Some(depth)) = (win.depth_target(&s.cfg, dev), &out.depth) {
+            let hit = (depth
+                .clone()
+                .argmax(1)
+                .equal(onehot.clone().argmax(1))
+                .float()
+                * onehot.sum_dim(1))
+            .sum();
+            d_hit += hit.into_scalar::<f32>() as usize;
+            d_n += n;
+        }
         let p = loss::class_probs(out.logits.clone());
         let pv = p.to_data().convert::<f32>();
         let pv = pv.as_slice::<f32>().expect("f32");
@@ -309,6 +470,11 @@ pub fn validate(s: &Setup, net: &IvmpNet, wins: &[Window]) -> Result<ValReport> 
         }),
         l2: (l2 / n) as f32,
         windows: wins.len(),
+        depth_acc: if d_n > 0 {
+            d_hit as f32 / d_n as f32
+        } else {
+            f32::NAN
+        },
         w: host(&net.planner.vector()),
     })
 }

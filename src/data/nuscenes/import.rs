@@ -686,9 +686,11 @@ pub fn import(
         &vec![0u8; (ow * oh * 2) as usize],
         image::ExtendedColorType::L16,
     );
-    // KITTI flow with every pixel invalid: u = v = 0 (2^15), B = 0.
+    // KITTI flow with every pixel invalid: u = v = 0 (2^15), B = 0; native-endian samples,
+    // as `image`'s encoder wants them (see `data::write_camera`).
     let flow_px: Vec<u8> = (0..ow * oh)
-        .flat_map(|_| [0x80, 0, 0x80, 0, 0, 0])
+        .flat_map(|_| [32768u16, 32768, 0])
+        .flat_map(u16::to_ne_bytes)
         .collect();
     let zero_flow = encode_png(ow, oh, &flow_px, image::ExtendedColorType::Rgb16);
     let mut rig: Option<(Rig, Vec<CalibratedSensor>)> = None;

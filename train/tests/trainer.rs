@@ -1,0 +1,350 @@
+//! The trainer's own machinery on the committed fixture (`tests/fixtures/tiny`, one sequence
+//! of 3 samples): matrix-product convolutions against burn's `Conv2d` (outputs and gradients),
+//! a chunk of windows against the same windows one by one, depth targets, precise BN, and
+//! `ivmp-train --resume` continuing a run bit for bit.
+
+use std::path::{Path, PathBuf};
+
+use burn::module::Module;
+use burn::nn::PaddingConfig2d;
+use burn::nn::conv::Conv2dConfig;
+use burn::tensor::{Device, Tensor, TensorData};
+use ivmp::model::arch::Variant;
+use ivmp::model::config::ModelConfig;
+use ivmp::model::weights::Weights;
+use ivmp::util::Rng;
+use ivmp_train::conv::{ConvGeom, conv2d};
+use ivmp_train::data::{Chunk, Load, TrainData, depth_onehot};
+use ivmp_train::model::IvmpNet;
+use ivmp_train::train::{self, Setup, TrainConfig};
+
+fn fixture_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny")
+}
+
+fn fixture() -> TrainData {
+    TrainData::open(&fixture_dir()).expect("fixture dataset")
+}
+
+fn vals<const D: usize>(t: &Tensor<D>) -> Vec<f32> {
+    t.to_data()
+        .convert::<f32>()
+        .as_slice::<f32>()
+        .unwrap()
+        .to_vec()
+}
+
+/// |a - b| <= atol + rtol |b| everywhere.
+fn assert_close(what: &str, a: &[f32], b: &[f32], atol: f32, rtol: f32) {
+    assert_eq!(a.len(), b.len(), "{what}: lengths");
+    for (i, (x, y)) in a.iter().zip(b).enumerate() {
+        assert!(
+            (x - y).abs() <= atol + rtol * y.abs(),
+            "{what}: element {i}: {x} vs {y} (atol {atol}, rtol {rtol})"
+        );
+    }
+}
+
+fn random(shape: [usize; 4], rng: &mut Rng, dev: &Device) -> Tensor<4> {
+    let n = shape.iter().product();
+    let v: Vec<f32> = (0..n).map(|_| rng.range(-1.0, 1.0)).collect();
+    Tensor::from_data(TensorData::new(v, shape), dev)
+}
+
+#[test]
+fn matmul_convs_match_burn_conv2d_with_gradients() {
+    let dev = Device::flex().autodiff();
+    let mut rng = Rng::new(11);
+    // (n, cin, cout, h, w, k, stride, dil, groups): output-shift (cout < cin), im2col
+    // (cout >= cin, strided), 1x1, dilated, depthwise (taps), odd sizes.
+    let cases = [
+        (2, 12, 5, 9, 13, 3, 1, 1, 1),
+        (1, 20, 6, 16, 16, 3, 1, 2, 1),
+        (3, 3, 8, 11, 17, 3, 2, 1, 1),
+        (2, 4, 10, 8, 8, 3, 1, 1, 1),
+        (2, 6, 9, 7, 5, 1, 1, 1, 1),
+        (2, 8, 8, 10, 12, 3, 2, 1, 8),
+        (1, 5, 5, 9, 9, 5, 1, 1, 5),
+    ];
+    for (n, ci, co, h, w, k, s, d, g) in cases {
+        let p = d * (k - 1) / 2;
+        let mut conv = Conv2dConfig::new([ci, co], [k, k])
+            .with_stride([s, s])
+            .with_dilation([d, d])
+            .with_groups(g)
+            .with_padding(PaddingConfig2d::Explicit(p, p, p, p))
+            .init(&dev);
+        conv.weight = burn::module::Param::from_tensor(random([co, ci / g, k, k], &mut rng, &dev));
+        let x = random([n, ci, h, w], &mut rng, &dev);
+        let wv = conv.weight.val().detach().require_grad();
+        let bv = conv.bias.as_ref().unwrap().val().detach().require_grad();
+        let xa = x.clone().require_grad();
+        let ya = conv.forward(xa.clone());
+        let ga = (ya.clone() * ya.clone()).sum().backward();
+        let xb = x.require_grad();
+        let geom = ConvGeom {
+            k,
+            stride: s,
+            dil: d,
+            groups: g,
+        };
+        let yb = conv2d(xb.clone(), wv.clone(), Some(bv.clone()), geom);
+        let gb = (yb.clone() * yb.clone()).sum().backward();
+        let what = format!("{ci}->{co} k{k} s{s} d{d} g{g}");
+        assert_eq!(ya.dims(), yb.dims(), "{what}: output shape");
+        assert_close(&format!("{what} y"), &vals(&yb), &vals(&ya), 1e-5, 1e-5);
+        assert_close(
+            &format!("{what} dx"),
+            &vals(&xb.grad(&gb).unwrap()),
+            &vals(&xa.grad(&ga).unwrap()),
+            1e-4,
+            1e-4,
+        );
+        assert_close(
+            &format!("{what} dw"),
+            &vals(&wv.grad(&gb).unwrap()),
+            &vals(&conv.weight.val().grad(&ga).unwrap()),
+            1e-3,
+            1e-4,
+        );
+        assert_close(
+            &format!("{what} db"),
+            &vals(&bv.grad(&gb).unwrap()),
+            &vals(&conv.bias.as_ref().unwrap().val().grad(&ga).unwrap()),
+            1e-3,
+            1e-4,
+        );
+    }
+}
+
+/// The forward of a chunk (frames shared, each splatted once, warps per window) equals the
+/// forward of each window on its own (inference device: BN on running statistics).
+#[test]
+fn a_chunk_forward_equals_its_windows_one_by_one() {
+    let cfg = ModelConfig::small();
+    let data = fixture();
+    let tc = TrainConfig {
+        chunk: 3,
+        ..TrainConfig::default()
+    };
+    for variant in [Variant::Teacher, Variant::Il] {
+        let s = Setup::new(&cfg, variant, &data.ds.rig, tc.clone()).unwrap();
+        let w = Weights::random(&cfg, variant, 3);
+        let net = IvmpNet::from_weights(&w, &s.idev).unwrap();
+        let load = Load {
+            flow: variant.has_flow(),
+            depth: false,
+        };
+        let ch = data.chunk(0, 0, 3, load).unwrap();
+        assert_eq!((ch.len(), ch.images.len()), (3, 7));
+        let out = net
+            .forward_chunk(
+                &s.arch,
+                &ch.input(&cfg, &s.idev).unwrap(),
+                &s.ilift.plan_chunk(&ch.poses, 3, &s.idev),
+            )
+            .unwrap();
+        for i in 0..3 {
+            let win = data.load(i, load).unwrap();
+            assert_eq!(win.poses, ch.wins[i].poses, "window {i}: poses");
+            let one = net
+                .forward(
+                    &s.arch,
+                    &win.input(&cfg, &s.idev).unwrap(),
+                    &s.ilift.plan(&win.poses, &s.idev),
+                )
+                .unwrap();
+            let o = &out.wins[i];
+            let what = format!("{} window {i}", variant.name());
+            assert_close(
+                &format!("{what} F_b"),
+                &vals(&o.fb),
+                &vals(&one.fb),
+                1e-5,
+                1e-5,
+            );
+            assert_close(
+                &format!("{what} logits"),
+                &vals(&o.logits),
+                &vals(&one.logits),
+                1e-4,
+                1e-4,
+            );
+            if let (Some(a), Some(b)) = (&o.il, &one.il) {
+                assert_close(&format!("{what} IL"), &vals(a), &vals(b), 1e-4, 1e-4);
+            }
+        }
+    }
+}
+
+#[test]
+fn depth_targets_take_the_nearest_surface_of_each_patch() {
+    let cfg = ModelConfig::small();
+    let (w, h) = (cfg.image_w, cfg.image_h);
+    let lift = cfg.lift();
+    let (fw, s, d) = (lift.feat_w(), lift.stride, lift.bins);
+    let fh = lift.feat_h();
+    // One frame, six cameras, all sky except: camera 0 patch (0, 0) with 20.3 m and one
+    // pixel at 10.2 m (-> bin 6); camera 1 patch (1, 2) at 200 m (beyond the bins: none);
+    // camera 2 patch (0, 1) at 3.4 m (bin round(-0.6) = -1: none), (0, 3) at 3.6 m (bin 0).
+    let mut frame = vec![0f32; 6 * w * h];
+    for y in 0..s {
+        for x in 0..s {
+            frame[y * w + x] = 20.3;
+            frame[w * h + (s + y) * w + 2 * s + x] = 200.0;
+            frame[2 * w * h + y * w + s + x] = 3.4;
+            frame[2 * w * h + y * w + 3 * s + x] = 3.6;
+        }
+    }
+    frame[3 * w + 5] = 10.2;
+    let (t, n) = depth_onehot(&[frame], w, h, &cfg);
+    assert_eq!(n, 2);
+    assert_eq!(t.len(), 6 * d * fh * fw);
+    assert_eq!(t.iter().sum::<f32>(), 2.0);
+    assert_eq!(t[6 * fh * fw], 1.0, "camera 0, bin 6, pixel (0, 0)");
+    assert_eq!(t[2 * d * fh * fw + 3], 1.0, "camera 2, bin 0, pixel (0, 3)");
+}
+
+/// After precise BN on a single window, inference (running statistics) reproduces the
+/// training-mode forward (batch statistics) of that window.
+#[test]
+fn precise_bn_makes_inference_normalise_as_training_did() {
+    let cfg = ModelConfig::small();
+    let data = fixture();
+    let s = Setup::new(
+        &cfg,
+        Variant::StudentNd,
+        &data.ds.rig,
+        TrainConfig::default(),
+    )
+    .unwrap();
+    let w = Weights::random(&cfg, Variant::StudentNd, 4);
+    let net = IvmpNet::from_weights(&w, &s.dev).unwrap();
+    let win = data.window(1, false).unwrap();
+    let train_mode = net
+        .forward(
+            &s.arch,
+            &win.input(&cfg, &s.dev).unwrap(),
+            &s.lift.plan(&win.poses, &s.dev),
+        )
+        .unwrap();
+    let before = net
+        .valid()
+        .forward(
+            &s.arch,
+            &win.input(&cfg, &s.idev).unwrap(),
+            &s.ilift.plan(&win.poses, &s.idev),
+        )
+        .unwrap();
+    let fixed = train::precise_bn(&s, &net, &w, &[Chunk::of(&win)]).unwrap();
+    let after = fixed
+        .valid()
+        .forward(
+            &s.arch,
+            &win.input(&cfg, &s.idev).unwrap(),
+            &s.ilift.plan(&win.poses, &s.idev),
+        )
+        .unwrap();
+    let t = vals(&train_mode.logits);
+    let gap = |o: &[f32]| {
+        o.iter()
+            .zip(&t)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max)
+    };
+    let (g0, g1) = (gap(&vals(&before.logits)), gap(&vals(&after.logits)));
+    println!("max |inference - training| logits: running stats {g0:.3e}, precise BN {g1:.3e}");
+    assert!(
+        g0 > 1e-2,
+        "the initial running statistics already fit ({g0})"
+    );
+    assert!(g1 < 2e-3, "precise BN leaves a gap of {g1}");
+}
+
+fn run_train(args: &[&str]) {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_ivmp-train"))
+        .args(args)
+        .env("RAYON_NUM_THREADS", "1")
+        .output()
+        .expect("ivmp-train runs");
+    assert!(
+        out.status.success(),
+        "ivmp-train {args:?} failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+/// The tensors of a checkpoint (weights + AdamW moments), read with the safetensors crate.
+fn tensors(p: &Path) -> Vec<(String, Vec<u8>)> {
+    let b = std::fs::read(p).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&b).unwrap();
+    let mut v: Vec<(String, Vec<u8>)> = st
+        .tensors()
+        .into_iter()
+        .map(|(n, t)| (n, t.data().to_vec()))
+        .collect();
+    v.sort();
+    v
+}
+
+/// Four steps in one run, and two steps then `--resume` for two more, give the same weights,
+/// optimizer state, loss log and final weights, bit for bit.
+#[test]
+fn resume_continues_a_run_bit_for_bit() {
+    let base = std::env::temp_dir().join(format!("ivmp_resume_{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&base);
+    std::fs::create_dir_all(&base).unwrap();
+    let cfg = base.join("train.json");
+    let mut tc: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("../weights/train.json"),
+        )
+        .unwrap(),
+    )
+    .unwrap();
+    tc["steps"] = 4.into();
+    tc["chunk"] = 2.into();
+    tc["val_every"] = 2.into();
+    tc["val_samples"] = 1.into();
+    tc["precise_bn_windows"] = 2.into();
+    tc["checkpoint_minutes"] = 1000.0.into();
+    std::fs::write(&cfg, tc.to_string()).unwrap();
+    let fx = fixture_dir();
+    let (fx, cfg) = (fx.to_str().unwrap(), cfg.to_str().unwrap());
+    let (a, b) = (base.join("a"), base.join("b"));
+    let out = |d: &Path| d.join("s.safetensors").to_str().unwrap().to_string();
+    let common = ["ivmp-s-nd", "--data", fx, "--val", fx, "--config", cfg];
+    run_train(&[&common[..], &["--out", &out(&a)]].concat());
+    run_train(&[&common[..], &["--out", &out(&b), "--steps", "2"]].concat());
+    let ck = b.join("s.ckpt.safetensors");
+    let ck = ck.to_str().unwrap();
+    run_train(&[&common[..], &["--out", &out(&b), "--resume", ck]].concat());
+    let (ta, tb) = (
+        tensors(&a.join("s.ckpt.safetensors")),
+        tensors(&b.join("s.ckpt.safetensors")),
+    );
+    assert!(ta.iter().any(|(n, _)| n.starts_with("adamw.m.")));
+    assert_eq!(ta.len(), tb.len());
+    for (x, y) in ta.iter().zip(&tb) {
+        assert_eq!(x.0, y.0);
+        assert!(x.1 == y.1, "checkpoint tensor {} differs after resume", x.0);
+    }
+    assert_eq!(
+        tensors(&a.join("s.safetensors")),
+        tensors(&b.join("s.safetensors"))
+    );
+    // The log has each step once, with the same losses (the seconds column differs).
+    let losses = |d: &Path| -> Vec<String> {
+        std::fs::read_to_string(d.join("s.csv"))
+            .unwrap()
+            .lines()
+            .map(|l| {
+                let f: Vec<&str> = l.split(',').collect();
+                [&f[..1], &f[2..]].concat().join(",")
+            })
+            .collect()
+    };
+    assert_eq!(losses(&a), losses(&b));
+    assert_eq!(losses(&a).len(), 5);
+    let _ = std::fs::remove_dir_all(&base);
+}
