@@ -58,6 +58,13 @@ enum Cmd {
         /// thresholds fitted on that split) as a row.
         #[arg(long)]
         prior: Option<std::path::PathBuf>,
+        /// Adds the lift's ceiling: ground-truth depth and classes through the frustum of
+        /// `--model` (IoU per class at t0; `src/eval/oracle.rs`).
+        #[arg(long)]
+        lift_oracle: bool,
+        /// Model config of the lift oracle.
+        #[arg(long, default_value = "small")]
+        model: String,
         #[arg(long)]
         json: bool,
     },
@@ -277,12 +284,22 @@ pub fn main() -> Result<()> {
             weights,
             samples,
             prior,
+            lift_oracle,
+            model,
             json,
         } => {
-            if weights.trim().is_empty() && prior.is_none() {
-                anyhow::bail!("ivmp eval needs --weights FILES and/or --prior TRAIN_DIR");
+            if weights.trim().is_empty() && prior.is_none() && !lift_oracle {
+                anyhow::bail!(
+                    "ivmp eval needs --weights FILES, --prior TRAIN_DIR and/or --lift-oracle"
+                );
             }
             let ds = crate::data::Dataset::open(&data)?;
+            let oracle = if lift_oracle {
+                let cfg = crate::model::config::ModelConfig::by_name(&model)?;
+                Some(crate::eval::oracle::lift_oracle(&ds, &cfg, samples)?)
+            } else {
+                None
+            };
             let prior = match &prior {
                 Some(p) => Some(
                     crate::eval::prior::Prior::fit(&crate::data::Dataset::open(p)?, usize::MAX)?
@@ -306,7 +323,7 @@ pub fn main() -> Result<()> {
                 println!(
                     "{}",
                     serde_json::to_string_pretty(
-                        &serde_json::json!({ "adapter": g.info.name, "reports": reports, "prior": prior })
+                        &serde_json::json!({ "adapter": g.info.name, "reports": reports, "prior": prior, "lift_oracle": oracle })
                     )?
                 );
             } else {
@@ -314,6 +331,9 @@ pub fn main() -> Result<()> {
                     "{}",
                     crate::eval::open_loop::table(&reports, prior.as_ref(), &g.info.name)
                 );
+                if let Some(o) = &oracle {
+                    print!("\n{}", o.table());
+                }
             }
         }
         Cmd::Drive {
