@@ -331,6 +331,10 @@ pub fn main() -> Result<()> {
                     "{}",
                     crate::eval::open_loop::table(&reports, prior.as_ref(), &g.info.name)
                 );
+                let intervals = crate::eval::report::ordering_intervals(&reports);
+                if !intervals.is_empty() {
+                    print!("\n{}", crate::eval::report::ordering_table(&intervals));
+                }
                 if let Some(o) = &oracle {
                     print!("\n{}", o.table());
                 }

@@ -35,6 +35,15 @@ impl IouAcc {
             }
         }
     }
+    /// Adds another accumulator's counts.
+    pub fn merge(&mut self, o: &IouAcc) {
+        for t in 0..FUTURE_MAPS {
+            for c in 0..CLASSES {
+                self.inter[t][c] += o.inter[t][c];
+                self.union[t][c] += o.union[t][c];
+            }
+        }
+    }
     /// IoU of class c at step t (NaN when neither prediction nor label has the class).
     pub fn iou(&self, t: usize, c: usize) -> f64 {
         let u = self.union[t][c];

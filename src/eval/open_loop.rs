@@ -42,6 +42,21 @@ pub struct EvalReport {
     #[serde(default)]
     pub fallback_reasons: std::collections::BTreeMap<String, usize>,
     pub median_ms_streaming: f64,
+    /// Per test sequence, what the pooled metrics are sums of (for bootstrap intervals over
+    /// sequences).
+    #[serde(default)]
+    pub per_sequence: Vec<SeqStats>,
+}
+
+/// One sequence's share of an evaluation: IoU counts per class over all eleven steps, and
+/// the sum over its samples of the L2 "mean up to the step" averaged over 1..5 s.
+#[derive(Clone, Debug, Default, Serialize, serde::Deserialize)]
+pub struct SeqStats {
+    pub name: String,
+    pub samples: usize,
+    pub inter: [u64; CLASSES],
+    pub union: [u64; CLASSES],
+    pub l2_sum: f64,
 }
 
 fn mean(v: &[f64]) -> f64 {
@@ -77,11 +92,16 @@ pub fn evaluate(
         (0usize, 0usize, 0usize, 0usize, 0usize);
     let mut times = Vec::new();
     let mut reasons = std::collections::BTreeMap::new();
+    let mut per_sequence: Vec<SeqStats> = Vec::new();
     'outer: for si in 0..ds.num_sequences() {
         let seq = ds.sequence(si)?;
         let Some(&first) = seq.meta.samples.first() else {
             continue;
         };
+        per_sequence.push(SeqStats {
+            name: seq.meta.name.clone(),
+            ..SeqStats::default()
+        });
         net.reset();
         let mut next = 0usize;
         for f in first + 1 - PAST_FRAMES..=*seq.meta.samples.last().unwrap_or(&first) {
@@ -135,7 +155,14 @@ pub fn evaluate(
                 let name = name.split([' ', '{']).next().unwrap_or("").to_string();
                 *reasons.entry(name).or_insert(0usize) += 1;
             }
-            iou.add(net.maps()?, &s.labels.bits, cells);
+            let mut one = IouAcc::new();
+            one.add(net.maps()?, &s.labels.bits, cells);
+            iou.merge(&one);
+            let st = per_sequence.last_mut().expect("this sequence's stats");
+            for c in 0..CLASSES {
+                st.inter[c] += one.inter.iter().map(|v| v[c]).sum::<u64>();
+                st.union[c] += one.union.iter().map(|v| v[c]).sum::<u64>();
+            }
             // IL: its own regressed trajectory is what it drives.
             let traj: Vec<[f32; 3]> = match net.il_trajectory()? {
                 Some(t) => (0..PLAN_STEPS)
@@ -156,6 +183,9 @@ pub fn evaluate(
                 l2a[i] += a[i] as f64;
                 l2u[i] += u[i] as f64;
             }
+            let st = per_sequence.last_mut().expect("this sequence's stats");
+            st.samples += 1;
+            st.l2_sum += u.iter().map(|&v| v as f64).sum::<f64>() / 5.0;
             let expert3: Vec<[f32; 3]> = s.future.iter().map(|f| [f[0], f[1], f[2]]).collect();
             for class in [2usize, 3] {
                 let ph = metrics::hits(&grid, &s.labels.bits, &traj, class, EGO_LENGTH, EGO_WIDTH);
@@ -208,6 +238,7 @@ pub fn evaluate(
         fallback_rate: fallbacks as f64 / nf,
         fallback_reasons: reasons,
         median_ms_streaming: crate::util::median(&times),
+        per_sequence: per_sequence.into_iter().filter(|s| s.samples > 0).collect(),
     })
 }
 

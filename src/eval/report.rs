@@ -168,6 +168,115 @@ pub fn claims(
     out
 }
 
+/// A paired difference `a - b` of one metric with its bootstrap 95 % interval over test
+/// sequences (the same resampled sequences for both variants).
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct PairedDiff {
+    pub a: String,
+    pub b: String,
+    pub metric: String,
+    pub diff: f64,
+    pub lo: f64,
+    pub hi: f64,
+    pub sequences: usize,
+}
+
+/// Mean over classes of the pooled IoU (all steps) of the sequences `idx` (with repeats).
+fn seq_iou(st: &[open_loop::SeqStats], idx: &[usize]) -> f64 {
+    let classes = st.first().map_or(0, |s| s.inter.len());
+    let mut total = 0.0;
+    for c in 0..classes {
+        let i: u64 = idx.iter().map(|&k| st[k].inter[c]).sum();
+        let u: u64 = idx.iter().map(|&k| st[k].union[c]).sum();
+        total += i as f64 / u.max(1) as f64;
+    }
+    total / classes.max(1) as f64
+}
+
+/// Mean L2 (mean of the 1..5 s "mean up to" values) over the samples of the sequences `idx`.
+fn seq_l2(st: &[open_loop::SeqStats], idx: &[usize]) -> f64 {
+    let s: f64 = idx.iter().map(|&k| st[k].l2_sum).sum();
+    let n: usize = idx.iter().map(|&k| st[k].samples).sum();
+    s / n.max(1) as f64
+}
+
+/// Bootstrap (2000 resamples of the test sequences with replacement, seeded) of the paired
+/// differences T - S, S - S-ND and S-ND - IL on mean IoU and on L2; `None` for a pair when a
+/// variant or its per-sequence counts are missing, or the two evaluations saw different
+/// sequences.
+pub fn ordering_intervals(evals: &[EvalReport]) -> Vec<PairedDiff> {
+    let pairs = [
+        ("ivmp-t", "ivmp-s"),
+        ("ivmp-s", "ivmp-s-nd"),
+        ("ivmp-s-nd", "ivmp-il"),
+    ];
+    let mut out = Vec::new();
+    for (a, b) in pairs {
+        let (Some(ra), Some(rb)) = (by_variant(evals, a), by_variant(evals, b)) else {
+            continue;
+        };
+        let (sa, sb) = (&ra.per_sequence, &rb.per_sequence);
+        let same = !sa.is_empty()
+            && sa.len() == sb.len()
+            && sa
+                .iter()
+                .zip(sb)
+                .all(|(x, y)| x.name == y.name && x.samples == y.samples);
+        if !same {
+            continue;
+        }
+        let n = sa.len();
+        let all: Vec<usize> = (0..n).collect();
+        let metrics: [(&str, fn(&[open_loop::SeqStats], &[usize]) -> f64); 2] =
+            [("mean IoU", seq_iou), ("L2", seq_l2)];
+        for (name, f) in metrics {
+            let mut rng = crate::util::Rng::new(0xb007);
+            let mut diffs: Vec<f64> = (0..2000)
+                .map(|_| {
+                    let idx: Vec<usize> = (0..n).map(|_| rng.int(0, n - 1)).collect();
+                    f(sa, &idx) - f(sb, &idx)
+                })
+                .collect();
+            diffs.sort_by(f64::total_cmp);
+            out.push(PairedDiff {
+                a: a.into(),
+                b: b.into(),
+                metric: name.into(),
+                diff: f(sa, &all) - f(sb, &all),
+                lo: diffs[49],
+                hi: diffs[1949],
+                sequences: n,
+            });
+        }
+    }
+    out
+}
+
+/// The intervals as a markdown table, with what each says about the paper's ordering.
+pub fn ordering_table(d: &[PairedDiff]) -> String {
+    let mut s = String::from(
+        "| pair | metric | difference | 95 % interval (bootstrap over sequences) | paper's order |\n|---|---|---|---|---|\n",
+    );
+    for p in d {
+        // IoU: higher is better; L2: lower is better.
+        let sign = if p.metric == "L2" { -1.0 } else { 1.0 };
+        let (lo, hi) = (p.lo * sign, p.hi * sign);
+        let (lo, hi) = (lo.min(hi), lo.max(hi));
+        let verdict = if lo > 0.0 {
+            "holds (interval above 0)"
+        } else if hi < 0.0 {
+            "reversed (interval below 0)"
+        } else {
+            "not established (interval spans 0)"
+        };
+        s += &format!(
+            "| {} vs {} | {} | {:+.4} | [{:+.4}, {:+.4}] ({} sequences) | {verdict} |\n",
+            p.a, p.b, p.metric, p.diff, p.lo, p.hi, p.sequences
+        );
+    }
+    s
+}
+
 /// (episodes, success rate, right-lane rate) of one variant over all its reports (seen and
 /// unseen towns), weighted by episodes; `None` if it was not driven.
 fn pooled(drives: &[DriveReport], variant: &str) -> Option<(usize, f64, f64)> {
@@ -393,6 +502,11 @@ pub fn run(gpu: &Gpu, opts: &ReportOptions, out: &Path) -> Result<String> {
         };
         md += &format!("| {} | {h} | {} |\n", c.claim, c.detail);
     }
+    let intervals = ordering_intervals(&evals);
+    if !intervals.is_empty() {
+        md += "\nEach pair of the ordering with its paired bootstrap interval (the same resampled test sequences for both variants; mean IoU higher is better, L2 lower is better):\n\n";
+        md += &ordering_table(&intervals);
+    }
     let p = out.join("report.md");
     std::fs::write(&p, &md).map_err(|e| Error::Io { path: p, source: e })?;
     Ok(md)
@@ -417,7 +531,47 @@ mod tests {
             fallback_rate: 0.0,
             fallback_reasons: Default::default(),
             median_ms_streaming: ms,
+            per_sequence: Vec::new(),
         }
+    }
+
+    #[test]
+    fn bootstrap_intervals_separate_a_clear_gap_and_not_noise() {
+        let seqs = |iou: &[u64]| -> Vec<open_loop::SeqStats> {
+            iou.iter()
+                .enumerate()
+                .map(|(i, &x)| open_loop::SeqStats {
+                    name: format!("seq_{i}"),
+                    samples: 10,
+                    inter: [x; 4],
+                    union: [100; 4],
+                    l2_sum: 10.0,
+                })
+                .collect()
+        };
+        let mut t = eval("ivmp-t", 0.0, 1.0, 0.0);
+        let mut s = eval("ivmp-s", 0.0, 1.0, 0.0);
+        let mut nd = eval("ivmp-s-nd", 0.0, 1.0, 0.0);
+        // T clearly above S on every sequence; S and S-ND equal on average, noisy per sequence.
+        t.per_sequence = seqs(&[60, 62, 58, 61, 59, 60, 63, 57]);
+        s.per_sequence = seqs(&[40, 42, 38, 41, 39, 40, 43, 37]);
+        nd.per_sequence = seqs(&[30, 50, 45, 35, 40, 44, 36, 40]);
+        let d = ordering_intervals(&[t, s, nd]);
+        let iou = |a: &str| {
+            d.iter()
+                .find(|p| p.a == a && p.metric == "mean IoU")
+                .unwrap()
+        };
+        let ts = iou("ivmp-t");
+        assert!(
+            (ts.diff - 0.2).abs() < 1e-9 && ts.lo > 0.15 && ts.hi < 0.25,
+            "{ts:?}"
+        );
+        let snd = iou("ivmp-s");
+        assert!(snd.lo < 0.0 && snd.hi > 0.0, "{snd:?}");
+        let table = ordering_table(&d);
+        assert!(table.contains("holds (interval above 0)"));
+        assert!(table.contains("not established"));
     }
 
     fn drive(variant: &str, towns: &str, sr: f32, n: usize) -> DriveReport {
