@@ -377,7 +377,9 @@ pub fn precise_bn(
     like: &ivmp::model::weights::Weights,
     chunks: &[Chunk],
 ) -> Result<IvmpNet> {
-    let mut fresh = IvmpNet::from_weights(&net.to_weights(like)?, &s.dev)?;
+    // Untracked parameters: the forward then builds no autodiff graph (a graph that no
+    // backward consumes is never freed), while BN still takes its training path.
+    let mut fresh = IvmpNet::from_weights(&net.to_weights(like)?, &s.dev)?.no_grad();
     let saved: Vec<f64> = fresh.batch_norms_mut().iter().map(|b| b.momentum).collect();
     for (k, ch) in chunks.iter().enumerate() {
         for bn in fresh.batch_norms_mut() {
@@ -391,7 +393,7 @@ pub fn precise_bn(
     for (bn, m) in fresh.batch_norms_mut().into_iter().zip(saved) {
         bn.momentum = m;
     }
-    Ok(fresh)
+    Ok(IvmpNet::from_weights(&fresh.to_weights(like)?, &s.dev)?)
 }
 
 /// Validation metrics over some windows: IoU per class (p > 0.5, all eleven maps) and the
