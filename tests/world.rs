@@ -348,10 +348,10 @@ fn written_depth_and_flow_decode_per_spec() {
         for (i, px) in fl.samples.chunks_exact(3).enumerate() {
             let ok = f.flow_valid[i];
             assert_eq!(px[2], ok as u16, "camera {c} pixel {i}: flow validity");
-            for k in 0..2 {
+            for (k, &got) in px[..2].iter().enumerate() {
                 let v = if ok { f.flow[i][k] } else { 0.0 };
                 let want = (v * 64.0 + 32768.0).round().clamp(0.0, 65535.0) as u16;
-                assert_eq!(px[k], want, "camera {c} pixel {i}: flow component {k}");
+                assert_eq!(got, want, "camera {c} pixel {i}: flow component {k}");
             }
             moving += (ok && f.flow[i][0].abs() + f.flow[i][1].abs() > 0.5) as usize;
         }

@@ -17,6 +17,9 @@ const THRESHOLDS: [f32; 19] = [
     0.9, 0.95,
 ];
 
+/// (class name, value) per class.
+type PerClass = Vec<(String, f64)>;
+
 #[derive(Clone, Debug, Serialize)]
 pub struct Prior {
     pub grid: BevGrid,
@@ -135,7 +138,7 @@ impl Prior {
             b.add(&half, bits, cells);
             Ok(())
         })?;
-        let row = |acc: &IouAcc| -> (Vec<(String, f64)>, Vec<(String, f64)>) {
+        let row = |acc: &IouAcc| -> (PerClass, PerClass) {
             let t0 = (0..CLASSES)
                 .map(|c| (CLASS_NAMES[c].to_string(), acc.iou(0, c)))
                 .collect();

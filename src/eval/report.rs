@@ -181,6 +181,9 @@ pub struct PairedDiff {
     pub sequences: usize,
 }
 
+/// A metric of a resample of sequences (indices with repeats).
+type SeqMetric = fn(&[open_loop::SeqStats], &[usize]) -> f64;
+
 /// Mean over classes of the pooled IoU (all steps) of the sequences `idx` (with repeats).
 fn seq_iou(st: &[open_loop::SeqStats], idx: &[usize]) -> f64 {
     let classes = st.first().map_or(0, |s| s.inter.len());
@@ -227,8 +230,7 @@ pub fn ordering_intervals(evals: &[EvalReport]) -> Vec<PairedDiff> {
         }
         let n = sa.len();
         let all: Vec<usize> = (0..n).collect();
-        let metrics: [(&str, fn(&[open_loop::SeqStats], &[usize]) -> f64); 2] =
-            [("mean IoU", seq_iou), ("L2", seq_l2)];
+        let metrics: [(&str, SeqMetric); 2] = [("mean IoU", seq_iou), ("L2", seq_l2)];
         for (name, f) in metrics {
             let mut rng = crate::util::Rng::new(0xb007);
             let mut diffs: Vec<f64> = (0..2000)

@@ -30,23 +30,26 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
+/// (name, n, cin, cout, h, w, k, stride, dil, groups, times per step)
+type Shape = (
+    &'static str,
+    usize,
+    usize,
+    usize,
+    usize,
+    usize,
+    usize,
+    usize,
+    usize,
+    usize,
+    usize,
+);
+
 fn main() {
     let reps: usize = std::env::args().nth(1).map_or(5, |s| s.parse().unwrap());
     let dev = Device::flex().autodiff();
     // (name, n, cin, cout, h, w, k, stride, dil, groups, times per step)
-    let shapes: &[(
-        &str,
-        usize,
-        usize,
-        usize,
-        usize,
-        usize,
-        usize,
-        usize,
-        usize,
-        usize,
-        usize,
-    )] = &[
+    let shapes: &[Shape] = &[
         ("stem 3->16 s2", 30, 3, 16, 64, 176, 3, 2, 1, 1, 1),
         ("b0 dw16", 30, 16, 16, 32, 88, 3, 1, 1, 16, 1),
         ("b1 expand 16->64", 30, 16, 64, 32, 88, 1, 1, 1, 1, 1),

@@ -18,7 +18,10 @@ use ivmp_train::train::{self, Setup, Teacher, TrainConfig};
 
 fn main() -> Result<()> {
     let mut args = std::env::args().skip(1);
-    let dir = PathBuf::from(args.next().context("usage: profile DATA_DIR [variant] [K] [W] [steps]")?);
+    let dir = PathBuf::from(
+        args.next()
+            .context("usage: profile DATA_DIR [variant] [K] [W] [steps]")?,
+    );
     let variant = Variant::parse(&args.next().unwrap_or_else(|| "ivmp-s-nd".into()))?;
     let k: usize = args.next().map_or(Ok(1), |s| s.parse())?;
     let w: usize = args.next().map_or(Ok(1), |s| s.parse())?;
@@ -49,11 +52,7 @@ fn main() -> Result<()> {
         flow: variant.has_flow() || teacher.is_some(),
         depth: true,
     };
-    let full: Vec<_> = data
-        .chunks(k)
-        .into_iter()
-        .filter(|c| c.2 == k)
-        .collect();
+    let full: Vec<_> = data.chunks(k).into_iter().filter(|c| c.2 == k).collect();
     let mut times = Vec::new();
     for step in 0..=steps {
         let t = Instant::now();

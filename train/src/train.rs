@@ -393,7 +393,7 @@ pub fn precise_bn(
     for (bn, m) in fresh.batch_norms_mut().into_iter().zip(saved) {
         bn.momentum = m;
     }
-    Ok(IvmpNet::from_weights(&fresh.to_weights(like)?, &s.dev)?)
+    IvmpNet::from_weights(&fresh.to_weights(like)?, &s.dev)
 }
 
 /// Validation metrics over some windows: IoU per class (p > 0.5, all eleven maps) and the
