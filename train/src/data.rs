@@ -94,18 +94,8 @@ impl Window {
     /// outside the bins (further than half a bin beyond the first or last centre) get none.
     /// `None` when the depths were not loaded.
     pub fn depth_target(&self, cfg: &ModelConfig, dev: &Device) -> Option<(Tensor<4>, usize)> {
-        if self.depths.len() != PAST_FRAMES {
-            return None;
-        }
-        let (t, n) = depth_onehot(&self.depths, self.width, self.height, cfg);
-        let lift = cfg.lift();
-        let shape = [
-            PAST_FRAMES * CAMERAS,
-            cfg.depth_bins,
-            lift.feat_h(),
-            lift.feat_w(),
-        ];
-        Some((Tensor::from_data(TensorData::new(t, shape), dev), n))
+        (self.depths.len() == PAST_FRAMES)
+            .then(|| depth_tensor(&self.depths, self.width, self.height, cfg, dev))
     }
 
     /// Ground truth `[11, 4, X, Y]` (1 = class present).
@@ -265,18 +255,8 @@ impl Chunk {
 
     /// Depth targets of all F frames `[6F, D, fh, fw]` (see [`Window::depth_target`]).
     pub fn depth_target(&self, cfg: &ModelConfig, dev: &Device) -> Option<(Tensor<4>, usize)> {
-        if self.depths.len() != self.images.len() {
-            return None;
-        }
-        let (t, n) = depth_onehot(&self.depths, self.width, self.height, cfg);
-        let lift = cfg.lift();
-        let shape = [
-            self.depths.len() * CAMERAS,
-            cfg.depth_bins,
-            lift.feat_h(),
-            lift.feat_w(),
-        ];
-        Some((Tensor::from_data(TensorData::new(t, shape), dev), n))
+        (self.depths.len() == self.images.len())
+            .then(|| depth_tensor(&self.depths, self.width, self.height, cfg, dev))
     }
 
     /// Ground truth `[11 K, 4, X, Y]`, t-major like the network's logits.
@@ -289,6 +269,25 @@ impl Chunk {
         let [n, c, h, w] = parts[0].dims();
         Tensor::stack::<5>(parts, 1).reshape([n * k, c, h, w])
     }
+}
+
+/// [`depth_onehot`] as a tensor `[6F, D, fh, fw]` on `dev`, with its count of targets.
+fn depth_tensor(
+    depths: &[Vec<f32>],
+    width: usize,
+    height: usize,
+    cfg: &ModelConfig,
+    dev: &Device,
+) -> (Tensor<4>, usize) {
+    let (t, n) = depth_onehot(depths, width, height, cfg);
+    let lift = cfg.lift();
+    let shape = [
+        depths.len() * CAMERAS,
+        cfg.depth_bins,
+        lift.feat_h(),
+        lift.feat_w(),
+    ];
+    (Tensor::from_data(TensorData::new(t, shape), dev), n)
 }
 
 /// The one-hot depth-bin targets of [`Window::depth_target`] on the host: `depths[frame]` is

@@ -173,7 +173,6 @@ fn main() -> Result<()> {
         Some(c) => c.optim.clone(),
         None => train::optimizer(&tc),
     };
-    // Precise BN: a fixed, seeded set of training windows.
     // Chunks of `chunk` consecutive windows; a step draws `workers` of them. The draw order is
     // a seeded sequence of epochs, so a step index is the whole data position.
     let chunks = data.chunks(tc.chunk);
@@ -189,7 +188,7 @@ fn main() -> Result<()> {
     )
     .into_iter()
     .map(load_chunk)
-    .collect::<Result<Vec<_>>>()?;
+    .collect::<Result<Vec<_>>>()?; // precise BN: a fixed, seeded set of training chunks
     let order = util::order(chunks.len(), tc.seed, tc.steps.max(start + 1) * workers);
     let val_wins = match &val {
         Some(v) => (0..v.items.len().min(tc.val_samples))
