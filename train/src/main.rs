@@ -213,6 +213,12 @@ fn main() -> Result<()> {
                 tc.steps
             );
         }
+        // With precise BN the file's running statistics are not the trained ones.
+        let net = if bn_chunks.is_empty() {
+            net
+        } else {
+            train::precise_bn(&setup, &net, &like, &bn_chunks)?
+        };
         let r = train::validate(&setup, &net, &val_wins)?;
         println!("{}", serde_json::to_string(&r)?);
         return Ok(());
