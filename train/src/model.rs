@@ -39,7 +39,8 @@ fn tensor<const D: usize>(w: &Weights, name: &str, dev: &Device) -> Result<Tenso
     ))
 }
 
-fn values<const D: usize>(t: &Tensor<D>) -> Vec<f32> {
+/// A tensor's values on the host, row-major.
+pub(crate) fn values<const D: usize>(t: &Tensor<D>) -> Vec<f32> {
     t.to_data()
         .convert::<f32>()
         .as_slice::<f32>()

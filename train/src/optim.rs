@@ -19,7 +19,7 @@ use burn::tensor::{Tensor, TensorData};
 use ivmp::model::weights::Weights;
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 
-use crate::model::IvmpNet;
+use crate::model::{IvmpNet, values};
 
 /// AdamW with bias correction, PyTorch's defaults (beta1 0.9, beta2 0.999, eps 1e-8).
 #[derive(Clone, Debug, PartialEq)]
@@ -64,14 +64,6 @@ impl AdamW {
     }
 }
 
-fn host<const D: usize>(t: &Tensor<D>) -> Vec<f32> {
-    t.to_data()
-        .convert::<f32>()
-        .as_slice::<f32>()
-        .expect("f32 tensor")
-        .to_vec()
-}
-
 struct Mapper<'a> {
     opt: &'a mut AdamW,
     grads: &'a [GradientsParams],
@@ -91,7 +83,7 @@ impl ModuleMapper for Mapper<'_> {
         let mut g: Option<Vec<f32>> = None;
         for gp in self.grads {
             if let Some(t) = gp.get::<D>(param.id) {
-                let t = host(&t);
+                let t = values(&t);
                 match &mut g {
                     Some(acc) => acc.iter_mut().zip(&t).for_each(|(a, b)| *a += b),
                     None => g = Some(t),
@@ -120,7 +112,7 @@ impl ModuleMapper for Mapper<'_> {
         param.map(|p| {
             let dev = p.device();
             let shape = p.dims();
-            let mut x = host(&p);
+            let mut x = values(&p);
             assert_eq!(x.len(), g.len(), "gradient length of parameter {k}");
             for i in 0..x.len() {
                 m[i] = b1 * m[i] + (1.0 - b1) * g[i];
