@@ -228,23 +228,19 @@ fn precise_bn_makes_inference_normalise_as_training_did() {
             &s.lift.plan(&win.poses, &s.dev),
         )
         .unwrap();
-    let before = net
-        .valid()
-        .forward(
-            &s.arch,
-            &win.input(&cfg, &s.idev).unwrap(),
-            &s.ilift.plan(&win.poses, &s.idev),
-        )
-        .unwrap();
+    // Inference: the net's snapshot on the plain device, BN on its running statistics.
+    let infer = |n: &IvmpNet| {
+        n.valid()
+            .forward(
+                &s.arch,
+                &win.input(&cfg, &s.idev).unwrap(),
+                &s.ilift.plan(&win.poses, &s.idev),
+            )
+            .unwrap()
+    };
+    let before = infer(&net);
     let fixed = train::precise_bn(&s, &net, &w, &[Chunk::of(&win)]).unwrap();
-    let after = fixed
-        .valid()
-        .forward(
-            &s.arch,
-            &win.input(&cfg, &s.idev).unwrap(),
-            &s.ilift.plan(&win.poses, &s.idev),
-        )
-        .unwrap();
+    let after = infer(&fixed);
     let t = vals(&train_mode.logits);
     let gap = |o: &[f32]| {
         o.iter()
