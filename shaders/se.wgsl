@@ -55,13 +55,19 @@ fn se_squeeze(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_i
 
 @compute @workgroup_size(64)
 fn se_scale(@builtin(global_invocation_id) gid: vec3<u32>) {
-    // bindings 1 (x), 2 (s), 3 (y) for this entry point. gid = (channel, pixel, image): no
-    // runtime division per element (scalarised on llvmpipe).
-    let c = gid.x;
-    if (c >= sp.c) { return; }
-    let img = gid.z;
-    let pix = img * sp.hw + gid.y;
-    se_b1[pix * sp.out_cs + sp.out_co + c] = se_x[pix * sp.in_cs + sp.in_co + c] * se_w1[img * sp.c + c];
+    // bindings 1 (x), 2 (s), 3 (y) for this entry point. gid = (pixel, image): one invocation
+    // per pixel loops over its channels, so a frame dispatches a few dozen workgroups instead
+    // of one per (pixel, 64 channels), whose per-workgroup cost dominated on llvmpipe.
+    let px = gid.x;
+    if (px >= sp.hw) { return; }
+    let img = gid.y;
+    let pix = img * sp.hw + px;
+    let ib = pix * sp.in_cs + sp.in_co;
+    let ob = pix * sp.out_cs + sp.out_co;
+    let sb = img * sp.c;
+    for (var c = 0u; c < sp.c; c++) {
+        se_b1[ob + c] = se_x[ib + c] * se_w1[sb + c];
+    }
 }
 
 @compute @workgroup_size(64)

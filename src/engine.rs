@@ -94,7 +94,7 @@ pub struct Frame<'a> {
     pub flow: Option<&'a [f32]>,
 }
 
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Default, Serialize)]
 pub struct StepOutput {
     /// `[11, X, Y, 8]` probabilities: channel 2c = class c (drivable, lane divider, vehicle,
     /// pedestrian), 2c + 1 = not class c.
@@ -110,7 +110,26 @@ pub struct StepOutput {
     /// IL variant only: the regressed trajectory.
     pub il: Option<Trajectory>,
     pub timings: Vec<NodeTiming>,
+    /// Host wall time of this step by phase.
+    pub phases: StepPhases,
     pub wall_ms: f64,
+}
+
+/// Host wall time of one [`Engine::step`] by phase, in milliseconds.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct StepPhases {
+    /// Checking the frame.
+    pub validate_ms: f64,
+    /// The planner's inputs and the six images written to the GPU (RGB8 packing included).
+    pub upload_ms: f64,
+    /// Encoding and submitting the frame's passes.
+    pub encode_ms: f64,
+    /// Submit to idle: the GPU work (on a software adapter, the compute itself).
+    pub gpu_ms: f64,
+    /// Mapping the staging buffer and copying the outputs out of it.
+    pub readback_ms: f64,
+    /// Decoding the plan and building the output (maps copied, explanation).
+    pub output_ms: f64,
 }
 
 pub struct Engine {
@@ -344,14 +363,25 @@ impl Engine {
 
     /// One frame through the network and the planner.
     pub fn step(&mut self, f: &Frame) -> Result<StepOutput> {
+        let mut out = StepOutput::default();
+        self.step_into(f, &mut out)?;
+        Ok(out)
+    }
+
+    /// [`Engine::step`] into a caller-owned output: its buffers (the maps' 5.8 MB at the
+    /// small config, the runners-up) are reused, so a stack that keeps one `StepOutput` makes
+    /// no large allocation per frame (`tests/alloc.rs` counts them). On an error `out` is
+    /// left as it was.
+    pub fn step_into(&mut self, f: &Frame, out: &mut StepOutput) -> Result<()> {
         if let Some(why) = &self.failed {
             return Err(Error::gpu(
                 "engine",
                 format!("an earlier GPU failure ({why}) left the engine unusable; call recover()"),
             ));
         }
-        self.validate(f)?;
         let t0 = std::time::Instant::now();
+        self.validate(f)?;
+        let validate_ms = t0.elapsed().as_secs_f64() * 1e3;
         let mut dropped = self.dropped;
         for (c, img) in f.images.iter().enumerate() {
             dropped[c] = if img.is_empty() { dropped[c] + 1 } else { 0 };
@@ -403,22 +433,39 @@ impl Engine {
             .net
             .il_trajectory()?
             .map(|t| Trajectory::from_slice(&t[..PLAN_STEPS * STATE]));
-        let reused: Vec<String> = dropped
-            .iter()
-            .enumerate()
-            .filter(|(_, n)| **n == 1)
-            .map(|(c, _)| crate::geometry::CAMERA_NAMES[c].to_string())
-            .collect();
-        Ok(StepOutput {
-            maps: self.net.maps()?.to_vec(),
-            plan: plan.chosen.trajectory,
-            explanation: plan.chosen.costs,
-            top_k: plan.runners_up.clone(),
-            fallback: plan.fallback.map(|r| format!("{r:?}")),
-            reused_cameras: reused,
-            il,
-            timings: self.net.graph.timings().to_vec(),
-            wall_ms: t0.elapsed().as_secs_f64() * 1e3,
-        })
+        let t_out = std::time::Instant::now();
+        let maps = self.net.maps()?;
+        out.maps.clear();
+        out.maps.extend_from_slice(maps);
+        out.reused_cameras.clear();
+        out.reused_cameras.extend(
+            dropped
+                .iter()
+                .enumerate()
+                .filter(|(_, n)| **n == 1)
+                .map(|(c, _)| crate::geometry::CAMERA_NAMES[c].to_string()),
+        );
+        out.plan = plan.chosen.trajectory;
+        out.explanation = plan.chosen.costs;
+        out.top_k.clear();
+        out.top_k.extend_from_slice(&plan.runners_up);
+        out.fallback = plan.fallback.map(|r| format!("{r:?}"));
+        out.il = il;
+        out.timings.clear();
+        out.timings.extend_from_slice(self.net.graph.timings());
+        let (upload_ms, decode_ms) = self.net.host_times();
+        let rt = self.net.graph.run_times();
+        let mut phases = StepPhases {
+            validate_ms,
+            upload_ms,
+            encode_ms: rt.encode_ms,
+            gpu_ms: rt.wait_ms,
+            readback_ms: rt.readback_ms,
+            output_ms: decode_ms,
+        };
+        phases.output_ms += t_out.elapsed().as_secs_f64() * 1e3;
+        out.phases = phases;
+        out.wall_ms = t0.elapsed().as_secs_f64() * 1e3;
+        Ok(())
     }
 }

@@ -132,12 +132,13 @@ fn latency_bench_times_every_variant_on_the_same_frames() {
             Weights::random(&cfg, Variant::Teacher, 1),
         ]
     };
-    let e = latency::run(Default::default(), ws(), 0, 1, |_| {}).unwrap_err();
+    let e = latency::run(Default::default(), ws(), 0, 1, false, |_| {}).unwrap_err();
     assert!(e.to_string().contains("frames"), "{e}");
-    let e = latency::run(Default::default(), Vec::new(), 2, 1, |_| {}).unwrap_err();
+    let e = latency::run(Default::default(), Vec::new(), 2, 1, false, |_| {}).unwrap_err();
     assert!(e.to_string().contains("weights"), "{e}");
     let mut frames = 0;
-    let r = latency::run(Default::default(), ws(), 2, 1, |n| frames = n).unwrap();
+    // Profiled: every node of each variant's graph gets a GPU time (lavapipe has timestamps).
+    let r = latency::run(Default::default(), ws(), 2, 1, true, |n| frames = n).unwrap();
     assert_eq!(r.frames, 2);
     assert_eq!(
         frames,
@@ -151,5 +152,16 @@ fn latency_bench_times_every_variant_on_the_same_frames() {
             row.median_ms > 0.0 && row.p90_ms >= row.median_ms,
             "{row:?}"
         );
+        let p = row.profile.as_ref().expect("profiled");
+        assert!(p.nodes.len() > 20, "{} nodes", p.nodes.len());
+        assert!(p.nodes.windows(2).all(|w| w[0].median_ms >= w[1].median_ms));
+        let total = p.phases.iter().find(|x| x.0 == "step total").unwrap().1;
+        let gpu = p.phases.iter().find(|x| x.0.starts_with("gpu")).unwrap().1;
+        assert!(gpu > 0.0 && gpu <= total, "gpu {gpu} of {total} ms");
     }
+    let t = &r.rows[1].profile.as_ref().unwrap().kernels;
+    assert!(
+        t.iter().any(|k| k.0 == "FlowSolve"),
+        "the teacher's profile shows its flow estimator: {t:?}"
+    );
 }

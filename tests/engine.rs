@@ -3,31 +3,12 @@
 
 mod common;
 
-use ivmp::engine::{Engine, Frame};
+use ivmp::engine::Engine;
 use ivmp::model::config::ModelConfig;
-use ivmp::ops::warp::Se2;
-use ivmp::plan::State;
 use ivmp::plan::route::Route;
 
 fn engine() -> Engine {
     common::engine(2)
-}
-
-fn mk<'a>(imgs: &'a [Vec<u8>], k: usize, route: &'a Route, w: usize, h: usize) -> Frame<'a> {
-    Frame {
-        images: std::array::from_fn(|c| imgs[c].as_slice()),
-        width: w,
-        height: h,
-        stamp: k as f64 * 0.5,
-        ego_pose: Se2 {
-            x: k as f32 * 4.0,
-            y: 0.0,
-            yaw: 0.0,
-        },
-        ego_state: State::at_speed(8.0),
-        route,
-        flow: None,
-    }
 }
 
 #[test]
@@ -39,7 +20,7 @@ fn streamed_frames_give_maps_and_an_evaluated_plan_and_bad_input_is_refused() {
     let route = Route::straight(3.5, 1, 1, 10.0);
     let mut last_plan = None;
     for k in 0..3 {
-        let out = e.step(&mk(&imgs, k, &route, w, h)).unwrap();
+        let out = e.step(&common::frame(&imgs, k, &route, w, h)).unwrap();
         assert_eq!(out.maps.len(), 11 * 128 * 128 * 8);
         // Probabilities of each class pair sum to one.
         assert!(out.maps.chunks(2).all(|p| (p[0] + p[1] - 1.0).abs() < 1e-4));
@@ -52,21 +33,24 @@ fn streamed_frames_give_maps_and_an_evaluated_plan_and_bad_input_is_refused() {
     e.reset();
     let mut again = None;
     for k in 0..3 {
-        again = Some(e.step(&mk(&imgs, k, &route, w, h)).unwrap().plan);
+        again = Some(e.step(&common::frame(&imgs, k, &route, w, h)).unwrap().plan);
     }
     assert_eq!(last_plan, again);
 
     // Stamps must increase.
-    let err = e.step(&mk(&imgs, 1, &route, w, h)).unwrap_err().to_string();
+    let err = e
+        .step(&common::frame(&imgs, 1, &route, w, h))
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("stamp"), "{err}");
     // A camera with the wrong byte count is named.
     let short = vec![0u8; 10];
-    let mut f = mk(&imgs, 9, &route, w, h);
+    let mut f = common::frame(&imgs, 9, &route, w, h);
     f.images[4] = &short;
     let err = e.step(&f).unwrap_err().to_string();
     assert!(err.contains("CAM_BACK_LEFT"), "{err}");
     // Non-finite pose and a one-point route.
-    let mut f = mk(&imgs, 10, &route, w, h);
+    let mut f = common::frame(&imgs, 10, &route, w, h);
     f.ego_pose.x = f32::NAN;
     assert!(e.step(&f).unwrap_err().to_string().contains("ego_pose"));
     let bad = Route {
@@ -74,11 +58,11 @@ fn streamed_frames_give_maps_and_an_evaluated_plan_and_bad_input_is_refused() {
         ..route.clone()
     };
     assert!(
-        e.step(&mk(&imgs, 11, &bad, w, h))
+        e.step(&common::frame(&imgs, 11, &bad, w, h))
             .unwrap_err()
             .to_string()
             .contains("route")
     );
     // The engine still works after refused input.
-    assert!(e.step(&mk(&imgs, 12, &route, w, h)).is_ok());
+    assert!(e.step(&common::frame(&imgs, 12, &route, w, h)).is_ok());
 }

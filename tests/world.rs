@@ -401,3 +401,75 @@ fn sequence_reads_depth_and_flow_as_written() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `ivmp dataset flow` stores, for every input frame, the estimator's flow as the PNG spec
+/// decodes it (KITTI quantisation, all valid), `Sequence::flow_est` reads it back, and the
+/// marker names the estimator: a different one, or none, is refused with the command to run.
+#[test]
+fn estimated_flow_is_stored_as_computed() {
+    use ivmp::data::flow_est;
+    use ivmp::ops::flow::FlowEstimator;
+    let dir = std::env::temp_dir().join(format!("ivmp_flow_est_{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    data::generate(&dir, Split::Train, 2, 4, &small_opts(2), |_| {}).unwrap();
+    let est = FlowEstimator::default();
+    let missing = flow_est::require(&dir, &est).unwrap_err().to_string();
+    assert!(missing.contains("ivmp dataset flow"), "{missing}");
+    let done = std::sync::atomic::AtomicUsize::new(0);
+    let meta = flow_est::precompute(&dir, &est, 2, &|n| {
+        done.fetch_max(n, std::sync::atomic::Ordering::Relaxed);
+    })
+    .unwrap();
+    let ds = data::Dataset::open(&dir).unwrap();
+    let seq = ds.sequence(0).unwrap();
+    let frames = seq.meta.samples.last().unwrap() + 1;
+    assert_eq!(meta.frames, frames);
+    assert_eq!(done.into_inner(), frames);
+    assert_eq!(flow_est::require(&dir, &est).unwrap(), meta);
+    let (w, h) = (176, 64);
+    let images = |f: usize| {
+        let rgb: Vec<Vec<u8>> = (0..6).map(|c| seq.image(f, c).unwrap()).collect();
+        flow_est::network_images(&rgb, w, h)
+    };
+    let mut moving = 0usize;
+    for f in [0, 1, frames - 1] {
+        let cur = images(f);
+        let prev = if f == 0 { cur.clone() } else { images(f - 1) };
+        let want = est.cpu(&prev, &cur).unwrap();
+        for (c, cam) in ivmp::geometry::CAMERA_NAMES.iter().enumerate() {
+            let path = dir
+                .join("seq_00000/frames")
+                .join(format!("{f:06}"))
+                .join(format!("{cam}_flow_est.png"));
+            let png = png::read(&path);
+            assert_eq!(
+                (png.width, png.height, png.bit_depth, png.channels),
+                (w, h, 16, 3)
+            );
+            let (flow, valid) = seq.flow_est(f, c).unwrap();
+            for (i, px) in png.samples.chunks_exact(3).enumerate() {
+                assert_eq!(px[2], 1, "{cam} frame {f} pixel {i}: valid");
+                assert!(valid[i]);
+                for k in 0..2 {
+                    let v = want.data[(c * h * w + i) * 2 + k];
+                    let q = (v * 64.0 + 32768.0).round().clamp(0.0, 65535.0) as u16;
+                    assert_eq!(px[k], q, "{cam} frame {f} pixel {i} component {k}");
+                    assert_eq!(flow[i][k], (px[k] as f32 - 32768.0) / 64.0);
+                    if f == 0 {
+                        assert!(v.abs() < 1e-3, "frame 0 against itself: {v}");
+                    }
+                }
+                moving += (f > 0 && flow[i][0].abs() > 0.5) as usize;
+            }
+        }
+    }
+    assert!(moving > 1000, "only {moving} pixels move");
+    // A marker from another estimator is refused.
+    let marker = dir.join(flow_est::MARKER);
+    let mut other = meta.clone();
+    other.estimator.iterations += 1;
+    std::fs::write(&marker, serde_json::to_vec(&other).unwrap()).unwrap();
+    let err = flow_est::require(&dir, &est).unwrap_err().to_string();
+    assert!(err.contains("run `ivmp dataset flow` again"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

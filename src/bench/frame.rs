@@ -1,6 +1,7 @@
 //! `ivmp bench frame`: per-frame latency of the student and teacher, streaming and full
 //! recompute, at the small and paper configs (seeded random weights: the timing does not
-//! depend on their values), with the five slowest nodes of a profiled frame.
+//! depend on their values), with the five slowest nodes of a profiled frame; `--profile` adds
+//! the per-node and host-phase profile of `Engine::step` (`eval::latency`).
 
 use serde::Serialize;
 
@@ -32,6 +33,9 @@ pub struct FrameReport {
     pub adapter: String,
     pub samples: usize,
     pub rows: Vec<FrameRow>,
+    /// `--profile`: `Engine::step` of S and T per config, per node and host phase.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub profiles: Vec<crate::eval::latency::EngineReport>,
 }
 
 pub fn run(
@@ -99,6 +103,7 @@ pub fn run(
         adapter: gpu.info.name.clone(),
         samples,
         rows,
+        profiles: Vec::new(),
     })
 }
 
@@ -124,6 +129,12 @@ pub fn table(r: &FrameReport) -> String {
             row.gflops,
             row.nodes,
             slow.join(", ")
+        );
+    }
+    for p in &r.profiles {
+        s += &format!(
+            "\nprofile, `Engine::step` streaming:\n{}",
+            crate::eval::latency::table(p)
         );
     }
     s

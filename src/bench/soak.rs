@@ -165,7 +165,7 @@ pub fn run(
 ) -> Result<SoakReport> {
     let cfg = weights.config.clone();
     let weights_hash = format!("{:016x}", weights.hash());
-    let engine = Driver::engine_on(weights, gpu)?;
+    let engine = Driver::engine_on(weights, gpu, false)?;
     let adapter = engine.gpu().info.name.clone();
     let mut driver = Driver::new(Policy::Net(Box::new(engine)), &cfg, seed)?;
     let (mut step_ms, mut tick_ms) = (Vec::with_capacity(frames), Vec::with_capacity(frames));

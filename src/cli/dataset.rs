@@ -1,4 +1,4 @@
-//! `ivmp dataset generate|check|import-nuscenes|export-nuscenes` and `ivmp sim render`: write a
+//! `ivmp dataset generate|flow|check|import-nuscenes|export-nuscenes` and `ivmp sim render`: write a
 //! data set with a progress bar, validate one (text or JSON with keys samples, cameras,
 //! past_frames, future_steps, class_shares), convert nuScenes to it and back (progress bar and
 //! a summary, text or JSON), and render one frame of the world as a mosaic PNG.
@@ -36,6 +36,16 @@ pub enum DatasetCmd {
         cell: f32,
         #[arg(long, default_value_t = 50)]
         samples_per_drive: usize,
+    },
+    /// Precompute the teacher's deployed optical flow (the WGSL estimator's algorithm on
+    /// frames f-1 -> f) beside the exact flow, for training and evaluation.
+    Flow {
+        /// The data set directory.
+        #[arg(long)]
+        data: PathBuf,
+        /// Worker threads (sequences in parallel).
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
     },
     /// Validate every file and print counts.
     Check {
@@ -299,6 +309,28 @@ pub fn run_dataset(cmd: DatasetCmd) -> Result<()> {
                     t.elapsed().as_secs_f64()
                 );
             }
+        }
+        DatasetCmd::Flow { data: dir, threads } => {
+            let ds = data::Dataset::open(&dir)?;
+            let total: usize = (0..ds.num_sequences())
+                .map(|i| {
+                    ds.sequence(i)
+                        .map(|s| s.meta.samples.last().map_or(0, |&t| t + 1))
+                })
+                .sum::<crate::Result<usize>>()?;
+            let pb = bar(total as u64, "frames");
+            let est = crate::ops::flow::FlowEstimator::default();
+            let meta =
+                data::flow_est::precompute(&dir, &est, threads, &|n| pb.set_position(n as u64))
+                    .with_context(|| format!("estimating flow in {}", dir.display()))?;
+            pb.finish_and_clear();
+            println!(
+                "estimated flow of {} frames ({}x{}) into {}",
+                meta.frames,
+                meta.width,
+                meta.height,
+                dir.display()
+            );
         }
         DatasetCmd::Check { dir, json } => {
             let r = data::check(&dir).with_context(|| format!("checking {}", dir.display()))?;

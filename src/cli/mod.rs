@@ -65,6 +65,10 @@ enum Cmd {
         /// Model config of the lift oracle.
         #[arg(long, default_value = "small")]
         model: String,
+        /// The teacher's optical flow: estimator (the engine's WGSL estimator, as deployed)
+        /// or exact (the world's, an upper bound).
+        #[arg(long, default_value = "estimator")]
+        flow: String,
         #[arg(long)]
         json: bool,
     },
@@ -180,6 +184,11 @@ enum BenchCmd {
         /// Comma-separated configs.
         #[arg(long, default_value = "small,paper")]
         configs: String,
+        /// Also profile `Engine::step` of S and T per config (streaming, world frames): GPU
+        /// time per node and kernel, host phases (upload, submit, GPU, readback, planner
+        /// decode and output copies), medians over `--samples` x 4 frames.
+        #[arg(long)]
+        profile: bool,
     },
     /// Deployed latency: `Engine::step` of several weights (default: seeded S and T of the small
     /// config) on the same world frames, interleaved in one run; the teacher's includes its
@@ -195,6 +204,10 @@ enum BenchCmd {
         weights: Option<String>,
         #[arg(long, default_value_t = 7000)]
         seed: u64,
+        /// GPU time per node and host phases per variant (one compute pass per node, so the
+        /// step times are those of the profiled engines).
+        #[arg(long)]
+        profile: bool,
     },
     /// Planner: sampling, cost + argmin on the GPU and the CPU reference, N = 1024/4096/16384.
     Planner {
@@ -286,8 +299,11 @@ pub fn main() -> Result<()> {
             prior,
             lift_oracle,
             model,
+            flow,
             json,
         } => {
+            let flow = crate::data::flow_est::FlowInput::parse(&flow)
+                .ok_or_else(|| anyhow::anyhow!("--flow {flow:?}: expected estimator or exact"))?;
             if weights.trim().is_empty() && prior.is_none() && !lift_oracle {
                 anyhow::bail!(
                     "ivmp eval needs --weights FILES, --prior TRAIN_DIR and/or --lift-oracle"
@@ -317,6 +333,7 @@ pub fn main() -> Result<()> {
                     &ds,
                     samples,
                     p.trim(),
+                    flow,
                 )?);
             }
             if json {
@@ -481,17 +498,40 @@ pub fn main() -> Result<()> {
                 json,
                 samples,
                 configs,
+                profile,
             } => {
                 let g = gpu(&cli.adapter)?;
                 let cfgs = configs
                     .split(',')
                     .map(|n| crate::model::config::ModelConfig::by_name(n.trim()))
                     .collect::<crate::Result<Vec<_>>>()?;
-                let r = crate::bench::frame::run(&g, &cfgs, samples.max(1), |what| {
+                let mut r = crate::bench::frame::run(&g, &cfgs, samples.max(1), |what| {
                     if !json {
                         eprintln!("  bench frame {what}");
                     }
                 })?;
+                if profile {
+                    use crate::model::arch::Variant;
+                    for cfg in &cfgs {
+                        if !json {
+                            eprintln!("  bench frame --profile {}", cfg.name);
+                        }
+                        let ws = [Variant::Student, Variant::Teacher]
+                            .iter()
+                            .map(|&v| crate::model::weights::Weights::random(cfg, v, 1))
+                            .collect();
+                        r.profiles.push(crate::eval::latency::run(
+                            GpuOptions {
+                                adapter: cli.adapter.clone(),
+                            },
+                            ws,
+                            samples.max(1) * 4,
+                            7000,
+                            true,
+                            |_| {},
+                        )?);
+                    }
+                }
                 if json {
                     println!("{}", serde_json::to_string_pretty(&r)?);
                 } else {
@@ -503,6 +543,7 @@ pub fn main() -> Result<()> {
                 frames,
                 weights,
                 seed,
+                profile,
             } => {
                 use crate::model::weights::Weights;
                 let ws = match weights {
@@ -527,6 +568,7 @@ pub fn main() -> Result<()> {
                     ws,
                     frames,
                     seed,
+                    profile,
                     |n| bar.set_position(n as u64),
                 )?;
                 bar.finish_and_clear();

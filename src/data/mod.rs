@@ -5,6 +5,7 @@
 //! `Sequence` read it lazily (one sequence, one frame at a time) and `check` validates all files.
 //! `nuscenes` imports nuScenes recordings into this format and exports it in nuScenes' schema.
 
+pub mod flow_est;
 pub mod nuscenes;
 
 use std::collections::BTreeMap;
@@ -199,20 +200,26 @@ pub fn write_camera(dir: &Path, name: &str, f: &CameraFrame) -> Result<()> {
         &depth,
         image::ExtendedColorType::L16,
     )?;
-    let mut flow = Vec::with_capacity(f.flow.len() * 6);
-    for (fl, ok) in f.flow.iter().zip(&f.flow_valid) {
-        let enc = |x: f32| ((x * 64.0 + 32768.0).round().clamp(0.0, 65535.0) as u16).to_ne_bytes();
-        flow.extend_from_slice(&enc(if *ok { fl[0] } else { 0.0 }));
-        flow.extend_from_slice(&enc(if *ok { fl[1] } else { 0.0 }));
-        flow.extend_from_slice(&(*ok as u16).to_ne_bytes());
-    }
     save_png(
         &dir.join(format!("{name}_flow.png")),
         w,
         h,
-        &flow,
+        &encode_flow(&f.flow, &f.flow_valid),
         image::ExtendedColorType::Rgb16,
     )
+}
+
+/// KITTI flow samples (u16 RGB: u = (R - 2^15) / 64, v = (G - 2^15) / 64, B = valid) in the
+/// native byte order `image`'s encoder takes; invalid pixels store zero flow.
+pub fn encode_flow(flow: &[[f32; 2]], valid: &[bool]) -> Vec<u8> {
+    let enc = |x: f32| ((x * 64.0 + 32768.0).round().clamp(0.0, 65535.0) as u16).to_ne_bytes();
+    let mut out = Vec::with_capacity(flow.len() * 6);
+    for (fl, ok) in flow.iter().zip(valid) {
+        out.extend_from_slice(&enc(if *ok { fl[0] } else { 0.0 }));
+        out.extend_from_slice(&enc(if *ok { fl[1] } else { 0.0 }));
+        out.extend_from_slice(&(*ok as u16).to_ne_bytes());
+    }
+    out
 }
 
 pub(crate) fn to_ego(t0: &Se2, p: [f32; 2]) -> [f32; 2] {
@@ -627,9 +634,28 @@ impl Sequence {
     }
     /// Flow (pixels) and validity [h][w] of one camera at one frame.
     pub fn flow(&self, frame: usize, cam: usize) -> Result<(Vec<[f32; 2]>, Vec<bool>)> {
-        let p = self.cam_path(frame, cam, "_flow");
-        let img = load_png(&p)?;
-        self.check_size(&p, &img)?;
+        self.read_flow(&self.cam_path(frame, cam, "_flow"))
+    }
+    /// The teacher's deployed flow estimator on frames `frame - 1 -> frame` of one camera, as
+    /// `ivmp dataset flow` stored it (see [`flow_est`]); every pixel is valid.
+    pub fn flow_est(&self, frame: usize, cam: usize) -> Result<(Vec<[f32; 2]>, Vec<bool>)> {
+        self.read_flow(&self.cam_path(frame, cam, flow_est::SUFFIX))
+    }
+    /// Exact (`FlowInput::Exact`) or estimated flow of one camera at one frame.
+    pub fn flow_of(
+        &self,
+        input: flow_est::FlowInput,
+        frame: usize,
+        cam: usize,
+    ) -> Result<(Vec<[f32; 2]>, Vec<bool>)> {
+        match input {
+            flow_est::FlowInput::Exact => self.flow(frame, cam),
+            flow_est::FlowInput::Estimator => self.flow_est(frame, cam),
+        }
+    }
+    fn read_flow(&self, p: &Path) -> Result<(Vec<[f32; 2]>, Vec<bool>)> {
+        let img = load_png(p)?;
+        self.check_size(p, &img)?;
         match img {
             image::DynamicImage::ImageRgb16(b) => {
                 let raw = b.into_raw();
@@ -644,7 +670,7 @@ impl Sequence {
                 }
                 Ok((f, v))
             }
-            _ => Err(file_err(&p, "expected a 16-bit RGB PNG (KITTI flow)")),
+            _ => Err(file_err(p, "expected a 16-bit RGB PNG (KITTI flow)")),
         }
     }
     /// Label maps of the sample whose t0 is frame `t0`.

@@ -104,11 +104,17 @@ impl Driver {
 
     /// A network policy from weights (the engine is built once and reused across episodes).
     pub fn engine(weights: Weights) -> Result<Engine> {
-        Self::engine_on(weights, Default::default())
+        Self::engine_on(weights, Default::default(), false)
     }
 
     /// The same on a chosen adapter.
-    pub fn engine_on(weights: Weights, gpu: crate::gpu::GpuOptions) -> Result<Engine> {
+    /// An engine for `weights` (their config's image size and rig); `profile` turns on
+    /// per-node GPU timestamps (one compute pass per node).
+    pub fn engine_on(
+        weights: Weights,
+        gpu: crate::gpu::GpuOptions,
+        profile: bool,
+    ) -> Result<Engine> {
         let cfg = weights.config.clone();
         Engine::new(EngineOptions {
             gpu,
@@ -117,7 +123,7 @@ impl Driver {
             image_width: cfg.image_w,
             image_height: cfg.image_h,
             planner: PlannerConfig::default(),
-            profile: false,
+            profile,
         })
     }
 

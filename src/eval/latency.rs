@@ -24,6 +24,128 @@ pub struct EngineRow {
     /// `Engine::step` wall time over the timed frames.
     pub median_ms: f64,
     pub p90_ms: f64,
+    /// With `profile`: per node and per host phase, medians over the timed frames.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub profile: Option<FrameProfile>,
+}
+
+/// One node's GPU time (median over the timed frames).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct NodeStat {
+    pub name: String,
+    pub kernel: String,
+    pub median_ms: f64,
+}
+
+/// Where one streaming frame's time goes: GPU timestamps per node and the host phases of
+/// `Engine::step`, each a median over the timed frames.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct FrameProfile {
+    /// Every node, slowest first.
+    pub nodes: Vec<NodeStat>,
+    /// Per kernel: the sum of its nodes' medians, slowest first.
+    pub kernels: Vec<(String, f64)>,
+    /// Sum of the node medians.
+    pub gpu_nodes_ms: f64,
+    /// Median of each host phase (`StepPhases`).
+    pub phases: Vec<(String, f64)>,
+}
+
+/// What a profile keeps of one timed step.
+#[derive(Clone)]
+struct StepSample {
+    timings: Vec<crate::gpu::graph::NodeTiming>,
+    phases: crate::engine::StepPhases,
+    wall_ms: f64,
+}
+
+impl FrameProfile {
+    fn from_steps(steps: &[StepSample]) -> FrameProfile {
+        let mut nodes: Vec<NodeStat> = Vec::new();
+        if let Some(first) = steps.first() {
+            for (i, t) in first.timings.iter().enumerate() {
+                let v: Vec<f64> = steps
+                    .iter()
+                    .filter_map(|s| s.timings.get(i).map(|x| x.ms))
+                    .collect();
+                nodes.push(NodeStat {
+                    name: t.name.clone(),
+                    kernel: t.kernel.clone(),
+                    median_ms: median(&v),
+                });
+            }
+        }
+        let mut kernels: Vec<(String, f64)> = Vec::new();
+        for n in &nodes {
+            match kernels.iter_mut().find(|k| k.0 == n.kernel) {
+                Some(k) => k.1 += n.median_ms,
+                None => kernels.push((n.kernel.clone(), n.median_ms)),
+            }
+        }
+        kernels.sort_by(|a, b| b.1.total_cmp(&a.1));
+        let gpu_nodes_ms = nodes.iter().map(|n| n.median_ms).sum();
+        nodes.sort_by(|a, b| b.median_ms.total_cmp(&a.median_ms));
+        type Get = fn(&crate::engine::StepPhases) -> f64;
+        let phases: [(&str, Get); 7] = [
+            ("validate", |p| p.validate_ms),
+            ("upload", |p| p.upload_ms),
+            ("encode+submit", |p| p.encode_ms),
+            ("gpu (submit to idle)", |p| p.gpu_ms),
+            ("readback", |p| p.readback_ms),
+            ("plan decode + output", |p| p.output_ms),
+            ("step total", |_| f64::NAN),
+        ];
+        let phases = phases
+            .iter()
+            .map(|(name, get)| {
+                let v: Vec<f64> = steps
+                    .iter()
+                    .map(|s| {
+                        if name == &"step total" {
+                            s.wall_ms
+                        } else {
+                            get(&s.phases)
+                        }
+                    })
+                    .collect();
+                (name.to_string(), median(&v))
+            })
+            .collect();
+        FrameProfile {
+            nodes,
+            kernels,
+            gpu_nodes_ms,
+            phases,
+        }
+    }
+
+    /// Host phases, the `top` slowest nodes and the per-kernel totals as text.
+    pub fn table(&self, top: usize) -> String {
+        let mut s = String::from("  host phases (ms): ");
+        s += &self
+            .phases
+            .iter()
+            .map(|(n, v)| format!("{n} {v:.2}"))
+            .collect::<Vec<_>>()
+            .join(", ");
+        s += &format!(
+            "\n  GPU nodes: {} nodes, {:.2} ms in all; slowest:\n",
+            self.nodes.len(),
+            self.gpu_nodes_ms
+        );
+        for n in self.nodes.iter().take(top) {
+            s += &format!("    {:<28} {:<18} {:>8.3}\n", n.name, n.kernel, n.median_ms);
+        }
+        s += "  per kernel (ms): ";
+        s += &self
+            .kernels
+            .iter()
+            .map(|(k, v)| format!("{k} {v:.2}"))
+            .collect::<Vec<_>>()
+            .join(", ");
+        s += "\n";
+        s
+    }
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -47,6 +169,7 @@ pub fn run(
     weights: Vec<Weights>,
     frames: usize,
     seed: u64,
+    profile: bool,
     mut progress: impl FnMut(usize),
 ) -> Result<EngineReport> {
     if frames == 0 {
@@ -84,7 +207,7 @@ pub fn run(
     let mut drivers = weights
         .into_iter()
         .map(|w| {
-            let engine = Driver::engine_on(w, gpu.clone())?;
+            let engine = Driver::engine_on(w, gpu.clone(), profile)?;
             Driver::new(Policy::Net(Box::new(engine)), &cfg, seed)
         })
         .collect::<Result<Vec<_>>>()?;
@@ -93,6 +216,8 @@ pub fn run(
         _ => unreachable!("bench engine builds network policies only"),
     };
     let mut ms = vec![Vec::with_capacity(frames); drivers.len()];
+    // Profiled steps keep their timings only (a step's maps are megabytes).
+    let mut outs: Vec<Vec<StepSample>> = vec![Vec::new(); drivers.len()];
     let mut done = 0usize;
     for k in 0u64.. {
         if ms[0].len() >= frames {
@@ -113,6 +238,13 @@ pub fn run(
                 let tick = d.tick(w, true)?;
                 if let (true, Some(out)) = (j >= WARMUP, tick.out) {
                     ms[i].push(out.wall_ms);
+                    if profile {
+                        outs[i].push(StepSample {
+                            timings: out.timings,
+                            phases: out.phases,
+                            wall_ms: out.wall_ms,
+                        });
+                    }
                 }
             }
             done += 1;
@@ -122,12 +254,13 @@ pub fn run(
     let rows = names
         .into_iter()
         .zip(hashes)
-        .zip(&ms)
-        .map(|((variant, weights_hash), v)| EngineRow {
+        .zip(ms.iter().zip(&outs))
+        .map(|((variant, weights_hash), (v, o))| EngineRow {
             variant,
             weights_hash,
             median_ms: median(v),
             p90_ms: percentile(v, 0.9),
+            profile: profile.then(|| FrameProfile::from_steps(o)),
         })
         .collect();
     Ok(EngineReport {
@@ -153,5 +286,70 @@ pub fn table(r: &EngineReport) -> String {
             row.variant, row.median_ms, row.p90_ms, row.weights_hash
         );
     }
+    for row in &r.rows {
+        if let Some(p) = &row.profile {
+            s += &format!(
+                "\n{} ({} config), profiled (one compute pass per node):\n{}",
+                row.variant,
+                r.config,
+                p.table(10)
+            );
+        }
+    }
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::engine::StepPhases;
+    use crate::gpu::graph::NodeTiming;
+
+    fn sample(ms: [f64; 3], upload: f64, wall: f64) -> StepSample {
+        let node = |name: &str, kernel: &str, ms: f64| NodeTiming {
+            name: name.into(),
+            kernel: kernel.into(),
+            ms,
+        };
+        StepSample {
+            timings: vec![
+                node("a.dw", "Conv2dDepthwise", ms[0]),
+                node("b.conv", "Conv2d", ms[1]),
+                node("c.dw", "Conv2dDepthwise", ms[2]),
+            ],
+            phases: StepPhases {
+                upload_ms: upload,
+                ..Default::default()
+            },
+            wall_ms: wall,
+        }
+    }
+
+    #[test]
+    fn profile_takes_medians_per_node_and_sums_per_kernel() {
+        let steps = [
+            sample([1.0, 5.0, 2.0], 0.5, 10.0),
+            sample([3.0, 4.0, 2.0], 0.7, 12.0),
+            sample([2.0, 9.0, 4.0], 0.1, 30.0),
+        ];
+        let p = FrameProfile::from_steps(&steps);
+        let names: Vec<(&str, f64)> = p
+            .nodes
+            .iter()
+            .map(|n| (n.name.as_str(), n.median_ms))
+            .collect();
+        assert_eq!(names, [("b.conv", 5.0), ("a.dw", 2.0), ("c.dw", 2.0)]);
+        assert_eq!(
+            p.kernels,
+            [
+                ("Conv2d".to_string(), 5.0),
+                ("Conv2dDepthwise".to_string(), 4.0)
+            ]
+        );
+        assert_eq!(p.gpu_nodes_ms, 9.0);
+        let phase = |n: &str| p.phases.iter().find(|x| x.0 == n).map(|x| x.1);
+        assert_eq!(phase("upload"), Some(0.5));
+        assert_eq!(phase("step total"), Some(12.0));
+        assert!(p.table(2).contains("b.conv"));
+    }
 }

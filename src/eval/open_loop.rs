@@ -6,13 +6,15 @@
 use serde::Serialize;
 
 use crate::data::Dataset;
+use crate::data::flow_est::FlowInput;
 use crate::error::Result;
 use crate::eval::metrics::{self, IouAcc};
 use crate::gpu::Gpu;
 use crate::model::arch::{PLAN_STEPS, STATE};
 use crate::model::config::{CAMERAS, CLASS_NAMES, CLASSES, FUTURE_MAPS, PAST_FRAMES};
-use crate::model::net::{FrameInput, Mode, Net};
+use crate::model::net::{FlowSource, FrameInput, Mode, Net};
 use crate::model::weights::Weights;
+use crate::ops::flow::FlowEstimator;
 use crate::plan::PlannerConfig;
 use crate::plan::route::Route;
 
@@ -42,10 +44,24 @@ pub struct EvalReport {
     #[serde(default)]
     pub fallback_reasons: std::collections::BTreeMap<String, usize>,
     pub median_ms_streaming: f64,
+    /// The teacher's flow input ("estimator": the engine's, "exact": the world's); absent for
+    /// variants without flow.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub flow: Option<FlowInput>,
     /// Per test sequence, what the pooled metrics are sums of (for bootstrap intervals over
     /// sequences).
     #[serde(default)]
     pub per_sequence: Vec<SeqStats>,
+}
+
+impl EvalReport {
+    /// The variant's name, marked when a teacher was given the exact flow (an upper bound).
+    pub fn label(&self) -> String {
+        match self.flow {
+            Some(FlowInput::Exact) => format!("{} (exact flow)", self.variant),
+            _ => self.variant.clone(),
+        }
+    }
 }
 
 /// One sequence's share of an evaluation: IoU counts per class over all eleven steps, and
@@ -74,6 +90,7 @@ pub fn evaluate(
     ds: &Dataset,
     max_samples: usize,
     name: &str,
+    flow_input: FlowInput,
 ) -> Result<EvalReport> {
     let cfg = w.config.clone();
     let (iw, ih) = (ds.meta.image_width as usize, ds.meta.image_height as usize);
@@ -82,8 +99,25 @@ pub fn evaluate(
     // Streaming, as a vehicle runs it: the samples of one sequence are consecutive frames, so
     // each frame goes through the backbone once and every sample t0 is scored when its frame
     // arrives (streaming equals full recompute; tests/model.rs).
-    let mut net =
-        Net::build_with_planner(gpu, w, &ds.rig, Mode::Streaming, iw, ih, false, Some(&pc))?;
+    // The teacher's flow: the engine's own WGSL estimator inside the graph (what a vehicle
+    // runs), or the world's exact flow from the files (an upper bound).
+    let host_flow = w.variant.has_flow() && flow_input == FlowInput::Exact;
+    let source = if w.variant.has_flow() && !host_flow {
+        FlowSource::Estimator(FlowEstimator::default())
+    } else {
+        FlowSource::Host
+    };
+    let mut net = Net::build_full(
+        gpu,
+        w,
+        &ds.rig,
+        Mode::Streaming,
+        iw,
+        ih,
+        false,
+        Some(&pc),
+        source,
+    )?;
     let grid = cfg.output;
     let cells = grid.rows * grid.cols;
     let mut iou = IouAcc::new();
@@ -111,7 +145,7 @@ pub fn evaluate(
             let images = (0..CAMERAS)
                 .map(|c| seq.image(f, c))
                 .collect::<Result<Vec<_>>>()?;
-            let flow: Option<Vec<f32>> = if w.variant.has_flow() {
+            let flow: Option<Vec<f32>> = if host_flow {
                 let mut v = Vec::with_capacity(CAMERAS * iw * ih * 2);
                 for c in 0..CAMERAS {
                     let (fl, ok) = seq.flow(f, c)?;
@@ -238,6 +272,7 @@ pub fn evaluate(
         fallback_rate: fallbacks as f64 / nf,
         fallback_reasons: reasons,
         median_ms_streaming: crate::util::median(&times),
+        flow: w.variant.has_flow().then_some(flow_input),
         per_sequence: per_sequence.into_iter().filter(|s| s.samples > 0).collect(),
     })
 }
@@ -249,13 +284,13 @@ pub fn table(
     adapter: &str,
 ) -> String {
     let mut s = format!("adapter: {adapter}\n\nIoU at t0 (all 11 steps in brackets)\n");
-    s += &format!("{:<11} {:>7} ", "variant", "samples");
+    s += &format!("{:<17} {:>7} ", "variant", "samples");
     for c in CLASS_NAMES.iter().chain(std::iter::once(&"mean")) {
         s += &format!("{:>16} ", c);
     }
     s += "\n";
     for r in rs {
-        s += &format!("{:<11} {:>7} ", r.variant, r.samples);
+        s += &format!("{:<17} {:>7} ", r.label(), r.samples);
         for (a, b) in r.iou_t0.iter().zip(&r.iou_all_steps) {
             s += &format!("{:>7.3} ({:>6.3}) ", a.1, b.1);
         }
@@ -267,8 +302,8 @@ pub fn table(
     s += "\nL2 to the expert (m): at the step | mean up to the step, 1..5 s\n";
     for r in rs {
         s += &format!(
-            "{:<11} {} | {}   collisions {:.3}, off-drivable {:.3}, fallbacks {:.3}, {:.0} ms/frame (streaming)\n",
-            r.variant,
+            "{:<17} {} | {}   collisions {:.3}, off-drivable {:.3}, fallbacks {:.3}, {:.0} ms/frame (streaming)\n",
+            r.label(),
             r.l2_at
                 .iter()
                 .map(|v| format!("{v:5.2}"))
@@ -288,7 +323,7 @@ pub fn table(
     if rs.iter().any(|r| !r.fallback_reasons.is_empty()) {
         s += "\nFallbacks by reason\n";
         for r in rs {
-            s += &format!("{:<11} {:?}\n", r.variant, r.fallback_reasons);
+            s += &format!("{:<17} {:?}\n", r.label(), r.fallback_reasons);
         }
     }
     s

@@ -61,7 +61,22 @@ pub struct Claim {
 }
 
 fn by_variant<'a>(rs: &'a [EvalReport], v: &str) -> Option<&'a EvalReport> {
-    rs.iter().find(|r| r.variant == v)
+    // Rows of a teacher fed the exact flow are upper bounds, not the deployed variant.
+    rs.iter()
+        .find(|r| r.variant == v && r.flow != Some(crate::data::flow_est::FlowInput::Exact))
+}
+
+/// How the teacher's eval row got its flow, for the report's prose.
+fn flow_phrase(t: Option<&EvalReport>) -> &'static str {
+    match t.and_then(|r| r.flow) {
+        Some(crate::data::flow_est::FlowInput::Exact) => {
+            "fed the data set's exact optical flow, so its times exclude flow estimation"
+        }
+        Some(crate::data::flow_est::FlowInput::Estimator) => {
+            "running the engine's WGSL flow estimator in its graph, as deployed"
+        }
+        None => "not evaluated",
+    }
 }
 
 fn mean_iou(r: &EvalReport) -> f64 {
@@ -138,9 +153,10 @@ pub fn claims(
                     .zip(t)
                     .map(|(s, t)| s.median_ms_streaming < t.median_ms_streaming),
                 detail: format!(
-                    "S {:.0} ms, T {:.0} ms (medians of separate eval runs, T fed ground-truth flow; a same-run ratio is `ivmp bench engine`)",
+                    "S {:.0} ms, T {:.0} ms (medians of separate eval runs, T {}; a same-run ratio is `ivmp bench engine`)",
                     s.map_or(f64::NAN, |r| r.median_ms_streaming),
-                    t.map_or(f64::NAN, |r| r.median_ms_streaming)
+                    t.map_or(f64::NAN, |r| r.median_ms_streaming),
+                    flow_phrase(t)
                 ),
             }
         }
@@ -377,6 +393,7 @@ pub fn run(gpu: &Gpu, opts: &ReportOptions, out: &Path) -> Result<String> {
                 ws,
                 opts.latency_frames,
                 opts.seed,
+                false,
                 |_| {},
             )?);
         }
@@ -395,6 +412,7 @@ pub fn run(gpu: &Gpu, opts: &ReportOptions, out: &Path) -> Result<String> {
                 ds,
                 opts.samples,
                 &p.display().to_string(),
+                crate::data::flow_est::FlowInput::Estimator,
             )?);
         }
         if !run_drive {
@@ -495,7 +513,10 @@ pub fn run(gpu: &Gpu, opts: &ReportOptions, out: &Path) -> Result<String> {
         }
         None => md += "Not measured for this report (`ivmp bench engine`).\n",
     }
-    md += "\n## The paper's claims on this benchmark\n\nThe open-loop table's frame times come from `ivmp eval`, which feeds the teacher the data set's ground-truth optical flow, so they exclude flow estimation; the deployed latency above includes it. Frame times measured with other work on the machine are upper bounds.\n\n| claim | holds | measured |\n|---|---|---|\n";
+    md += &format!(
+        "\n## The paper's claims on this benchmark\n\nThe open-loop table's frame times come from `ivmp eval` (the teacher {}); the deployed latency above is `Engine::step`. Frame times measured with other work on the machine are upper bounds.\n\n| claim | holds | measured |\n|---|---|---|\n",
+        flow_phrase(by_variant(&evals, "ivmp-t"))
+    );
     for c in claims(&evals, &drives, engine.as_ref()) {
         let h = match c.holds {
             Some(true) => "yes",
@@ -533,6 +554,7 @@ mod tests {
             fallback_rate: 0.0,
             fallback_reasons: Default::default(),
             median_ms_streaming: ms,
+            flow: None,
             per_sequence: Vec::new(),
         }
     }
@@ -604,6 +626,12 @@ mod tests {
         ];
         let c = claims(&evals, &drives, None);
         assert_eq!(c[0].holds, Some(true), "{:?}", c[0]);
+        // A teacher row fed the exact flow is an upper bound, not the deployed teacher.
+        let mut bound = evals.clone();
+        bound[0].iou_all_steps = vec![("mean".into(), 0.1)];
+        bound[0].flow = Some(crate::data::flow_est::FlowInput::Exact);
+        bound.push(eval("ivmp-t", 0.5, 1.0, 300.0));
+        assert_eq!(claims(&bound, &drives, None)[0].holds, Some(true));
         assert_eq!(c[1].holds, Some(true), "{:?}", c[1]);
         assert_eq!(c[2].holds, Some(true), "{:?}", c[2]);
         // Pooled SR: S 0.5 vs IL 0.5 is not "above".
@@ -620,6 +648,7 @@ mod tests {
             weights_hash: String::new(),
             median_ms: ms,
             p90_ms: ms,
+            profile: None,
         };
         let e = EngineReport {
             adapter: "test".into(),

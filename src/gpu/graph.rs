@@ -407,6 +407,7 @@ pub fn find_live_overlap(
 
 struct CompiledNode {
     name: String,
+    kernel: Kernel,
     pipeline: Arc<wgpu::ComputePipeline>,
     bind_group: wgpu::BindGroup,
     workgroups: [u32; 3],
@@ -418,7 +419,21 @@ struct CompiledNode {
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct NodeTiming {
     pub name: String,
+    /// The kernel (entry point) the node runs, e.g. `Conv2dDepthwise`.
+    pub kernel: String,
     pub ms: f64,
+}
+
+/// Host wall time of the phases of the last [`Graph::run`], in milliseconds.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct RunTimes {
+    /// Encoding the passes and the output copies, and the submit.
+    pub encode_ms: f64,
+    /// From the submit until the device is idle (the GPU work, on a software adapter the
+    /// compute itself).
+    pub wait_ms: f64,
+    /// Mapping the staging buffer and copying the outputs to their host vectors.
+    pub readback_ms: f64,
 }
 
 struct Profiler {
@@ -445,6 +460,7 @@ pub struct Graph {
     staging_size: u64,
     profiler: Option<Profiler>,
     timings: Vec<NodeTiming>,
+    run_times: RunTimes,
     errors: crate::gpu::ErrorSink,
 }
 
@@ -696,6 +712,7 @@ impl Graph {
             });
             nodes.push(CompiledNode {
                 name: n.name.clone(),
+                kernel: n.kernel,
                 pipeline,
                 bind_group,
                 workgroups: n.workgroups,
@@ -761,6 +778,7 @@ impl Graph {
             staging_size,
             profiler,
             timings: Vec::new(),
+            run_times: RunTimes::default(),
             errors: gpu.errors.clone(),
         })
     }
@@ -882,6 +900,7 @@ impl Graph {
 
     /// Runs one frame: all nodes in one encoder, one submit, one readback of the outputs.
     pub fn run(&mut self) -> Result<()> {
+        let t_start = std::time::Instant::now();
         let mut encoder = self
             .device
             .create_command_encoder(&wgpu::CommandEncoderDescriptor {
@@ -903,6 +922,7 @@ impl Graph {
             );
         }
         self.queue.submit(Some(encoder.finish()));
+        let t_submit = std::time::Instant::now();
         let slice = self.staging.slice(..);
         let (tx, rx) = std::sync::mpsc::channel();
         slice.map_async(wgpu::MapMode::Read, move |r| {
@@ -912,6 +932,7 @@ impl Graph {
             .poll(wgpu::PollType::wait_indefinitely())
             .map_err(|e| Error::gpu("waiting for the frame", e))?;
         self.take_error("frame")?;
+        let t_done = std::time::Instant::now();
         rx.recv()
             .map_err(|e| Error::gpu("readback", e))?
             .map_err(|e| Error::gpu("readback map", e))?;
@@ -936,13 +957,25 @@ impl Graph {
                     let dt = ts[2 * i + 1].saturating_sub(ts[2 * i]) as f64 * prof.period_ns;
                     self.timings.push(NodeTiming {
                         name: n.name.clone(),
+                        kernel: format!("{:?}", n.kernel),
                         ms: dt / 1e6,
                     });
                 }
             }
         }
         self.staging.unmap();
+        let ms = |a: std::time::Instant, b: std::time::Instant| (b - a).as_secs_f64() * 1e3;
+        self.run_times = RunTimes {
+            encode_ms: ms(t_start, t_submit),
+            wait_ms: ms(t_submit, t_done),
+            readback_ms: ms(t_done, std::time::Instant::now()),
+        };
         Ok(())
+    }
+
+    /// Host phases of the last [`Graph::run`].
+    pub fn run_times(&self) -> RunTimes {
+        self.run_times
     }
 
     /// Encodes the whole graph `repeats` times in one pass, submits and waits; no readback.

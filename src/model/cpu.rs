@@ -10,7 +10,7 @@ use crate::model::config::{CAMERAS, CLASSES, FUTURE_MAPS, PAST_FRAMES};
 use crate::model::net::FrameInput;
 use crate::model::weights::Weights;
 use crate::ops::conv2d::Conv2d;
-use crate::ops::preprocess::{self, Crop, PreprocessParams};
+use crate::ops::preprocess::{self, PreprocessParams};
 use crate::ops::resample::Resample;
 use crate::ops::se::{self, SeWeights};
 use crate::ops::softmax::{self, SoftmaxParams};
@@ -179,26 +179,11 @@ pub fn forward(
     let lift = cfg.lift();
     let index = PillarIndex::cached(rig, &lift)?;
     let (ih, iw) = (cfg.image_h, cfg.image_w);
-    let probe = View {
-        t: crate::gpu::TensorId(0),
-        n: 1,
-        h: ih,
-        w: iw,
-        c_total: 3,
-        c_off: 0,
-        c: 3,
-    };
     let mut imgs = Vec::new();
     let mut flows = Vec::new();
     for f in frames {
         for img in f.images {
-            let crop = Crop {
-                x: 0.0,
-                y: 0.0,
-                w: f.width as f32,
-                h: f.height as f32,
-            };
-            let p = PreprocessParams::new(f.width, f.height, 0, 0, crop, probe);
+            let p = PreprocessParams::full(f.width, f.height, iw, ih);
             imgs.push(preprocess::cpu(img, &p));
         }
         if let Some(fl) = f.flow {

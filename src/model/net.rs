@@ -380,6 +380,12 @@ pub struct Net {
     /// Multiply-add FLOPs (2 per MAC) of one call, counted while building.
     pub flops: u64,
     frames_seen: usize,
+    /// Host ms of the last call: the planner's inputs and the images written (packing
+    /// included), and the plan decoded from the readback.
+    upload_ms: f64,
+    decode_ms: f64,
+    /// One camera's packed RGBA8 words, reused from frame to frame.
+    packed: Vec<u32>,
 }
 
 impl Net {
@@ -669,6 +675,9 @@ impl Net {
             planner,
             flops,
             frames_seen: 0,
+            upload_ms: 0.0,
+            decode_ms: 0.0,
+            packed: Vec::new(),
         };
         Ok((b.g, Box::new(make)))
     }
@@ -681,7 +690,7 @@ impl Net {
         self.frames_seen = 0;
     }
 
-    fn write_images(&self, frames: &[FrameInput]) -> Result<()> {
+    fn write_images(&mut self, frames: &[FrameInput]) -> Result<()> {
         let (w, h) = self.src;
         for (fi, f) in frames.iter().enumerate() {
             if (f.width, f.height) != (w, h) {
@@ -705,10 +714,10 @@ impl Net {
                         ),
                     ));
                 }
-                let words = preprocess::pack_rgb8(img);
+                preprocess::pack_rgb8_into(img, &mut self.packed);
                 let off = ((fi * CAMERAS + cam) * w * h * 4) as u64;
                 self.graph
-                    .write_bytes(self.images, off, bytemuck::cast_slice(&words))?;
+                    .write_bytes(self.images, off, bytemuck::cast_slice(&self.packed))?;
             }
         }
         if let Some(ft) = self.flow {
@@ -743,13 +752,27 @@ impl Net {
                 "this network was built without the planner",
             ));
         };
+        let t0 = std::time::Instant::now();
         p.prepare(&self.graph, ego, route)?;
+        let prep = t0.elapsed().as_secs_f64() * 1e3;
         self.run(frames, ego.to_array())?;
-        self.planner.as_ref().expect("planner").decode(&self.graph)
+        self.upload_ms += prep;
+        let t1 = std::time::Instant::now();
+        let plan = self.planner.as_ref().expect("planner").decode(&self.graph);
+        self.decode_ms = t1.elapsed().as_secs_f64() * 1e3;
+        plan
+    }
+
+    /// Host ms of the last call: (upload, decode); the graph's own phases are
+    /// [`Graph::run_times`](crate::gpu::Graph::run_times).
+    pub fn host_times(&self) -> (f64, f64) {
+        (self.upload_ms, self.decode_ms)
     }
 
     /// Streaming: one new frame. Full: exactly five frames, oldest first.
     pub fn run(&mut self, frames: &[FrameInput], ego_state: [f32; STATE]) -> Result<()> {
+        let t0 = std::time::Instant::now();
+        self.decode_ms = 0.0;
         match self.mode {
             Mode::Streaming => {
                 if frames.len() != 1 {
@@ -786,6 +809,7 @@ impl Net {
             self.graph
                 .write_bytes(il_in, off, bytemuck::cast_slice(&ego_state))?;
         }
+        self.upload_ms = t0.elapsed().as_secs_f64() * 1e3;
         self.graph.run()?;
         self.frames_seen += 1;
         Ok(())

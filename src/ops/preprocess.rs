@@ -80,11 +80,44 @@ impl PreprocessParams {
     }
 }
 
+impl PreprocessParams {
+    /// One whole `src_w x src_h` image resized to `[1, dst_h, dst_w, 3]` (the engine's crop:
+    /// the full image), for [`cpu`] outside a graph.
+    pub fn full(src_w: usize, src_h: usize, dst_w: usize, dst_h: usize) -> Self {
+        let y = View {
+            t: crate::gpu::TensorId(0),
+            n: 1,
+            h: dst_h,
+            w: dst_w,
+            c_total: 3,
+            c_off: 0,
+            c: 3,
+        };
+        let crop = Crop {
+            x: 0.0,
+            y: 0.0,
+            w: src_w as f32,
+            h: src_h as f32,
+        };
+        PreprocessParams::new(src_w, src_h, 0, 0, crop, y)
+    }
+}
+
 /// Packs RGB8 bytes (`w * h * 3`) into the RGBA8 words the kernel reads.
 pub fn pack_rgb8(rgb: &[u8]) -> Vec<u32> {
-    rgb.chunks_exact(3)
-        .map(|p| u32::from_le_bytes([p[0], p[1], p[2], 255]))
-        .collect()
+    let mut out = Vec::new();
+    pack_rgb8_into(rgb, &mut out);
+    out
+}
+
+/// [`pack_rgb8`] into a caller's buffer (cleared first; no allocation once it has the
+/// capacity), for the per-frame path.
+pub fn pack_rgb8_into(rgb: &[u8], out: &mut Vec<u32>) {
+    out.clear();
+    out.extend(
+        rgb.chunks_exact(3)
+            .map(|p| u32::from_le_bytes([p[0], p[1], p[2], 255])),
+    );
 }
 
 /// Adds one preprocessing node reading image words from `images` (u32) into batch `img` of `y`.

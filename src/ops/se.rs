@@ -65,10 +65,13 @@ pub fn add(
     if (y.n, y.h, y.w, y.c) != (x.n, x.h, x.w, x.c) {
         return Err(Error::node(name, "SE output view must match its input"));
     }
-    if x.h * x.w > 65535 {
+    if crate::gpu::groups(x.h * x.w, 64) > 65535 || x.n > 65535 {
         return Err(Error::node(
             name,
-            format!("{}x{} pixels exceed one dispatch dimension", x.h, x.w),
+            format!(
+                "{} images of {}x{} pixels exceed one dispatch dimension",
+                x.n, x.h, x.w
+            ),
         ));
     }
     let w1 = g.persistent(&format!("{name}.fc1.weight"), &[hidden * c], Some(w.w1))?;
@@ -98,7 +101,7 @@ pub fn add(
         Kernel::SeScale,
         &p,
         vec![x.t, s, y.t],
-        [crate::gpu::groups(c, 64), (x.h * x.w) as u32, x.n as u32],
+        [crate::gpu::groups(x.h * x.w, 64), x.n as u32, 1],
     ))?;
     Ok(s)
 }

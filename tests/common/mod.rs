@@ -52,3 +52,27 @@ pub fn engine(seed: u64) -> ivmp::engine::Engine {
     })
     .unwrap()
 }
+
+/// Frame `k` of a straight drive at 8 m/s (4 m and 0.5 s per frame) with the same images.
+pub fn frame<'a>(
+    imgs: &'a [Vec<u8>],
+    k: usize,
+    route: &'a ivmp::plan::route::Route,
+    w: usize,
+    h: usize,
+) -> ivmp::engine::Frame<'a> {
+    ivmp::engine::Frame {
+        images: std::array::from_fn(|c| imgs[c].as_slice()),
+        width: w,
+        height: h,
+        stamp: k as f64 * 0.5,
+        ego_pose: ivmp::ops::warp::Se2 {
+            x: k as f32 * 4.0,
+            y: 0.0,
+            yaw: 0.0,
+        },
+        ego_state: ivmp::plan::State::at_speed(8.0),
+        route,
+        flow: None,
+    }
+}

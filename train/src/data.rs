@@ -8,12 +8,11 @@ use std::path::Path;
 
 use anyhow::{Context, Result, bail};
 use burn::tensor::{Device, Tensor, TensorData};
+use ivmp::data::flow_est::FlowInput;
 use ivmp::data::{Dataset, Sample};
-use ivmp::gpu::TensorId;
 use ivmp::model::config::{CAMERAS, CLASSES, FUTURE_MAPS, ModelConfig, PAST_FRAMES};
 use ivmp::model::net::FrameInput;
-use ivmp::ops::View;
-use ivmp::ops::preprocess::{self, Crop, PreprocessParams};
+use ivmp::ops::preprocess::{self, PreprocessParams};
 use ivmp::ops::warp::Se2;
 use ivmp::sim::labels::LabelMaps;
 
@@ -137,22 +136,7 @@ fn net_input(
             "images are {width}x{height}, the network takes {w}x{h} (generate the data at network size)"
         );
     }
-    let probe = View {
-        t: TensorId(0),
-        n: 1,
-        h,
-        w,
-        c_total: 3,
-        c_off: 0,
-        c: 3,
-    };
-    let crop = Crop {
-        x: 0.0,
-        y: 0.0,
-        w: w as f32,
-        h: h as f32,
-    };
-    let p = PreprocessParams::new(w, h, 0, 0, crop, probe);
+    let p = PreprocessParams::full(w, h, w, h);
     let frames = images.len();
     let n = frames * CAMERAS;
     let mut data = vec![0f32; n * 3 * h * w];
@@ -332,7 +316,8 @@ pub fn depth_onehot(
 /// What [`TrainData::load`] reads besides the images, labels and states.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct Load {
-    /// The optical flow of all five frames (teacher, and the student's frozen teacher).
+    /// The optical flow of every frame (teacher, and the student's frozen teacher), from
+    /// the source [`TrainData::flow_input`] names.
     pub flow: bool,
     /// The ground-truth depth of all five frames (depth supervision).
     pub depth: bool,
@@ -342,6 +327,9 @@ pub struct Load {
 pub struct TrainData {
     pub ds: Dataset,
     pub items: Vec<(usize, usize)>,
+    /// Which flow [`Load::flow`] reads: the exact flow unless the caller asks for the
+    /// estimator's (`ivmp-train` does, after checking the data set holds it).
+    pub flow_input: FlowInput,
 }
 
 impl TrainData {
@@ -357,7 +345,11 @@ impl TrainData {
         if items.is_empty() {
             bail!("dataset {} has no samples", dir.display());
         }
-        Ok(TrainData { ds, items })
+        Ok(TrainData {
+            ds,
+            items,
+            flow_input: FlowInput::Exact,
+        })
     }
 
     /// Loads item `i`; `flow` also reads the optical flow of all five frames (teacher).
@@ -425,7 +417,7 @@ impl TrainData {
             for &f in &frames {
                 let mut v = Vec::with_capacity(CAMERAS * width * height * 2);
                 for c in 0..CAMERAS {
-                    let (fl, ok) = seq.flow(f, c)?;
+                    let (fl, ok) = seq.flow_of(self.flow_input, f, c)?;
                     for (p, valid) in fl.iter().zip(ok) {
                         let p = if valid { *p } else { [0.0, 0.0] };
                         v.extend_from_slice(&p);

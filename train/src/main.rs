@@ -9,6 +9,7 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use clap::Parser;
 use indicatif::{ProgressBar, ProgressStyle};
+use ivmp::data::flow_est::{self, FlowInput};
 use ivmp::model::arch::Variant;
 use ivmp::model::config::ModelConfig;
 use ivmp::model::weights::Weights;
@@ -57,6 +58,10 @@ struct Args {
     /// Seed of the initial weights and sample order (overrides the config file).
     #[arg(long)]
     seed: Option<u64>,
+    /// The teacher's optical flow (ivmp-t, and ivmp-s's frozen teacher): estimator (the
+    /// engine's, precomputed by `ivmp dataset flow`) or exact (the world's, an upper bound).
+    #[arg(long, default_value = "estimator")]
+    flow: String,
 }
 
 fn main() -> Result<()> {
@@ -79,8 +84,23 @@ fn main() -> Result<()> {
         tc.seed = s;
     }
     let cfg = ModelConfig::by_name(&a.model)?;
-    let data = TrainData::open(&a.data)?;
-    let val = a.val.as_deref().map(TrainData::open).transpose()?;
+    let flow_input = FlowInput::parse(&a.flow)
+        .with_context(|| format!("--flow {:?}: expected estimator or exact", a.flow))?;
+    let mut data = TrainData::open(&a.data)?;
+    let mut val = a.val.as_deref().map(TrainData::open).transpose()?;
+    // The student reads flow too: its frozen teacher needs it.
+    let need_flow = variant.has_flow() || a.teacher.is_some();
+    if need_flow && flow_input == FlowInput::Estimator {
+        let est = ivmp::ops::flow::FlowEstimator::default();
+        flow_est::require(&a.data, &est)?;
+        if let Some(v) = &a.val {
+            flow_est::require(v, &est)?;
+        }
+    }
+    data.flow_input = flow_input;
+    if let Some(v) = val.as_mut() {
+        v.flow_input = flow_input;
+    }
     let setup = Setup::new(&cfg, variant, &data.ds.rig, tc.clone())?;
     let teacher = match (&a.teacher, variant) {
         (Some(p), Variant::Student) => {
@@ -102,8 +122,6 @@ fn main() -> Result<()> {
         }
         _ => None,
     };
-    // The student reads flow too: its frozen teacher needs it.
-    let need_flow = variant.has_flow() || teacher.is_some();
     let log_dir = a
         .log_dir
         .clone()
@@ -152,6 +170,9 @@ fn main() -> Result<()> {
     meta.insert("train_config".into(), serde_json::to_string(&tc)?);
     if let Some(t) = &a.teacher {
         meta.insert("teacher".into(), t.display().to_string());
+    }
+    if need_flow {
+        meta.insert("teacher_flow".into(), flow_input.name().into());
     }
     let like = Weights {
         metadata: meta,
