@@ -162,6 +162,16 @@ fn main() -> Result<()> {
         (None, None) => (Weights::random(&cfg, variant, tc.seed), 0, None),
     };
     let mut meta = init.metadata.clone();
+    if let (Some(p), None) = (&a.init, &a.resume) {
+        // A run on from other weights: their run's results are not this run's.
+        for k in ["trained_steps", "val_mean_iou", "teacher", "teacher_flow"] {
+            meta.remove(k);
+        }
+        meta.insert("init".into(), p.display().to_string());
+        if let Some(s) = init.metadata.get("steps") {
+            meta.insert("init_steps".into(), s.clone());
+        }
+    }
     meta.insert("trained".into(), "true (ivmp-train)".into());
     meta.insert("seed".into(), tc.seed.to_string());
     meta.insert("train_data".into(), a.data.display().to_string());
@@ -372,6 +382,11 @@ fn main() -> Result<()> {
             if best.is_none_or(|(b, _)| score > b) {
                 best = Some((score, step + 1));
                 stale = 0;
+                let mut vw = vw;
+                vw.metadata
+                    .insert("trained_steps".into(), (step + 1).to_string());
+                vw.metadata
+                    .insert("val_mean_iou".into(), format!("{score:.4}"));
                 vw.save(&best_path)
                     .with_context(|| format!("saving {}", best_path.display()))?;
             } else {

@@ -344,3 +344,22 @@ fn resume_continues_a_run_bit_for_bit() {
     assert_eq!(losses(&a).len(), 5);
     let _ = std::fs::remove_dir_all(&base);
 }
+
+/// The teacher trains on the estimator's flow by default: a data set without a finished
+/// `ivmp dataset flow` is refused with the command to run, before any step.
+#[test]
+fn teacher_refuses_data_without_estimated_flow() {
+    let fx = fixture_dir();
+    let fx = fx.to_str().unwrap();
+    let dir = std::env::temp_dir().join(format!("ivmp_noflow_{}", std::process::id()));
+    let out = dir.join("t.safetensors");
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_ivmp-train"))
+        .args(["ivmp-t", "--data", fx, "--out", out.to_str().unwrap()])
+        .output()
+        .expect("ivmp-train runs");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "trained without estimated flow");
+    assert!(err.contains("ivmp dataset flow"), "{err}");
+    assert!(!out.exists());
+    let _ = std::fs::remove_dir_all(&dir);
+}
