@@ -7,7 +7,8 @@
 // one row x 4*TC4 (4/8/16) output channels of one group: the register tile that llvmpipe needs
 // (shared/notes/lavapipe-kernels.md). Weights are repacked [g][ky][kx][ci][cout_g4] (vec4,
 // zero-padded to a multiple of TC4), bias [g][cout_g4].
-// `conv2d_dw` (depthwise, groups = C): TP pixels x 4 channels; weights [ky][kx][C4] (vec4).
+// `conv2d_dw` (depthwise, groups = C): TP pixels x 4 channels; weights [ky][kx][C4] (vec4). With
+// TP = 8, no dilation and 3x3 / 5x5 kernels it slides a row window (`conv2d_dw_slide`).
 
 struct ConvParams {
     n: u32,
@@ -222,6 +223,111 @@ fn conv2d(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(workgroup_id) 
     if (15u < nvalid) { store_px(pix0 + 15u, cbase, c_end, bofs, a15); }
 }
 
+// Depthwise fast path (DIL = 1, KW = 3 or 5, STRIDE = 1 or 2, TP = 8): a sliding row window.
+// Each input vec4 of a kernel row is loaded once and used by every output pixel whose window
+// covers it, (TP - 1) * STRIDE + KW loads per kernel row instead of TP * KW. On llvmpipe every
+// per-lane load is a scalarised gather: loads, not FMAs, bound this kernel.
+fn dw_fast() -> bool {
+    return DIL == 1u && (KW == 3u || KW == 5u) && STRIDE <= 2u && TP == 8u;
+}
+
+fn ldrow(rowbase: u32, ix: i32, cin_off: u32, nc: u32) -> vec4<f32> {
+    let inside = ix >= 0 && ix < i32(p.iw);
+    return ldx4(select(INVALID, (rowbase + u32(max(ix, 0))) * p.in_cs + cin_off, inside), nc);
+}
+
+fn conv2d_dw_slide(img: u32, oy: u32, ox0: u32, c4: u32) {
+    let c0 = c4 * 4u;
+    let cin_off = p.in_co + c0;
+    let nc = p.groups - c0;
+    let nl = 7u * STRIDE + KW;
+    var a0 = vec4<f32>(); var a1 = vec4<f32>(); var a2 = vec4<f32>(); var a3 = vec4<f32>(); var a4 = vec4<f32>(); var a5 = vec4<f32>(); var a6 = vec4<f32>(); var a7 = vec4<f32>();
+    let iy0 = i32(oy * STRIDE) - i32(p.pad_y);
+    let ix0 = i32(ox0 * STRIDE) - i32(p.pad_x);
+    for (var ky = 0u; ky < KH; ky++) {
+        let iy = iy0 + i32(ky);
+        if (iy < 0 || iy >= i32(p.ih)) { continue; }
+        let rowbase = (img * p.ih + u32(iy)) * p.iw;
+        let wb = ky * KW * p.cout_g4 + c4;
+        let w0 = wt[wb]; let w1 = wt[wb + p.cout_g4]; let w2 = wt[wb + 2u * p.cout_g4];
+        var w3 = vec4<f32>(); var w4 = vec4<f32>();
+        if (KW == 5u) { w3 = wt[wb + 3u * p.cout_g4]; w4 = wt[wb + 4u * p.cout_g4]; }
+        let v0 = ldrow(rowbase, ix0 + 0, cin_off, nc);
+        let v1 = ldrow(rowbase, ix0 + 1, cin_off, nc);
+        let v2 = ldrow(rowbase, ix0 + 2, cin_off, nc);
+        let v3 = ldrow(rowbase, ix0 + 3, cin_off, nc);
+        let v4 = ldrow(rowbase, ix0 + 4, cin_off, nc);
+        let v5 = ldrow(rowbase, ix0 + 5, cin_off, nc);
+        let v6 = ldrow(rowbase, ix0 + 6, cin_off, nc);
+        let v7 = ldrow(rowbase, ix0 + 7, cin_off, nc);
+        let v8 = ldrow(rowbase, ix0 + 8, cin_off, nc);
+        let v9 = ldrow(rowbase, ix0 + 9, cin_off, nc);
+        var v10 = vec4<f32>(); var v11 = vec4<f32>(); var v12 = vec4<f32>(); var v13 = vec4<f32>(); var v14 = vec4<f32>(); var v15 = vec4<f32>(); var v16 = vec4<f32>(); var v17 = vec4<f32>(); var v18 = vec4<f32>();
+        if (nl > 10u) {
+            if (nl > 10u) { v10 = ldrow(rowbase, ix0 + 10, cin_off, nc); }
+            if (nl > 11u) { v11 = ldrow(rowbase, ix0 + 11, cin_off, nc); }
+            if (nl > 12u) { v12 = ldrow(rowbase, ix0 + 12, cin_off, nc); }
+            if (nl > 13u) { v13 = ldrow(rowbase, ix0 + 13, cin_off, nc); }
+            if (nl > 14u) { v14 = ldrow(rowbase, ix0 + 14, cin_off, nc); }
+            if (nl > 15u) { v15 = ldrow(rowbase, ix0 + 15, cin_off, nc); }
+            if (nl > 16u) { v16 = ldrow(rowbase, ix0 + 16, cin_off, nc); }
+            if (nl > 17u) { v17 = ldrow(rowbase, ix0 + 17, cin_off, nc); }
+            if (nl > 18u) { v18 = ldrow(rowbase, ix0 + 18, cin_off, nc); }
+        }
+        if (STRIDE == 1u) {
+            a0 = fma(v0, w0, fma(v1, w1, fma(v2, w2, a0)));
+            a1 = fma(v1, w0, fma(v2, w1, fma(v3, w2, a1)));
+            a2 = fma(v2, w0, fma(v3, w1, fma(v4, w2, a2)));
+            a3 = fma(v3, w0, fma(v4, w1, fma(v5, w2, a3)));
+            a4 = fma(v4, w0, fma(v5, w1, fma(v6, w2, a4)));
+            a5 = fma(v5, w0, fma(v6, w1, fma(v7, w2, a5)));
+            a6 = fma(v6, w0, fma(v7, w1, fma(v8, w2, a6)));
+            a7 = fma(v7, w0, fma(v8, w1, fma(v9, w2, a7)));
+            if (KW == 5u) {
+                a0 = fma(v3, w3, fma(v4, w4, a0));
+                a1 = fma(v4, w3, fma(v5, w4, a1));
+                a2 = fma(v5, w3, fma(v6, w4, a2));
+                a3 = fma(v6, w3, fma(v7, w4, a3));
+                a4 = fma(v7, w3, fma(v8, w4, a4));
+                a5 = fma(v8, w3, fma(v9, w4, a5));
+                a6 = fma(v9, w3, fma(v10, w4, a6));
+                a7 = fma(v10, w3, fma(v11, w4, a7));
+            }
+        }
+        if (STRIDE == 2u) {
+            a0 = fma(v0, w0, fma(v1, w1, fma(v2, w2, a0)));
+            a1 = fma(v2, w0, fma(v3, w1, fma(v4, w2, a1)));
+            a2 = fma(v4, w0, fma(v5, w1, fma(v6, w2, a2)));
+            a3 = fma(v6, w0, fma(v7, w1, fma(v8, w2, a3)));
+            a4 = fma(v8, w0, fma(v9, w1, fma(v10, w2, a4)));
+            a5 = fma(v10, w0, fma(v11, w1, fma(v12, w2, a5)));
+            a6 = fma(v12, w0, fma(v13, w1, fma(v14, w2, a6)));
+            a7 = fma(v14, w0, fma(v15, w1, fma(v16, w2, a7)));
+            if (KW == 5u) {
+                a0 = fma(v3, w3, fma(v4, w4, a0));
+                a1 = fma(v5, w3, fma(v6, w4, a1));
+                a2 = fma(v7, w3, fma(v8, w4, a2));
+                a3 = fma(v9, w3, fma(v10, w4, a3));
+                a4 = fma(v11, w3, fma(v12, w4, a4));
+                a5 = fma(v13, w3, fma(v14, w4, a5));
+                a6 = fma(v15, w3, fma(v16, w4, a6));
+                a7 = fma(v17, w3, fma(v18, w4, a7));
+            }
+        }
+    }
+    let b = bias[c4];
+    let pix0 = (img * p.oh + oy) * p.ow + ox0;
+    let nvalid = min(TP, p.ow - ox0);
+    if (0u < nvalid) { store4(pix0 + 0u, c0, p.groups, a0 + b); }
+    if (1u < nvalid) { store4(pix0 + 1u, c0, p.groups, a1 + b); }
+    if (2u < nvalid) { store4(pix0 + 2u, c0, p.groups, a2 + b); }
+    if (3u < nvalid) { store4(pix0 + 3u, c0, p.groups, a3 + b); }
+    if (4u < nvalid) { store4(pix0 + 4u, c0, p.groups, a4 + b); }
+    if (5u < nvalid) { store4(pix0 + 5u, c0, p.groups, a5 + b); }
+    if (6u < nvalid) { store4(pix0 + 6u, c0, p.groups, a6 + b); }
+    if (7u < nvalid) { store4(pix0 + 7u, c0, p.groups, a7 + b); }
+}
+
 @compute @workgroup_size(WG)
 fn conv2d_dw(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
     let t = gid.x;
@@ -231,6 +337,10 @@ fn conv2d_dw(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(workgroup_i
     let oy = row % p.oh;
     let img = row / p.oh;
     let ox0 = tile * TP;
+    if (dw_fast()) {
+        conv2d_dw_slide(img, oy, ox0, wid.z);
+        return;
+    }
     // Depthwise: one vec4 of channels per invocation (TC4 = 1), groups = channels.
     let c0 = wid.z * 4u;
     let cin_off = p.in_co + c0;

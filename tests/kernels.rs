@@ -66,10 +66,16 @@ enum ConvPath {
 fn run_conv_case(seed: u64, path_pick: usize) {
     let mut rng = Rng::new(seed);
     let gpu = gpu();
-    let k = [1, 3, 5, 7][rng.int(0, 3)];
+    // path_pick 2: the depthwise sliding-window path (3x3 / 5x5, no dilation, 8-pixel tile).
+    let slide = path_pick == 2;
+    let k = if slide {
+        [3, 5][rng.int(0, 1)]
+    } else {
+        [1, 3, 5, 7][rng.int(0, 3)]
+    };
     let stride = rng.int(1, 2);
-    let dil = if k == 1 { 1 } else { rng.int(1, 4) };
-    let groups_kind = rng.int(0, 2);
+    let dil = if k == 1 || slide { 1 } else { rng.int(1, 4) };
+    let groups_kind = if slide { 2 } else { rng.int(0, 2) };
     let (cin, cout, groups) = match groups_kind {
         0 => (rng.int(1, 24), rng.int(1, 40), 1),
         1 => {
@@ -111,6 +117,11 @@ fn run_conv_case(seed: u64, path_pick: usize) {
     g.output(yt);
     let path = match path_pick {
         0 => ConvPath::Auto,
+        2 => ConvPath::Tile(Tile {
+            tp: 8,
+            tc4: 1,
+            wg: [1, 8, 16][rng.int(0, 2)],
+        }),
         1 if gemm::is_pointwise(&conv) => ConvPath::Gemm(GemmVariant::Workgroup),
         1 => {
             let tp = [4, 8, 16][rng.int(0, 2)];
@@ -183,6 +194,13 @@ fn conv2d_matches_cpu_reference_on_random_layers() {
 fn conv2d_tile_variants_match_cpu_reference() {
     for seed in 100..124 {
         run_conv_case(seed, 1);
+    }
+}
+
+#[test]
+fn depthwise_sliding_window_matches_cpu_reference() {
+    for seed in 300..332 {
+        run_conv_case(seed, 2);
     }
 }
 

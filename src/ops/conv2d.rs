@@ -166,7 +166,10 @@ impl Conv2d {
         if software {
             // 16 invocations per workgroup measured best on llvmpipe (8: 46 %, 16: 52 %, 32:
             // 48 % of the FMA peak for the 3x3 160 -> 64 conv, examples/tile_sweep.rs).
-            let tp = if ow > 8 {
+            // Depthwise takes 8 pixels: its sliding-window path (conv2d.wgsl) is written for 8.
+            let tp = if self.is_depthwise() && ow > 4 {
+                8
+            } else if ow > 8 {
                 16
             } else if ow > 4 {
                 8
