@@ -313,10 +313,7 @@ pub fn run_dataset(cmd: DatasetCmd) -> Result<()> {
         DatasetCmd::Flow { data: dir, threads } => {
             let ds = data::Dataset::open(&dir)?;
             let total: usize = (0..ds.num_sequences())
-                .map(|i| {
-                    ds.sequence(i)
-                        .map(|s| s.meta.samples.last().map_or(0, |&t| t + 1))
-                })
+                .map(|i| ds.sequence(i).map(|s| data::flow_est::frames_needed(&s)))
                 .sum::<crate::Result<usize>>()?;
             let pb = bar(total as u64, "frames");
             let est = crate::ops::flow::FlowEstimator::default();

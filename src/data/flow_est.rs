@@ -65,7 +65,7 @@ pub struct FlowEstMeta {
 
 /// Frames of a sequence that get an estimate: every frame an input window can hold
 /// (0 ..= the last sample's t0); the future frames only carry labels.
-fn frames_needed(seq: &super::Sequence) -> usize {
+pub fn frames_needed(seq: &super::Sequence) -> usize {
     seq.meta.samples.last().map_or(0, |&t| t + 1)
 }
 

@@ -85,29 +85,20 @@ impl FrameProfile {
         kernels.sort_by(|a, b| b.1.total_cmp(&a.1));
         let gpu_nodes_ms = nodes.iter().map(|n| n.median_ms).sum();
         nodes.sort_by(|a, b| b.median_ms.total_cmp(&a.median_ms));
-        type Get = fn(&crate::engine::StepPhases) -> f64;
+        type Get = fn(&StepSample) -> f64;
         let phases: [(&str, Get); 7] = [
-            ("validate", |p| p.validate_ms),
-            ("upload", |p| p.upload_ms),
-            ("encode+submit", |p| p.encode_ms),
-            ("gpu (submit to idle)", |p| p.gpu_ms),
-            ("readback", |p| p.readback_ms),
-            ("plan decode + output", |p| p.output_ms),
-            ("step total", |_| f64::NAN),
+            ("validate", |s| s.phases.validate_ms),
+            ("upload", |s| s.phases.upload_ms),
+            ("encode+submit", |s| s.phases.encode_ms),
+            ("gpu (submit to idle)", |s| s.phases.gpu_ms),
+            ("readback", |s| s.phases.readback_ms),
+            ("plan decode + output", |s| s.phases.output_ms),
+            ("step total", |s| s.wall_ms),
         ];
         let phases = phases
             .iter()
             .map(|(name, get)| {
-                let v: Vec<f64> = steps
-                    .iter()
-                    .map(|s| {
-                        if name == &"step total" {
-                            s.wall_ms
-                        } else {
-                            get(&s.phases)
-                        }
-                    })
-                    .collect();
+                let v: Vec<f64> = steps.iter().map(get).collect();
                 (name.to_string(), median(&v))
             })
             .collect();
