@@ -17,3 +17,19 @@ pub mod sim;
 pub mod util;
 
 pub use error::{Error, Result};
+
+// Several layers name the same quantity in their own terms (the world's frame period, the
+// model's map steps, the planner's horizon); these tie the pairs, so that changing one side
+// alone does not compile.
+const _: () = {
+    assert!(model::config::CAMERAS == geometry::rig::NUM_CAMERAS);
+    assert!(model::config::FUTURE_MAPS == plan::MAP_STEPS);
+    assert!(model::config::FUTURE_MAPS == data::FUTURE_STEPS + 1);
+    assert!(model::config::PAST_FRAMES == data::PAST_FRAMES);
+    assert!(model::config::CLASSES == sim::labels::CLASSES.len());
+    assert!(model::arch::PLAN_STEPS == plan::STEPS);
+    assert!(model::arch::S_CHANNELS == plan::MAP_CHANNELS);
+    assert!(model::config::FRAME_DT == sim::FRAME_DT);
+    assert!(model::config::FRAME_DT == plan::DT);
+    assert!(model::config::FRAME_DT == eval::drive::PLAN_DT);
+};
