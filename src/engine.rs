@@ -188,11 +188,7 @@ impl Engine {
         let mut planner = opts.planner.clone();
         planner.cost.grid = weights.config.output;
         // The teacher computes its optical flow on the GPU from consecutive frames.
-        let flow = if weights.variant.has_flow() {
-            FlowSource::Estimator(crate::ops::flow::FlowEstimator::default())
-        } else {
-            FlowSource::Host
-        };
+        let flow = FlowSource::deployed(weights.variant);
         let net = Net::build_full(
             &gpu,
             weights,

@@ -12,7 +12,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use serde::{Deserialize, Serialize};
 
 use super::{CAMERA_NAMES, Dataset, NUM_CAMERAS, encode_flow, file_err, io, save_png, write_json};
-use crate::error::{Error, Result};
+use crate::error::Result;
 use crate::ops::HostTensor;
 use crate::ops::flow::FlowEstimator;
 use crate::ops::preprocess::{self, PreprocessParams};
@@ -184,13 +184,13 @@ pub fn require(dir: &Path, est: &FlowEstimator) -> Result<FlowEstMeta> {
         ));
     }
     if meta.estimator != *est {
-        return Err(Error::File {
-            path: marker,
-            reason: format!(
+        return Err(file_err(
+            &marker,
+            format!(
                 "estimated with {:?}, the engine runs {:?}: run `ivmp dataset flow` again",
                 meta.estimator, est
             ),
-        });
+        ));
     }
     Ok(meta)
 }

@@ -14,7 +14,6 @@ use crate::model::arch::{PLAN_STEPS, STATE};
 use crate::model::config::{CAMERAS, CLASS_NAMES, CLASSES, FUTURE_MAPS, PAST_FRAMES};
 use crate::model::net::{FlowSource, FrameInput, Mode, Net};
 use crate::model::weights::Weights;
-use crate::ops::flow::FlowEstimator;
 use crate::plan::PlannerConfig;
 use crate::plan::route::Route;
 
@@ -102,10 +101,10 @@ pub fn evaluate(
     // The teacher's flow: the engine's own WGSL estimator inside the graph (what a vehicle
     // runs), or the world's exact flow from the files (an upper bound).
     let host_flow = w.variant.has_flow() && flow_input == FlowInput::Exact;
-    let source = if w.variant.has_flow() && !host_flow {
-        FlowSource::Estimator(FlowEstimator::default())
-    } else {
+    let source = if host_flow {
         FlowSource::Host
+    } else {
+        FlowSource::deployed(w.variant)
     };
     let mut net = Net::build_full(
         gpu,

@@ -41,6 +41,18 @@ pub enum FlowSource {
     Estimator(crate::ops::flow::FlowEstimator),
 }
 
+impl FlowSource {
+    /// What the deployed engine gives `variant`: the teacher its WGSL estimator's flow; the
+    /// other variants take no flow (`Host` is then never read).
+    pub fn deployed(variant: Variant) -> FlowSource {
+        if variant.has_flow() {
+            FlowSource::Estimator(crate::ops::flow::FlowEstimator::default())
+        } else {
+            FlowSource::Host
+        }
+    }
+}
+
 /// One frame of camera input: six RGB8 images of `width x height` (camera order of the rig).
 pub struct FrameInput<'a> {
     pub images: [&'a [u8]; CAMERAS],
