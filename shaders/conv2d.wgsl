@@ -5,103 +5,28 @@
 //
 // `conv2d` (dense, any groups): each invocation computes TP (4/8/16) consecutive output pixels of
 // one row x 4*TC4 (4/8/16) output channels of one group: the register tile that llvmpipe needs
-// (shared/notes/lavapipe-kernels.md). Weights are repacked [g][ky][kx][ci][cout_g4] (vec4,
+// (docs/design.md). Weights are repacked [g][ky][kx][ci][cout_g4] (vec4,
 // zero-padded to a multiple of TC4), bias [g][cout_g4].
 // `conv2d_dw` (depthwise, groups = C): TP pixels x 4 channels; weights [ky][kx][C4] (vec4). With
 // TP = 8, no dilation and 3x3 / 5x5 kernels it slides a row window (`conv2d_dw_slide`).
-
-struct ConvParams {
-    n: u32,
-    ih: u32,
-    iw: u32,
-    in_cs: u32,
-    in_co: u32,
-    oh: u32,
-    ow: u32,
-    out_cs: u32,
-    out_co: u32,
-    res_cs: u32,
-    res_co: u32,
-    cin_g: u32,
-    cout_g: u32,
-    cout_g4: u32,
-    groups: u32,
-    pad_y: u32,
-    pad_x: u32,
-    tiles_w: u32,
-    cblocks: u32,
-    pad0: u32,
-}
+// Params, bindings, accumulate and epilogue: conv_common.wgsl.
 
 override TP: u32 = 16u;
-override TC4: u32 = 4u;
 override KH: u32 = 3u;
 override KW: u32 = 3u;
 override STRIDE: u32 = 1u;
 override DIL: u32 = 1u;
-override ACT: u32 = 0u;
-override RES: u32 = 0u;
-override WG: u32 = 8u;
 
 const INVALID: u32 = 0xffffffffu;
 
-@group(0) @binding(0) var<uniform> p: ConvParams;
-@group(0) @binding(1) var<storage, read_write> x: array<f32>;
-@group(0) @binding(2) var<storage, read_write> wt: array<vec4<f32>>;
-@group(0) @binding(3) var<storage, read_write> bias: array<vec4<f32>>;
-@group(0) @binding(4) var<storage, read_write> y: array<f32>;
-@group(0) @binding(5) var<storage, read_write> res: array<f32>;
-
-// The register tile is written out as named variables (a0..a15, one mat4x4 = 16 output
-// channels per pixel) rather than an array: llvmpipe keeps loop-indexed private arrays in
-// memory, named values stay in registers. TP (4, 8, 16) and TC4 (1, 2, 4) are override
-// constants; the `if` guards on them fold away when the pipeline is specialised.
-
-fn acc16(a: mat4x4<f32>, xv: f32, w: mat4x4<f32>) -> mat4x4<f32> {
-    var r = a;
-    let v = vec4<f32>(xv);
-    r[0] = fma(v, w[0], a[0]);
-    if (TC4 > 1u) { r[1] = fma(v, w[1], a[1]); }
-    if (TC4 > 2u) {
-        r[2] = fma(v, w[2], a[2]);
-        r[3] = fma(v, w[3], a[3]);
-    }
-    return r;
-}
-
 fn ldx(b: u32, ci: u32) -> f32 {
     // Taps outside the image read 0 (b == INVALID), never a neighbour's value.
-    return select(0.0, x[b + ci], b != INVALID);
+    return select(0.0, xs(b + ci), b != INVALID);
 }
 
-fn load_w(i: u32) -> mat4x4<f32> {
-    var w = mat4x4<f32>();
-    w[0] = wt[i];
-    if (TC4 > 1u) { w[1] = wt[i + 1u]; }
-    if (TC4 > 2u) {
-        w[2] = wt[i + 2u];
-        w[3] = wt[i + 3u];
-    }
-    return w;
-}
-
-fn store4(pix: u32, c0: u32, c_end: u32, v_in: vec4<f32>) {
-    let cvalid = min(4u, c_end - c0);
-    var v = activate4(v_in, ACT);
-    let rb = pix * p.res_cs + p.res_co + c0;
-    let ob = pix * p.out_cs + p.out_co + c0;
-    // Full vec4 (the common case, uniform across lanes): straight-line loads and stores.
-    if (cvalid == 4u) {
-        if (RES != 0u) { v += vec4<f32>(res[rb], res[rb + 1u], res[rb + 2u], res[rb + 3u]); }
-        y[ob] = v.x; y[ob + 1u] = v.y; y[ob + 2u] = v.z; y[ob + 3u] = v.w;
-        return;
-    }
-    for (var k = 0u; k < 4u; k++) {
-        if (k < cvalid) {
-            if (RES != 0u) { v[k] += res[rb + k]; }
-            y[ob + k] = v[k];
-        }
-    }
+fn ldv(b: u32, ci4: u32) -> vec4<f32> {
+    // XV4 only: b is a multiple of 4.
+    return select(vec4<f32>(0.0), x[(b >> 2u) + ci4], b != INVALID);
 }
 
 fn store_px(pix: u32, cbase: u32, c_end: u32, bofs: u32, a: mat4x4<f32>) {
@@ -123,11 +48,12 @@ fn ldx4(b: u32, nc: u32) -> vec4<f32> {
     // Branch-free (divergent branches run both sides on llvmpipe): taps outside the image or
     // channels past the last read 0.
     let ok = b != INVALID;
+    if (XV4 != 0u) { return select(vec4<f32>(0.0), x[b >> 2u], ok); }
     return vec4<f32>(
-        select(0.0, x[b], ok),
-        select(0.0, x[b + 1u], ok && nc > 1u),
-        select(0.0, x[b + 2u], ok && nc > 2u),
-        select(0.0, x[b + 3u], ok && nc > 3u));
+        select(0.0, xs(b), ok),
+        select(0.0, xs(b + 1u), ok && nc > 1u),
+        select(0.0, xs(b + 2u), ok && nc > 2u),
+        select(0.0, xs(b + 3u), ok && nc > 3u));
 }
 
 
@@ -175,6 +101,58 @@ fn conv2d(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(workgroup_id) 
                 b15 = tap(rowbase, ox0 + 15u, kx, cin_off);
             }
             let wb = ((g * KH + ky) * KW + kx) * p.cin_g * p.cout_g4 + cb * TC4;
+            if (XV4 != 0u) {
+                for (var ci4 = 0u; ci4 < p.cin_g / 4u; ci4++) {
+                    let v0 = ldv(b0, ci4); let v1 = ldv(b1, ci4); let v2 = ldv(b2, ci4); let v3 = ldv(b3, ci4);
+                    var v4 = vec4<f32>(); var v5 = vec4<f32>(); var v6 = vec4<f32>(); var v7 = vec4<f32>();
+                    var v8 = vec4<f32>(); var v9 = vec4<f32>(); var v10 = vec4<f32>(); var v11 = vec4<f32>();
+                    var v12 = vec4<f32>(); var v13 = vec4<f32>(); var v14 = vec4<f32>(); var v15 = vec4<f32>();
+                    if (TP > 4u) { v4 = ldv(b4, ci4); v5 = ldv(b5, ci4); v6 = ldv(b6, ci4); v7 = ldv(b7, ci4); }
+                    if (TP > 8u) {
+                        v8 = ldv(b8, ci4); v9 = ldv(b9, ci4); v10 = ldv(b10, ci4); v11 = ldv(b11, ci4);
+                        v12 = ldv(b12, ci4); v13 = ldv(b13, ci4); v14 = ldv(b14, ci4); v15 = ldv(b15, ci4);
+                    }
+                    // The four input channels in order (x, y, z, w): the same summation order as
+                    // the scalar loop, so both paths give identical bits.
+                    {
+                        let w = load_w(wb + (4u * ci4 + 0u) * p.cout_g4);
+                        a0 = acc16(a0, v0.x, w); a1 = acc16(a1, v1.x, w); a2 = acc16(a2, v2.x, w); a3 = acc16(a3, v3.x, w);
+                        if (TP > 4u) { a4 = acc16(a4, v4.x, w); a5 = acc16(a5, v5.x, w); a6 = acc16(a6, v6.x, w); a7 = acc16(a7, v7.x, w); }
+                        if (TP > 8u) {
+                            a8 = acc16(a8, v8.x, w); a9 = acc16(a9, v9.x, w); a10 = acc16(a10, v10.x, w); a11 = acc16(a11, v11.x, w);
+                            a12 = acc16(a12, v12.x, w); a13 = acc16(a13, v13.x, w); a14 = acc16(a14, v14.x, w); a15 = acc16(a15, v15.x, w);
+                        }
+                    }
+                    {
+                        let w = load_w(wb + (4u * ci4 + 1u) * p.cout_g4);
+                        a0 = acc16(a0, v0.y, w); a1 = acc16(a1, v1.y, w); a2 = acc16(a2, v2.y, w); a3 = acc16(a3, v3.y, w);
+                        if (TP > 4u) { a4 = acc16(a4, v4.y, w); a5 = acc16(a5, v5.y, w); a6 = acc16(a6, v6.y, w); a7 = acc16(a7, v7.y, w); }
+                        if (TP > 8u) {
+                            a8 = acc16(a8, v8.y, w); a9 = acc16(a9, v9.y, w); a10 = acc16(a10, v10.y, w); a11 = acc16(a11, v11.y, w);
+                            a12 = acc16(a12, v12.y, w); a13 = acc16(a13, v13.y, w); a14 = acc16(a14, v14.y, w); a15 = acc16(a15, v15.y, w);
+                        }
+                    }
+                    {
+                        let w = load_w(wb + (4u * ci4 + 2u) * p.cout_g4);
+                        a0 = acc16(a0, v0.z, w); a1 = acc16(a1, v1.z, w); a2 = acc16(a2, v2.z, w); a3 = acc16(a3, v3.z, w);
+                        if (TP > 4u) { a4 = acc16(a4, v4.z, w); a5 = acc16(a5, v5.z, w); a6 = acc16(a6, v6.z, w); a7 = acc16(a7, v7.z, w); }
+                        if (TP > 8u) {
+                            a8 = acc16(a8, v8.z, w); a9 = acc16(a9, v9.z, w); a10 = acc16(a10, v10.z, w); a11 = acc16(a11, v11.z, w);
+                            a12 = acc16(a12, v12.z, w); a13 = acc16(a13, v13.z, w); a14 = acc16(a14, v14.z, w); a15 = acc16(a15, v15.z, w);
+                        }
+                    }
+                    {
+                        let w = load_w(wb + (4u * ci4 + 3u) * p.cout_g4);
+                        a0 = acc16(a0, v0.w, w); a1 = acc16(a1, v1.w, w); a2 = acc16(a2, v2.w, w); a3 = acc16(a3, v3.w, w);
+                        if (TP > 4u) { a4 = acc16(a4, v4.w, w); a5 = acc16(a5, v5.w, w); a6 = acc16(a6, v6.w, w); a7 = acc16(a7, v7.w, w); }
+                        if (TP > 8u) {
+                            a8 = acc16(a8, v8.w, w); a9 = acc16(a9, v9.w, w); a10 = acc16(a10, v10.w, w); a11 = acc16(a11, v11.w, w);
+                            a12 = acc16(a12, v12.w, w); a13 = acc16(a13, v13.w, w); a14 = acc16(a14, v14.w, w); a15 = acc16(a15, v15.w, w);
+                        }
+                    }
+                }
+                continue;
+            }
             for (var ci = 0u; ci < p.cin_g; ci++) {
                 let w = load_w(wb + ci * p.cout_g4);
                 a0 = acc16(a0, ldx(b0, ci), w);

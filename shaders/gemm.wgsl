@@ -4,85 +4,12 @@
 //   the fast variant on llvmpipe, which serialises invocations of a workgroup.
 // `gemm_wg`: 64x64 workgroup tile with K steps of 16 staged in workgroup memory, 16x16
 //   invocations of 4x4 outputs each: the classic variant for discrete GPUs.
-
-struct ConvParams {
-    n: u32,
-    ih: u32,
-    iw: u32,
-    in_cs: u32,
-    in_co: u32,
-    oh: u32,
-    ow: u32,
-    out_cs: u32,
-    out_co: u32,
-    res_cs: u32,
-    res_co: u32,
-    cin_g: u32,
-    cout_g: u32,
-    cout_g4: u32,
-    groups: u32,
-    pad_y: u32,
-    pad_x: u32,
-    tiles_w: u32,
-    cblocks: u32,
-    pad0: u32,
-}
+// Params, bindings, accumulate and epilogue: conv_common.wgsl.
 
 override TM: u32 = 16u;
-override TC4: u32 = 4u;
-override ACT: u32 = 0u;
-override RES: u32 = 0u;
-override WG: u32 = 8u;
 
-@group(0) @binding(0) var<uniform> p: ConvParams;
-@group(0) @binding(1) var<storage, read_write> x: array<f32>;
-@group(0) @binding(2) var<storage, read_write> wt: array<vec4<f32>>;
-@group(0) @binding(3) var<storage, read_write> bias: array<vec4<f32>>;
-@group(0) @binding(4) var<storage, read_write> y: array<f32>;
-@group(0) @binding(5) var<storage, read_write> res: array<f32>;
-
-fn store_row(row: u32, c0: u32, v_in: vec4<f32>) {
-    let cvalid = min(4u, p.cout_g - c0);
-    var v = activate4(v_in + bias[c0 / 4u], ACT);
-    let rb = row * p.res_cs + p.res_co + c0;
-    let ob = row * p.out_cs + p.out_co + c0;
-    // Full vec4 (the common case, uniform across lanes): straight-line loads and stores.
-    if (cvalid == 4u) {
-        if (RES != 0u) { v += vec4<f32>(res[rb], res[rb + 1u], res[rb + 2u], res[rb + 3u]); }
-        y[ob] = v.x; y[ob + 1u] = v.y; y[ob + 2u] = v.z; y[ob + 3u] = v.w;
-        return;
-    }
-    for (var k = 0u; k < 4u; k++) {
-        if (k < cvalid) {
-            if (RES != 0u) { v[k] += res[rb + k]; }
-            y[ob + k] = v[k];
-        }
-    }
-}
-
-// Named accumulators (r0..r15 rows, one mat4x4 = 16 columns each) instead of an array: see
-// conv2d.wgsl for why. TM (4/8/16) and TC4 (1/2/4) guards fold away at specialisation.
-fn acc16(a: mat4x4<f32>, xv: f32, w: mat4x4<f32>) -> mat4x4<f32> {
-    var r = a;
-    let v = vec4<f32>(xv);
-    r[0] = fma(v, w[0], a[0]);
-    if (TC4 > 1u) { r[1] = fma(v, w[1], a[1]); }
-    if (TC4 > 2u) {
-        r[2] = fma(v, w[2], a[2]);
-        r[3] = fma(v, w[3], a[3]);
-    }
-    return r;
-}
-
-fn load_w(i: u32) -> mat4x4<f32> {
-    var w = mat4x4<f32>();
-    w[0] = wt[i];
-    if (TC4 > 1u) { w[1] = wt[i + 1u]; }
-    if (TC4 > 2u) {
-        w[2] = wt[i + 2u];
-        w[3] = wt[i + 3u];
-    }
-    return w;
+fn store_row(row: u32, c0: u32, v: vec4<f32>) {
+    store4(row, c0, p.cout_g, v + bias[c0 / 4u]);
 }
 
 fn store_rows(row: u32, cb: u32, a: mat4x4<f32>) {
@@ -122,28 +49,82 @@ fn gemm_reg(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(workgroup_id
     let b13 = min(r0 + 13u, last) * p.in_cs + p.in_co;
     let b14 = min(r0 + 14u, last) * p.in_cs + p.in_co;
     let b15 = min(r0 + 15u, last) * p.in_cs + p.in_co;
+    if (XV4 != 0u) {
+        for (var k4 = 0u; k4 < p.cin_g / 4u; k4++) {
+            let v0 = x[(b0 >> 2u) + k4];
+            let v1 = x[(b1 >> 2u) + k4];
+            let v2 = x[(b2 >> 2u) + k4];
+            let v3 = x[(b3 >> 2u) + k4];
+            var v4 = vec4<f32>(); var v5 = vec4<f32>(); var v6 = vec4<f32>(); var v7 = vec4<f32>();
+            var v8 = vec4<f32>(); var v9 = vec4<f32>(); var v10 = vec4<f32>(); var v11 = vec4<f32>();
+            var v12 = vec4<f32>(); var v13 = vec4<f32>(); var v14 = vec4<f32>(); var v15 = vec4<f32>();
+            if (TM > 4u) { v4 = x[(b4 >> 2u) + k4]; v5 = x[(b5 >> 2u) + k4]; v6 = x[(b6 >> 2u) + k4]; v7 = x[(b7 >> 2u) + k4]; }
+            if (TM > 8u) {
+                v8 = x[(b8 >> 2u) + k4]; v9 = x[(b9 >> 2u) + k4]; v10 = x[(b10 >> 2u) + k4]; v11 = x[(b11 >> 2u) + k4];
+                v12 = x[(b12 >> 2u) + k4]; v13 = x[(b13 >> 2u) + k4]; v14 = x[(b14 >> 2u) + k4]; v15 = x[(b15 >> 2u) + k4];
+            }
+            // K in order (x, y, z, w): the scalar loop's summation order, identical bits.
+            {
+                let w = load_w((4u * k4 + 0u) * p.cout_g4 + cb * TC4);
+                a0 = acc16(a0, v0.x, w); a1 = acc16(a1, v1.x, w); a2 = acc16(a2, v2.x, w); a3 = acc16(a3, v3.x, w);
+                if (TM > 4u) { a4 = acc16(a4, v4.x, w); a5 = acc16(a5, v5.x, w); a6 = acc16(a6, v6.x, w); a7 = acc16(a7, v7.x, w); }
+                if (TM > 8u) {
+                    a8 = acc16(a8, v8.x, w); a9 = acc16(a9, v9.x, w); a10 = acc16(a10, v10.x, w); a11 = acc16(a11, v11.x, w);
+                    a12 = acc16(a12, v12.x, w); a13 = acc16(a13, v13.x, w); a14 = acc16(a14, v14.x, w); a15 = acc16(a15, v15.x, w);
+                }
+            }
+            {
+                let w = load_w((4u * k4 + 1u) * p.cout_g4 + cb * TC4);
+                a0 = acc16(a0, v0.y, w); a1 = acc16(a1, v1.y, w); a2 = acc16(a2, v2.y, w); a3 = acc16(a3, v3.y, w);
+                if (TM > 4u) { a4 = acc16(a4, v4.y, w); a5 = acc16(a5, v5.y, w); a6 = acc16(a6, v6.y, w); a7 = acc16(a7, v7.y, w); }
+                if (TM > 8u) {
+                    a8 = acc16(a8, v8.y, w); a9 = acc16(a9, v9.y, w); a10 = acc16(a10, v10.y, w); a11 = acc16(a11, v11.y, w);
+                    a12 = acc16(a12, v12.y, w); a13 = acc16(a13, v13.y, w); a14 = acc16(a14, v14.y, w); a15 = acc16(a15, v15.y, w);
+                }
+            }
+            {
+                let w = load_w((4u * k4 + 2u) * p.cout_g4 + cb * TC4);
+                a0 = acc16(a0, v0.z, w); a1 = acc16(a1, v1.z, w); a2 = acc16(a2, v2.z, w); a3 = acc16(a3, v3.z, w);
+                if (TM > 4u) { a4 = acc16(a4, v4.z, w); a5 = acc16(a5, v5.z, w); a6 = acc16(a6, v6.z, w); a7 = acc16(a7, v7.z, w); }
+                if (TM > 8u) {
+                    a8 = acc16(a8, v8.z, w); a9 = acc16(a9, v9.z, w); a10 = acc16(a10, v10.z, w); a11 = acc16(a11, v11.z, w);
+                    a12 = acc16(a12, v12.z, w); a13 = acc16(a13, v13.z, w); a14 = acc16(a14, v14.z, w); a15 = acc16(a15, v15.z, w);
+                }
+            }
+            {
+                let w = load_w((4u * k4 + 3u) * p.cout_g4 + cb * TC4);
+                a0 = acc16(a0, v0.w, w); a1 = acc16(a1, v1.w, w); a2 = acc16(a2, v2.w, w); a3 = acc16(a3, v3.w, w);
+                if (TM > 4u) { a4 = acc16(a4, v4.w, w); a5 = acc16(a5, v5.w, w); a6 = acc16(a6, v6.w, w); a7 = acc16(a7, v7.w, w); }
+                if (TM > 8u) {
+                    a8 = acc16(a8, v8.w, w); a9 = acc16(a9, v9.w, w); a10 = acc16(a10, v10.w, w); a11 = acc16(a11, v11.w, w);
+                    a12 = acc16(a12, v12.w, w); a13 = acc16(a13, v13.w, w); a14 = acc16(a14, v14.w, w); a15 = acc16(a15, v15.w, w);
+                }
+            }
+        }
+    } else {
     for (var k = 0u; k < p.cin_g; k++) {
         let w = load_w(k * p.cout_g4 + cb * TC4);
-        a0 = acc16(a0, x[b0 + k], w);
-        a1 = acc16(a1, x[b1 + k], w);
-        a2 = acc16(a2, x[b2 + k], w);
-        a3 = acc16(a3, x[b3 + k], w);
+        a0 = acc16(a0, xs(b0 + k), w);
+        a1 = acc16(a1, xs(b1 + k), w);
+        a2 = acc16(a2, xs(b2 + k), w);
+        a3 = acc16(a3, xs(b3 + k), w);
         if (TM > 4u) {
-            a4 = acc16(a4, x[b4 + k], w);
-            a5 = acc16(a5, x[b5 + k], w);
-            a6 = acc16(a6, x[b6 + k], w);
-            a7 = acc16(a7, x[b7 + k], w);
+            a4 = acc16(a4, xs(b4 + k), w);
+            a5 = acc16(a5, xs(b5 + k), w);
+            a6 = acc16(a6, xs(b6 + k), w);
+            a7 = acc16(a7, xs(b7 + k), w);
         }
         if (TM > 8u) {
-            a8 = acc16(a8, x[b8 + k], w);
-            a9 = acc16(a9, x[b9 + k], w);
-            a10 = acc16(a10, x[b10 + k], w);
-            a11 = acc16(a11, x[b11 + k], w);
-            a12 = acc16(a12, x[b12 + k], w);
-            a13 = acc16(a13, x[b13 + k], w);
-            a14 = acc16(a14, x[b14 + k], w);
-            a15 = acc16(a15, x[b15 + k], w);
+            a8 = acc16(a8, xs(b8 + k), w);
+            a9 = acc16(a9, xs(b9 + k), w);
+            a10 = acc16(a10, xs(b10 + k), w);
+            a11 = acc16(a11, xs(b11 + k), w);
+            a12 = acc16(a12, xs(b12 + k), w);
+            a13 = acc16(a13, xs(b13 + k), w);
+            a14 = acc16(a14, xs(b14 + k), w);
+            a15 = acc16(a15, xs(b15 + k), w);
         }
+    }
     }
     let nvalid = min(TM, m_total - r0);
     if (0u < nvalid) { store_rows(r0 + 0u, cb, a0); }
@@ -185,7 +166,7 @@ fn gemm_wg(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) 
             let row = row0 + r;
             let k = k0 + kk;
             var v = 0.0;
-            if (row < m_total && k < p.cin_g) { v = x[row * p.in_cs + p.in_co + k]; }
+            if (row < m_total && k < p.cin_g) { v = xs(row * p.in_cs + p.in_co + k); }
             tile_a[kk * 64u + r] = v;
         }
         {

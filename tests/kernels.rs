@@ -64,6 +64,12 @@ enum ConvPath {
 }
 
 fn run_conv_case(seed: u64, path_pick: usize) {
+    run_conv_case_aligned(seed, path_pick, false)
+}
+
+/// `aligned`: channel counts and view stride/offset multiples of 4, so the dense and depthwise
+/// kernels take their vec4 input and output paths (`XV4`, `YV4`, asserted below).
+fn run_conv_case_aligned(seed: u64, path_pick: usize, aligned: bool) {
     let mut rng = Rng::new(seed);
     let gpu = gpu();
     // path_pick 2: the depthwise sliding-window path (3x3 / 5x5, no dilation, 8-pixel tile).
@@ -88,6 +94,17 @@ fn run_conv_case(seed: u64, path_pick: usize) {
         }
     };
     let groups = if cin == 1 && groups > 1 { 1 } else { groups };
+    let (cin, cout, groups) = if aligned {
+        // Groups of 4k channels each (depthwise: 4k channels).
+        let a = |c: usize| c.div_ceil(4) * 4;
+        match groups {
+            1 => (a(cin), a(cout), 1),
+            g if g == cin => (a(cin), a(cin), a(cin)),
+            g => (g * a(cin / g), g * a(cout / g), g),
+        }
+    } else {
+        (cin, cout, groups)
+    };
     let pad = rng.int(0, dil * (k - 1) / 2 + 1);
     let conv = Conv2d::new(cin, cout, k)
         .stride(stride)
@@ -102,6 +119,13 @@ fn run_conv_case(seed: u64, path_pick: usize) {
     let (oh, ow) = conv.out_hw(h, w).unwrap();
     let residual = rng.int(0, 1) == 1;
     let (xpre, xpost, ypre, ypost) = (rng.int(0, 3), rng.int(0, 2), rng.int(0, 3), rng.int(0, 2));
+    let (xpre, xpost, ypre, ypost) = if aligned {
+        let mut q = || 4 * rng.int(0, 1);
+        (q(), q(), q(), q())
+    } else {
+        (xpre, xpost, ypre, ypost)
+    };
+    let rpre = if aligned { 4 } else { 1 };
 
     let x = rand_host(&mut rng, n, h, w, cin);
     let wts = rng.vec(conv.weight_shape().iter().product(), -0.5, 0.5);
@@ -113,7 +137,7 @@ fn run_conv_case(seed: u64, path_pick: usize) {
     let (yt, yv) = input_view(&mut g, "y", [n, oh, ow, cout], ypre, ypost);
     let rt = res
         .as_ref()
-        .map(|_| input_view(&mut g, "res", [n, oh, ow, cout], 1, 0));
+        .map(|_| input_view(&mut g, "res", [n, oh, ow, cout], rpre, 0));
     g.output(yt);
     let path = match path_pick {
         0 => ConvPath::Auto,
@@ -158,13 +182,23 @@ fn run_conv_case(seed: u64, path_pick: usize) {
             gemm::add(&conv, &mut g, "conv", xv, &wts, &bias, yv, rv, v).unwrap();
         }
     }
+    if aligned && g.nodes()[0].kernel != ivmp::gpu::Kernel::GemmWg {
+        for c in ["XV4", "YV4"] {
+            let v = g.nodes()[0].constants.iter().find(|(k, _)| *k == c);
+            assert_eq!(
+                v.map(|c| c.1),
+                Some(1.0),
+                "seed {seed}: aligned case not on the vec4 path ({c})"
+            );
+        }
+    }
     let mut graph = g.build(gpu, BuildOptions::default()).unwrap();
     graph.write(xt, &embed(&x, xpre, xpost, 9.0)).unwrap();
     graph
         .write(yt, &vec![SENTINEL; n * oh * ow * (ypre + cout + ypost)])
         .unwrap();
     if let (Some((rt, _)), Some(r)) = (rt, &res) {
-        graph.write(rt, &embed(r, 1, 0, 5.0)).unwrap();
+        graph.write(rt, &embed(r, rpre, 0, 5.0)).unwrap();
     }
     graph.run().unwrap();
     let got = graph.read(yt).unwrap();
@@ -205,11 +239,28 @@ fn depthwise_sliding_window_matches_cpu_reference() {
 }
 
 #[test]
+fn conv2d_vec4_input_path_matches_cpu_reference() {
+    // Dense auto / tile variants / GEMM variants / depthwise sliding window, all on aligned views.
+    for seed in 400..406 {
+        run_conv_case_aligned(seed, 0, true);
+        run_conv_case_aligned(seed + 100, 1, true);
+        run_conv_case_aligned(seed + 200, 2, true);
+        run_conv_case_aligned(seed + 300, 3, true);
+    }
+}
+
+#[test]
 fn gemm_variants_match_cpu_reference() {
     let gpu = gpu();
     for seed in 200..216 {
         let mut rng = Rng::new(seed);
+        // Every other seed K is a multiple of 4 (the vec4 input path); the rest any K.
         let (cin, cout) = (rng.int(1, 70), rng.int(1, 70));
+        let cin = if seed % 2 == 0 {
+            cin.div_ceil(4) * 4
+        } else {
+            cin
+        };
         let (n, h, w) = (rng.int(1, 2), rng.int(1, 17), rng.int(1, 23));
         let conv = Conv2d::new(cin, cout, 1).act(random_act(&mut rng));
         let x = rand_host(&mut rng, n, h, w, cin);
@@ -289,31 +340,40 @@ fn squeeze_excitation_matches_cpu_reference() {
 #[test]
 fn resample_matches_cpu_reference() {
     let gpu = gpu();
-    for seed in 400..416 {
+    for seed in 400..420 {
         let mut rng = Rng::new(seed);
         let mode = if seed % 2 == 0 {
             Resample::Up2x
         } else {
             Resample::Down2x
         };
+        // Seeds 412..: channels, strides and offsets multiples of 4 (the vec4 path, asserted).
+        let aligned = seed >= 412;
         let (n, h, w, c) = (rng.int(1, 3), rng.int(2, 17), rng.int(2, 21), rng.int(1, 9));
+        let c = if aligned { c.div_ceil(4) * 4 } else { c };
+        let ((xpre, xpost), (ypre, ypost)) = if aligned {
+            ((4, 0), (0, 4))
+        } else {
+            ((1, 2), (2, 1))
+        };
         let (oh, ow) = mode.out_hw(h, w);
         let x = rand_host(&mut rng, n, h, w, c);
         let mut g = GraphBuilder::for_gpu(gpu);
-        let (xt, xv) = input_view(&mut g, "x", [n, h, w, c], 1, 2);
-        let (yt, yv) = input_view(&mut g, "y", [n, oh, ow, c], 2, 1);
+        let (xt, xv) = input_view(&mut g, "x", [n, h, w, c], xpre, xpost);
+        let (yt, yv) = input_view(&mut g, "y", [n, oh, ow, c], ypre, ypost);
         g.output(yt);
         mode.add(&mut g, "rs", xv, yv).unwrap();
+        let v4 = g.nodes()[0].constants.iter().find(|(k, _)| *k == "V4");
+        assert_eq!(v4.map(|c| c.1 == 1.0), Some(aligned), "seed {seed}: V4");
         let mut graph = g.build(gpu, BuildOptions::default()).unwrap();
-        graph.write(xt, &embed(&x, 1, 2, 4.0)).unwrap();
-        graph
-            .write(yt, &vec![SENTINEL; n * oh * ow * (c + 3)])
-            .unwrap();
+        graph.write(xt, &embed(&x, xpre, xpost, 4.0)).unwrap();
+        let ct = ypre + c + ypost;
+        graph.write(yt, &vec![SENTINEL; n * oh * ow * ct]).unwrap();
         graph.run().unwrap();
         let got = graph.read(yt).unwrap();
-        check_untouched(got, c + 3, 2, c);
+        check_untouched(got, ct, ypre, c);
         let view: Vec<f32> = (0..n * oh * ow)
-            .flat_map(|p| got[p * (c + 3) + 2..p * (c + 3) + 2 + c].to_vec())
+            .flat_map(|p| got[p * ct + ypre..p * ct + ypre + c].to_vec())
             .collect();
         assert_close(
             &format!("{mode:?} seed {seed}"),

@@ -701,7 +701,9 @@ impl Graph {
                     resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
                         buffer: buffer_of(p),
                         offset: p.offset,
-                        size: NonZeroU64::new(p.size),
+                        // Whole vec4s: kernels that bind `array<vec4<f32>>` see every element,
+                        // the last partial vec4 included (placements leave that room).
+                        size: NonZeroU64::new(align_up(p.size, 16)),
                     }),
                 });
             }

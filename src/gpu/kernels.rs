@@ -1,10 +1,21 @@
 //! The kernel registry: every WGSL entry point, the family file it lives in (embedded with
-//! `include_str!`, prefixed by `common.wgsl`) and how many storage bindings it takes.
+//! `include_str!`, prefixed by `common.wgsl`, and the conv and GEMM families by
+//! `conv_common.wgsl` too) and how many storage bindings it takes.
 
 macro_rules! family_source {
     ($file:literal) => {
         concat!(
             include_str!("../../shaders/common.wgsl"),
+            "\n",
+            include_str!(concat!("../../shaders/", $file))
+        )
+    };
+    // A family with a shared part of its own (conv2d and gemm: conv_common.wgsl).
+    ($shared:literal, $file:literal) => {
+        concat!(
+            include_str!("../../shaders/common.wgsl"),
+            "\n",
+            include_str!(concat!("../../shaders/", $shared)),
             "\n",
             include_str!(concat!("../../shaders/", $file))
         )
@@ -75,8 +86,8 @@ impl Family {
     pub fn source(self) -> &'static str {
         match self {
             Family::Roofline => family_source!("roofline.wgsl"),
-            Family::Conv2d => family_source!("conv2d.wgsl"),
-            Family::Gemm => family_source!("gemm.wgsl"),
+            Family::Conv2d => family_source!("conv_common.wgsl", "conv2d.wgsl"),
+            Family::Gemm => family_source!("conv_common.wgsl", "gemm.wgsl"),
             Family::Se => family_source!("se.wgsl"),
             Family::Resample => family_source!("resample.wgsl"),
             Family::Softmax => family_source!("softmax.wgsl"),

@@ -348,6 +348,17 @@ impl Conv2d {
             ("ACT", self.act.code()),
             ("RES", if res.is_some() { 1.0 } else { 0.0 }),
             ("WG", tile.wg as f64),
+            (
+                "XV4",
+                // Dense: taps start at whole vec4s when the per-group channels do too; depthwise:
+                // every 4-channel block of the view is a whole vec4.
+                crate::ops::gemm::xv4(x, if dw { self.cout } else { self.cin_g() }),
+            ),
+            (
+                "YV4",
+                // Depthwise stores per 4-channel block of all `cout` channels.
+                crate::ops::gemm::yv4(y, res, if dw { self.cout } else { self.cout_g() }),
+            ),
         ]);
         g.node(node)
     }

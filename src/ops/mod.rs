@@ -83,6 +83,13 @@ impl View {
         })
     }
 
+    /// Whether every pixel's first channel of this view starts a whole vec4 of its tensor
+    /// (stride and offset multiples of 4): the kernels that bind it as `array<vec4<f32>>` may
+    /// then read four channels per load.
+    pub fn vec4_aligned(&self) -> bool {
+        self.c_total.is_multiple_of(4) && self.c_off.is_multiple_of(4)
+    }
+
     /// Channels `[off, off + c)` of this view.
     pub fn slice(self, off: usize, c: usize) -> Result<View> {
         if off + c > self.c {

@@ -66,13 +66,17 @@ impl Resample {
             Resample::Up2x => Kernel::Upsample2x,
             Resample::Down2x => Kernel::Downsample2x,
         };
-        g.node(NodeDesc::new(
-            name,
-            k,
-            &p,
-            vec![x.t, y.t],
-            [groups(ow, 8), groups(oh, 8), x.n as u32],
-        ))
+        let v4 = x.vec4_aligned() && y.vec4_aligned() && x.c.is_multiple_of(4);
+        g.node(
+            NodeDesc::new(
+                name,
+                k,
+                &p,
+                vec![x.t, y.t],
+                [groups(ow, 8), groups(oh, 8), x.n as u32],
+            )
+            .with_constants(&[("V4", if v4 { 1.0 } else { 0.0 })]),
+        )
     }
 
     /// CPU reference.
