@@ -29,12 +29,12 @@ fn ldv(b: u32, ci4: u32) -> vec4<f32> {
     return select(vec4<f32>(0.0), x[(b >> 2u) + ci4], b != INVALID);
 }
 
-fn store_px(pix: u32, cbase: u32, c_end: u32, bofs: u32, a: mat4x4<f32>) {
+fn store_px(pix: u32, cbase: u32, c_end: u32, bm: mat4x4<f32>, a: mat4x4<f32>) {
     // Constant column indices (TC4 guards fold away): no dynamic indexing of the tile.
-    store4(pix, cbase, c_end, a[0] + bias[bofs]);
-    if (TC4 > 1u && cbase + 4u < c_end) { store4(pix, cbase + 4u, c_end, a[1] + bias[bofs + 1u]); }
-    if (TC4 > 2u && cbase + 8u < c_end) { store4(pix, cbase + 8u, c_end, a[2] + bias[bofs + 2u]); }
-    if (TC4 > 2u && cbase + 12u < c_end) { store4(pix, cbase + 12u, c_end, a[3] + bias[bofs + 3u]); }
+    store4(pix, cbase, c_end, a[0] + bm[0]);
+    if (TC4 > 1u && cbase + 4u < c_end) { store4(pix, cbase + 4u, c_end, a[1] + bm[1]); }
+    if (TC4 > 2u && cbase + 8u < c_end) { store4(pix, cbase + 8u, c_end, a[2] + bm[2]); }
+    if (TC4 > 2u && cbase + 12u < c_end) { store4(pix, cbase + 12u, c_end, a[3] + bm[3]); }
 }
 
 fn tap(rowbase: u32, ox: u32, kx: u32, cin_off: u32) -> u32 {
@@ -180,25 +180,25 @@ fn conv2d(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(workgroup_id) 
     }
     let cbase = g * p.cout_g + cb * TC4 * 4u;
     let c_end = g * p.cout_g + p.cout_g;
-    let bofs = g * p.cout_g4 + cb * TC4;
+    let bm = load_bias(g * p.cout_g4 + cb * TC4);
     let pix0 = (img * p.oh + oy) * p.ow + ox0;
     let nvalid = min(TP, p.ow - ox0);
-    if (0u < nvalid) { store_px(pix0 + 0u, cbase, c_end, bofs, a0); }
-    if (1u < nvalid) { store_px(pix0 + 1u, cbase, c_end, bofs, a1); }
-    if (2u < nvalid) { store_px(pix0 + 2u, cbase, c_end, bofs, a2); }
-    if (3u < nvalid) { store_px(pix0 + 3u, cbase, c_end, bofs, a3); }
-    if (4u < nvalid) { store_px(pix0 + 4u, cbase, c_end, bofs, a4); }
-    if (5u < nvalid) { store_px(pix0 + 5u, cbase, c_end, bofs, a5); }
-    if (6u < nvalid) { store_px(pix0 + 6u, cbase, c_end, bofs, a6); }
-    if (7u < nvalid) { store_px(pix0 + 7u, cbase, c_end, bofs, a7); }
-    if (8u < nvalid) { store_px(pix0 + 8u, cbase, c_end, bofs, a8); }
-    if (9u < nvalid) { store_px(pix0 + 9u, cbase, c_end, bofs, a9); }
-    if (10u < nvalid) { store_px(pix0 + 10u, cbase, c_end, bofs, a10); }
-    if (11u < nvalid) { store_px(pix0 + 11u, cbase, c_end, bofs, a11); }
-    if (12u < nvalid) { store_px(pix0 + 12u, cbase, c_end, bofs, a12); }
-    if (13u < nvalid) { store_px(pix0 + 13u, cbase, c_end, bofs, a13); }
-    if (14u < nvalid) { store_px(pix0 + 14u, cbase, c_end, bofs, a14); }
-    if (15u < nvalid) { store_px(pix0 + 15u, cbase, c_end, bofs, a15); }
+    if (0u < nvalid) { store_px(pix0 + 0u, cbase, c_end, bm, a0); }
+    if (1u < nvalid) { store_px(pix0 + 1u, cbase, c_end, bm, a1); }
+    if (2u < nvalid) { store_px(pix0 + 2u, cbase, c_end, bm, a2); }
+    if (3u < nvalid) { store_px(pix0 + 3u, cbase, c_end, bm, a3); }
+    if (4u < nvalid) { store_px(pix0 + 4u, cbase, c_end, bm, a4); }
+    if (5u < nvalid) { store_px(pix0 + 5u, cbase, c_end, bm, a5); }
+    if (6u < nvalid) { store_px(pix0 + 6u, cbase, c_end, bm, a6); }
+    if (7u < nvalid) { store_px(pix0 + 7u, cbase, c_end, bm, a7); }
+    if (8u < nvalid) { store_px(pix0 + 8u, cbase, c_end, bm, a8); }
+    if (9u < nvalid) { store_px(pix0 + 9u, cbase, c_end, bm, a9); }
+    if (10u < nvalid) { store_px(pix0 + 10u, cbase, c_end, bm, a10); }
+    if (11u < nvalid) { store_px(pix0 + 11u, cbase, c_end, bm, a11); }
+    if (12u < nvalid) { store_px(pix0 + 12u, cbase, c_end, bm, a12); }
+    if (13u < nvalid) { store_px(pix0 + 13u, cbase, c_end, bm, a13); }
+    if (14u < nvalid) { store_px(pix0 + 14u, cbase, c_end, bm, a14); }
+    if (15u < nvalid) { store_px(pix0 + 15u, cbase, c_end, bm, a15); }
 }
 
 // Depthwise fast path (DIL = 1, KW = 3 or 5, STRIDE = 1 or 2, TP = 8): a sliding row window.
@@ -379,23 +379,23 @@ fn conv2d_dw(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(workgroup_i
     }
     let cbase = c0;
     let c_end = p.groups;
-    let bofs = wid.z;
+    let bm = load_bias(wid.z);
     let pix0 = (img * p.oh + oy) * p.ow + ox0;
     let nvalid = min(TP, p.ow - ox0);
-    if (0u < nvalid) { store_px(pix0 + 0u, cbase, c_end, bofs, a0); }
-    if (1u < nvalid) { store_px(pix0 + 1u, cbase, c_end, bofs, a1); }
-    if (2u < nvalid) { store_px(pix0 + 2u, cbase, c_end, bofs, a2); }
-    if (3u < nvalid) { store_px(pix0 + 3u, cbase, c_end, bofs, a3); }
-    if (4u < nvalid) { store_px(pix0 + 4u, cbase, c_end, bofs, a4); }
-    if (5u < nvalid) { store_px(pix0 + 5u, cbase, c_end, bofs, a5); }
-    if (6u < nvalid) { store_px(pix0 + 6u, cbase, c_end, bofs, a6); }
-    if (7u < nvalid) { store_px(pix0 + 7u, cbase, c_end, bofs, a7); }
-    if (8u < nvalid) { store_px(pix0 + 8u, cbase, c_end, bofs, a8); }
-    if (9u < nvalid) { store_px(pix0 + 9u, cbase, c_end, bofs, a9); }
-    if (10u < nvalid) { store_px(pix0 + 10u, cbase, c_end, bofs, a10); }
-    if (11u < nvalid) { store_px(pix0 + 11u, cbase, c_end, bofs, a11); }
-    if (12u < nvalid) { store_px(pix0 + 12u, cbase, c_end, bofs, a12); }
-    if (13u < nvalid) { store_px(pix0 + 13u, cbase, c_end, bofs, a13); }
-    if (14u < nvalid) { store_px(pix0 + 14u, cbase, c_end, bofs, a14); }
-    if (15u < nvalid) { store_px(pix0 + 15u, cbase, c_end, bofs, a15); }
+    if (0u < nvalid) { store_px(pix0 + 0u, cbase, c_end, bm, a0); }
+    if (1u < nvalid) { store_px(pix0 + 1u, cbase, c_end, bm, a1); }
+    if (2u < nvalid) { store_px(pix0 + 2u, cbase, c_end, bm, a2); }
+    if (3u < nvalid) { store_px(pix0 + 3u, cbase, c_end, bm, a3); }
+    if (4u < nvalid) { store_px(pix0 + 4u, cbase, c_end, bm, a4); }
+    if (5u < nvalid) { store_px(pix0 + 5u, cbase, c_end, bm, a5); }
+    if (6u < nvalid) { store_px(pix0 + 6u, cbase, c_end, bm, a6); }
+    if (7u < nvalid) { store_px(pix0 + 7u, cbase, c_end, bm, a7); }
+    if (8u < nvalid) { store_px(pix0 + 8u, cbase, c_end, bm, a8); }
+    if (9u < nvalid) { store_px(pix0 + 9u, cbase, c_end, bm, a9); }
+    if (10u < nvalid) { store_px(pix0 + 10u, cbase, c_end, bm, a10); }
+    if (11u < nvalid) { store_px(pix0 + 11u, cbase, c_end, bm, a11); }
+    if (12u < nvalid) { store_px(pix0 + 12u, cbase, c_end, bm, a12); }
+    if (13u < nvalid) { store_px(pix0 + 13u, cbase, c_end, bm, a13); }
+    if (14u < nvalid) { store_px(pix0 + 14u, cbase, c_end, bm, a14); }
+    if (15u < nvalid) { store_px(pix0 + 15u, cbase, c_end, bm, a15); }
 }

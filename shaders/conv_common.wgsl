@@ -85,6 +85,19 @@ fn load_w(i: u32) -> mat4x4<f32> {
     return w;
 }
 
+// The TC4 bias vec4s of one output-channel block, loaded once per invocation (a per-pixel
+// reload costs as many storage accesses as a small-K GEMM's inputs).
+fn load_bias(i: u32) -> mat4x4<f32> {
+    var b = mat4x4<f32>();
+    b[0] = bias[i];
+    if (TC4 > 1u) { b[1] = bias[i + 1u]; }
+    if (TC4 > 2u) {
+        b[2] = bias[i + 2u];
+        b[3] = bias[i + 3u];
+    }
+    return b;
+}
+
 // act(v) [+ res] into channels c0..min(c0 + 4, c_end) of pixel (GEMM: row) `pix`.
 fn store4(pix: u32, c0: u32, c_end: u32, v_in: vec4<f32>) {
     let cvalid = min(4u, c_end - c0);

@@ -12,13 +12,13 @@ fn store_row(row: u32, c0: u32, v: vec4<f32>) {
     store4(row, c0, p.cout_g, v + bias[c0 / 4u]);
 }
 
-fn store_rows(row: u32, cb: u32, a: mat4x4<f32>) {
+fn store_rows(row: u32, cb: u32, bm: mat4x4<f32>, a: mat4x4<f32>) {
     // Constant column indices (TC4 guards fold away): no dynamic indexing of the tile.
     let c0 = cb * TC4 * 4u;
-    store_row(row, c0, a[0]);
-    if (TC4 > 1u && c0 + 4u < p.cout_g) { store_row(row, c0 + 4u, a[1]); }
-    if (TC4 > 2u && c0 + 8u < p.cout_g) { store_row(row, c0 + 8u, a[2]); }
-    if (TC4 > 2u && c0 + 12u < p.cout_g) { store_row(row, c0 + 12u, a[3]); }
+    store4(row, c0, p.cout_g, a[0] + bm[0]);
+    if (TC4 > 1u && c0 + 4u < p.cout_g) { store4(row, c0 + 4u, p.cout_g, a[1] + bm[1]); }
+    if (TC4 > 2u && c0 + 8u < p.cout_g) { store4(row, c0 + 8u, p.cout_g, a[2] + bm[2]); }
+    if (TC4 > 2u && c0 + 12u < p.cout_g) { store4(row, c0 + 12u, p.cout_g, a[3] + bm[3]); }
 }
 
 @compute @workgroup_size(WG)
@@ -127,22 +127,23 @@ fn gemm_reg(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(workgroup_id
     }
     }
     let nvalid = min(TM, m_total - r0);
-    if (0u < nvalid) { store_rows(r0 + 0u, cb, a0); }
-    if (1u < nvalid) { store_rows(r0 + 1u, cb, a1); }
-    if (2u < nvalid) { store_rows(r0 + 2u, cb, a2); }
-    if (3u < nvalid) { store_rows(r0 + 3u, cb, a3); }
-    if (4u < nvalid) { store_rows(r0 + 4u, cb, a4); }
-    if (5u < nvalid) { store_rows(r0 + 5u, cb, a5); }
-    if (6u < nvalid) { store_rows(r0 + 6u, cb, a6); }
-    if (7u < nvalid) { store_rows(r0 + 7u, cb, a7); }
-    if (8u < nvalid) { store_rows(r0 + 8u, cb, a8); }
-    if (9u < nvalid) { store_rows(r0 + 9u, cb, a9); }
-    if (10u < nvalid) { store_rows(r0 + 10u, cb, a10); }
-    if (11u < nvalid) { store_rows(r0 + 11u, cb, a11); }
-    if (12u < nvalid) { store_rows(r0 + 12u, cb, a12); }
-    if (13u < nvalid) { store_rows(r0 + 13u, cb, a13); }
-    if (14u < nvalid) { store_rows(r0 + 14u, cb, a14); }
-    if (15u < nvalid) { store_rows(r0 + 15u, cb, a15); }
+    let bm = load_bias(cb * TC4);
+    if (0u < nvalid) { store_rows(r0 + 0u, cb, bm, a0); }
+    if (1u < nvalid) { store_rows(r0 + 1u, cb, bm, a1); }
+    if (2u < nvalid) { store_rows(r0 + 2u, cb, bm, a2); }
+    if (3u < nvalid) { store_rows(r0 + 3u, cb, bm, a3); }
+    if (4u < nvalid) { store_rows(r0 + 4u, cb, bm, a4); }
+    if (5u < nvalid) { store_rows(r0 + 5u, cb, bm, a5); }
+    if (6u < nvalid) { store_rows(r0 + 6u, cb, bm, a6); }
+    if (7u < nvalid) { store_rows(r0 + 7u, cb, bm, a7); }
+    if (8u < nvalid) { store_rows(r0 + 8u, cb, bm, a8); }
+    if (9u < nvalid) { store_rows(r0 + 9u, cb, bm, a9); }
+    if (10u < nvalid) { store_rows(r0 + 10u, cb, bm, a10); }
+    if (11u < nvalid) { store_rows(r0 + 11u, cb, bm, a11); }
+    if (12u < nvalid) { store_rows(r0 + 12u, cb, bm, a12); }
+    if (13u < nvalid) { store_rows(r0 + 13u, cb, bm, a13); }
+    if (14u < nvalid) { store_rows(r0 + 14u, cb, bm, a14); }
+    if (15u < nvalid) { store_rows(r0 + 15u, cb, bm, a15); }
 }
 
 var<workgroup> tile_a: array<f32, 1024>;

@@ -21,25 +21,52 @@ override OUTER_DIV: u32 = 1u;
 override LEN: u32 = 2u;
 
 @group(0) @binding(0) var<uniform> sm: SoftmaxParams;
-@group(0) @binding(1) var<storage, read_write> sm_x: array<f32>;
-@group(0) @binding(2) var<storage, read_write> sm_y: array<f32>;
+// PAIRS4: two-way softmaxes of consecutive channel pairs (LEN 2, stride0 2, axis stride 1)
+// whose rows start whole vec4s (stride1, offsets multiples of 4, OUTER_DIV even): one
+// invocation per vec4 = two pairs, one load and one store (the generic loop makes three
+// passes of loads per row, each a lane loop on llvmpipe). Same operations, same bits.
+override PAIRS4: u32 = 0u;
+
+@group(0) @binding(1) var<storage, read_write> sm_x: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read_write> sm_y: array<vec4<f32>>;
+
+fn xs(i: u32) -> f32 {
+    return sm_x[i >> 2u][i & 3u];
+}
+
+fn pair2(a: f32, b: f32) -> vec2<f32> {
+    let m = max(max(-3.4028235e38, a), b);
+    let s = (0.0 + exp(a - m)) + exp(b - m);
+    let inv = 1.0 / s;
+    return vec2<f32>(exp(a - m) * inv, exp(b - m) * inv);
+}
 
 @compute @workgroup_size(64)
 fn softmax(@builtin(global_invocation_id) gid: vec3<u32>) {
     let o = gid.x + gid.y * 65535u * 64u;
+    if (PAIRS4 != 0u) {
+        if (2u * o >= sm.outer) { return; }
+        // max(.., 1): the expression must stay valid when OUTER_DIV is 1 (the generic path).
+        let half = max(OUTER_DIV / 2u, 1u);
+        let q = ((o / half) * sm.stride1 + (o % half) * 4u) >> 2u;
+        let v = sm_x[(sm.in_off >> 2u) + q];
+        sm_y[(sm.out_off >> 2u) + q] = vec4<f32>(pair2(v.x, v.y), pair2(v.z, v.w));
+        return;
+    }
     if (o >= sm.outer) { return; }
     let base = (o / OUTER_DIV) * sm.stride1 + (o % OUTER_DIV) * sm.stride0;
     var m = -3.4028235e38;
     for (var a = 0u; a < LEN; a++) {
-        m = max(m, sm_x[sm.in_off + base + a * sm.axis_stride]);
+        m = max(m, xs(sm.in_off + base + a * sm.axis_stride));
     }
     var s = 0.0;
     for (var a = 0u; a < LEN; a++) {
-        s += exp(sm_x[sm.in_off + base + a * sm.axis_stride] - m);
+        s += exp(xs(sm.in_off + base + a * sm.axis_stride) - m);
     }
     let inv = 1.0 / s;
     for (var a = 0u; a < LEN; a++) {
-        let v = exp(sm_x[sm.in_off + base + a * sm.axis_stride] - m) * inv;
-        sm_y[sm.out_off + base + a * sm.axis_stride] = v;
+        let v = exp(xs(sm.in_off + base + a * sm.axis_stride) - m) * inv;
+        let i = sm.out_off + base + a * sm.axis_stride;
+        sm_y[i >> 2u][i & 3u] = v;
     }
 }

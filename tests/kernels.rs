@@ -388,13 +388,15 @@ fn resample_matches_cpu_reference() {
 #[test]
 fn softmax_matches_cpu_reference_and_is_stable() {
     let gpu = gpu();
-    for seed in 500..512 {
+    for seed in 500..516 {
         let mut rng = Rng::new(seed);
         let (n, h, w) = (rng.int(1, 3), rng.int(1, 9), rng.int(1, 9));
-        let pairs = seed % 2 == 0;
+        // Seeds 512..: class pairs on vec4-aligned rows (the kernel's PAIRS4 path, asserted).
+        let aligned = seed >= 512;
+        let pairs = seed % 2 == 0 || aligned;
         let (c_view, classes) = if pairs { (8, 4) } else { (rng.int(1, 45), 0) };
-        let pre = rng.int(0, 3);
-        let ct = pre + c_view + 2;
+        let pre = if aligned { 4 } else { rng.int(0, 3) };
+        let ct = pre + c_view + if aligned { 4 } else { 2 };
         let scale = if seed % 3 == 0 { 1e4 } else { 5.0 };
         let data = rng.vec(n * h * w * ct, -scale, scale);
         let mut g = GraphBuilder::for_gpu(gpu);
@@ -407,6 +409,7 @@ fn softmax_matches_cpu_reference_and_is_stable() {
         } else {
             SoftmaxParams::over_channels(v)
         };
+        assert_eq!(p.pairs4(), aligned, "seed {seed}: PAIRS4");
         softmax::add(&mut g, "sm", xt, yt, p).unwrap();
         let mut graph = g.build(gpu, BuildOptions::default()).unwrap();
         graph.write(xt, &data).unwrap();

@@ -50,6 +50,18 @@ impl SoftmaxParams {
         }
     }
 
+    /// Whether the kernel's vec4 path applies: two-way softmaxes of consecutive channel pairs,
+    /// two per vec4, every vec4 whole (see softmax.wgsl).
+    pub fn pairs4(&self) -> bool {
+        self.len == 2
+            && self.axis_stride == 1
+            && self.stride0 == 2
+            && self.outer_div.is_multiple_of(2)
+            && self.stride1.is_multiple_of(4)
+            && self.in_off.is_multiple_of(4)
+            && self.out_off.is_multiple_of(4)
+    }
+
     fn max_index(&self) -> usize {
         let o = self.outer.saturating_sub(1) as usize;
         let (o1, o0) = (o / self.outer_div as usize, o % self.outer_div as usize);
@@ -82,15 +94,25 @@ pub fn add(
             ));
         }
     }
+    let pairs4 = p.pairs4();
+    let rows = if pairs4 {
+        p.outer as usize / 2
+    } else {
+        p.outer as usize
+    };
     g.node(
         NodeDesc::new(
             name,
             Kernel::Softmax,
             &p,
             vec![x, y],
-            flat_dispatch(p.outer as usize, 64),
+            flat_dispatch(rows, 64),
         )
-        .with_constants(&[("OUTER_DIV", p.outer_div as f64), ("LEN", p.len as f64)]),
+        .with_constants(&[
+            ("OUTER_DIV", p.outer_div as f64),
+            ("LEN", p.len as f64),
+            ("PAIRS4", if pairs4 { 1.0 } else { 0.0 }),
+        ]),
     )
 }
 
