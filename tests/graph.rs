@@ -296,7 +296,22 @@ fn params_structs_match_naga_layouts() {
                 .contains(&format!("struct {}", k.params_struct())),
             "{k:?}"
         );
+        ivmp::gpu::params::check_bindings(*k).unwrap();
     }
+}
+
+#[test]
+fn binding_check_catches_a_wrong_table() {
+    use ivmp::gpu::params::check_binding_row;
+    let src = Family::Resample.source();
+    let row = |params: &str, names: &[&str]| {
+        check_binding_row(src, "resample", "upsample2x", params, names)
+    };
+    assert!(row("ResampleParams", &["rs_x", "rs_y"]).is_ok());
+    // Swapped storage bindings, one too few, a wrong params struct: each refused.
+    assert!(row("ResampleParams", &["rs_y", "rs_x"]).is_err());
+    assert!(row("ResampleParams", &["rs_x"]).is_err());
+    assert!(row("SoftmaxParams", &["rs_x", "rs_y"]).is_err());
 }
 
 mod wrong {

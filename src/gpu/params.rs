@@ -72,3 +72,87 @@ pub fn check_layout<P: GpuParams>(family: Family) -> Result<(), String> {
     }
     Ok(())
 }
+
+/// Holds a kernel's table row (`kernels.rs`) against naga's view of its entry point: every
+/// resource the entry point uses sits at a binding the row declares (0: a uniform of the row's
+/// params struct; 1..=n: read-write storage named as in the row), and every declared storage
+/// binding exists in the family's source under that name and number.
+pub fn check_bindings(kernel: crate::gpu::Kernel) -> Result<(), String> {
+    let family = kernel.family();
+    check_binding_row(
+        family.source(),
+        family.name(),
+        kernel.entry(),
+        kernel.params_struct(),
+        kernel.bindings(),
+    )
+    .map_err(|e| format!("{kernel:?}: {e}"))
+}
+
+/// [`check_bindings`] for an explicit row (entry point, params struct, storage names) of a
+/// WGSL source.
+pub fn check_binding_row(
+    source: &str,
+    family: &str,
+    entry: &str,
+    params: &str,
+    names: &[&str],
+) -> Result<(), String> {
+    use wgpu::naga;
+    let module = naga::front::wgsl::parse_str(source)
+        .map_err(|e| format!("{family}.wgsl does not parse: {e}"))?;
+    let info = naga::valid::Validator::new(
+        naga::valid::ValidationFlags::all(),
+        naga::valid::Capabilities::all(),
+    )
+    .validate(&module)
+    .map_err(|e| format!("{family}.wgsl does not validate: {e:?}"))?;
+    let ep = module
+        .entry_points
+        .iter()
+        .position(|e| e.name == entry)
+        .ok_or_else(|| format!("no entry point {entry}"))?;
+    let uses = info.get_entry_point(ep);
+    let at = |b: u32| {
+        module.global_variables.iter().find(|(_, g)| {
+            g.binding
+                .as_ref()
+                .is_some_and(|r| r.group == 0 && r.binding == b)
+                && g.name.as_deref() == names.get(b as usize - 1).copied()
+        })
+    };
+    for (i, name) in names.iter().enumerate() {
+        let b = i as u32 + 1;
+        let Some((_, g)) = at(b) else {
+            return Err(format!(
+                "no global `{name}` at @binding({b}) in {family}.wgsl"
+            ));
+        };
+        if !matches!(g.space, naga::AddressSpace::Storage { .. }) {
+            return Err(format!("`{name}` is not a storage buffer"));
+        }
+    }
+    for (h, g) in module.global_variables.iter() {
+        let Some(r) = &g.binding else { continue };
+        if uses[h].is_empty() {
+            continue;
+        }
+        let name = g.name.clone().unwrap_or_default();
+        if r.group != 0 {
+            return Err(format!("`{name}` is in group {}", r.group));
+        }
+        if r.binding == 0 {
+            let ty = module.types[g.ty].name.as_deref();
+            if g.space != naga::AddressSpace::Uniform || ty != Some(params) {
+                return Err(format!("binding 0 `{name}` is not a uniform {params}"));
+            }
+        } else if names.get(r.binding as usize - 1) != Some(&name.as_str()) {
+            return Err(format!(
+                "{entry} uses `{name}` at @binding({}), the table says {:?}",
+                r.binding,
+                names.get(r.binding as usize - 1)
+            ));
+        }
+    }
+    Ok(())
+}
