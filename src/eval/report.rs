@@ -66,6 +66,16 @@ fn by_variant<'a>(rs: &'a [EvalReport], v: &str) -> Option<&'a EvalReport> {
         .find(|r| r.variant == v && r.flow != Some(crate::data::flow_est::FlowInput::Exact))
 }
 
+/// Test samples per deployed variant for the report's header: the smallest count over the rows
+/// that are not exact-flow reference rows (those may be shorter; the table gives each count).
+fn deployed_samples(rs: &[EvalReport]) -> usize {
+    rs.iter()
+        .filter(|r| r.flow != Some(crate::data::flow_est::FlowInput::Exact))
+        .map(|r| r.samples)
+        .min()
+        .unwrap_or(0)
+}
+
 /// How the teacher's eval row got its flow, for the report's prose.
 fn flow_phrase(t: Option<&EvalReport>) -> &'static str {
     match t.and_then(|r| r.flow) {
@@ -451,7 +461,7 @@ pub fn run(gpu: &Gpu, opts: &ReportOptions, out: &Path) -> Result<String> {
         path: plot.clone(),
         reason: e.to_string(),
     })?;
-    let samples = evals.iter().map(|r| r.samples).min().unwrap_or(0);
+    let samples = deployed_samples(&evals);
     let episodes: usize = drives
         .iter()
         .filter(|d| d.variant == "ivmp-s")
@@ -632,6 +642,11 @@ mod tests {
         bound[0].flow = Some(crate::data::flow_est::FlowInput::Exact);
         bound.push(eval("ivmp-t", 0.5, 1.0, 300.0));
         assert_eq!(claims(&bound, &drives, None)[0].holds, Some(true));
+        // The header's sample count ignores a shorter exact-flow row.
+        bound[0].samples = 1;
+        let full = bound.iter().skip(1).map(|r| r.samples).min().unwrap();
+        assert!(full > 1);
+        assert_eq!(deployed_samples(&bound), full);
         assert_eq!(c[1].holds, Some(true), "{:?}", c[1]);
         assert_eq!(c[2].holds, Some(true), "{:?}", c[2]);
         // Pooled SR: S 0.5 vs IL 0.5 is not "above".
