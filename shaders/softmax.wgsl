@@ -24,7 +24,7 @@ override LEN: u32 = 2u;
 // PAIRS4: two-way softmaxes of consecutive channel pairs (LEN 2, stride0 2, axis stride 1)
 // whose rows start whole vec4s (stride1, offsets multiples of 4, OUTER_DIV even): one
 // invocation per vec4 = two pairs, one load and one store (the generic loop makes three
-// passes of loads per row, each a lane loop on llvmpipe). Same operations, same bits.
+// passes of loads per row, each a lane loop on llvmpipe). The same operations in the same order.
 override PAIRS4: u32 = 0u;
 
 @group(0) @binding(1) var<storage, read_write> sm_x: array<vec4<f32>>;

@@ -581,3 +581,49 @@ fn bev_warp_identity_and_one_cell_shift() {
         }
     }
 }
+
+/// The vec4 paths (`XV4`/`YV4`) run the scalar paths' operations in the same order: the same
+/// conv on the same data through a 4-aligned view and through an offset-1 view gives the same
+/// bits (dense 3x3 and the register-tile GEMM).
+#[test]
+fn vec4_and_scalar_paths_give_identical_bits() {
+    let gpu = gpu();
+    let mut rng = Rng::new(900);
+    for (k, cin, cout) in [(3, 16, 8), (3, 24, 16), (1, 40, 16)] {
+        let conv = Conv2d::new(cin, cout, k).act(Act::Relu);
+        let (n, h, w) = (1, 9, 21);
+        let x = rand_host(&mut rng, n, h, w, cin);
+        let wts = rng.vec(conv.weight_shape().iter().product(), -0.5, 0.5);
+        let bias = rng.vec(cout, -0.5, 0.5);
+        let (oh, ow) = conv.out_hw(h, w).unwrap();
+        let mut outs = Vec::new();
+        for pre in [4, 1] {
+            let mut g = GraphBuilder::for_gpu(gpu);
+            let (xt, xv) = input_view(&mut g, "x", [n, h, w, cin], pre, 0);
+            let (yt, yv) = input_view(&mut g, "y", [n, oh, ow, cout], pre, 0);
+            g.output(yt);
+            conv.add(&mut g, "conv", xv, &wts, &bias, yv, None).unwrap();
+            let c = &g.nodes()[0].constants;
+            let on = |name: &str| c.iter().any(|(k, v)| *k == name && *v == 1.0);
+            assert_eq!(
+                (on("XV4"), on("YV4")),
+                (pre == 4, pre == 4),
+                "k{k} pre {pre}"
+            );
+            let mut graph = g.build(gpu, BuildOptions::default()).unwrap();
+            graph.write(xt, &embed(&x, pre, 0, 9.0)).unwrap();
+            graph.run().unwrap();
+            let got = graph.read(yt).unwrap();
+            let ct = pre + cout;
+            let view: Vec<u32> = (0..n * oh * ow)
+                .flat_map(|p| got[p * ct + pre..p * ct + pre + cout].to_vec())
+                .map(f32::to_bits)
+                .collect();
+            outs.push(view);
+        }
+        assert!(
+            outs[0] == outs[1],
+            "k{k} {cin}->{cout}: vec4 and scalar paths differ"
+        );
+    }
+}
