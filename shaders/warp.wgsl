@@ -23,8 +23,17 @@ struct WarpParams {
 }
 
 @group(0) @binding(0) var<uniform> wp: WarpParams;
-@group(0) @binding(1) var<storage, read_write> wp_x: array<f32>;
-@group(0) @binding(2) var<storage, read_write> wp_y: array<f32>;
+// Bound as vec4s: with V4 (both views' stride and offset and the channel count multiples of 4)
+// four channels move per load and store (on llvmpipe each storage access of a lane is its own
+// loop); `xs`/`ys` address single channels otherwise.
+@group(0) @binding(1) var<storage, read_write> wp_x: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read_write> wp_y: array<vec4<f32>>;
+
+override V4: u32 = 0u;
+
+fn xs(i: u32) -> f32 {
+    return wp_x[i >> 2u][i & 3u];
+}
 
 @compute @workgroup_size(64)
 fn bev_warp(@builtin(global_invocation_id) gid: vec3<u32>) {
@@ -46,13 +55,25 @@ fn bev_warp(@builtin(global_invocation_id) gid: vec3<u32>) {
     let b10 = ((img * wp.h + y1) * wp.w + x0) * wp.in_cs + wp.in_co;
     let b11 = ((img * wp.h + y1) * wp.w + x1) * wp.in_cs + wp.in_co;
     let ob = i * wp.out_cs + wp.out_co;
+    if (V4 != 0u) {
+        for (var c4 = 0u; c4 < wp.c / 4u; c4++) {
+            var v = vec4<f32>(0.0);
+            if (w00 != 0.0) { v += w00 * wp_x[(b00 >> 2u) + c4]; }
+            if (w01 != 0.0) { v += w01 * wp_x[(b01 >> 2u) + c4]; }
+            if (w10 != 0.0) { v += w10 * wp_x[(b10 >> 2u) + c4]; }
+            if (w11 != 0.0) { v += w11 * wp_x[(b11 >> 2u) + c4]; }
+            wp_y[(ob >> 2u) + c4] = v;
+        }
+        return;
+    }
     for (var c = 0u; c < wp.c; c++) {
         var v = 0.0;
         // Skip zero-weight taps so NaN/Inf outside the footprint cannot leak in.
-        if (w00 != 0.0) { v += w00 * wp_x[b00 + c]; }
-        if (w01 != 0.0) { v += w01 * wp_x[b01 + c]; }
-        if (w10 != 0.0) { v += w10 * wp_x[b10 + c]; }
-        if (w11 != 0.0) { v += w11 * wp_x[b11 + c]; }
-        wp_y[ob + c] = v;
+        if (w00 != 0.0) { v += w00 * xs(b00 + c); }
+        if (w01 != 0.0) { v += w01 * xs(b01 + c); }
+        if (w10 != 0.0) { v += w10 * xs(b10 + c); }
+        if (w11 != 0.0) { v += w11 * xs(b11 + c); }
+        let o = ob + c;
+        wp_y[o >> 2u][o & 3u] = v;
     }
 }

@@ -486,31 +486,43 @@ fn preprocess_matches_cpu_reference() {
     }
 }
 
-fn run_warp(x: &HostTensor, m: [f32; 6]) -> Vec<f32> {
+/// `aligned`: views whose stride and offset are multiples of 4 (the kernel's V4 path, asserted);
+/// the channels outside the input view hold NaN either way.
+fn run_warp(x: &HostTensor, m: [f32; 6], aligned: bool) -> Vec<f32> {
     let gpu = gpu();
+    let (xpre, ypost) = if aligned { (4, 4) } else { (1, 2) };
     let mut g = GraphBuilder::for_gpu(gpu);
-    let (xt, xv) = input_view(&mut g, "x", [x.n, x.h, x.w, x.c], 1, 0);
-    let (yt, yv) = input_view(&mut g, "y", [x.n, x.h, x.w, x.c], 0, 2);
+    let (xt, xv) = input_view(&mut g, "x", [x.n, x.h, x.w, x.c], xpre, 0);
+    let (yt, yv) = input_view(&mut g, "y", [x.n, x.h, x.w, x.c], 0, ypost);
     g.output(yt);
     warp::add(&mut g, "warp", xv, yv, m).unwrap();
+    let v4 = g.nodes()[0]
+        .constants
+        .iter()
+        .any(|(k, v)| *k == "V4" && *v == 1.0);
+    assert_eq!(v4, aligned, "V4 path");
     let mut graph = g.build(gpu, BuildOptions::default()).unwrap();
-    graph.write(xt, &embed(x, 1, 0, f32::NAN)).unwrap();
+    graph.write(xt, &embed(x, xpre, 0, f32::NAN)).unwrap();
+    let ct = x.c + ypost;
     graph
-        .write(yt, &vec![SENTINEL; x.n * x.h * x.w * (x.c + 2)])
+        .write(yt, &vec![SENTINEL; x.n * x.h * x.w * ct])
         .unwrap();
     graph.run().unwrap();
     let got = graph.read(yt).unwrap();
-    check_untouched(got, x.c + 2, 0, x.c);
+    check_untouched(got, ct, 0, x.c);
     (0..x.n * x.h * x.w)
-        .flat_map(|p| got[p * (x.c + 2)..p * (x.c + 2) + x.c].to_vec())
+        .flat_map(|p| got[p * ct..p * ct + x.c].to_vec())
         .collect()
 }
 
 #[test]
 fn bev_warp_matches_cpu_reference() {
-    for seed in 700..708 {
+    for seed in 700..712 {
         let mut rng = Rng::new(seed);
+        // Seeds 708..: 4-aligned views and channel counts (the vec4 path).
+        let aligned = seed >= 708;
         let (h, w, c) = (rng.int(4, 24), rng.int(4, 24), rng.int(1, 6));
+        let c = if aligned { c.div_ceil(4) * 4 } else { c };
         let grid = warp::BevGrid {
             x_max: h as f32 * 0.25,
             y_max: w as f32 * 0.25,
@@ -526,7 +538,7 @@ fn bev_warp_matches_cpu_reference() {
         let m = warp::warp_matrix(&grid, &motion);
         let nb = rng.int(1, 2);
         let x = rand_host(&mut rng, nb, h, w, c);
-        let got = run_warp(&x, m);
+        let got = run_warp(&x, m, aligned);
         assert!(
             got.iter().all(|v| v.is_finite()),
             "NaN outside the view leaked into the warp"
@@ -553,7 +565,7 @@ fn bev_warp_identity_and_one_cell_shift() {
         rows: h,
         cols: w,
     };
-    let id = run_warp(&x, warp::warp_matrix(&grid, &warp::Se2::IDENTITY));
+    let id = run_warp(&x, warp::warp_matrix(&grid, &warp::Se2::IDENTITY), false);
     assert_eq!(id, x.data, "warp by the identity must be the identity");
     // The previous frame's ego was 1 m behind: a point at row r in the previous map is at row
     // r + 1 (further back) now; prev_from_cur translates current points forward by +1 m.
@@ -567,6 +579,7 @@ fn bev_warp_identity_and_one_cell_shift() {
                 yaw: 0.0,
             },
         ),
+        false,
     );
     for r in 0..h {
         for q in 0..w {
