@@ -352,12 +352,15 @@ impl Conv2d {
                 "XV4",
                 // Dense: taps start at whole vec4s when the per-group channels do too; depthwise:
                 // every 4-channel block of the view is a whole vec4.
-                crate::ops::gemm::xv4(x, if dw { self.cout } else { self.cin_g() }),
+                crate::ops::vec4_constant(&[x], if dw { self.cout } else { self.cin_g() }),
             ),
             (
                 "YV4",
                 // Depthwise stores per 4-channel block of all `cout` channels.
-                crate::ops::gemm::yv4(y, res, if dw { self.cout } else { self.cout_g() }),
+                crate::ops::vec4_constant(
+                    &std::iter::once(y).chain(res).collect::<Vec<_>>(),
+                    if dw { self.cout } else { self.cout_g() },
+                ),
             ),
         ]);
         g.node(node)

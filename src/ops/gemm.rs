@@ -5,8 +5,8 @@
 
 use crate::error::{Error, Result};
 use crate::gpu::{GraphBuilder, Kernel, NodeDesc, NodeId, groups};
-use crate::ops::View;
 use crate::ops::conv2d::{Conv2d, ConvParams, Tile, check_io};
+use crate::ops::{View, vec4_constant};
 
 /// Which GEMM kernel to use.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -118,8 +118,11 @@ pub fn add(
                 ("ACT", c.act.code()),
                 ("RES", resc),
                 ("WG", wg as f64),
-                ("XV4", xv4(x, c.cin)),
-                ("YV4", yv4(y, res, c.cout)),
+                ("XV4", vec4_constant(&[x], c.cin)),
+                (
+                    "YV4",
+                    vec4_constant(&std::iter::once(y).chain(res).collect::<Vec<_>>(), c.cout),
+                ),
             ])
         }
         GemmVariant::Workgroup => NodeDesc::new(
@@ -132,24 +135,4 @@ pub fn add(
         .with_constants(&[("ACT", c.act.code()), ("RES", resc)]),
     };
     g.node(node)
-}
-
-/// The `YV4` constant of the GEMM and the conv kernels: 1 when every group's output channels
-/// start whole vec4s of the output and residual views.
-pub(crate) fn yv4(y: View, res: Option<View>, cout_g: usize) -> f64 {
-    if y.vec4_aligned() && res.is_none_or(|r| r.vec4_aligned()) && cout_g.is_multiple_of(4) {
-        1.0
-    } else {
-        0.0
-    }
-}
-
-/// The `XV4` constant of the GEMM and the dense conv: 1 when a K loop over `k` input channels
-/// per pixel can read whole vec4s of the view.
-pub(crate) fn xv4(x: View, k: usize) -> f64 {
-    if x.vec4_aligned() && k.is_multiple_of(4) {
-        1.0
-    } else {
-        0.0
-    }
 }

@@ -110,6 +110,16 @@ impl View {
     }
 }
 
+/// The value of a kernel's vec4-path override constant (`XV4`, `YV4`, `V4`): 1 when every
+/// view is [`View::vec4_aligned`] and the channels a loop runs over are a multiple of 4.
+pub(crate) fn vec4_constant(views: &[View], channels: usize) -> f64 {
+    if views.iter().all(View::vec4_aligned) && channels.is_multiple_of(4) {
+        1.0
+    } else {
+        0.0
+    }
+}
+
 /// Host-side NHWC tensor used by the CPU references.
 #[derive(Clone, Debug, PartialEq)]
 pub struct HostTensor {

@@ -66,7 +66,6 @@ impl Resample {
             Resample::Up2x => Kernel::Upsample2x,
             Resample::Down2x => Kernel::Downsample2x,
         };
-        let v4 = x.vec4_aligned() && y.vec4_aligned() && x.c.is_multiple_of(4);
         g.node(
             NodeDesc::new(
                 name,
@@ -75,7 +74,7 @@ impl Resample {
                 vec![x.t, y.t],
                 [groups(ow, 8), groups(oh, 8), x.n as u32],
             )
-            .with_constants(&[("V4", if v4 { 1.0 } else { 0.0 })]),
+            .with_constants(&[("V4", crate::ops::vec4_constant(&[x, y], x.c))]),
         )
     }
 

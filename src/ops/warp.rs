@@ -142,7 +142,6 @@ pub fn add(g: &mut GraphBuilder, name: &str, x: View, y: View, m: [f32; 6]) -> R
     if m.iter().any(|v| !v.is_finite()) {
         return Err(Error::node(name, format!("non-finite warp matrix {m:?}")));
     }
-    let v4 = x.vec4_aligned() && y.vec4_aligned() && x.c.is_multiple_of(4);
     g.node(
         NodeDesc::new(
             name,
@@ -151,7 +150,7 @@ pub fn add(g: &mut GraphBuilder, name: &str, x: View, y: View, m: [f32; 6]) -> R
             vec![x.t, y.t],
             flat_dispatch(x.n * x.h * x.w, 64),
         )
-        .with_constants(&[("V4", if v4 { 1.0 } else { 0.0 })]),
+        .with_constants(&[("V4", crate::ops::vec4_constant(&[x, y], x.c))]),
     )
 }
 
