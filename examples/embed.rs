@@ -4,11 +4,11 @@
 //! cargo run --release --example embed [-- --weights weights/ivmp-s.safetensors]
 
 use ivmp::engine::{Engine, EngineOptions, Frame};
+use ivmp::geometry::Se2;
 use ivmp::geometry::rig::Rig;
 use ivmp::model::arch::Variant;
 use ivmp::model::config::ModelConfig;
 use ivmp::model::weights::Weights;
-use ivmp::ops::warp::Se2;
 use ivmp::plan::route::Route;
 use ivmp::plan::{PlannerConfig, State};
 

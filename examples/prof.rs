@@ -6,7 +6,8 @@ fn main() {
     let rig = ivmp::geometry::rig::Rig::nuscenes_like(176, 64);
     let w = Weights::random(&cfg, Variant::Student, 1);
     let img = vec![100u8; 176 * 64 * 3];
-    let mut net = Net::build(&gpu, &w, &rig, Mode::Streaming, 176, 64, true).unwrap();
+    let opts = NetOptions::new(Mode::Streaming, 176, 64).profile(true);
+    let mut net = Net::build(&gpu, &w, &rig, &opts).unwrap();
     let f = || FrameInput {
         images: std::array::from_fn(|_| img.as_slice()),
         width: 176,

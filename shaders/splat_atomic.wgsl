@@ -1,7 +1,7 @@
 // splat_atomic.wgsl: the scatter-add lift + splat with f32 atomics (needs the adapter feature
 // SHADER_FLOAT32_ATOMIC; kept in its own family so the other splat kernels compile without it).
-// Same point geometry and params as splat.wgsl (both in common.wgsl); accumulates straight into the BEV view, which
-// `splat_clear_view` zeroes first. Summation order varies run to run (not bit-deterministic);
+// Same point geometry and params as splat.wgsl (both in splat_common.wgsl); accumulates
+// straight into the BEV view, which `splat_clear_view` zeroes first. Summation order varies run to run (not bit-deterministic);
 // use the gather or fixed-point path where bits matter.
 
 

@@ -15,14 +15,15 @@ use std::path::PathBuf;
 use serde::Serialize;
 
 use crate::error::{Error, Result};
+use crate::geometry::Se2;
 use crate::geometry::rig::Rig;
 use crate::gpu::graph::NodeTiming;
 use crate::gpu::{Gpu, GpuOptions};
 use crate::model::arch::{PLAN_STEPS, STATE, Variant};
 use crate::model::config::CAMERAS;
-use crate::model::net::{FlowSource, FrameInput, Mode, Net};
+use crate::model::net::{FlowSource, FrameInput, Mode, NetOptions};
 use crate::model::weights::Weights;
-use crate::ops::warp::Se2;
+use crate::pipeline::Pipeline;
 use crate::plan::fallback::FallbackReason;
 use crate::plan::route::Route;
 use crate::plan::{Candidate, Plan, PlannerConfig, State, Trajectory};
@@ -134,7 +135,7 @@ pub struct StepPhases {
 
 pub struct Engine {
     gpu: Gpu,
-    net: Net,
+    pipe: Pipeline,
     opts: EngineOptions,
     last_stamp: Option<f64>,
     last_pose: Option<Se2>,
@@ -165,13 +166,13 @@ impl Engine {
             Some(w) => w,
             None => embedded_weights()?,
         };
-        let (gpu, net) = Self::build(&opts, &weights)?;
+        let (gpu, pipe) = Self::build(&opts, &weights)?;
         let variant = weights.variant;
         let weights_hash = weights.hash();
         opts.weights = Some(weights);
         Ok(Engine {
             gpu,
-            net,
+            pipe,
             last_stamp: None,
             last_pose: None,
             last_images: vec![Vec::new(); CAMERAS],
@@ -183,33 +184,26 @@ impl Engine {
         })
     }
 
-    fn build(opts: &EngineOptions, weights: &Weights) -> Result<(Gpu, Net)> {
+    fn build(opts: &EngineOptions, weights: &Weights) -> Result<(Gpu, Pipeline)> {
         let gpu = Gpu::new(&opts.gpu)?;
         let mut planner = opts.planner.clone();
         planner.cost.grid = weights.config.output;
         // The teacher computes its optical flow on the GPU from consecutive frames.
         let flow = FlowSource::deployed(weights.variant);
-        let net = Net::build_full(
-            &gpu,
-            weights,
-            &opts.rig,
-            Mode::Streaming,
-            opts.image_width,
-            opts.image_height,
-            opts.profile,
-            Some(&planner),
-            flow,
-        )?;
-        Ok((gpu, net))
+        let net = NetOptions::new(Mode::Streaming, opts.image_width, opts.image_height)
+            .profile(opts.profile)
+            .flow(flow);
+        let pipe = Pipeline::build(&gpu, weights, &opts.rig, &net, &planner)?;
+        Ok((gpu, pipe))
     }
 
     /// Rebuilds the device and the network after a GPU failure (or at any time); the temporal
     /// history starts again as after `reset`.
     pub fn recover(&mut self) -> Result<()> {
         let weights = self.opts.weights.as_ref().expect("weights kept since new");
-        let (gpu, net) = Self::build(&self.opts, weights)?;
+        let (gpu, pipe) = Self::build(&self.opts, weights)?;
         self.gpu = gpu;
-        self.net = net;
+        self.pipe = pipe;
         self.failed = None;
         self.reset();
         Ok(())
@@ -220,7 +214,7 @@ impl Engine {
     pub fn inject_fault(&mut self, fault: Fault) {
         match fault {
             Fault::DeviceLost => self.gpu.device.destroy(),
-            Fault::MapFailure => self.net.graph.inject_map_failure(),
+            Fault::MapFailure => self.pipe.net.graph.inject_map_failure(),
         }
     }
 
@@ -231,7 +225,7 @@ impl Engine {
 
     /// Bytes of GPU memory the engine's frame graph holds (arena + persistent).
     pub fn gpu_bytes(&self) -> u64 {
-        let (a, p) = self.net.graph.memory_bytes();
+        let (a, p) = self.pipe.net.graph.memory_bytes();
         a + p
     }
 
@@ -241,7 +235,7 @@ impl Engine {
 
     /// Scene cut or relocalisation: forget the temporal history.
     pub fn reset(&mut self) {
-        self.net.reset();
+        self.pipe.reset();
         self.last_stamp = None;
         self.last_pose = None;
         for i in &mut self.last_images {
@@ -397,7 +391,7 @@ impl Engine {
             pose: f.ego_pose,
             flow: f.flow,
         };
-        let run = self.net.run_and_plan(&[input], &f.ego_state, f.route);
+        let run = self.pipe.step(&[input], &f.ego_state, f.route);
         let mut plan: Plan = match run {
             Ok(p) => p,
             Err(e) => {
@@ -426,11 +420,12 @@ impl Engine {
             });
         }
         let il = self
+            .pipe
             .net
             .il_trajectory()?
             .map(|t| Trajectory::from_slice(&t[..PLAN_STEPS * STATE]));
         let t_out = std::time::Instant::now();
-        let maps = self.net.maps()?;
+        let maps = self.pipe.net.maps()?;
         out.maps.clear();
         out.maps.extend_from_slice(maps);
         out.reused_cameras.clear();
@@ -448,9 +443,9 @@ impl Engine {
         out.fallback = plan.fallback.map(|r| format!("{r:?}"));
         out.il = il;
         out.timings.clear();
-        out.timings.extend_from_slice(self.net.graph.timings());
-        let (upload_ms, decode_ms) = self.net.host_times();
-        let rt = self.net.graph.run_times();
+        out.timings.extend_from_slice(self.pipe.net.graph.timings());
+        let (upload_ms, decode_ms) = self.pipe.host_times();
+        let rt = self.pipe.net.graph.run_times();
         let mut phases = StepPhases {
             validate_ms,
             upload_ms,

@@ -12,6 +12,7 @@ pub mod geometry;
 pub mod gpu;
 pub mod model;
 pub mod ops;
+pub mod pipeline;
 pub mod plan;
 pub mod sim;
 pub mod util;
@@ -32,4 +33,28 @@ const _: () = {
     assert!(model::config::FRAME_DT == sim::FRAME_DT);
     assert!(model::config::FRAME_DT == plan::DT);
     assert!(model::config::FRAME_DT == eval::drive::PLAN_DT);
+    // The cost weights a fresh model carries are the planner's defaults, in the planner's order.
+    let d = plan::cost::CostWeights::DEFAULT;
+    let want: [&[f32]; 4] = [&d.w_map, &[d.w_route], &[d.w_lane], &d.w_comfort];
+    let mut i = 0;
+    while i < 4 {
+        let (name, init) = model::arch::PLANNER_INIT[i];
+        let (a, b) = (
+            name.as_bytes(),
+            plan::cost::CostWeights::NAMES[i].as_bytes(),
+        );
+        assert!(a.len() == b.len());
+        let mut j = 0;
+        while j < a.len() {
+            assert!(a[j] == b[j]);
+            j += 1;
+        }
+        assert!(init.len() == want[i].len());
+        let mut k = 0;
+        while k < init.len() {
+            assert!(init[k] == want[i][k]);
+            k += 1;
+        }
+        i += 1;
+    }
 };

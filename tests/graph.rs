@@ -312,6 +312,15 @@ fn binding_check_catches_a_wrong_table() {
     assert!(row("ResampleParams", &["rs_y", "rs_x"]).is_err());
     assert!(row("ResampleParams", &["rs_x"]).is_err());
     assert!(row("SoftmaxParams", &["rs_x", "rs_y"]).is_err());
+    // A workgroup size other than the shader's, or a literal where it has an override.
+    use ivmp::gpu::kernels::Wg;
+    use ivmp::gpu::params::check_workgroup_row;
+    let wg = |entry: &str, fam: Family, wg: Wg| check_workgroup_row(fam.source(), "t", entry, wg);
+    assert!(wg("upsample2x", Family::Resample, Wg::Fixed([8, 8, 1])).is_ok());
+    assert!(wg("upsample2x", Family::Resample, Wg::Fixed([64, 1, 1])).is_err());
+    assert!(wg("conv2d", Family::Conv2d, Wg::Override("WG")).is_ok());
+    assert!(wg("conv2d", Family::Conv2d, Wg::Override("TW")).is_err());
+    assert!(wg("conv2d", Family::Conv2d, Wg::Fixed([64, 1, 1])).is_err());
 }
 
 mod wrong {

@@ -523,19 +523,19 @@ fn bev_warp_matches_cpu_reference() {
         let aligned = seed >= 708;
         let (h, w, c) = (rng.int(4, 24), rng.int(4, 24), rng.int(1, 6));
         let c = if aligned { c.div_ceil(4) * 4 } else { c };
-        let grid = warp::BevGrid {
+        let grid = ivmp::geometry::BevGrid {
             x_max: h as f32 * 0.25,
             y_max: w as f32 * 0.25,
             cell: 0.5,
             rows: h,
             cols: w,
         };
-        let motion = warp::Se2 {
+        let motion = ivmp::geometry::Se2 {
             x: rng.range(-2.0, 2.0),
             y: rng.range(-2.0, 2.0),
             yaw: rng.range(-0.4, 0.4),
         };
-        let m = warp::warp_matrix(&grid, &motion);
+        let m = ivmp::geometry::warp_matrix(&grid, &motion);
         let nb = rng.int(1, 2);
         let x = rand_host(&mut rng, nb, h, w, c);
         let got = run_warp(&x, m, aligned);
@@ -558,22 +558,26 @@ fn bev_warp_identity_and_one_cell_shift() {
     let mut rng = Rng::new(9);
     let (h, w) = (12, 10);
     let x = rand_host(&mut rng, 1, h, w, 3);
-    let grid = warp::BevGrid {
+    let grid = ivmp::geometry::BevGrid {
         x_max: 6.0,
         y_max: 5.0,
         cell: 1.0,
         rows: h,
         cols: w,
     };
-    let id = run_warp(&x, warp::warp_matrix(&grid, &warp::Se2::IDENTITY), false);
+    let id = run_warp(
+        &x,
+        ivmp::geometry::warp_matrix(&grid, &ivmp::geometry::Se2::IDENTITY),
+        false,
+    );
     assert_eq!(id, x.data, "warp by the identity must be the identity");
     // The previous frame's ego was 1 m behind: a point at row r in the previous map is at row
     // r + 1 (further back) now; prev_from_cur translates current points forward by +1 m.
     let shifted = run_warp(
         &x,
-        warp::warp_matrix(
+        ivmp::geometry::warp_matrix(
             &grid,
-            &warp::Se2 {
+            &ivmp::geometry::Se2 {
                 x: 1.0,
                 y: 0.0,
                 yaw: 0.0,

@@ -5,13 +5,13 @@
 mod common;
 
 use common::{assert_close, gpu};
+use ivmp::geometry::Se2;
 use ivmp::geometry::rig::Rig;
 use ivmp::model::arch::Variant;
 use ivmp::model::config::{CAMERAS, ModelConfig, PAST_FRAMES};
 use ivmp::model::cpu;
-use ivmp::model::net::{FrameInput, Mode, Net};
+use ivmp::model::net::{FrameInput, Mode, Net, NetOptions};
 use ivmp::model::weights::Weights;
-use ivmp::ops::warp::Se2;
 use ivmp::util::Rng;
 
 struct Seq {
@@ -74,7 +74,7 @@ fn gpu_vs_cpu(variant: Variant) {
     let seq = sequence(&cfg, PAST_FRAMES, 7);
     let frames = window(&seq, &cfg, PAST_FRAMES - 1, variant.has_flow());
     let ego = [0.0, 0.0, 0.0, 0.01, 8.0, 0.3];
-    let mut net = Net::build(gpu(), &w, &rig, Mode::Full, cfg.image_w, cfg.image_h, false).unwrap();
+    let mut net = Net::build(gpu(), &w, &rig, &NetOptions::native(&w, Mode::Full)).unwrap();
     net.run(&frames, ego).unwrap();
     let want = cpu::forward(&w, &rig, &frames, ego).unwrap();
     let got = net.logits().unwrap();
@@ -121,18 +121,9 @@ fn streaming_equals_full_recompute_at_every_frame() {
     for variant in [Variant::Student, Variant::Teacher] {
         let w = Weights::random(&cfg, variant, 5);
         let seq = sequence(&cfg, 8, 9);
-        let mut stream = Net::build(
-            gpu(),
-            &w,
-            &rig,
-            Mode::Streaming,
-            cfg.image_w,
-            cfg.image_h,
-            false,
-        )
-        .unwrap();
-        let mut full =
-            Net::build(gpu(), &w, &rig, Mode::Full, cfg.image_w, cfg.image_h, false).unwrap();
+        let mut stream =
+            Net::build(gpu(), &w, &rig, &NetOptions::native(&w, Mode::Streaming)).unwrap();
+        let mut full = Net::build(gpu(), &w, &rig, &NetOptions::native(&w, Mode::Full)).unwrap();
         let ego = [0.0; 6];
         for t in 0..8 {
             if t == 6 {
@@ -277,19 +268,9 @@ fn teacher_with_the_wgsl_flow_estimator_matches_host_flow_from_its_cpu_reference
     let seq = sequence(&cfg, 3, 4);
     let (iw, ih) = (cfg.image_w, cfg.image_h);
     let est = FlowEstimator::default();
-    let mut gpu_flow = Net::build_full(
-        gpu(),
-        &w,
-        &rig,
-        Mode::Streaming,
-        iw,
-        ih,
-        false,
-        None,
-        FlowSource::Estimator(est),
-    )
-    .unwrap();
-    let mut host_flow = Net::build(gpu(), &w, &rig, Mode::Streaming, iw, ih, false).unwrap();
+    let opts = NetOptions::new(Mode::Streaming, iw, ih);
+    let mut gpu_flow = Net::build(gpu(), &w, &rig, &opts.flow(FlowSource::Estimator(est))).unwrap();
+    let mut host_flow = Net::build(gpu(), &w, &rig, &opts).unwrap();
     let probe = ivmp::ops::View {
         t: ivmp::gpu::TensorId(0),
         n: 1,

@@ -6,8 +6,8 @@
 mod common;
 
 use ivmp::engine::{Engine, Fault, Frame, StepOutput, camera_images};
+use ivmp::geometry::Se2;
 use ivmp::model::config::ModelConfig;
-use ivmp::ops::warp::Se2;
 use ivmp::plan::State;
 use ivmp::plan::route::Route;
 use ivmp::util::Rng;

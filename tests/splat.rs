@@ -9,7 +9,7 @@ use ivmp::geometry::rig::Rig;
 use ivmp::gpu::{BuildOptions, DType, Graph, GraphBuilder, TensorId};
 use ivmp::model::config::ModelConfig;
 use ivmp::ops::View;
-use ivmp::ops::splat::{self, FeatLayout, SplatHandles, SplatMode};
+use ivmp::ops::splat::{self, FeatLayout, SplatHandles, SplatMode, SplatPath};
 use ivmp::util::Rng;
 
 fn small() -> (LiftConfig, Rig) {
@@ -28,7 +28,7 @@ struct Built {
     layout: FeatLayout,
 }
 
-fn build(cfg: &LiftConfig, rig: &Rig, mode: SplatMode, max_pp: usize) -> Built {
+fn build(cfg: &LiftConfig, rig: &Rig, path: SplatPath, max_pp: usize) -> Built {
     let gpu = gpu();
     let (d, c) = (cfg.bins, 8);
     let cs = d + c + 3;
@@ -53,21 +53,17 @@ fn build(cfg: &LiftConfig, rig: &Rig, mode: SplatMode, max_pp: usize) -> Built {
         c,
     };
     let index = PillarIndex::cached(rig, cfg).unwrap();
-    let h = splat::add(
-        &mut g,
-        "splat",
-        cfg,
-        rig.len(),
-        mode,
-        Some(&index),
-        max_pp,
-        layout,
-        ov,
-    )
-    .unwrap();
+    let mode = match path {
+        SplatPath::Gather => SplatMode::Gather(&index),
+        SplatPath::ScatterF32 => SplatMode::ScatterF32,
+        SplatPath::ScatterFixed => SplatMode::ScatterFixed {
+            max_per_pillar: max_pp,
+        },
+    };
+    let h = splat::add(&mut g, "splat", cfg, rig.len(), mode, layout, ov).unwrap();
     let graph = g.build(gpu, BuildOptions::default()).unwrap();
     if let Some(r) = h.rig {
-        graph.write(r, &splat::rig_matrices(rig)).unwrap();
+        graph.write(r, &ivmp::geometry::rig_matrices(rig)).unwrap();
     }
     Built {
         graph,
@@ -104,12 +100,12 @@ fn random_feat(rng: &mut Rng, b: &Built, cfg: &LiftConfig, cams: usize) -> Vec<f
 fn points_project_to_their_pixel_and_pillar_for_all_cameras() {
     let (cfg, rig) = small();
     let index = PillarIndex::build(&rig, &cfg).unwrap();
-    let mats = splat::rig_matrices(&rig);
+    let mats = ivmp::geometry::rig_matrices(&rig);
     let (fh, fw) = (cfg.feat_h(), cfg.feat_w());
     for cam in 0..rig.len() {
         let (i, j, k) = (fh / 2, fw / 2, 6);
         let (u, v) = cfg.pixel_uv(i, j);
-        let p = splat::point_ego(&mats[cam * 16..cam * 16 + 16], u, v, cfg.depth(k));
+        let p = ivmp::geometry::point_ego(&mats[cam * 16..cam * 16 + 16], u, v, cfg.depth(k));
         // Independent formula (rig quaternion + intrinsics) lands on the same point.
         let q = rig.unproject(cam, u, v, cfg.depth(k));
         assert!((p - q).length() < 1e-3, "cam {cam}: {p} vs {q}");
@@ -150,10 +146,10 @@ fn points_project_to_their_pixel_and_pillar_for_all_cameras() {
 #[test]
 fn one_hot_depth_puts_a_feature_only_in_its_pillar() {
     let (cfg, rig) = small();
-    let b = build(&cfg, &rig, SplatMode::Gather, 0);
+    let b = build(&cfg, &rig, SplatPath::Gather, 0);
     let mut g = b.graph;
     let n = rig.len() * cfg.feat_h() * cfg.feat_w();
-    let mats = splat::rig_matrices(&rig);
+    let mats = ivmp::geometry::rig_matrices(&rig);
     for (cam, k) in [(0, 3), (3, 10), (5, 20)] {
         let mut feat = vec![0f32; n * b.layout.cs];
         let (i, j) = (cfg.feat_h() - 2, 3);
@@ -166,7 +162,12 @@ fn one_hot_depth_puts_a_feature_only_in_its_pillar() {
         g.run().unwrap();
         let got = view_of(g.read(b.out).unwrap(), 8);
         let (u, v) = cfg.pixel_uv(i, j);
-        let want_pillar = cfg.pillar_of(splat::point_ego(&mats[cam * 16..], u, v, cfg.depth(k)));
+        let want_pillar = cfg.pillar_of(ivmp::geometry::point_ego(
+            &mats[cam * 16..],
+            u,
+            v,
+            cfg.depth(k),
+        ));
         assert!(
             want_pillar.is_some(),
             "test point must fall inside the grid"
@@ -189,9 +190,9 @@ fn one_hot_depth_puts_a_feature_only_in_its_pillar() {
 fn gather_and_scatter_match_cpu_references() {
     let (cfg, rig) = small();
     let mut rng = Rng::new(11);
-    let mut modes = vec![SplatMode::Gather, SplatMode::ScatterFixed];
+    let mut modes = vec![SplatPath::Gather, SplatPath::ScatterFixed];
     if gpu().has_f32_atomics() {
-        modes.push(SplatMode::ScatterF32);
+        modes.push(SplatPath::ScatterF32);
     }
     let index = PillarIndex::cached(&rig, &cfg).unwrap();
     for mode in modes {
@@ -205,7 +206,8 @@ fn gather_and_scatter_match_cpu_references() {
         }
         let got = view_of(g.read(b.out).unwrap(), 8);
         let gather_ref = splat::cpu_gather(&feat, b.layout, &index);
-        let scatter_ref = splat::cpu_scatter(&feat, b.layout, &cfg, &splat::rig_matrices(&rig));
+        let scatter_ref =
+            splat::cpu_scatter(&feat, b.layout, &cfg, &ivmp::geometry::rig_matrices(&rig));
         // Both CPU paths agree with each other (same geometry), and the GPU with them. The
         // fixed-point path adds up to one rounding of 2^-17 per point.
         assert_close(
@@ -215,7 +217,7 @@ fn gather_and_scatter_match_cpu_references() {
             1e-4,
             1e-4,
         );
-        let atol = if mode == SplatMode::ScatterFixed {
+        let atol = if mode == SplatPath::ScatterFixed {
             2e-3
         } else {
             1e-4
@@ -228,7 +230,7 @@ fn gather_and_scatter_match_cpu_references() {
 fn gather_is_bit_identical_across_runs() {
     let (cfg, rig) = small();
     let mut rng = Rng::new(12);
-    for mode in [SplatMode::Gather, SplatMode::ScatterFixed] {
+    for mode in [SplatPath::Gather, SplatPath::ScatterFixed] {
         let b = build(&cfg, &rig, mode, 4096);
         let feat = random_feat(&mut rng, &b, &cfg, rig.len());
         let mut g = b.graph;
@@ -248,7 +250,7 @@ fn fixed_point_overflow_is_an_error_not_a_wrong_sum() {
     let (cfg, rig) = small();
     let index = PillarIndex::cached(&rig, &cfg).unwrap();
     let max_pp = 2 * index.max_per_pillar;
-    let b = build(&cfg, &rig, SplatMode::ScatterFixed, max_pp);
+    let b = build(&cfg, &rig, SplatPath::ScatterFixed, max_pp);
     let mut rng = Rng::new(13);
     let mut feat = random_feat(&mut rng, &b, &cfg, rig.len());
     let mut g = b.graph;
@@ -264,7 +266,7 @@ fn fixed_point_overflow_is_an_error_not_a_wrong_sum() {
     let e = splat::check_flag("splat", g.read(b.h.flag.unwrap()).unwrap(), max_pp).unwrap_err();
     assert!(e.to_string().contains("overflow"), "{e}");
     // Too many points per pillar for the declared bound is refused too.
-    let b = build(&cfg, &rig, SplatMode::ScatterFixed, 1);
+    let b = build(&cfg, &rig, SplatPath::ScatterFixed, 1);
     let feat = random_feat(&mut rng, &b, &cfg, rig.len());
     let mut g = b.graph;
     g.write(b.feat, &feat).unwrap();
@@ -275,16 +277,17 @@ fn fixed_point_overflow_is_an_error_not_a_wrong_sum() {
 
 #[test]
 fn static_rig_selects_gather_dynamic_selects_scatter() {
-    assert_eq!(SplatMode::select(false, true), SplatMode::Gather);
-    assert_eq!(SplatMode::select(true, true), SplatMode::ScatterF32);
-    assert_eq!(SplatMode::select(true, false), SplatMode::ScatterFixed);
+    assert_eq!(SplatPath::select(false, true), SplatPath::Gather);
+    assert_eq!(SplatPath::select(true, true), SplatPath::ScatterF32);
+    assert_eq!(SplatPath::select(true, false), SplatPath::ScatterFixed);
 }
 
 #[test]
 fn ring_buffer_warps_past_frames_into_the_current_ego_frame() {
+    use ivmp::geometry::Se2;
     use ivmp::model::temporal::Temporal;
     use ivmp::ops::HostTensor;
-    use ivmp::ops::warp::{self, Se2};
+    use ivmp::ops::warp;
     let (cfg, rig) = small();
     let gpu = gpu();
     let c = 8;
@@ -317,9 +320,7 @@ fn ring_buffer_warps_past_frames_into_the_current_ego_frame() {
         "lift",
         &cfg,
         rig.len(),
-        SplatMode::Gather,
-        Some(&index),
-        0,
+        SplatMode::Gather(&index),
         layout,
         slot0,
     )
@@ -392,7 +393,7 @@ fn ring_buffer_warps_past_frames_into_the_current_ego_frame() {
         // frame t's ego coordinates; block 4 is frame t itself.
         for k in 0..5 {
             let src = (t as i64 - (4 - k as i64)).max(0) as usize;
-            let m = warp::warp_matrix(&cfg.grid, &poses[src].inverse().compose(pose));
+            let m = ivmp::geometry::warp_matrix(&cfg.grid, &poses[src].inverse().compose(pose));
             let want = warp::cpu(&bevs[src], m);
             let block: Vec<f32> = got
                 .chunks(5 * c)

@@ -6,14 +6,14 @@
 use serde::Serialize;
 
 use crate::error::Result;
+use crate::geometry::Se2;
 use crate::geometry::rig::Rig;
 use crate::gpu::Gpu;
 use crate::gpu::graph::NodeTiming;
 use crate::model::arch::Variant;
 use crate::model::config::{CAMERAS, ModelConfig, PAST_FRAMES};
-use crate::model::net::{FrameInput, Mode, Net};
+use crate::model::net::{FrameInput, Mode, Net, NetOptions};
 use crate::model::weights::Weights;
-use crate::ops::warp::Se2;
 use crate::util::{Rng, median};
 
 #[derive(Clone, Debug, Serialize)]
@@ -71,7 +71,7 @@ pub fn run(
                         flow: variant.has_flow().then_some(flow.as_slice()),
                     })
                     .collect();
-                let mut net = Net::build(gpu, &w, &rig, mode, cfg.image_w, cfg.image_h, false)?;
+                let mut net = Net::build(gpu, &w, &rig, &NetOptions::native(&w, mode))?;
                 net.run(&input, [0.0; 6])?;
                 let mut ms = Vec::new();
                 for _ in 0..samples {
@@ -79,7 +79,8 @@ pub fn run(
                     net.run(&input, [0.0; 6])?;
                     ms.push(t0.elapsed().as_secs_f64() * 1e3);
                 }
-                let mut prof = Net::build(gpu, &w, &rig, mode, cfg.image_w, cfg.image_h, true)?;
+                let opts = NetOptions::native(&w, mode).profile(true);
+                let mut prof = Net::build(gpu, &w, &rig, &opts)?;
                 prof.run(&input, [0.0; 6])?;
                 prof.run(&input, [0.0; 6])?;
                 let mut t = prof.graph.timings().to_vec();

@@ -326,16 +326,16 @@ fn cases(gpu: &Gpu, rng: &mut Rng) -> Result<Vec<Case>> {
     }
     {
         let (h, w, c) = (64, 64, 32);
-        let grid = warp::BevGrid {
+        let grid = crate::geometry::BevGrid {
             x_max: 32.0,
             y_max: 32.0,
             cell: 1.0,
             rows: h,
             cols: w,
         };
-        let m = warp::warp_matrix(
+        let m = crate::geometry::warp_matrix(
             &grid,
-            &warp::Se2 {
+            &crate::geometry::Se2 {
                 x: 1.3,
                 y: 0.2,
                 yaw: 0.05,

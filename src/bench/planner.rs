@@ -49,7 +49,7 @@ pub struct PlannerReport {
 }
 
 /// Maps with a few vehicles and pedestrians on a drivable band, noise everywhere.
-fn bench_maps(seed: u64, grid: crate::ops::warp::BevGrid) -> HostMaps {
+fn bench_maps(seed: u64, grid: crate::geometry::BevGrid) -> HostMaps {
     let mut rng = Rng::new(seed);
     let mut m = HostMaps::empty_road(grid);
     m.fill_rect(0, [-32.0, 32.0], [8.0, 32.0], 0.05);

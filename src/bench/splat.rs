@@ -10,7 +10,7 @@ use crate::geometry::rig::Rig;
 use crate::gpu::{BuildOptions, DType, Gpu, GraphBuilder};
 use crate::model::config::{CAMERAS, ModelConfig};
 use crate::ops::View;
-use crate::ops::splat::{self, FeatLayout, SplatMode};
+use crate::ops::splat::{self, FeatLayout, SplatMode, SplatPath};
 use crate::util::{Rng, median};
 
 #[derive(Clone, Debug, Serialize)]
@@ -45,9 +45,14 @@ pub fn run(gpu: &Gpu, samples: usize) -> Result<SplatReport> {
         let cs = d + c;
         let n_pix = CAMERAS * lift.feat_h() * lift.feat_w();
         let feat_data = rng.vec(n_pix * cs, 0.0, 1.0 / d as f32);
-        let scatter_mode = SplatMode::select(true, gpu.has_f32_atomics());
+        let scatter_mode = match SplatPath::select(true, gpu.has_f32_atomics()) {
+            SplatPath::ScatterF32 => SplatMode::ScatterF32,
+            _ => SplatMode::ScatterFixed {
+                max_per_pillar: 2 * index.max_per_pillar,
+            },
+        };
         let mut times = Vec::new();
-        for mode in [SplatMode::Gather, scatter_mode] {
+        for mode in [SplatMode::Gather(&index), scatter_mode] {
             let mut g = GraphBuilder::for_gpu(gpu);
             let feat = g.input(
                 "feat",
@@ -64,21 +69,11 @@ pub fn run(gpu: &Gpu, samples: usize) -> Result<SplatReport> {
                 ctx_off: d,
                 c,
             };
-            let h = splat::add(
-                &mut g,
-                "splat",
-                &lift,
-                CAMERAS,
-                mode,
-                Some(&index),
-                2 * index.max_per_pillar,
-                layout,
-                ov,
-            )?;
+            let h = splat::add(&mut g, "splat", &lift, CAMERAS, mode, layout, ov)?;
             let mut graph = g.build(gpu, BuildOptions::default())?;
             graph.write(feat, &feat_data)?;
             if let Some(r) = h.rig {
-                graph.write(r, &splat::rig_matrices(&rig))?;
+                graph.write(r, &crate::geometry::rig_matrices(&rig))?;
             }
             times.push(median(&crate::bench::time_graph(&mut graph, 4, samples)?));
         }
@@ -104,7 +99,7 @@ pub fn run(gpu: &Gpu, samples: usize) -> Result<SplatReport> {
             pillars: index.non_empty(),
             gather_ms: times[0],
             scatter_ms: times[1],
-            scatter_mode: format!("{scatter_mode:?}"),
+            scatter_mode: format!("{:?}", scatter_mode.path()),
             cpu_ms: median(&cpu),
             gbps: bytes / times[0] / 1e6,
         });

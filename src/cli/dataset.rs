@@ -153,7 +153,7 @@ pub fn run_dataset(cmd: DatasetCmd) -> Result<()> {
             let opt = GenOptions {
                 width,
                 height,
-                grid: crate::ops::warp::BevGrid {
+                grid: crate::geometry::BevGrid {
                     x_max: half,
                     y_max: half,
                     cell,
@@ -225,7 +225,7 @@ pub fn run_dataset(cmd: DatasetCmd) -> Result<()> {
                 version: version.clone(),
                 width,
                 height,
-                grid: crate::ops::warp::BevGrid {
+                grid: crate::geometry::BevGrid {
                     x_max: half,
                     y_max: half,
                     cell,

@@ -11,7 +11,7 @@ use crate::eval::picture;
 use crate::gpu::Gpu;
 use crate::model::arch::{Arch, PLAN_STEPS, STATE, Variant};
 use crate::model::config::{CAMERAS, CLASS_NAMES, FUTURE_MAPS, ModelConfig, PAST_FRAMES};
-use crate::model::net::{FrameInput, Mode, Net};
+use crate::model::net::{FrameInput, Mode, Net, NetOptions};
 use crate::model::weights::Weights;
 
 /// Configs and variants with parameter counts and FLOPs per frame.
@@ -122,15 +122,8 @@ pub fn run(
             }),
         })
         .collect();
-    let mut net = Net::build(
-        gpu,
-        &w,
-        &ds.rig,
-        Mode::Full,
-        s.width as usize,
-        s.height as usize,
-        false,
-    )?;
+    let opts = NetOptions::new(Mode::Full, s.width as usize, s.height as usize);
+    let mut net = Net::build(gpu, &w, &ds.rig, &opts)?;
     let ego = [0.0, 0.0, 0.0, s.ego.curvature, s.ego.speed, s.ego.accel];
     net.run(&frames, ego)?;
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;

@@ -14,8 +14,8 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
+use crate::geometry::{BevGrid, Se2};
 use crate::geometry::{CAMERA_NAMES, NUM_CAMERAS, Rig};
-use crate::ops::warp::{BevGrid, Se2};
 use crate::sim::{
     AgentState, CLASSES, CameraFrame, EgoState, Environment, FRAME_DT, LabelMaps, Snapshot,
     TownFamily, World, WorldParams, labels,

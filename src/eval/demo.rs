@@ -13,8 +13,8 @@ use crate::engine::StepOutput;
 use crate::error::{Error, Result};
 use crate::eval::drive::{Driver, Policy};
 use crate::eval::picture;
+use crate::geometry::Se2;
 use crate::model::weights::Weights;
-use crate::ops::warp::Se2;
 use crate::sim::town::TownFamily;
 use crate::sim::{World, WorldParams, mosaic};
 
@@ -59,7 +59,7 @@ fn to_ego(pose: &Se2, pts: &[glam::Vec2]) -> Vec<[f32; 2]> {
 fn strip(
     out: &StepOutput,
     gt: &RgbImage,
-    grid: &crate::ops::warp::BevGrid,
+    grid: &crate::geometry::BevGrid,
     route: &[[f32; 2]],
 ) -> RgbImage {
     let mut imgs = vec![gt.clone()];

@@ -9,9 +9,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::engine::{Engine, EngineOptions, Frame, StepOutput};
 use crate::error::{Error, Result};
+use crate::geometry::Se2;
 use crate::geometry::rig::Rig;
 use crate::model::weights::Weights;
-use crate::ops::warp::Se2;
 use crate::plan::controller::{Bicycle, Controller, ControllerConfig, Reference, Vehicle};
 use crate::plan::route::Route;
 use crate::plan::{PlannerConfig, State, Trajectory};

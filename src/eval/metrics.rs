@@ -4,8 +4,8 @@
 
 use serde::Serialize;
 
+use crate::geometry::BevGrid;
 use crate::model::config::{CLASSES, FUTURE_MAPS};
-use crate::ops::warp::BevGrid;
 
 /// Running intersection / union counts per (step, class).
 #[derive(Clone, Debug, Default, Serialize)]

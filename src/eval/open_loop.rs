@@ -12,8 +12,9 @@ use crate::eval::metrics::{self, IouAcc};
 use crate::gpu::Gpu;
 use crate::model::arch::{PLAN_STEPS, STATE};
 use crate::model::config::{CAMERAS, CLASS_NAMES, CLASSES, FUTURE_MAPS, PAST_FRAMES};
-use crate::model::net::{FlowSource, FrameInput, Mode, Net};
+use crate::model::net::{FlowSource, FrameInput, Mode, NetOptions};
 use crate::model::weights::Weights;
+use crate::pipeline::Pipeline;
 use crate::plan::PlannerConfig;
 use crate::plan::route::Route;
 
@@ -106,17 +107,8 @@ pub fn evaluate(
     } else {
         FlowSource::deployed(w.variant)
     };
-    let mut net = Net::build_full(
-        gpu,
-        w,
-        &ds.rig,
-        Mode::Streaming,
-        iw,
-        ih,
-        false,
-        Some(&pc),
-        source,
-    )?;
+    let opts = NetOptions::new(Mode::Streaming, iw, ih).flow(source);
+    let mut pipe = Pipeline::build(gpu, w, &ds.rig, &opts, &pc)?;
     let grid = cfg.output;
     let cells = grid.rows * grid.cols;
     let mut iou = IouAcc::new();
@@ -135,7 +127,7 @@ pub fn evaluate(
             name: seq.meta.name.clone(),
             ..SeqStats::default()
         });
-        net.reset();
+        pipe.reset();
         let mut next = 0usize;
         for f in first + 1 - PAST_FRAMES..=*seq.meta.samples.last().unwrap_or(&first) {
             if n >= max_samples {
@@ -166,7 +158,8 @@ pub fn evaluate(
             if seq.meta.samples.get(next) != Some(&f) {
                 // Warm-up frame of the ring buffer (no sample ends here).
                 let e = seq.meta.frames[f].ego;
-                net.run(&[input], [0.0, 0.0, 0.0, e.curvature, e.speed, e.accel])?;
+                pipe.net
+                    .run(&[input], [0.0, 0.0, 0.0, e.curvature, e.speed, e.accel])?;
                 continue;
             }
             let s = seq.sample_meta(next)?;
@@ -180,7 +173,7 @@ pub fn evaluate(
                 speed: 8.0,
             };
             let t = std::time::Instant::now();
-            let plan = net.run_and_plan(&[input], &ego, &route)?;
+            let plan = pipe.step(&[input], &ego, &route)?;
             times.push(t.elapsed().as_secs_f64() * 1e3);
             if let Some(r) = &plan.fallback {
                 fallbacks += 1;
@@ -189,7 +182,7 @@ pub fn evaluate(
                 *reasons.entry(name).or_insert(0usize) += 1;
             }
             let mut one = IouAcc::new();
-            one.add(net.maps()?, &s.labels.bits, cells);
+            one.add(pipe.net.maps()?, &s.labels.bits, cells);
             iou.merge(&one);
             let st = per_sequence.last_mut().expect("this sequence's stats");
             for c in 0..CLASSES {
@@ -197,7 +190,7 @@ pub fn evaluate(
                 st.union[c] += one.union.iter().map(|v| v[c]).sum::<u64>();
             }
             // IL: its own regressed trajectory is what it drives.
-            let traj: Vec<[f32; 3]> = match net.il_trajectory()? {
+            let traj: Vec<[f32; 3]> = match pipe.net.il_trajectory()? {
                 Some(t) => (0..PLAN_STEPS)
                     .map(|k| [t[k * STATE], t[k * STATE + 1], t[k * STATE + 2]])
                     .collect(),

@@ -69,7 +69,7 @@ pub fn lift_oracle(ds: &Dataset, cfg: &ModelConfig, max_samples: usize) -> Resul
         ));
     }
     let cells = grid.rows * grid.cols;
-    let mats = crate::ops::splat::rig_matrices(&ds.rig);
+    let mats = crate::geometry::rig_matrices(&ds.rig);
     let (fh, fw) = (lift.feat_h(), lift.feat_w());
     let mut inter = [[0u64; CLASSES]; 3];
     let mut union = [[0u64; CLASSES]; 3];
@@ -103,7 +103,7 @@ pub fn lift_oracle(ds: &Dataset, cfg: &ModelConfig, max_samples: usize) -> Resul
                             if d <= 0.0 {
                                 continue;
                             }
-                            let p = crate::ops::splat::point_ego(m, u, v, d);
+                            let p = crate::geometry::point_ego(m, u, v, d);
                             let Some(cell) = cell_of(to_t0.apply([p.x, p.y])) else {
                                 continue;
                             };
@@ -123,7 +123,7 @@ pub fn lift_oracle(ds: &Dataset, cfg: &ModelConfig, max_samples: usize) -> Resul
                             if k < 0.0 || k as usize >= lift.bins {
                                 continue;
                             }
-                            let q = crate::ops::splat::point_ego(m, u, v, lift.depth(k as usize));
+                            let q = crate::geometry::point_ego(m, u, v, lift.depth(k as usize));
                             let Some(pillar) = lift.pillar_of(q) else {
                                 continue;
                             };

@@ -3,8 +3,8 @@
 
 use image::{Rgb, RgbImage};
 
+use crate::geometry::BevGrid;
 use crate::model::config::CLASSES;
-use crate::ops::warp::BevGrid;
 
 /// Class colours: drivable, lane divider, vehicle, pedestrian.
 pub const COLORS: [[f32; 3]; CLASSES] = [

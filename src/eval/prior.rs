@@ -8,8 +8,8 @@ use serde::Serialize;
 use crate::data::Dataset;
 use crate::error::{Error, Result};
 use crate::eval::metrics::IouAcc;
+use crate::geometry::BevGrid;
 use crate::model::config::{CLASS_NAMES, CLASSES, FUTURE_MAPS};
-use crate::ops::warp::BevGrid;
 
 /// Thresholds tried when fitting (the frequency is a share of training samples).
 const THRESHOLDS: [f32; 19] = [

@@ -11,8 +11,8 @@ use glam::Vec3;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
+use crate::geometry::bev::BevGrid;
 use crate::geometry::rig::Rig;
-use crate::ops::warp::BevGrid;
 
 /// How the camera features are lifted and splatted.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -109,7 +109,7 @@ impl PillarIndex {
         let pillars = cfg.grid.rows * cfg.grid.cols;
         let mut per: Vec<Vec<u32>> = vec![Vec::new(); pillars];
         // The same arithmetic as the scatter kernels, so every path puts a point in one pillar.
-        let mats = crate::ops::splat::rig_matrices(rig);
+        let mats = crate::geometry::rig::rig_matrices(rig);
         for cam in 0..rig.len() {
             let m = &mats[cam * 16..cam * 16 + 16];
             for i in 0..fh {
@@ -117,7 +117,7 @@ impl PillarIndex {
                     let (u, v) = cfg.pixel_uv(i, j);
                     let pixel = (cam * fh + i) * fw + j;
                     for k in 0..cfg.bins {
-                        let p = crate::ops::splat::point_ego(m, u, v, cfg.depth(k));
+                        let p = crate::geometry::rig::point_ego(m, u, v, cfg.depth(k));
                         if let Some(pi) = cfg.pillar_of(p) {
                             per[pi].push(pack_point(pixel, k));
                         }

@@ -352,6 +352,34 @@ impl Rig {
     }
 }
 
+/// Per camera 16 floats: rows of M = R K^-1 (xyz + pad) and the translation t: an ego point
+/// is `p = d * M (u, v, 1) + t`. The shader and the CPU references use exactly this formula.
+pub fn rig_matrices(rig: &Rig) -> Vec<f32> {
+    let mut out = Vec::with_capacity(rig.len() * 16);
+    for cam in &rig.cameras {
+        let k = &cam.intrinsics;
+        let kinv = glam::Mat3::from_cols(
+            glam::Vec3::new(1.0 / k.fx, 0.0, 0.0),
+            glam::Vec3::new(0.0, 1.0 / k.fy, 0.0),
+            glam::Vec3::new(-k.cx / k.fx, -k.cy / k.fy, 1.0),
+        );
+        let m = cam.extrinsics.rot() * kinv;
+        for r in 0..3 {
+            let row = m.row(r);
+            out.extend_from_slice(&[row.x, row.y, row.z, 0.0]);
+        }
+        let t = cam.extrinsics.t();
+        out.extend_from_slice(&[t.x, t.y, t.z, 0.0]);
+    }
+    out
+}
+
+/// Ego point of (u, v) at depth d through camera matrices `m` (16 floats), as the shader does.
+pub fn point_ego(m: &[f32], u: f32, v: f32, d: f32) -> glam::Vec3 {
+    let dot = |r: usize| m[4 * r] * u + m[4 * r + 1] * v + m[4 * r + 2];
+    glam::Vec3::new(d * dot(0) + m[12], d * dot(1) + m[13], d * dot(2) + m[14])
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -1,26 +1,13 @@
-//! The kernel registry, declared once: [`family_table!`] lists every `.wgsl` family (file and
-//! shared prefix) and [`kernel_table!`] every entry point (family, WGSL entry name, params
-//! struct, storage bindings in order). Enums, `ALL`, names, sources and binding counts are
-//! derived from the two tables; `params::check_bindings` holds each entry against what naga
+//! The kernel registry, declared once: [`family_table!`] lists every `.wgsl` family (the helper
+//! files it includes, then its own file) and [`kernel_table!`] every entry point (family, WGSL
+//! entry name, params struct, workgroup size, storage bindings in order). Enums, `ALL`, names,
+//! sources, binding counts and 1-D dispatch sizes are derived from the two tables;
+//! `params::check_bindings` holds each entry (bindings and workgroup size) against what naga
 //! reports. Adding a kernel = one `kernel_table!` row + its shader + its op module.
 
 macro_rules! family_source {
-    ($file:literal) => {
-        concat!(
-            include_str!("../../shaders/common.wgsl"),
-            "\n",
-            include_str!(concat!("../../shaders/", $file))
-        )
-    };
-    // A family with a shared part of its own (conv2d and gemm: conv_common.wgsl).
-    ($shared:literal, $file:literal) => {
-        concat!(
-            include_str!("../../shaders/common.wgsl"),
-            "\n",
-            include_str!(concat!("../../shaders/", $shared)),
-            "\n",
-            include_str!(concat!("../../shaders/", $file))
-        )
+    ($($src:literal),+) => {
+        concat!($(include_str!(concat!("../../shaders/", $src)), "\n"),+)
     };
 }
 
@@ -42,7 +29,7 @@ macro_rules! family_table {
                 }
             }
 
-            /// The WGSL source: `common.wgsl`, the family's shared prefix if any, its file.
+            /// The WGSL source: the helper files the family includes, then its own file.
             pub fn source(self) -> &'static str {
                 match self {
                     $(Family::$f => family_source!($($src),+),)*
@@ -53,28 +40,38 @@ macro_rules! family_table {
 }
 
 family_table! {
-    Splat => "splat", ["splat.wgsl"];
+    Splat => "splat", ["splat_common.wgsl", "splat.wgsl"];
     /// Needs SHADER_FLOAT32_ATOMIC.
-    SplatAtomic => "splat_atomic", ["splat_atomic.wgsl"];
+    SplatAtomic => "splat_atomic", ["splat_common.wgsl", "splat_atomic.wgsl"];
     PlanSample => "plan_sample", ["plan_sample.wgsl"];
     PlanMaps => "plan_maps", ["plan_maps.wgsl"];
     PlanCost => "plan_cost", ["plan_cost.wgsl"];
     PlanSelect => "plan_select", ["plan_select.wgsl"];
     Roofline => "roofline", ["roofline.wgsl"];
-    Conv2d => "conv2d", ["conv_common.wgsl", "conv2d.wgsl"];
-    Gemm => "gemm", ["conv_common.wgsl", "gemm.wgsl"];
-    Se => "se", ["se.wgsl"];
-    Resample => "resample", ["resample.wgsl"];
+    Conv2d => "conv2d", ["act.wgsl", "conv_common.wgsl", "conv2d.wgsl"];
+    Gemm => "gemm", ["act.wgsl", "conv_common.wgsl", "gemm.wgsl"];
+    Se => "se", ["act.wgsl", "se.wgsl"];
+    Resample => "resample", ["lerp.wgsl", "resample.wgsl"];
     Softmax => "softmax", ["softmax.wgsl"];
-    Preprocess => "preprocess", ["preprocess.wgsl"];
-    Warp => "warp", ["warp.wgsl"];
-    Flow => "flow", ["flow.wgsl"];
+    Preprocess => "preprocess", ["lerp.wgsl", "preprocess.wgsl"];
+    Warp => "warp", ["lerp.wgsl", "warp.wgsl"];
+    Flow => "flow", ["lerp.wgsl", "flow.wgsl"];
+}
+
+/// A kernel's workgroup size as its shader declares it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Wg {
+    /// `@workgroup_size(x, y, z)` with literals.
+    Fixed([u32; 3]),
+    /// `@workgroup_size(NAME)`: an override constant that the kernel's op sets per pipeline.
+    Override(&'static str),
 }
 
 /// Declares the `Kernel` enum: per entry point its family, WGSL entry name, params struct (the
-/// binding-0 uniform) and the WGSL names of its read-write storage bindings 1..=n in order.
+/// binding-0 uniform), workgroup size and the WGSL names of its read-write storage bindings
+/// 1..=n in order.
 macro_rules! kernel_table {
-    ($($k:ident => $fam:ident, $entry:literal, $params:literal, [$($b:literal),* $(,)?];)*) => {
+    ($($k:ident => $fam:ident, $entry:literal, $params:literal, $wg:expr, [$($b:literal),* $(,)?];)*) => {
         /// One compute entry point. Binding 0 is always the uniform params struct, bindings
         /// 1..=`storage_bindings()` are read-write storage buffers (`bindings()` names them).
         #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -114,39 +111,75 @@ macro_rules! kernel_table {
             pub fn storage_bindings(self) -> usize {
                 self.bindings().len()
             }
+
+            /// The workgroup size (checked against the shader by `params::check_bindings`).
+            pub fn workgroup(self) -> Wg {
+                match self {
+                    $(Kernel::$k => $wg,)*
+                }
+            }
         }
     };
 }
 
+impl Kernel {
+    /// Workgroups covering `extent` invocations (x, y, z) of a kernel with a fixed workgroup
+    /// size; a kernel sized by an override constant is dispatched by its op.
+    pub fn dispatch(self, extent: [usize; 3]) -> crate::Result<[u32; 3]> {
+        match self.workgroup() {
+            Wg::Fixed(wg) => Ok(std::array::from_fn(|i| {
+                crate::gpu::groups(extent[i], wg[i] as usize)
+            })),
+            wg => Err(crate::Error::param(
+                "dispatch",
+                format!("{self:?} has workgroup size {wg:?}, set by its op"),
+            )),
+        }
+    }
+
+    /// Dispatch size for `n` invocations of a 1-D kernel with a fixed workgroup size, folded
+    /// into y past 65535 workgroups (`crate::gpu::flat_dispatch`). Other kernels are
+    /// dispatched by their op, which knows their shape; asking here is an error.
+    pub fn flat_dispatch(self, n: usize) -> crate::Result<[u32; 3]> {
+        match self.workgroup() {
+            Wg::Fixed([x, 1, 1]) => Ok(crate::gpu::flat_dispatch(n, x as usize)),
+            wg => Err(crate::Error::param(
+                "dispatch",
+                format!("{self:?} has workgroup size {wg:?}, not a fixed 1-D one"),
+            )),
+        }
+    }
+}
+
 kernel_table! {
-    SplatGather => Splat, "splat_gather", "SplatParams", ["g_feat", "g_offsets", "g_entries", "g_out"];
-    SplatScatterFixed => Splat, "splat_scatter_fixed", "SplatParams", ["s_feat", "s_rig", "s_acc", "s_counts", "s_flag"];
-    SplatResolveFixed => Splat, "splat_resolve_fixed", "SplatParams", ["r_acc", "r_out"];
-    SplatClear => Splat, "splat_clear", "SplatParams", ["z_buf"];
-    SplatScatterF32 => SplatAtomic, "splat_scatter_f32", "SplatParams", ["a_feat", "a_rig", "a_out"];
-    SplatClearView => SplatAtomic, "splat_clear_view", "SplatParams", ["a_feat", "a_rig", "a_out"];
-    PlanSample => PlanSample, "plan_sample", "SampleParams", ["ps_ctx", "ps_traj"];
-    PlanMaps => PlanMaps, "plan_maps", "MapsParams", ["mp_raw", "mp_packed", "mp_bad"];
-    PlanCost => PlanCost, "plan_cost", "CostParams", ["pc_packed", "pc_traj", "pc_route", "pc_costs", "pc_keys"];
-    PlanSelect => PlanSelect, "plan_select", "SelectParams", ["sl_keys", "sl_costs", "sl_traj", "sl_flags", "sl_out"];
-    Fma => Roofline, "fma_peak", "RooflineParams", ["buf_a"];
-    Copy => Roofline, "copy", "RooflineParams", ["buf_a", "buf_b"];
-    Conv2d => Conv2d, "conv2d", "ConvParams", ["x", "wt", "bias", "y", "res"];
-    Conv2dDepthwise => Conv2d, "conv2d_dw", "ConvParams", ["x", "wt", "bias", "y", "res"];
-    GemmReg => Gemm, "gemm_reg", "ConvParams", ["x", "wt", "bias", "y", "res"];
-    GemmWg => Gemm, "gemm_wg", "ConvParams", ["x", "wt", "bias", "y", "res"];
-    SeSqueeze => Se, "se_squeeze", "SeParams", ["se_x", "se_w1", "se_b1", "se_w2", "se_b2", "se_s"];
-    SeScale => Se, "se_scale", "SeParams", ["se_x", "se_w1", "se_b1"];
-    SePool => Se, "se_pool", "SeParams", ["se_x", "se_w1"];
-    Upsample2x => Resample, "upsample2x", "ResampleParams", ["rs_x", "rs_y"];
-    Downsample2x => Resample, "downsample2x", "ResampleParams", ["rs_x", "rs_y"];
-    Softmax => Softmax, "softmax", "SoftmaxParams", ["sm_x", "sm_y"];
-    Preprocess => Preprocess, "preprocess", "PreprocessParams", ["pp_img", "pp_y"];
-    BevWarp => Warp, "bev_warp", "WarpParams", ["wp_x", "wp_y"];
-    FlowGrey => Flow, "flow_grey", "FlowParams", ["fg_x", "fg_y"];
-    FlowDown => Flow, "flow_down", "FlowParams", ["fd_x", "fd_y"];
-    FlowUpsample => Flow, "flow_upsample", "FlowParams", ["fu_c", "fu_f"];
-    FlowProducts => Flow, "flow_products", "FlowParams", ["fpr_i", "fpr_f", "fpr_p"];
-    FlowBoxH => Flow, "flow_box_h", "FlowParams", ["fb_p", "fb_s"];
-    FlowSolve => Flow, "flow_solve", "FlowParams", ["fs_s", "fs_f"];
+    SplatGather => Splat, "splat_gather", "SplatParams", Wg::Override("GATHER_WG"), ["g_feat", "g_offsets", "g_entries", "g_out"];
+    SplatScatterFixed => Splat, "splat_scatter_fixed", "SplatParams", Wg::Fixed([64, 1, 1]), ["s_feat", "s_rig", "s_acc", "s_counts", "s_flag"];
+    SplatResolveFixed => Splat, "splat_resolve_fixed", "SplatParams", Wg::Fixed([64, 1, 1]), ["r_acc", "r_out"];
+    SplatClear => Splat, "splat_clear", "SplatParams", Wg::Fixed([64, 1, 1]), ["z_buf"];
+    SplatScatterF32 => SplatAtomic, "splat_scatter_f32", "SplatParams", Wg::Fixed([64, 1, 1]), ["a_feat", "a_rig", "a_out"];
+    SplatClearView => SplatAtomic, "splat_clear_view", "SplatParams", Wg::Fixed([64, 1, 1]), ["a_feat", "a_rig", "a_out"];
+    PlanSample => PlanSample, "plan_sample", "SampleParams", Wg::Fixed([64, 1, 1]), ["ps_ctx", "ps_traj"];
+    PlanMaps => PlanMaps, "plan_maps", "MapsParams", Wg::Fixed([64, 1, 1]), ["mp_raw", "mp_packed", "mp_bad"];
+    PlanCost => PlanCost, "plan_cost", "CostParams", Wg::Fixed([64, 1, 1]), ["pc_packed", "pc_traj", "pc_route", "pc_costs", "pc_keys"];
+    PlanSelect => PlanSelect, "plan_select", "SelectParams", Wg::Fixed([256, 1, 1]), ["sl_keys", "sl_costs", "sl_traj", "sl_flags", "sl_out"];
+    Fma => Roofline, "fma_peak", "RooflineParams", Wg::Fixed([64, 1, 1]), ["buf_a"];
+    Copy => Roofline, "copy", "RooflineParams", Wg::Fixed([64, 1, 1]), ["buf_a", "buf_b"];
+    Conv2d => Conv2d, "conv2d", "ConvParams", Wg::Override("WG"), ["x", "wt", "bias", "y", "res"];
+    Conv2dDepthwise => Conv2d, "conv2d_dw", "ConvParams", Wg::Override("WG"), ["x", "wt", "bias", "y", "res"];
+    GemmReg => Gemm, "gemm_reg", "ConvParams", Wg::Override("WG"), ["x", "wt", "bias", "y", "res"];
+    GemmWg => Gemm, "gemm_wg", "ConvParams", Wg::Fixed([16, 16, 1]), ["x", "wt", "bias", "y", "res"];
+    SeSqueeze => Se, "se_squeeze", "SeParams", Wg::Fixed([64, 1, 1]), ["se_x", "se_w1", "se_b1", "se_w2", "se_b2", "se_s"];
+    SeScale => Se, "se_scale", "SeParams", Wg::Fixed([64, 1, 1]), ["se_x", "se_w1", "se_b1"];
+    SePool => Se, "se_pool", "SeParams", Wg::Fixed([64, 1, 1]), ["se_x", "se_w1"];
+    Upsample2x => Resample, "upsample2x", "ResampleParams", Wg::Fixed([8, 8, 1]), ["rs_x", "rs_y"];
+    Downsample2x => Resample, "downsample2x", "ResampleParams", Wg::Fixed([8, 8, 1]), ["rs_x", "rs_y"];
+    Softmax => Softmax, "softmax", "SoftmaxParams", Wg::Fixed([64, 1, 1]), ["sm_x", "sm_y"];
+    Preprocess => Preprocess, "preprocess", "PreprocessParams", Wg::Fixed([64, 1, 1]), ["pp_img", "pp_y"];
+    BevWarp => Warp, "bev_warp", "WarpParams", Wg::Fixed([64, 1, 1]), ["wp_x", "wp_y"];
+    FlowGrey => Flow, "flow_grey", "FlowParams", Wg::Fixed([8, 8, 1]), ["fg_x", "fg_y"];
+    FlowDown => Flow, "flow_down", "FlowParams", Wg::Fixed([8, 8, 1]), ["fd_x", "fd_y"];
+    FlowUpsample => Flow, "flow_upsample", "FlowParams", Wg::Fixed([8, 8, 1]), ["fu_c", "fu_f"];
+    FlowProducts => Flow, "flow_products", "FlowParams", Wg::Fixed([8, 8, 1]), ["fpr_i", "fpr_f", "fpr_p"];
+    FlowBoxH => Flow, "flow_box_h", "FlowParams", Wg::Fixed([8, 8, 1]), ["fb_p", "fb_s"];
+    FlowSolve => Flow, "flow_solve", "FlowParams", Wg::Fixed([8, 8, 1]), ["fs_s", "fs_f"];
 }

@@ -86,7 +86,63 @@ pub fn check_bindings(kernel: crate::gpu::Kernel) -> Result<(), String> {
         kernel.params_struct(),
         kernel.bindings(),
     )
+    .and_then(|()| {
+        check_workgroup_row(
+            family.source(),
+            family.name(),
+            kernel.entry(),
+            kernel.workgroup(),
+        )
+    })
     .map_err(|e| format!("{kernel:?}: {e}"))
+}
+
+/// Holds a table row's workgroup size against the entry point's `@workgroup_size` as naga
+/// reports it: the same three literals, or the single named override constant.
+pub fn check_workgroup_row(
+    source: &str,
+    family: &str,
+    entry: &str,
+    wg: crate::gpu::kernels::Wg,
+) -> Result<(), String> {
+    use crate::gpu::kernels::Wg;
+    use wgpu::naga;
+    let module = naga::front::wgsl::parse_str(source)
+        .map_err(|e| format!("{family}.wgsl does not parse: {e}"))?;
+    let ep = module
+        .entry_points
+        .iter()
+        .find(|e| e.name == entry)
+        .ok_or_else(|| format!("no entry point {entry}"))?;
+    let named = |h: naga::Handle<naga::Expression>| match module.global_expressions[h] {
+        naga::Expression::Override(o) => module.overrides[o].name.clone(),
+        _ => None,
+    };
+    let found = match ep.workgroup_size_overrides {
+        None => Wg::Fixed(ep.workgroup_size),
+        Some([Some(x), None, None]) => match named(x) {
+            Some(name) if matches!(wg, Wg::Override(n) if n == name) => return Ok(()),
+            Some(name) => {
+                return Err(format!(
+                    "{entry} has @workgroup_size({name}), the table says {wg:?}"
+                ));
+            }
+            None => {
+                return Err(format!(
+                    "{entry}'s workgroup size is an expression, not one override"
+                ));
+            }
+        },
+        Some(_) => {
+            return Err(format!(
+                "{entry}'s workgroup size mixes overrides and literals"
+            ));
+        }
+    };
+    if found != wg {
+        return Err(format!("{entry} has {found:?}, the table says {wg:?}"));
+    }
+    Ok(())
 }
 
 /// [`check_bindings`] for an explicit row (entry point, params struct, storage names) of a

@@ -22,6 +22,15 @@ use serde::{Deserialize, Serialize};
 use crate::error::{Error, Result};
 use crate::model::config::{CLASSES, FUTURE_MAPS, ModelConfig, PAST_FRAMES};
 
+/// The planner's learned cost weights as the weights file holds them, with the values a fresh
+/// model starts from (`Weights::random`, a training from scratch): the planner's defaults,
+/// `plan::cost::CostWeights::DEFAULT` in the same order (asserted in `lib.rs`).
+pub const PLANNER_INIT: [(&str, &[f32]); 4] = [
+    ("planner.w_map", &[20.0, 40.0, 10.0]),
+    ("planner.w_route", &[1.0]),
+    ("planner.w_lane", &[2.0]),
+    ("planner.w_comfort", &[2.0, 2.0, 1.0, 20.0]),
+];
 /// Which network a weights file holds.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
 pub enum Variant {
@@ -284,10 +293,9 @@ impl Arch {
             ));
             s.push(("il.fc2.bias".into(), vec![PLAN_STEPS * STATE]));
         }
-        s.push(("planner.w_map".into(), vec![3]));
-        s.push(("planner.w_route".into(), vec![1]));
-        s.push(("planner.w_lane".into(), vec![1]));
-        s.push(("planner.w_comfort".into(), vec![4]));
+        for (name, init) in PLANNER_INIT {
+            s.push((name.into(), vec![init.len()]));
+        }
         s
     }
 

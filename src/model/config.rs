@@ -5,8 +5,8 @@
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
+use crate::geometry::BevGrid;
 use crate::geometry::frustum::LiftConfig;
-use crate::ops::warp::BevGrid;
 
 pub const CAMERAS: usize = 6;
 pub const PAST_FRAMES: usize = 5;

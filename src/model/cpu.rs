@@ -214,7 +214,7 @@ pub fn forward(
             c,
             splat::cpu_gather(&fk.data, layout, &index),
         );
-        let m = warp::warp_matrix(&grid, &frame.pose.inverse().compose(&cur));
+        let m = crate::geometry::warp_matrix(&grid, &frame.pose.inverse().compose(&cur));
         set_channels(&mut fb, k * c, &warp::cpu(&bev, m));
     }
     // BEV exploitation.

@@ -4,9 +4,10 @@
 //! `[11, X, Y, 8]`, and the IL variant also the trajectory `[10, 6]`.
 
 use crate::error::{Error, Result};
+use crate::geometry::Se2;
 use crate::geometry::frustum::PillarIndex;
 use crate::geometry::rig::Rig;
-use crate::gpu::{BuildOptions, DType, Gpu, Graph, GraphBuilder, NodeDesc, NodeId, TensorId};
+use crate::gpu::{BuildOptions, DType, Gpu, Graph, GraphBuilder, NodeId, TensorId};
 use crate::model::arch::{Arch, PLAN_STEPS, S_CHANNELS, STATE, Variant};
 use crate::model::config::{CAMERAS, CLASSES, FUTURE_MAPS, PAST_FRAMES};
 use crate::model::temporal::Temporal;
@@ -17,10 +18,8 @@ use crate::ops::resample::Resample;
 use crate::ops::se::{self, SeWeights};
 use crate::ops::softmax::{self, SoftmaxParams};
 use crate::ops::splat::{self, FeatLayout, SplatHandles, SplatMode};
-use crate::ops::warp::{self, Se2, WarpParams};
+use crate::ops::warp::{self, WarpParams};
 use crate::ops::{Act, View};
-use crate::plan::route::Route;
-use crate::plan::{Plan, PlannerConfig, PlannerNodes, State};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Mode {
@@ -66,14 +65,14 @@ pub struct FrameInput<'a> {
 
 /// Adds convolution layers with weights looked up by schema name.
 struct Builder<'a> {
-    g: GraphBuilder,
+    g: &'a mut GraphBuilder,
     w: &'a Weights,
 }
 
 impl Builder<'_> {
     fn tensor(&mut self, name: &str, shape: [usize; 4]) -> Result<View> {
         let t = self.g.transient(name, &shape)?;
-        View::of(&self.g, t)
+        View::of(self.g, t)
     }
 
     /// Conv + folded BN (`bn`) or conv with bias, named `name` in the schema; node `node`.
@@ -93,7 +92,7 @@ impl Builder<'_> {
         } else {
             self.w.conv_b(name)?
         };
-        spec.add(&mut self.g, node, x, &w, &b, y, res)?;
+        spec.add(self.g, node, x, &w, &b, y, res)?;
         Ok(())
     }
 
@@ -138,7 +137,7 @@ impl Builder<'_> {
                 w2: &w2,
                 b2: &b2,
             };
-            se::add(&mut self.g, &format!("{p}.se"), d, b.se_hidden, &sw, d)?;
+            se::add(self.g, &format!("{p}.se"), d, b.se_hidden, &sw, d)?;
             let out = self.tensor(&format!("bb.{i}.out"), [n, oh, ow, b.cout])?;
             let proj = Conv2d::new(b.mid(), b.cout, 1);
             let res = b.residual().then_some(input);
@@ -237,7 +236,7 @@ impl Builder<'_> {
                 t * per,
                 &[1, out.rows, out.cols, S_CHANNELS],
             )?;
-            st.push(View::of(&self.g, a)?);
+            st.push(View::of(self.g, a)?);
         }
         // Init: conv (BN, ReLU) at pillar resolution, then U's tail.
         let h0 = self.tensor("bev.init.h", [1, grid.rows, grid.cols, hid])?;
@@ -254,7 +253,7 @@ impl Builder<'_> {
         for t in 1..FUTURE_MAPS {
             let (prev, cur) = (st[t - 1], st[t]);
             Resample::Down2x.add(
-                &mut self.g,
+                self.g,
                 &format!("bev.step{t}.down"),
                 prev,
                 cat.slice(ff, S_CHANNELS)?,
@@ -278,9 +277,9 @@ impl Builder<'_> {
             .g
             .transient("M", &[FUTURE_MAPS, out.rows, out.cols, S_CHANNELS])?;
         self.g.output(m);
-        let sv = View::of(&self.g, s)?;
+        let sv = View::of(self.g, s)?;
         softmax::add(
-            &mut self.g,
+            self.g,
             "M.softmax",
             s,
             m,
@@ -302,7 +301,7 @@ impl Builder<'_> {
         let out = arch.cfg.output;
         let hid = arch.hidden;
         let up = self.tensor(&format!("{node}.up"), [1, out.rows, out.cols, hid])?;
-        Resample::Up2x.add(&mut self.g, &format!("{node}.up"), x, up)?;
+        Resample::Up2x.add(self.g, &format!("{node}.up"), x, up)?;
         let t1 = self.tensor(
             &format!("{node}.conv1"),
             [1, out.rows, out.cols, S_CHANNELS],
@@ -334,7 +333,7 @@ impl Builder<'_> {
     fn il(&mut self, arch: &Arch, m: TensorId) -> Result<(TensorId, TensorId)> {
         let out = arch.cfg.output;
         let c = arch.il_conv;
-        let mut cur = View::of(&self.g, m)?;
+        let mut cur = View::of(self.g, m)?;
         let (mut h, mut w) = (out.rows, out.cols);
         let mut cin = S_CHANNELS;
         for i in 1..=3 {
@@ -352,11 +351,11 @@ impl Builder<'_> {
         let pooled = self
             .g
             .alias("il.pooled", il_in, 0, &[FUTURE_MAPS, 1, 1, c])?;
-        let pv = View::of(&self.g, pooled)?;
-        se::add_pool(&mut self.g, "il.pool", cur, pv)?;
+        let pv = View::of(self.g, pooled)?;
+        se::add_pool(self.g, "il.pool", cur, pv)?;
         let hid = self.tensor("il.hidden", [1, 1, 1, arch.il_hidden])?;
         let fc1 = Conv2d::new(arch.il_in(), arch.il_hidden, 1).act(Act::Relu);
-        let inv = View::of(&self.g, il_in)?;
+        let inv = View::of(self.g, il_in)?;
         self.conv("il.fc1", "il.fc1", fc1, false, inv, hid, None)?;
         let traj = self.tensor("il.traj", [1, 1, 1, PLAN_STEPS * STATE])?;
         self.g.output(traj.t);
@@ -371,6 +370,66 @@ impl Builder<'_> {
         )?;
         Ok((il_in, traj.t))
     }
+}
+
+/// How a network's nodes are built: mode, source image size, profiling, the teacher's flow.
+#[derive(Clone, Copy, Debug)]
+pub struct NetOptions {
+    pub mode: Mode,
+    /// Size of the source images (the preprocess nodes resize them to the network input).
+    pub src_w: usize,
+    pub src_h: usize,
+    /// GPU timestamps per node (`Graph::timings`).
+    pub profile: bool,
+    /// Where the teacher's optical flow comes from (ignored by the other variants).
+    pub flow: FlowSource,
+}
+
+impl NetOptions {
+    /// `mode` on `src_w x src_h` images, no profiling, host flow.
+    pub fn new(mode: Mode, src_w: usize, src_h: usize) -> NetOptions {
+        NetOptions {
+            mode,
+            src_w,
+            src_h,
+            profile: false,
+            flow: FlowSource::Host,
+        }
+    }
+    /// `mode` on images of the network's own input size.
+    pub fn native(weights: &Weights, mode: Mode) -> NetOptions {
+        Self::new(mode, weights.config.image_w, weights.config.image_h)
+    }
+    pub fn profile(mut self, on: bool) -> NetOptions {
+        self.profile = on;
+        self
+    }
+    pub fn flow(mut self, flow: FlowSource) -> NetOptions {
+        self.flow = flow;
+        self
+    }
+}
+
+/// The network's nodes in a graph under construction, and what the host needs of them per
+/// frame once the graph is built ([`Net::new`]). `maps` is the handle later stages (the
+/// planner) read on the GPU.
+pub struct NetNodes {
+    pub mode: Mode,
+    pub variant: Variant,
+    pub arch: Arch,
+    images: TensorId,
+    src: (usize, usize),
+    flow: Option<TensorId>,
+    temporal: Option<Temporal>,
+    splats: Vec<SplatHandles>,
+    full_warps: Vec<(NodeId, WarpParams)>,
+    /// S `[11, X, Y, 8]` and M `[11, X, Y, 8]`.
+    pub logits: TensorId,
+    pub maps: TensorId,
+    /// IL only: (the input whose last 6 values are the ego state, the trajectory `[1, 1, 1, 60]`).
+    pub il: Option<(TensorId, TensorId)>,
+    /// Multiply-add FLOPs (2 per MAC) of one call of these nodes.
+    pub flops: u64,
 }
 
 /// A built network: one frame graph plus the per-frame bookkeeping.
@@ -388,112 +447,89 @@ pub struct Net {
     pub logits: TensorId,
     pub maps: TensorId,
     pub il: Option<(TensorId, TensorId)>,
-    planner: Option<PlannerNodes>,
-    /// Multiply-add FLOPs (2 per MAC) of one call, counted while building.
+    /// Multiply-add FLOPs (2 per MAC) of one call of the network's nodes.
     pub flops: u64,
     frames_seen: usize,
-    /// Host ms of the last call: the planner's inputs and the images written (packing
-    /// included), and the plan decoded from the readback.
+    /// Host ms of the last call's uploads (images written, packing included; the ego state).
     upload_ms: f64,
-    decode_ms: f64,
     /// One camera's packed RGBA8 words, reused from frame to frame.
     packed: Vec<u32>,
 }
 
 impl Net {
-    /// Builds the graph for source images of `src_w x src_h` (resized to the network input).
-    pub fn build(
-        gpu: &Gpu,
-        weights: &Weights,
-        rig: &Rig,
-        mode: Mode,
-        src_w: usize,
-        src_h: usize,
-        profile: bool,
-    ) -> Result<Net> {
-        Self::build_with_planner(gpu, weights, rig, mode, src_w, src_h, profile, None)
-    }
-
-    /// Like [`Net::build`], with the planner appended to the same graph (reading M on the GPU:
-    /// one submit and one readback per frame for maps and plan together).
-    #[allow(clippy::too_many_arguments)]
-    pub fn build_with_planner(
-        gpu: &Gpu,
-        weights: &Weights,
-        rig: &Rig,
-        mode: Mode,
-        src_w: usize,
-        src_h: usize,
-        profile: bool,
-        planner: Option<&PlannerConfig>,
-    ) -> Result<Net> {
-        Self::build_full(
+    /// Builds a graph holding the network alone.
+    pub fn build(gpu: &Gpu, weights: &Weights, rig: &Rig, opts: &NetOptions) -> Result<Net> {
+        let mut g = GraphBuilder::for_gpu(gpu);
+        let nodes = Self::add(&mut g, weights, rig, opts)?;
+        let graph = g.build(
             gpu,
-            weights,
-            rig,
-            mode,
-            src_w,
-            src_h,
-            profile,
-            planner,
-            FlowSource::Host,
-        )
-    }
-
-    /// Everything configurable: also where the teacher's optical flow comes from.
-    #[allow(clippy::too_many_arguments)]
-    pub fn build_full(
-        gpu: &Gpu,
-        weights: &Weights,
-        rig: &Rig,
-        mode: Mode,
-        src_w: usize,
-        src_h: usize,
-        profile: bool,
-        planner: Option<&PlannerConfig>,
-        flow_source: FlowSource,
-    ) -> Result<Net> {
-        let (g, make) = Self::assemble(
-            GraphBuilder::for_gpu(gpu),
-            weights,
-            rig,
-            mode,
-            src_w,
-            src_h,
-            planner,
-            flow_source,
+            BuildOptions {
+                profile: opts.profile,
+            },
         )?;
-        let graph = g.build(gpu, BuildOptions { profile })?;
-        Ok(make(graph))
+        Ok(Net::new(graph, nodes))
     }
 
     /// FLOPs of one call of this network (no GPU needed).
     pub fn flops(weights: &Weights, rig: &Rig, mode: Mode) -> Result<u64> {
-        let cfg = &weights.config;
-        let (g, _) = Self::assemble(
-            GraphBuilder::new(),
-            weights,
-            rig,
-            mode,
-            cfg.image_w,
-            cfg.image_h,
-            None,
-            FlowSource::Host,
-        )?;
-        Ok(g.flops)
+        let mut g = GraphBuilder::new();
+        Ok(Self::add(&mut g, weights, rig, &NetOptions::native(weights, mode))?.flops)
     }
 
-    #[allow(clippy::type_complexity, clippy::too_many_arguments)]
-    fn assemble(
-        g0: GraphBuilder,
+    /// The network around a graph built from a builder that [`Net::add`] filled (and that
+    /// later stages may have added nodes to).
+    pub fn new(graph: Graph, nodes: NetNodes) -> Net {
+        let NetNodes {
+            mode,
+            variant,
+            arch,
+            images,
+            src,
+            flow,
+            temporal,
+            splats,
+            full_warps,
+            logits,
+            maps,
+            il,
+            flops,
+        } = nodes;
+        Net {
+            graph,
+            mode,
+            variant,
+            arch,
+            images,
+            src,
+            flow,
+            temporal,
+            splats,
+            full_warps,
+            logits,
+            maps,
+            il,
+            flops,
+            frames_seen: 0,
+            upload_ms: 0.0,
+            packed: Vec::new(),
+        }
+    }
+
+    /// Adds the network's nodes to `g`: images in, S and M (and the IL trajectory) out.
+    pub fn add(
+        g: &mut GraphBuilder,
         weights: &Weights,
         rig: &Rig,
-        mode: Mode,
-        src_w: usize,
-        src_h: usize,
-        planner: Option<&PlannerConfig>,
-        flow_source: FlowSource,
-    ) -> Result<(GraphBuilder, Box<dyn FnOnce(Graph) -> Net>)> {
+        opts: &NetOptions,
+    ) -> Result<NetNodes> {
+        let NetOptions {
+            mode,
+            src_w,
+            src_h,
+            flow: flow_source,
+            ..
+        } = *opts;
+        let flops0 = g.flops;
         let arch = weights.arch();
         let cfg = arch.cfg.clone();
         let variant = weights.variant;
@@ -507,7 +543,7 @@ impl Net {
                 format!("{} cameras, the model takes {CAMERAS}", rig.len()),
             ));
         }
-        let mut b = Builder { g: g0, w: weights };
+        let mut b = Builder { g, w: weights };
         let images = b.g.input("images", &[n * src_w * src_h], DType::U32)?;
         let x = b.tensor("x", [n, cfg.image_h, cfg.image_w, 3])?;
         for i in 0..n {
@@ -518,7 +554,7 @@ impl Net {
                 h: src_h as f32,
             };
             let p = PreprocessParams::new(src_w, src_h, i * src_w * src_h, i, crop, x);
-            preprocess::add(&mut b.g, &format!("pre.{i}"), images, p, x)?;
+            preprocess::add(b.g, &format!("pre.{i}"), images, p, x)?;
         }
         let (fh, fw) = (lift.feat_h(), lift.feat_w());
         let cs = arch.feat_channels(variant);
@@ -529,7 +565,7 @@ impl Net {
             (true, FlowSource::Host) => {
                 let f =
                     b.g.input("flow", &[n, cfg.image_h, cfg.image_w, 2], DType::F32)?;
-                let fv = View::of(&b.g, f)?;
+                let fv = View::of(b.g, f)?;
                 b.flow_branch(&arch, fv, feat)?;
                 Some(f)
             }
@@ -545,34 +581,22 @@ impl Net {
                 let len = n * cfg.image_h * cfg.image_w * 3;
                 let prev =
                     b.g.persistent("x.prev", &[n, cfg.image_h, cfg.image_w, 3], None)?;
-                let pv = View::of(&b.g, prev)?;
+                let pv = View::of(b.g, prev)?;
                 let f = b.tensor("flow", [n, cfg.image_h, cfg.image_w, 2])?;
-                est.add(&mut b.g, "flow.est", pv, x, f)?;
+                est.add(b.g, "flow.est", pv, x, f)?;
                 if !len.is_multiple_of(4) {
                     return Err(Error::param(
                         "flow source",
                         "image tensor not a multiple of 4 floats",
                     ));
                 }
-                let p = crate::ops::roofline::RooflineParams {
-                    n: (len / 4) as u32,
-                    iters: 0,
-                    seed: 0.0,
-                    pad0: 0,
-                };
-                b.g.node(NodeDesc::new(
-                    "x.keep",
-                    crate::gpu::Kernel::Copy,
-                    &p,
-                    vec![x.t, prev],
-                    crate::gpu::flat_dispatch(len / 4, 64),
-                ))?;
+                crate::ops::roofline::add_copy(b.g, "x.keep", x.t, prev, len / 4)?;
                 b.flow_branch(&arch, f, feat)?;
                 None
             }
         };
         softmax::add(
-            &mut b.g,
+            b.g,
             "depth.softmax",
             feat.t,
             feat.t,
@@ -586,8 +610,8 @@ impl Net {
         let per_frame = CAMERAS * fh * fw * cs;
         match mode {
             Mode::Streaming => {
-                let mut tmp = Temporal::add(&mut b.g, "bev", lift.grid, c)?;
-                let slot = tmp.slot_view(&b.g, 0)?;
+                let mut tmp = Temporal::add(b.g, "bev", lift.grid, c)?;
+                let slot = tmp.slot_view(b.g, 0)?;
                 let layout = FeatLayout {
                     t: feat.t,
                     cs,
@@ -596,17 +620,15 @@ impl Net {
                     c,
                 };
                 splats.push(splat::add(
-                    &mut b.g,
+                    b.g,
                     "lift",
                     &lift,
                     CAMERAS,
-                    SplatMode::Gather,
-                    Some(&index),
-                    0,
+                    SplatMode::Gather(&index),
                     layout,
                     slot,
                 )?);
-                tmp.add_warps(&mut b.g, fb)?;
+                tmp.add_warps(b.g, fb)?;
                 temporal = Some(tmp);
             }
             Mode::Full => {
@@ -627,21 +649,19 @@ impl Net {
                         c,
                     };
                     splats.push(splat::add(
-                        &mut b.g,
+                        b.g,
                         &format!("lift.{k}"),
                         &lift,
                         CAMERAS,
-                        SplatMode::Gather,
-                        Some(&index),
-                        0,
+                        SplatMode::Gather(&index),
                         layout,
                         ring.slice(k * c, c)?,
                     )?);
                 }
-                let id = warp::warp_matrix(&lift.grid, &Se2::IDENTITY);
+                let id = crate::geometry::warp_matrix(&lift.grid, &Se2::IDENTITY);
                 for k in 0..PAST_FRAMES {
                     let (src, dst) = (ring.slice(k * c, c)?, fb.slice(k * c, c)?);
-                    let node = warp::add(&mut b.g, &format!("bev.warp{k}"), src, dst, id)?;
+                    let node = warp::add(b.g, &format!("bev.warp{k}"), src, dst, id)?;
                     full_warps.push((node, WarpParams::new(src, dst, id)));
                 }
             }
@@ -652,26 +672,7 @@ impl Net {
         } else {
             None
         };
-        let planner = match planner {
-            Some(pc) => {
-                if pc.cost.grid != cfg.output {
-                    return Err(Error::param(
-                        "planner.cost.grid",
-                        "must equal the model's output grid",
-                    ));
-                }
-                Some(PlannerNodes::add(
-                    &mut b.g,
-                    maps,
-                    pc,
-                    &weights.cost_weights()?,
-                )?)
-            }
-            None => None,
-        };
-        let flops = b.g.flops;
-        let make = move |graph: Graph| Net {
-            graph,
+        Ok(NetNodes {
             mode,
             variant,
             arch,
@@ -684,14 +685,8 @@ impl Net {
             logits,
             maps,
             il,
-            planner,
-            flops,
-            frames_seen: 0,
-            upload_ms: 0.0,
-            decode_ms: 0.0,
-            packed: Vec::new(),
-        };
-        Ok((b.g, Box::new(make)))
+            flops: b.g.flops - flops0,
+        })
     }
 
     /// Forgets the temporal history (streaming); the next frame starts a new sequence.
@@ -751,40 +746,15 @@ impl Net {
         Ok(())
     }
 
-    /// [`Net::run`] plus the planner in the same submit (built with `build_with_planner`).
-    pub fn run_and_plan(
-        &mut self,
-        frames: &[FrameInput],
-        ego: &State,
-        route: &Route,
-    ) -> Result<Plan> {
-        let Some(p) = self.planner.as_mut() else {
-            return Err(Error::param(
-                "planner",
-                "this network was built without the planner",
-            ));
-        };
-        let t0 = std::time::Instant::now();
-        p.prepare(&self.graph, ego, route)?;
-        let prep = t0.elapsed().as_secs_f64() * 1e3;
-        self.run(frames, ego.to_array())?;
-        self.upload_ms += prep;
-        let t1 = std::time::Instant::now();
-        let plan = self.planner.as_ref().expect("planner").decode(&self.graph);
-        self.decode_ms = t1.elapsed().as_secs_f64() * 1e3;
-        plan
-    }
-
-    /// Host ms of the last call: (upload, decode); the graph's own phases are
+    /// Host ms of the last call's uploads; the graph's own phases are
     /// [`Graph::run_times`](crate::gpu::Graph::run_times).
-    pub fn host_times(&self) -> (f64, f64) {
-        (self.upload_ms, self.decode_ms)
+    pub fn upload_ms(&self) -> f64 {
+        self.upload_ms
     }
 
     /// Streaming: one new frame. Full: exactly five frames, oldest first.
     pub fn run(&mut self, frames: &[FrameInput], ego_state: [f32; STATE]) -> Result<()> {
         let t0 = std::time::Instant::now();
-        self.decode_ms = 0.0;
         match self.mode {
             Mode::Streaming => {
                 if frames.len() != 1 {
@@ -809,7 +779,10 @@ impl Net {
                 let cur = frames[PAST_FRAMES - 1].pose;
                 let grid = self.arch.cfg.pillars;
                 for (k, (node, base)) in self.full_warps.iter().enumerate() {
-                    let m = warp::warp_matrix(&grid, &frames[k].pose.inverse().compose(&cur));
+                    let m = crate::geometry::warp_matrix(
+                        &grid,
+                        &frames[k].pose.inverse().compose(&cur),
+                    );
                     let mut p = *base;
                     [p.m00, p.m01, p.m02, p.m10, p.m11, p.m12] = m;
                     self.graph.set_params(*node, &p)?;

@@ -9,10 +9,11 @@
 //! replicated frame is closer to that than zeros.
 
 use crate::error::{Error, Result};
+use crate::geometry::{BevGrid, Se2};
 use crate::gpu::{Graph, GraphBuilder, NodeId, TensorId};
 use crate::model::config::PAST_FRAMES;
 use crate::ops::View;
-use crate::ops::warp::{self, BevGrid, Se2, WarpParams};
+use crate::ops::warp::{self, WarpParams};
 
 pub struct Temporal {
     name: String,
@@ -61,7 +62,7 @@ impl Temporal {
             ));
         }
         let rv = View::of(g, self.ring)?;
-        let id = warp::warp_matrix(&grid, &Se2::IDENTITY);
+        let id = crate::geometry::warp_matrix(&grid, &Se2::IDENTITY);
         for k in 0..PAST_FRAMES {
             let src = rv.slice(k * c, c)?;
             let dst = fb.slice(k * c, c)?;
@@ -103,7 +104,7 @@ impl Temporal {
             let src_pose = self.poses[s].expect("slot filled");
             // Cell of the current frame -> point in the current ego frame -> world -> slot frame.
             let prev_from_cur = src_pose.inverse().compose(&pose);
-            let m = warp::warp_matrix(&self.grid, &prev_from_cur);
+            let m = crate::geometry::warp_matrix(&self.grid, &prev_from_cur);
             let (node, mut p) = self.warps[k];
             p.in_co = (s * self.c) as u32;
             [p.m00, p.m01, p.m02, p.m10, p.m11, p.m12] = m;

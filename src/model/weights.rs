@@ -10,7 +10,7 @@ use std::path::Path;
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 
 use crate::error::{Error, Result};
-use crate::model::arch::{Arch, BN_EPS, Variant};
+use crate::model::arch::{Arch, BN_EPS, PLANNER_INIT, Variant};
 use crate::model::config::ModelConfig;
 use crate::util::Rng;
 
@@ -43,14 +43,8 @@ impl Weights {
                 rng.vec(n, 0.7, 1.3)
             } else if name.ends_with("bias") || name.ends_with("running_mean") {
                 rng.vec(n, -0.1, 0.1)
-            } else if name.starts_with("planner.") {
-                let d = crate::plan::cost::CostWeights::default();
-                match name.as_str() {
-                    "planner.w_map" => d.w_map.to_vec(),
-                    "planner.w_route" => vec![d.w_route],
-                    "planner.w_lane" => vec![d.w_lane],
-                    _ => d.w_comfort.to_vec(),
-                }
+            } else if let Some((_, init)) = PLANNER_INIT.iter().find(|(n, _)| *n == name) {
+                init.to_vec()
             } else {
                 let fan_in: usize = shape[1..].iter().product::<usize>().max(1);
                 let a = (3.0 / fan_in as f32).sqrt();
@@ -256,15 +250,13 @@ impl Weights {
         ))
     }
 
-    /// The planner's learned cost weights.
-    pub fn cost_weights(&self) -> Result<crate::plan::cost::CostWeights> {
-        let map: HashMap<String, Vec<f32>> = self
-            .tensors
+    /// The tensors whose names start with `prefix` (e.g. the planner's `planner.*`).
+    pub fn with_prefix(&self, prefix: &str) -> HashMap<String, Vec<f32>> {
+        self.tensors
             .iter()
-            .filter(|(n, _)| n.starts_with("planner."))
+            .filter(|(n, _)| n.starts_with(prefix))
             .map(|(n, (_, d))| (n.clone(), d.clone()))
-            .collect();
-        crate::plan::cost::CostWeights::from_tensors(&map)
+            .collect()
     }
 
     /// FNV-1a hash of the serialised tensors (shown by `ivmp info`).

@@ -4,7 +4,7 @@
 //! Lucas-Kanade on a binomial pyramid; the algorithm is described in docs/flow.md.
 
 use crate::error::{Error, Result};
-use crate::gpu::{GraphBuilder, Kernel, NodeDesc, NodeId, groups};
+use crate::gpu::{GraphBuilder, Kernel, NodeDesc, NodeId};
 use crate::gpu_params;
 use crate::ops::{HostTensor, View};
 
@@ -78,10 +78,6 @@ pub const MIN_SIDE: usize = 6;
 
 /// Products per pixel (G = g g^T as xx, xy, yy; b = g r + G f as x, y).
 const NP: usize = 5;
-
-fn dispatch(w: usize, h: usize, n: usize) -> [u32; 3] {
-    [groups(w, 8), groups(h, 8), n as u32]
-}
 
 impl FlowEstimator {
     fn validate(&self, name: &str) -> Result<()> {
@@ -208,7 +204,7 @@ impl FlowEstimator {
                 Kernel::FlowGrey,
                 &p,
                 vec![x.t, pyr[0].t],
-                dispatch(w, h, n),
+                Kernel::FlowGrey.dispatch([w, h, n])?,
             ))?);
         }
         for l in 1..sizes.len() {
@@ -226,7 +222,7 @@ impl FlowEstimator {
                 Kernel::FlowDown,
                 &p,
                 vec![pyr[l - 1].t, pyr[l].t],
-                dispatch(lw, lh, 2 * n),
+                Kernel::FlowDown.dispatch([lw, lh, 2 * n])?,
             ))?);
         }
         let mut coarse: Option<(View, usize, usize)> = None;
@@ -264,7 +260,7 @@ impl FlowEstimator {
                 Kernel::FlowUpsample,
                 &up,
                 vec![cv.t, f.t],
-                dispatch(lw, lh, n),
+                Kernel::FlowUpsample.dispatch([lw, lh, n])?,
             ))?);
             let prod = g.transient(&format!("{name}.prod{l}"), &[n, lh, lw, NP])?;
             let sum = g.transient(&format!("{name}.sum{l}"), &[n, lh, lw, NP])?;
@@ -274,21 +270,21 @@ impl FlowEstimator {
                     Kernel::FlowProducts,
                     &base,
                     vec![pyr[l].t, f.t, prod],
-                    dispatch(lw, lh, n),
+                    Kernel::FlowProducts.dispatch([lw, lh, n])?,
                 ))?);
                 ids.push(g.node(NodeDesc::new(
                     format!("{name}.l{l}.it{i}.box_h"),
                     Kernel::FlowBoxH,
                     &base,
                     vec![prod, sum],
-                    dispatch(lw, lh, n),
+                    Kernel::FlowBoxH.dispatch([lw, lh, n])?,
                 ))?);
                 ids.push(g.node(NodeDesc::new(
                     format!("{name}.l{l}.it{i}.solve"),
                     Kernel::FlowSolve,
                     &base,
                     vec![sum, f.t],
-                    dispatch(lw, lh, n),
+                    Kernel::FlowSolve.dispatch([lw, lh, n])?,
                 ))?);
             }
             coarse = Some((f, lh, lw));
@@ -346,7 +342,7 @@ fn mix(a: f32, b: f32, t: f32) -> f32 {
     a * (1.0 - t) + b * t
 }
 
-/// `lerp_axis_clamp` of common.wgsl.
+/// `lerp_axis_clamp` of lerp.wgsl.
 fn lerp_clamp(s_in: f32, n: usize) -> (usize, usize, f32) {
     let s = s_in.max(0.0);
     let i0 = (s.floor() as usize).min(n - 1);

@@ -35,7 +35,7 @@ impl Act {
             Act::Sigmoid => 3.0,
         }
     }
-    /// CPU reference, same formula as `common.wgsl`.
+    /// CPU reference, same formula as `act.wgsl`.
     pub fn apply(self, v: f32) -> f32 {
         match self {
             Act::None => v,

@@ -3,7 +3,7 @@
 //! per camera. Per-frame sizes are changed with [`crate::gpu::Graph::set_params`].
 
 use crate::error::{Error, Result};
-use crate::gpu::{GraphBuilder, Kernel, NodeDesc, NodeId, TensorId, flat_dispatch};
+use crate::gpu::{GraphBuilder, Kernel, NodeDesc, NodeId, TensorId};
 use crate::gpu_params;
 use crate::ops::{HostTensor, View};
 
@@ -149,7 +149,7 @@ pub fn add(
         Kernel::Preprocess,
         &p,
         vec![images, y.t],
-        flat_dispatch(y.w * y.h, 64),
+        Kernel::Preprocess.flat_dispatch(y.w * y.h)?,
     ))
 }
 

@@ -2,7 +2,7 @@
 //! `align_corners=False`) and 2x2 average downsampling `[n, h, w, c] -> [n, h/2, w/2, c]`.
 
 use crate::error::{Error, Result};
-use crate::gpu::{GraphBuilder, Kernel, NodeDesc, NodeId, groups};
+use crate::gpu::{GraphBuilder, Kernel, NodeDesc, NodeId};
 use crate::gpu_params;
 use crate::ops::{HostTensor, View};
 
@@ -67,14 +67,8 @@ impl Resample {
             Resample::Down2x => Kernel::Downsample2x,
         };
         g.node(
-            NodeDesc::new(
-                name,
-                k,
-                &p,
-                vec![x.t, y.t],
-                [groups(ow, 8), groups(oh, 8), x.n as u32],
-            )
-            .with_constants(&[("V4", crate::ops::vec4_constant(&[x, y], x.c))]),
+            NodeDesc::new(name, k, &p, vec![x.t, y.t], k.dispatch([ow, oh, x.n])?)
+                .with_constants(&[("V4", crate::ops::vec4_constant(&[x, y], x.c))]),
         )
     }
 

@@ -2,7 +2,7 @@
 //! one-node graph over a flat `[n * 4]` f32 buffer.
 
 use crate::error::Result;
-use crate::gpu::{BuildOptions, Gpu, Graph, GraphBuilder, Kernel, NodeDesc, flat_dispatch};
+use crate::gpu::{BuildOptions, Gpu, Graph, GraphBuilder, Kernel, NodeDesc, NodeId, TensorId};
 use crate::gpu_params;
 
 gpu_params! {
@@ -31,7 +31,7 @@ pub fn fma_graph(gpu: &Gpu, invocations: usize, iters: usize) -> Result<(Graph, 
         Kernel::Fma,
         &p,
         vec![out],
-        flat_dispatch(invocations, 64),
+        Kernel::Fma.flat_dispatch(invocations)?,
     ))?;
     let flops = invocations as f64 * iters as f64 * 8.0 * 4.0 * 2.0;
     Ok((g.build(gpu, BuildOptions::default())?, flops))
@@ -43,6 +43,19 @@ pub fn copy_graph(gpu: &Gpu, vec4s: usize) -> Result<(Graph, f64)> {
     let a = g.input("copy.src", &[vec4s * 4], crate::gpu::DType::F32)?;
     let b = g.transient("copy.dst", &[vec4s * 4])?;
     g.output(b);
+    add_copy(&mut g, "copy", a, b, vec4s)?;
+    Ok((g.build(gpu, BuildOptions::default())?, vec4s as f64 * 32.0))
+}
+
+/// Adds a node copying the first `vec4s` vec4 elements of `src` into `dst` (the bandwidth
+/// probe above; the teacher keeps its previous frame's images with it).
+pub fn add_copy(
+    g: &mut GraphBuilder,
+    name: &str,
+    src: TensorId,
+    dst: TensorId,
+    vec4s: usize,
+) -> Result<NodeId> {
     let p = RooflineParams {
         n: vec4s as u32,
         iters: 0,
@@ -50,11 +63,10 @@ pub fn copy_graph(gpu: &Gpu, vec4s: usize) -> Result<(Graph, f64)> {
         pad0: 0,
     };
     g.node(NodeDesc::new(
-        "copy",
+        name,
         Kernel::Copy,
         &p,
-        vec![a, b],
-        flat_dispatch(vec4s, 64),
-    ))?;
-    Ok((g.build(gpu, BuildOptions::default())?, vec4s as f64 * 32.0))
+        vec![src, dst],
+        Kernel::Copy.flat_dispatch(vec4s)?,
+    ))
 }

@@ -101,7 +101,7 @@ pub fn add(
         Kernel::SeScale,
         &p,
         vec![x.t, s, y.t],
-        [crate::gpu::groups(x.h * x.w, 64), x.n as u32, 1],
+        Kernel::SeScale.dispatch([x.h * x.w, x.n, 1])?,
     ))?;
     Ok(s)
 }
@@ -129,7 +129,7 @@ pub fn add_pool(g: &mut GraphBuilder, name: &str, x: View, y: View) -> Result<()
         Kernel::SePool,
         &p,
         vec![x.t, y.t],
-        [crate::gpu::groups(x.n * x.c, 64), 1, 1],
+        Kernel::SePool.dispatch([x.n * x.c, 1, 1])?,
     ))?;
     Ok(())
 }

@@ -3,7 +3,7 @@
 //! pixel of an NHWC view, and the per-class two-way (class / not class) pairs of a BEV map.
 
 use crate::error::{Error, Result};
-use crate::gpu::{GraphBuilder, Kernel, NodeDesc, NodeId, TensorId, flat_dispatch};
+use crate::gpu::{GraphBuilder, Kernel, NodeDesc, NodeId, TensorId};
 use crate::gpu_params;
 use crate::ops::View;
 
@@ -106,7 +106,7 @@ pub fn add(
             Kernel::Softmax,
             &p,
             vec![x, y],
-            flat_dispatch(rows, 64),
+            Kernel::Softmax.flat_dispatch(rows)?,
         )
         .with_constants(&[
             ("OUTER_DIV", p.outer_div as f64),

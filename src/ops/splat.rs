@@ -7,8 +7,8 @@
 
 use crate::error::{Error, Result};
 use crate::geometry::frustum::{LiftConfig, PillarIndex, unpack_point};
-use crate::geometry::rig::Rig;
-use crate::gpu::{GraphBuilder, Kernel, NodeDesc, NodeId, TensorId, flat_dispatch, groups};
+use crate::geometry::rig::point_ego;
+use crate::gpu::{GraphBuilder, Kernel, NodeDesc, NodeId, TensorId};
 use crate::gpu_params;
 use crate::ops::View;
 
@@ -53,23 +53,44 @@ pub const FIXED_SCALE: f32 = 65536.0;
 pub const FLAG_VALUE_BOUND: u32 = 1;
 pub const FLAG_PILLAR_COUNT: u32 = 2;
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum SplatMode {
+/// How the lift reaches the BEV grid, with what each path needs (so that a gather without an
+/// index or a fixed-point scatter without its bound cannot be written).
+#[derive(Clone, Copy, Debug)]
+pub enum SplatMode<'a> {
     /// Precomputed pillar index, gathered per pillar: deterministic.
-    Gather,
+    Gather(&'a PillarIndex),
     /// Per-point scatter with f32 atomics (needs SHADER_FLOAT32_ATOMIC).
     ScatterF32,
-    /// Per-point scatter with i32 fixed-point atomics: deterministic, bounded.
+    /// Per-point scatter with i32 fixed-point atomics: deterministic, bounded. Values above
+    /// `2^31 / (scale * max_per_pillar)` set an overflow flag ([`check_flag`]).
+    ScatterFixed { max_per_pillar: usize },
+}
+
+/// Which path, without what it needs: what [`SplatPath::select`] decides for a rig.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SplatPath {
+    Gather,
+    ScatterF32,
     ScatterFixed,
 }
 
-impl SplatMode {
+impl SplatPath {
     /// The path for a rig: gather when the rig is static, else f32 atomics when available.
-    pub fn select(dynamic_rig: bool, f32_atomics: bool) -> SplatMode {
+    pub fn select(dynamic_rig: bool, f32_atomics: bool) -> SplatPath {
         match (dynamic_rig, f32_atomics) {
-            (false, _) => SplatMode::Gather,
-            (true, true) => SplatMode::ScatterF32,
-            (true, false) => SplatMode::ScatterFixed,
+            (false, _) => SplatPath::Gather,
+            (true, true) => SplatPath::ScatterF32,
+            (true, false) => SplatPath::ScatterFixed,
+        }
+    }
+}
+
+impl SplatMode<'_> {
+    pub fn path(&self) -> SplatPath {
+        match self {
+            SplatMode::Gather(_) => SplatPath::Gather,
+            SplatMode::ScatterF32 => SplatPath::ScatterF32,
+            SplatMode::ScatterFixed { .. } => SplatPath::ScatterFixed,
         }
     }
 }
@@ -105,34 +126,6 @@ impl SplatHandles {
     }
 }
 
-/// Per camera 16 floats: rows of M = R K^-1 (xyz + pad) and the translation t: an ego point
-/// is `p = d * M (u, v, 1) + t`. The shader and the CPU references use exactly this formula.
-pub fn rig_matrices(rig: &Rig) -> Vec<f32> {
-    let mut out = Vec::with_capacity(rig.len() * 16);
-    for cam in &rig.cameras {
-        let k = &cam.intrinsics;
-        let kinv = glam::Mat3::from_cols(
-            glam::Vec3::new(1.0 / k.fx, 0.0, 0.0),
-            glam::Vec3::new(0.0, 1.0 / k.fy, 0.0),
-            glam::Vec3::new(-k.cx / k.fx, -k.cy / k.fy, 1.0),
-        );
-        let m = cam.extrinsics.rot() * kinv;
-        for r in 0..3 {
-            let row = m.row(r);
-            out.extend_from_slice(&[row.x, row.y, row.z, 0.0]);
-        }
-        let t = cam.extrinsics.t();
-        out.extend_from_slice(&[t.x, t.y, t.z, 0.0]);
-    }
-    out
-}
-
-/// Ego point of (u, v) at depth d through camera matrices `m` (16 floats), as the shader does.
-pub fn point_ego(m: &[f32], u: f32, v: f32, d: f32) -> glam::Vec3 {
-    let dot = |r: usize| m[4 * r] * u + m[4 * r + 1] * v + m[4 * r + 2];
-    glam::Vec3::new(d * dot(0) + m[12], d * dot(1) + m[13], d * dot(2) + m[14])
-}
-
 fn base_params(cfg: &LiftConfig, cams: usize, f: FeatLayout, out: View) -> SplatParams {
     SplatParams {
         pillars: (cfg.grid.rows * cfg.grid.cols) as u32,
@@ -161,17 +154,13 @@ fn base_params(cfg: &LiftConfig, cams: usize, f: FeatLayout, out: View) -> Splat
     }
 }
 
-/// Adds the lift + splat nodes. `index` is needed for [`SplatMode::Gather`]; `max_per_pillar`
-/// bounds the fixed-point path (values above `2^31 / (scale * max_per_pillar)` set a flag).
-#[allow(clippy::too_many_arguments)]
+/// Adds the lift + splat nodes of `cams` cameras' features `f` into the BEV view `out`.
 pub fn add(
     g: &mut GraphBuilder,
     name: &str,
     cfg: &LiftConfig,
     cams: usize,
     mode: SplatMode,
-    index: Option<&PillarIndex>,
-    max_per_pillar: usize,
     f: FeatLayout,
     out: View,
 ) -> Result<SplatHandles> {
@@ -196,8 +185,7 @@ pub fn add(
     }
     let mut p = base_params(cfg, cams, f, out);
     match mode {
-        SplatMode::Gather => {
-            let ix = index.ok_or_else(|| Error::node(name, "gather needs a pillar index"))?;
+        SplatMode::Gather(ix) => {
             if ix.pillars != pillars || ix.points_total != cams * cfg.points_per_camera() {
                 return Err(Error::node(
                     name,
@@ -239,37 +227,33 @@ pub fn add(
                 out_nodes: vec![(n, p)],
             })
         }
-        SplatMode::ScatterF32 | SplatMode::ScatterFixed => {
-            if mode == SplatMode::ScatterF32 && !g.f32_atomics {
+        SplatMode::ScatterF32 => {
+            if !g.f32_atomics {
                 return Err(Error::node(name, "adapter lacks SHADER_FLOAT32_ATOMIC"));
             }
-            let rig = g.input(&format!("{name}.rig"), &[cams * 16], crate::gpu::DType::F32)?;
-            let pts = [
-                groups(cfg.feat_w() * cfg.bins, 64),
-                cfg.feat_h() as u32,
-                cams as u32,
-            ];
-            if mode == SplatMode::ScatterF32 {
-                let a = g.node(NodeDesc::new(
-                    format!("{name}.clear"),
-                    Kernel::SplatClearView,
-                    &p,
-                    vec![f.t, rig, out.t],
-                    flat_dispatch(pillars, 64),
-                ))?;
-                let b = g.node(NodeDesc::new(
-                    format!("{name}.scatter"),
-                    Kernel::SplatScatterF32,
-                    &p,
-                    vec![f.t, rig, out.t],
-                    pts,
-                ))?;
-                return Ok(SplatHandles {
-                    rig: Some(rig),
-                    flag: None,
-                    out_nodes: vec![(a, p), (b, p)],
-                });
-            }
+            let (rig, pts) = scatter_inputs(g, name, cfg, cams)?;
+            let a = g.node(NodeDesc::new(
+                format!("{name}.clear"),
+                Kernel::SplatClearView,
+                &p,
+                vec![f.t, rig, out.t],
+                Kernel::SplatClearView.flat_dispatch(pillars)?,
+            ))?;
+            let b = g.node(NodeDesc::new(
+                format!("{name}.scatter"),
+                Kernel::SplatScatterF32,
+                &p,
+                vec![f.t, rig, out.t],
+                pts,
+            ))?;
+            Ok(SplatHandles {
+                rig: Some(rig),
+                flag: None,
+                out_nodes: vec![(a, p), (b, p)],
+            })
+        }
+        SplatMode::ScatterFixed { max_per_pillar } => {
+            let (rig, pts) = scatter_inputs(g, name, cfg, cams)?;
             let max_pp = max_per_pillar.max(1);
             p.max_per_pillar = max_pp as u32;
             p.max_abs = (i32::MAX as f64 / (FIXED_SCALE as f64 * max_pp as f64)) as f32;
@@ -286,7 +270,7 @@ pub fn add(
                     Kernel::SplatClear,
                     &cp,
                     vec![t],
-                    flat_dispatch(words, 64),
+                    Kernel::SplatClear.flat_dispatch(words)?,
                 ))?;
             }
             g.node(NodeDesc::new(
@@ -301,7 +285,7 @@ pub fn add(
                 Kernel::SplatResolveFixed,
                 &p,
                 vec![acc, out.t],
-                flat_dispatch(pillars, 64),
+                Kernel::SplatResolveFixed.flat_dispatch(pillars)?,
             ))?;
             Ok(SplatHandles {
                 rig: Some(rig),
@@ -310,6 +294,20 @@ pub fn add(
             })
         }
     }
+}
+
+/// The scatter paths' per-frame rig matrices input and their dispatch (one invocation per
+/// feature pixel and depth bin).
+fn scatter_inputs(
+    g: &mut GraphBuilder,
+    name: &str,
+    cfg: &LiftConfig,
+    cams: usize,
+) -> Result<(TensorId, [u32; 3])> {
+    let rig = g.input(&format!("{name}.rig"), &[cams * 16], crate::gpu::DType::F32)?;
+    // Both scatter kernels have the same workgroup (checked by a test).
+    let pts = Kernel::SplatScatterFixed.dispatch([cfg.feat_w() * cfg.bins, cfg.feat_h(), cams])?;
+    Ok((rig, pts))
 }
 
 /// Turns the fixed-point overflow flag into an error naming the bound that was exceeded.

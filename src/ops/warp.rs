@@ -1,10 +1,9 @@
 //! BEV warp by an SE(2) ego motion: x `[n, h, w, c]` (view, in the previous ego frame) ->
 //! y `[n, h, w, c]` (view, in the current ego frame), bilinear, zero outside.
-//! Grid convention (used by the whole crate): cell (row r, col q) has its centre at ego
-//! x = x_max - (r + 0.5) * cell (forward is up) and y = y_max - (q + 0.5) * cell (left is left).
+//! The matrix and the grid convention: `geometry::bev`.
 
 use crate::error::{Error, Result};
-use crate::gpu::{GraphBuilder, Kernel, NodeDesc, NodeId, flat_dispatch};
+use crate::gpu::{GraphBuilder, Kernel, NodeDesc, NodeId};
 use crate::gpu_params;
 use crate::ops::{HostTensor, View};
 
@@ -28,88 +27,6 @@ gpu_params! {
         pub m12: f32,
         pub pad1: f32,
     }
-}
-
-/// A planar rigid motion: rotation by `yaw` then translation by (x, y).
-#[derive(Clone, Copy, Debug, PartialEq, Default, serde::Serialize, serde::Deserialize)]
-pub struct Se2 {
-    pub x: f32,
-    pub y: f32,
-    pub yaw: f32,
-}
-
-impl Se2 {
-    pub const IDENTITY: Se2 = Se2 {
-        x: 0.0,
-        y: 0.0,
-        yaw: 0.0,
-    };
-    pub fn apply(&self, p: [f32; 2]) -> [f32; 2] {
-        let (s, c) = self.yaw.sin_cos();
-        [c * p[0] - s * p[1] + self.x, s * p[0] + c * p[1] + self.y]
-    }
-    pub fn inverse(&self) -> Se2 {
-        let (s, c) = self.yaw.sin_cos();
-        Se2 {
-            x: -(c * self.x + s * self.y),
-            y: -(-s * self.x + c * self.y),
-            yaw: -self.yaw,
-        }
-    }
-    /// `self * o` (apply `o` first).
-    pub fn compose(&self, o: &Se2) -> Se2 {
-        let [x, y] = self.apply([o.x, o.y]);
-        Se2 {
-            x,
-            y,
-            yaw: self.yaw + o.yaw,
-        }
-    }
-}
-
-/// The BEV grid geometry (metres): `rows` along x, `cols` along y.
-#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-pub struct BevGrid {
-    pub x_max: f32,
-    pub y_max: f32,
-    pub cell: f32,
-    pub rows: usize,
-    pub cols: usize,
-}
-
-impl BevGrid {
-    /// Continuous (col, row) cell coordinates (cell centres at +0.5) of an ego-frame point.
-    pub fn to_cell(&self, p: [f32; 2]) -> [f32; 2] {
-        [
-            (self.y_max - p[1]) / self.cell,
-            (self.x_max - p[0]) / self.cell,
-        ]
-    }
-    pub fn to_ego(&self, cr: [f32; 2]) -> [f32; 2] {
-        [
-            self.x_max - cr[1] * self.cell,
-            self.y_max - cr[0] * self.cell,
-        ]
-    }
-}
-
-/// The 2x3 cell-space matrix sampling a map kept in the previous ego frame at the cells of the
-/// current one; `prev_from_cur` maps current-frame points into the previous frame
-/// (`pose_prev^-1 * pose_cur`).
-pub fn warp_matrix(grid: &BevGrid, prev_from_cur: &Se2) -> [f32; 6] {
-    // cell -> ego(cur) -> ego(prev) -> cell, all affine: build from three points.
-    let f = |cr: [f32; 2]| grid.to_cell(prev_from_cur.apply(grid.to_ego(cr)));
-    let o = f([0.0, 0.0]);
-    let ex = f([1.0, 0.0]);
-    let ey = f([0.0, 1.0]);
-    [
-        ex[0] - o[0],
-        ey[0] - o[0],
-        o[0],
-        ex[1] - o[1],
-        ey[1] - o[1],
-        o[1],
-    ]
 }
 
 impl WarpParams {
@@ -148,7 +65,7 @@ pub fn add(g: &mut GraphBuilder, name: &str, x: View, y: View, m: [f32; 6]) -> R
             Kernel::BevWarp,
             &WarpParams::new(x, y, m),
             vec![x.t, y.t],
-            flat_dispatch(x.n * x.h * x.w, 64),
+            Kernel::BevWarp.flat_dispatch(x.n * x.h * x.w)?,
         )
         .with_constants(&[("V4", crate::ops::vec4_constant(&[x, y], x.c))]),
     )

@@ -10,9 +10,9 @@ use std::collections::HashMap;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
-use crate::gpu::{GraphBuilder, Kernel, NodeDesc, NodeId, TensorId, flat_dispatch};
+use crate::geometry::BevGrid;
+use crate::gpu::{GraphBuilder, Kernel, NodeDesc, NodeId, TensorId};
 use crate::gpu_params;
-use crate::ops::warp::BevGrid;
 use crate::plan::route::{ROUTE_DS, ROUTE_POINTS, ROUTE_S0, RouteFrame, mix};
 use crate::plan::sampler::Limits;
 use crate::plan::{MAP_CHANNELS, MAP_STEPS, STATE_FLOATS, STEPS, Trajectory};
@@ -102,16 +102,19 @@ impl Default for CostWeights {
     /// Untrained priors (docs/planner.md): a full-footprint vehicle overlap for one step costs
     /// as much as ending 20 m from the goal.
     fn default() -> Self {
-        CostWeights {
-            w_map: [20.0, 40.0, 10.0],
-            w_route: 1.0,
-            w_lane: 2.0,
-            w_comfort: [2.0, 2.0, 1.0, 20.0],
-        }
+        Self::DEFAULT
     }
 }
 
 impl CostWeights {
+    /// The hand-set weights a planner without learned ones uses (and a model starts from).
+    pub const DEFAULT: CostWeights = CostWeights {
+        w_map: [20.0, 40.0, 10.0],
+        w_route: 1.0,
+        w_lane: 2.0,
+        w_comfort: [2.0, 2.0, 1.0, 20.0],
+    };
+
     /// Tensor names in the weights file.
     pub const NAMES: [&'static str; 4] = [
         "planner.w_map",
@@ -637,7 +640,7 @@ pub fn add_prep(
             Kernel::PlanMaps,
             &p,
             vec![maps, packed, flags],
-            flat_dispatch(n_inv, 64),
+            Kernel::PlanMaps.flat_dispatch(n_inv)?,
         )
         .with_constants(&[("MAP_COLS", grid.cols as f64)]),
     )
@@ -666,7 +669,7 @@ pub fn add_cost(
             Kernel::PlanCost,
             p,
             vec![packed, traj, ctx, costs, keys],
-            flat_dispatch(n, 64),
+            Kernel::PlanCost.flat_dispatch(n)?,
         )
         .with_constants(&[("FP_LONG", fp.n_long as f64), ("FP_LAT", fp.n_lat as f64)]),
     )

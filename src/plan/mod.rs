@@ -54,8 +54,8 @@ pub type EgoState = State;
 
 impl State {
     /// The pose part (x, y, heading) as a rigid transform.
-    pub fn pose(&self) -> crate::ops::warp::Se2 {
-        crate::ops::warp::Se2 {
+    pub fn pose(&self) -> crate::geometry::Se2 {
+        crate::geometry::Se2 {
             x: self.x,
             y: self.y,
             yaw: self.heading,

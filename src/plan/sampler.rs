@@ -9,7 +9,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
-use crate::gpu::{GraphBuilder, Kernel, NodeDesc, NodeId, TensorId, flat_dispatch};
+use crate::gpu::{GraphBuilder, Kernel, NodeDesc, NodeId, TensorId};
 use crate::gpu_params;
 use crate::plan::route::{ROUTE_DS, ROUTE_POINTS, ROUTE_S0, RouteFrame, mix};
 use crate::plan::{CTX_LEN, CTX_LON, CTX_OFFS, CTX_TE, STATE_FLOATS, State};
@@ -256,7 +256,7 @@ pub fn add(
         Kernel::PlanSample,
         p,
         vec![ctx, traj],
-        flat_dispatch(p.n as usize, 64),
+        Kernel::PlanSample.flat_dispatch(p.n as usize)?,
     ))
 }
 

@@ -7,7 +7,7 @@ use glam::Vec2;
 
 use super::agents::{AgentKind, AgentState, Snapshot};
 use super::town::{DIVIDER_LABEL, JUNCTION, ROAD, SHOULDER, Town};
-use crate::ops::warp::{BevGrid, Se2};
+use crate::geometry::{BevGrid, Se2};
 
 pub const CLASSES: [&str; 4] = ["drivable", "lane_divider", "vehicle", "pedestrian"];
 pub const DRIVABLE: u8 = 1;

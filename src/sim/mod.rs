@@ -2,7 +2,7 @@
 //! parameters, traffic density) that steps by dt (internally 0.1 s) with the expert or an
 //! external `EgoControl` driving the ego, and answers ego state, agents, `Snapshot`s, BEV labels
 //! on a grid around the ego, and six-camera renders (RGB, depth, flow). Deterministic by seed.
-//! Depends only on `ops::warp::{BevGrid, Se2}`, `geometry` and `util` outside itself.
+//! Depends only on `geometry` and `util` outside itself.
 
 pub mod agents;
 pub mod expert;
@@ -23,7 +23,7 @@ pub use town::{Town, TownFamily, TownParams};
 pub use traffic::Traffic;
 
 use crate::geometry::Rig;
-use crate::ops::warp::{BevGrid, Se2};
+use crate::geometry::{BevGrid, Se2};
 use crate::util::Rng;
 
 /// Internal simulation step (s).

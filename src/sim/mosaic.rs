@@ -6,7 +6,7 @@ use image::{Rgb, RgbImage};
 
 use super::labels::LabelMaps;
 use super::render::CameraFrame;
-use crate::ops::warp::BevGrid;
+use crate::geometry::BevGrid;
 
 const FRONT: [usize; 3] = [1, 0, 2];
 const BACK: [usize; 3] = [4, 3, 5];

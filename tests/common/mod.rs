@@ -66,7 +66,7 @@ pub fn frame<'a>(
         width: w,
         height: h,
         stamp: k as f64 * 0.5,
-        ego_pose: ivmp::ops::warp::Se2 {
+        ego_pose: ivmp::geometry::Se2 {
             x: k as f32 * 4.0,
             y: 0.0,
             yaw: 0.0,

@@ -10,10 +10,10 @@ use anyhow::{Context, Result, bail};
 use burn::tensor::{Device, Tensor, TensorData};
 use ivmp::data::flow_est::FlowInput;
 use ivmp::data::{Dataset, Sample};
+use ivmp::geometry::Se2;
 use ivmp::model::config::{CAMERAS, CLASSES, FUTURE_MAPS, ModelConfig, PAST_FRAMES};
 use ivmp::model::net::FrameInput;
 use ivmp::ops::preprocess::{self, PreprocessParams};
-use ivmp::ops::warp::Se2;
 use ivmp::sim::labels::LabelMaps;
 
 use crate::model::Input;

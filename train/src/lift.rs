@@ -12,8 +12,8 @@ use anyhow::Result;
 use burn::tensor::{Device, IndexingUpdateOp, Int, Tensor, TensorData};
 use ivmp::geometry::frustum::PillarIndex;
 use ivmp::geometry::rig::Rig;
+use ivmp::geometry::{BevGrid, Se2};
 use ivmp::model::config::{CAMERAS, ModelConfig, PAST_FRAMES};
-use ivmp::ops::warp::{self, BevGrid, Se2};
 
 /// The rig-dependent part (the pillar index as flat gather/scatter indices for up to
 /// `max_frames` frames, frame-major, so the first `F * points` entries serve F frames).
@@ -110,7 +110,7 @@ impl LiftIndex {
             let cur = poses[w + PAST_FRAMES - 1];
             for k in 0..PAST_FRAMES {
                 let f = w + k;
-                let m = warp::warp_matrix(&g, &poses[f].inverse().compose(&cur));
+                let m = ivmp::geometry::warp_matrix(&g, &poses[f].inverse().compose(&cur));
                 for oy in 0..g.rows {
                     for ox in 0..g.cols {
                         // The arithmetic of `ops::warp::cpu`, tap by tap.

@@ -11,7 +11,7 @@ use burn::tensor::Device;
 use ivmp::gpu::{Gpu, GpuOptions};
 use ivmp::model::arch::Variant;
 use ivmp::model::config::ModelConfig;
-use ivmp::model::net::{Mode, Net};
+use ivmp::model::net::{Mode, Net, NetOptions};
 use ivmp::model::weights::Weights;
 use ivmp::plan::{Maps, Planner, PlannerConfig, State};
 use ivmp_train::data::TrainData;
@@ -88,7 +88,7 @@ fn parity(variant: Variant) {
     let win = data.window(2, variant.has_flow()).unwrap();
     let frames = win.frames();
 
-    let mut net = Net::build(gpu(), &w, &rig, Mode::Full, cfg.image_w, cfg.image_h, false).unwrap();
+    let mut net = Net::build(gpu(), &w, &rig, &NetOptions::native(&w, Mode::Full)).unwrap();
     net.run(&frames, win.ego).unwrap();
     let gpu_logits = net.logits().unwrap().to_vec();
     let gpu_maps = net.maps().unwrap().to_vec();
@@ -129,7 +129,7 @@ fn parity(variant: Variant) {
     }
 
     // The same chosen trajectory from the GPU planner on both maps.
-    let cw = w.cost_weights().unwrap();
+    let cw = ivmp::pipeline::cost_weights(&w).unwrap();
     let pcfg = PlannerConfig::default();
     let mut planner = Planner::new(gpu(), &pcfg, &cw).unwrap();
     let ego = State::from_slice(&win.ego);

@@ -22,8 +22,8 @@ use crate::data::{
     SourceInfo, Split, VERSION, save_png, write_json,
 };
 use crate::error::{Error, Result};
+use crate::geometry::{BevGrid, Se2};
 use crate::geometry::{CAMERA_NAMES, Camera, Extrinsics, Intrinsics, NUM_CAMERAS, Rig};
-use crate::ops::warp::{BevGrid, Se2};
 use crate::sim::labels::{self, DRIVABLE, LANE_DIVIDER, LabelMaps};
 use crate::sim::{AgentKind, AgentState, CLASSES, EgoState, FRAME_DT};
 
