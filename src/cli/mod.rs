@@ -4,7 +4,7 @@ mod dataset;
 mod model;
 
 use anyhow::{Context, Result};
-use clap::{Parser, Subcommand};
+use clap::{Args, Parser, Subcommand};
 
 use crate::gpu::{Gpu, GpuOptions};
 
@@ -26,10 +26,7 @@ struct Cli {
 #[derive(Subcommand)]
 enum Cmd {
     /// Adapter, backend, limits and features in use.
-    Info {
-        #[arg(long)]
-        json: bool,
-    },
+    Info(InfoArgs),
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -46,110 +43,137 @@ enum Cmd {
         what: dataset::SimCmd,
     },
     /// Open-loop evaluation on a data set split: IoU per class, L2, collisions, latency.
-    Eval {
-        #[arg(long)]
-        data: std::path::PathBuf,
-        /// Comma-separated weights files.
-        #[arg(long, default_value = "")]
-        weights: String,
-        #[arg(long, default_value_t = usize::MAX)]
-        samples: usize,
-        /// A training split: adds the image-free baseline (its per-cell class frequency,
-        /// thresholds fitted on that split) as a row.
-        #[arg(long)]
-        prior: Option<std::path::PathBuf>,
-        /// Adds the lift's ceiling: ground-truth depth and classes through the frustum of
-        /// `--model` (IoU per class at t0; `src/eval/oracle.rs`).
-        #[arg(long)]
-        lift_oracle: bool,
-        /// Model config of the lift oracle.
-        #[arg(long, default_value = "small")]
-        model: String,
-        /// The teacher's optical flow: estimator (the engine's WGSL estimator, as deployed)
-        /// or exact (the world's, an upper bound).
-        #[arg(long, default_value = "estimator")]
-        flow: String,
-        #[arg(long)]
-        json: bool,
-    },
+    Eval(EvalArgs),
     /// Closed-loop driving benchmark in the synthetic world (`drive merge` combines shards).
     #[command(args_conflicts_with_subcommands = true)]
-    Drive {
-        #[command(subcommand)]
-        merge: Option<DriveCmd>,
-        #[arg(long, default_value_t = 10)]
-        episodes: usize,
-        /// seen or unseen town families.
-        #[arg(long, default_value = "seen")]
-        towns: String,
-        /// A weights file, `constant-velocity`, or `expert` (the world's privileged driver).
-        #[arg(long, default_value = "constant-velocity")]
-        variant: String,
-        #[arg(long, default_value_t = 1000)]
-        seed: u64,
-        /// Run episodes i, i+n, i+2n, ... as `i/n` (array jobs).
-        #[arg(long, default_value = "0/1")]
-        shard: String,
-        #[arg(long)]
-        json: bool,
-    },
+    Drive(DriveArgs),
     /// Open-loop evaluation + closed-loop benchmark of the given weights into a markdown report.
-    Report {
-        #[arg(long)]
-        data: std::path::PathBuf,
-        /// Comma-separated weights files.
-        #[arg(long, default_value = "")]
-        weights: String,
-        #[arg(long, default_value_t = 500)]
-        samples: usize,
-        /// Episodes per variant (half seen, half unseen towns).
-        #[arg(long, default_value_t = 100)]
-        episodes: usize,
-        #[arg(long, default_value_t = 1000)]
-        seed: u64,
-        #[arg(long, default_value = "report")]
-        out: std::path::PathBuf,
-        /// Comma-separated `ivmp eval --json` files to use instead of evaluating.
-        #[arg(long)]
-        eval_json: Option<String>,
-        /// Comma-separated (merged) `ivmp drive --json` files to use instead of driving.
-        #[arg(long)]
-        drive_json: Option<String>,
-        /// An `ivmp bench engine --json` file to use instead of measuring the deployed latency.
-        #[arg(long)]
-        engine_json: Option<std::path::PathBuf>,
-        /// Timed frames per variant when the report measures the latency (0: skip).
-        #[arg(long, default_value_t = 40)]
-        latency_frames: usize,
-    },
+    Report(ReportArgs),
     /// Print the weight schema as markdown (weights/README.md).
     WeightsDoc,
     /// Run one sample's five-frame window: the eleven maps as PNG plus JSON.
-    Run {
-        #[arg(long)]
-        weights: std::path::PathBuf,
-        #[arg(long)]
-        data: std::path::PathBuf,
-        #[arg(long, default_value_t = 0)]
-        index: usize,
-        #[arg(long)]
-        out: std::path::PathBuf,
-        #[arg(long)]
-        json: bool,
-    },
+    Run(RunArgs),
     /// Drive a built-in scene with the shipped student and write pictures.
-    Demo {
-        #[arg(long, default_value = "demo-out")]
-        out: std::path::PathBuf,
-        /// Weights file (default: the student embedded in the binary).
-        #[arg(long)]
-        weights: Option<std::path::PathBuf>,
-        #[arg(long, default_value_t = 7)]
-        seed: u64,
-        /// Closed-loop seconds after the 2 s history.
-        #[arg(long, default_value_t = 6.0)]
-        seconds: f32,
-    },
+    Demo(DemoArgs),
+}
+
+/// Arguments of `ivmp info`.
+#[derive(Args)]
+struct InfoArgs {
+    #[arg(long)]
+    json: bool,
+}
+
+/// Arguments of `ivmp eval`.
+#[derive(Args)]
+struct EvalArgs {
+    #[arg(long)]
+    data: std::path::PathBuf,
+    /// Comma-separated weights files.
+    #[arg(long, default_value = "")]
+    weights: String,
+    #[arg(long, default_value_t = usize::MAX)]
+    samples: usize,
+    /// A training split: adds the image-free baseline (its per-cell class frequency,
+    /// thresholds fitted on that split) as a row.
+    #[arg(long)]
+    prior: Option<std::path::PathBuf>,
+    /// Adds the lift's ceiling: ground-truth depth and classes through the frustum of
+    /// `--model` (IoU per class at t0; `src/eval/oracle.rs`).
+    #[arg(long)]
+    lift_oracle: bool,
+    /// Model config of the lift oracle.
+    #[arg(long, default_value = "small")]
+    model: String,
+    /// The teacher's optical flow: estimator (the engine's WGSL estimator, as deployed)
+    /// or exact (the world's, an upper bound).
+    #[arg(long, default_value = "estimator")]
+    flow: String,
+    #[arg(long)]
+    json: bool,
+}
+
+/// Arguments of `ivmp drive` (or its `merge` subcommand).
+#[derive(Args)]
+struct DriveArgs {
+    #[command(subcommand)]
+    merge: Option<DriveCmd>,
+    #[arg(long, default_value_t = 10)]
+    episodes: usize,
+    /// seen or unseen town families.
+    #[arg(long, default_value = "seen")]
+    towns: String,
+    /// A weights file, `constant-velocity`, or `expert` (the world's privileged driver).
+    #[arg(long, default_value = "constant-velocity")]
+    variant: String,
+    #[arg(long, default_value_t = 1000)]
+    seed: u64,
+    /// Run episodes i, i+n, i+2n, ... as `i/n` (array jobs).
+    #[arg(long, default_value = "0/1")]
+    shard: String,
+    #[arg(long)]
+    json: bool,
+}
+
+/// Arguments of `ivmp report`.
+#[derive(Args)]
+struct ReportArgs {
+    #[arg(long)]
+    data: std::path::PathBuf,
+    /// Comma-separated weights files.
+    #[arg(long, default_value = "")]
+    weights: String,
+    #[arg(long, default_value_t = 500)]
+    samples: usize,
+    /// Episodes per variant (half seen, half unseen towns).
+    #[arg(long, default_value_t = 100)]
+    episodes: usize,
+    #[arg(long, default_value_t = 1000)]
+    seed: u64,
+    #[arg(long, default_value = "report")]
+    out: std::path::PathBuf,
+    /// Comma-separated `ivmp eval --json` files to use instead of evaluating.
+    #[arg(long)]
+    eval_json: Option<String>,
+    /// Comma-separated (merged) `ivmp drive --json` files to use instead of driving.
+    #[arg(long)]
+    drive_json: Option<String>,
+    /// An `ivmp bench engine --json` file to use instead of measuring the deployed latency.
+    #[arg(long)]
+    engine_json: Option<std::path::PathBuf>,
+    /// Timed frames per variant when the report measures the latency (0: skip).
+    #[arg(long, default_value_t = 40)]
+    latency_frames: usize,
+}
+
+/// Arguments of `ivmp run`.
+#[derive(Args)]
+struct RunArgs {
+    #[arg(long)]
+    weights: std::path::PathBuf,
+    #[arg(long)]
+    data: std::path::PathBuf,
+    #[arg(long, default_value_t = 0)]
+    index: usize,
+    #[arg(long)]
+    out: std::path::PathBuf,
+    #[arg(long)]
+    json: bool,
+}
+
+/// Arguments of `ivmp demo`.
+#[derive(Args)]
+struct DemoArgs {
+    #[arg(long, default_value = "demo-out")]
+    out: std::path::PathBuf,
+    /// Weights file (default: the student embedded in the binary).
+    #[arg(long)]
+    weights: Option<std::path::PathBuf>,
+    #[arg(long, default_value_t = 7)]
+    seed: u64,
+    /// Closed-loop seconds after the 2 s history.
+    #[arg(long, default_value_t = 6.0)]
+    seconds: f32,
 }
 
 #[derive(Subcommand)]
@@ -161,84 +185,109 @@ enum DriveCmd {
 #[derive(Subcommand)]
 enum BenchCmd {
     /// Roofline, then every kernel at the models' shapes.
-    Kernels {
-        #[arg(long)]
-        json: bool,
-        /// FMA/kernel sample pairs per kernel (>= 10).
-        #[arg(long, default_value_t = 15)]
-        samples: usize,
-    },
+    Kernels(KernelsArgs),
     /// Lift + splat (gather vs scatter vs CPU) at the small and paper configs.
-    Splat {
-        #[arg(long)]
-        json: bool,
-        #[arg(long, default_value_t = 15)]
-        samples: usize,
-    },
+    Splat(SplatArgs),
     /// Per-frame latency of S and T, streaming and full, small and paper configs.
-    Frame {
-        #[arg(long)]
-        json: bool,
-        #[arg(long, default_value_t = 5)]
-        samples: usize,
-        /// Comma-separated configs.
-        #[arg(long, default_value = "small,paper")]
-        configs: String,
-        /// Also profile `Engine::step` of S and T per config (streaming, world frames): GPU
-        /// time per node and kernel, host phases (upload, submit, GPU, readback, planner
-        /// decode and output copies), medians over `--samples` x 4 frames.
-        #[arg(long)]
-        profile: bool,
-    },
+    Frame(FrameArgs),
     /// Deployed latency: `Engine::step` of several weights (default: seeded S and T of the small
     /// config) on the same world frames, interleaved in one run; the teacher's includes its
     /// GPU optical flow.
-    Engine {
-        #[arg(long)]
-        json: bool,
-        /// Timed frames per variant.
-        #[arg(long, default_value_t = 40)]
-        frames: usize,
-        /// Comma-separated weights files of one config.
-        #[arg(long)]
-        weights: Option<String>,
-        #[arg(long, default_value_t = 7000)]
-        seed: u64,
-        /// GPU time per node and host phases per variant (one compute pass per node, so the
-        /// step times are those of the profiled engines).
-        #[arg(long)]
-        profile: bool,
-    },
+    Engine(EngineArgs),
     /// Planner: sampling, cost + argmin on the GPU and the CPU reference, N = 1024/4096/16384.
-    Planner {
-        #[arg(long)]
-        json: bool,
-        /// Timed repetitions per N (median, >= 5).
-        #[arg(long, default_value_t = 15)]
-        samples: usize,
-    },
+    Planner(PlannerArgs),
     /// Soak: drive the world for N frames through the whole pipeline; frame times, resident
     /// memory, GPU bytes, errors and per-frame output hashes.
-    Soak {
-        #[arg(long, default_value_t = 10000)]
-        frames: usize,
-        #[arg(long)]
-        json: bool,
-        /// Weights file (default: the embedded student).
-        #[arg(long)]
-        weights: Option<std::path::PathBuf>,
-        #[arg(long, default_value_t = 7000)]
-        seed: u64,
-        /// Write `frame hash` per line here (determinism checks across processes).
-        #[arg(long)]
-        hashes: Option<std::path::PathBuf>,
-        /// Do not hand free heap pages back at the two episode-boundary samples (no trimmed
-        /// figures; the per-frame resident memory then follows no trim).
-        #[arg(long)]
-        no_trim: bool,
-    },
+    Soak(SoakArgs),
 }
 
+/// Arguments of `ivmp bench kernels`.
+#[derive(Args)]
+struct KernelsArgs {
+    #[arg(long)]
+    json: bool,
+    /// FMA/kernel sample pairs per kernel (>= 10).
+    #[arg(long, default_value_t = 15)]
+    samples: usize,
+}
+
+/// Arguments of `ivmp bench splat`.
+#[derive(Args)]
+struct SplatArgs {
+    #[arg(long)]
+    json: bool,
+    #[arg(long, default_value_t = 15)]
+    samples: usize,
+}
+
+/// Arguments of `ivmp bench frame`.
+#[derive(Args)]
+struct FrameArgs {
+    #[arg(long)]
+    json: bool,
+    #[arg(long, default_value_t = 5)]
+    samples: usize,
+    /// Comma-separated configs.
+    #[arg(long, default_value = "small,paper")]
+    configs: String,
+    /// Also profile `Engine::step` of S and T per config (streaming, world frames): GPU
+    /// time per node and kernel, host phases (upload, submit, GPU, readback, planner
+    /// decode and output copies), medians over `--samples` x 4 frames.
+    #[arg(long)]
+    profile: bool,
+}
+
+/// Arguments of `ivmp bench engine`.
+#[derive(Args)]
+struct EngineArgs {
+    #[arg(long)]
+    json: bool,
+    /// Timed frames per variant.
+    #[arg(long, default_value_t = 40)]
+    frames: usize,
+    /// Comma-separated weights files of one config.
+    #[arg(long)]
+    weights: Option<String>,
+    #[arg(long, default_value_t = 7000)]
+    seed: u64,
+    /// GPU time per node and host phases per variant (one compute pass per node, so the
+    /// step times are those of the profiled engines).
+    #[arg(long)]
+    profile: bool,
+}
+
+/// Arguments of `ivmp bench planner`.
+#[derive(Args)]
+struct PlannerArgs {
+    #[arg(long)]
+    json: bool,
+    /// Timed repetitions per N (median, >= 5).
+    #[arg(long, default_value_t = 15)]
+    samples: usize,
+}
+
+/// Arguments of `ivmp bench soak`.
+#[derive(Args)]
+struct SoakArgs {
+    #[arg(long, default_value_t = 10000)]
+    frames: usize,
+    #[arg(long)]
+    json: bool,
+    /// Weights file (default: the embedded student).
+    #[arg(long)]
+    weights: Option<std::path::PathBuf>,
+    #[arg(long, default_value_t = 7000)]
+    seed: u64,
+    /// Write `frame hash` per line here (determinism checks across processes).
+    #[arg(long)]
+    hashes: Option<std::path::PathBuf>,
+    /// Do not hand free heap pages back at the two episode-boundary samples (no trimmed
+    /// figures; the per-frame resident memory then follows no trim).
+    #[arg(long)]
+    no_trim: bool,
+}
+
+/// Opens the GPU (the `--adapter` pick, if any) for a subcommand that needs one.
 fn gpu(adapter: &Option<String>) -> Result<Gpu> {
     Gpu::new(&GpuOptions {
         adapter: adapter.clone(),
@@ -246,458 +295,534 @@ fn gpu(adapter: &Option<String>) -> Result<Gpu> {
     .context("opening the GPU")
 }
 
+/// Parses the command line and runs the subcommand.
 pub fn main() -> Result<()> {
     let cli = Cli::parse();
+    let adapter = &cli.adapter;
     match cli.cmd {
-        Cmd::Info { json } => {
-            let g = gpu(&cli.adapter)?;
-            let s = g.summary();
-            let models = model::model_summary()?;
-            let embedded = crate::engine::embedded_weights().ok().map(|w| {
-                serde_json::json!({ "variant": w.variant.name(), "hash": format!("{:016x}", w.hash()) })
-            });
-            if json {
-                println!(
-                    "{}",
-                    serde_json::to_string_pretty(&serde_json::json!({
-                        "adapter": s,
-                        "models": models,
-                        "embedded_weights": embedded,
-                    }))?
-                );
-            } else {
-                println!("adapter:  {} ({}, {})", s.name, s.device_type, s.backend);
-                println!("driver:   {} {}", s.driver, s.driver_info);
-                println!(
-                    "LP_NUM_THREADS: {}{}",
-                    s.lp_num_threads.value.as_deref().unwrap_or("unset"),
-                    if s.lp_num_threads.set_by_ivmp {
-                        " (set by ivmp to the core count)"
-                    } else {
-                        ""
-                    }
-                );
-                println!("features: {}", s.features_in_use.join(", "));
-                println!(
-                    "limits:   storage binding {} MiB, buffer {} MiB, workgroup memory {} KiB, {} invocations/workgroup",
-                    s.max_storage_buffer_binding_size >> 20,
-                    s.max_buffer_size >> 20,
-                    s.max_compute_workgroup_storage_size >> 10,
-                    s.max_compute_invocations_per_workgroup
-                );
-                model::print_model_summary(&models);
-                match &embedded {
-                    Some(e) => println!("embedded weights: {} (hash {})", e["variant"], e["hash"]),
-                    None => println!("embedded weights: none (not trained yet)"),
-                }
-            }
-        }
-        Cmd::Eval {
-            data,
-            weights,
-            samples,
-            prior,
-            lift_oracle,
-            model,
-            flow,
-            json,
-        } => {
-            let flow = crate::data::flow_est::FlowInput::parse(&flow)
-                .ok_or_else(|| anyhow::anyhow!("--flow {flow:?}: expected estimator or exact"))?;
-            if weights.trim().is_empty() && prior.is_none() && !lift_oracle {
-                anyhow::bail!(
-                    "ivmp eval needs --weights FILES, --prior TRAIN_DIR and/or --lift-oracle"
-                );
-            }
-            let ds = crate::data::Dataset::open(&data)?;
-            let oracle = if lift_oracle {
-                let cfg = crate::model::config::ModelConfig::by_name(&model)?;
-                Some(crate::eval::oracle::lift_oracle(&ds, &cfg, samples)?)
-            } else {
-                None
-            };
-            let prior = match &prior {
-                Some(p) => Some(
-                    crate::eval::prior::Prior::fit(&crate::data::Dataset::open(p)?, usize::MAX)?
-                        .score(&ds, samples)?,
-                ),
-                None => None,
-            };
-            let g = gpu(&cli.adapter)?;
-            let mut reports = Vec::new();
-            for p in weights.split(',').filter(|p| !p.trim().is_empty()) {
-                let w = crate::model::weights::Weights::load(std::path::Path::new(p.trim()))?;
-                reports.push(crate::eval::open_loop::evaluate(
-                    &g,
-                    &w,
-                    &ds,
-                    samples,
-                    p.trim(),
-                    flow,
-                )?);
-            }
-            if json {
-                println!(
-                    "{}",
-                    serde_json::to_string_pretty(
-                        &serde_json::json!({ "adapter": g.info.name, "reports": reports, "prior": prior, "lift_oracle": oracle })
-                    )?
-                );
-            } else {
-                print!(
-                    "{}",
-                    crate::eval::open_loop::table(&reports, prior.as_ref(), &g.info.name)
-                );
-                let intervals = crate::eval::report::ordering_intervals(&reports);
-                if !intervals.is_empty() {
-                    print!("\n{}", crate::eval::report::ordering_table(&intervals));
-                }
-                if let Some(o) = &oracle {
-                    print!("\n{}", o.table());
-                }
-            }
-        }
-        Cmd::Drive {
+        Cmd::Info(a) => cmd_info(adapter, a),
+        Cmd::Eval(a) => cmd_eval(adapter, a),
+        Cmd::Drive(DriveArgs {
             merge: Some(DriveCmd::Merge { files }),
             ..
-        } => {
-            let mut parts = Vec::new();
-            for f in &files {
-                let s = std::fs::read_to_string(f)
-                    .with_context(|| format!("reading {}", f.display()))?;
-                parts.push(
-                    serde_json::from_str::<crate::eval::drive::DriveReport>(&s)
-                        .with_context(|| format!("{} is not a drive report", f.display()))?,
-                );
-            }
-            println!(
-                "{}",
-                serde_json::to_string_pretty(&crate::eval::drive::DriveReport::merge(parts)?)?
-            );
-        }
-        Cmd::Drive {
-            merge: None,
-            episodes,
-            towns,
-            variant,
-            seed,
-            shard,
-            json,
-        } => {
-            anyhow::ensure!(
-                towns == "seen" || towns == "unseen",
-                "--towns {towns:?}: seen or unseen"
-            );
-            let (i, n) = shard
-                .split_once('/')
-                .and_then(|(a, b)| Some((a.parse::<usize>().ok()?, b.parse::<usize>().ok()?)))
-                .filter(|(i, n)| *n > 0 && i < n)
-                .with_context(|| format!("--shard {shard:?}: expected i/n with i < n"))?;
-            use crate::eval::drive::{Driver, Policy};
-            let baseline = match variant.as_str() {
-                "constant-velocity" => Some(Policy::ConstantVelocity),
-                "expert" => Some(Policy::Expert),
-                _ => None,
-            };
-            let (policy, cfg, name) = if let Some(policy) = baseline {
-                (
-                    policy,
-                    crate::model::config::ModelConfig::small(),
-                    variant.clone(),
-                )
+        }) => cmd_drive_merge(&files),
+        Cmd::Drive(a) => cmd_drive(a),
+        Cmd::Report(a) => cmd_report(adapter, a),
+        Cmd::WeightsDoc => cmd_weights_doc(),
+        Cmd::Run(a) => cmd_run(adapter, a),
+        Cmd::Bench { what } => cmd_bench(adapter, what),
+        Cmd::Dataset { what } => dataset::run_dataset(what),
+        Cmd::Sim { what } => dataset::run_sim(what),
+        Cmd::Demo(a) => cmd_demo(a),
+    }
+}
+
+/// `ivmp info`: the adapter, the model configs and the embedded weights, as text or JSON.
+fn cmd_info(adapter: &Option<String>, InfoArgs { json }: InfoArgs) -> Result<()> {
+    let g = gpu(adapter)?;
+    let s = g.summary();
+    let models = model::model_summary()?;
+    let embedded = crate::engine::embedded_weights().ok().map(|w| {
+        serde_json::json!({ "variant": w.variant.name(), "hash": format!("{:016x}", w.hash()) })
+    });
+    if json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&serde_json::json!({
+                "adapter": s,
+                "models": models,
+                "embedded_weights": embedded,
+            }))?
+        );
+    } else {
+        println!("adapter:  {} ({}, {})", s.name, s.device_type, s.backend);
+        println!("driver:   {} {}", s.driver, s.driver_info);
+        println!(
+            "LP_NUM_THREADS: {}{}",
+            s.lp_num_threads.value.as_deref().unwrap_or("unset"),
+            if s.lp_num_threads.set_by_ivmp {
+                " (set by ivmp to the core count)"
             } else {
-                let w = crate::model::weights::Weights::load(std::path::Path::new(&variant))?;
-                let cfg = w.config.clone();
-                let name = w.variant.name().to_string();
-                (Policy::Net(Box::new(Driver::engine(w)?)), cfg, name)
-            };
-            let mut driver = Driver::new(policy, &cfg, seed)?;
-            let r = crate::eval::drive::run(&mut driver, &name, &towns, episodes, seed, (i, n))?;
-            if json {
-                println!("{}", serde_json::to_string_pretty(&r)?);
-            } else {
-                println!(
-                    "{} in {} towns: {} episodes, success rate {:.3}, right-lane rate {:.3}, failures {:?}",
-                    r.variant, r.towns, r.episodes, r.success_rate, r.right_lane_rate, r.failures
-                );
+                ""
             }
-        }
-        Cmd::Report {
-            data,
-            weights,
-            samples,
-            episodes,
-            seed,
-            out,
-            eval_json,
-            drive_json,
-            engine_json,
-            latency_frames,
-        } => {
-            let g = gpu(&cli.adapter)?;
-            let ws: Vec<&std::path::Path> = weights
-                .split(',')
-                .filter(|p| !p.trim().is_empty())
-                .map(|p| std::path::Path::new(p.trim()))
-                .collect();
-            let list = |s: &Option<String>| -> Vec<std::path::PathBuf> {
-                s.iter()
-                    .flat_map(|s| s.split(','))
-                    .filter(|p| !p.trim().is_empty())
-                    .map(|p| std::path::PathBuf::from(p.trim()))
-                    .collect()
-            };
-            let opts = crate::eval::report::ReportOptions {
-                data: &data,
-                weights: ws,
-                samples,
-                episodes,
-                seed,
-                eval_json: list(&eval_json),
-                drive_json: list(&drive_json),
-                engine_json,
-                latency_frames,
-            };
-            print!("{}", crate::eval::report::run(&g, &opts, &out)?);
-        }
-        Cmd::WeightsDoc => print!("{}", crate::model::arch::schema_markdown()),
-        Cmd::Run {
-            weights,
-            data,
-            index,
-            out,
-            json,
-        } => {
-            let g = gpu(&cli.adapter)?;
-            model::run(&g, &weights, &data, index, &out, json)?;
-        }
-        Cmd::Bench { what } => match what {
-            BenchCmd::Kernels { json, samples } => {
-                let g = gpu(&cli.adapter)?;
-                let r = crate::bench::kernels::run(&g, samples, |name| {
-                    if !json {
-                        eprintln!("  bench {name}");
-                    }
-                })?;
-                if json {
-                    println!("{}", serde_json::to_string_pretty(&r)?);
-                } else {
-                    print!("{}", crate::bench::kernels::table(&r));
-                }
-            }
-            BenchCmd::Splat { json, samples } => {
-                let g = gpu(&cli.adapter)?;
-                let r = crate::bench::splat::run(&g, samples)?;
-                if json {
-                    println!("{}", serde_json::to_string_pretty(&r)?);
-                } else {
-                    print!("{}", crate::bench::splat::table(&r));
-                }
-            }
-            BenchCmd::Frame {
-                json,
-                samples,
-                configs,
-                profile,
-            } => {
-                let g = gpu(&cli.adapter)?;
-                let cfgs = configs
-                    .split(',')
-                    .map(|n| crate::model::config::ModelConfig::by_name(n.trim()))
-                    .collect::<crate::Result<Vec<_>>>()?;
-                let mut r = crate::bench::frame::run(&g, &cfgs, samples.max(1), |what| {
-                    if !json {
-                        eprintln!("  bench frame {what}");
-                    }
-                })?;
-                if profile {
-                    use crate::model::arch::Variant;
-                    for cfg in &cfgs {
-                        if !json {
-                            eprintln!("  bench frame --profile {}", cfg.name);
-                        }
-                        let ws = [Variant::Student, Variant::Teacher]
-                            .iter()
-                            .map(|&v| crate::model::weights::Weights::random(cfg, v, 1))
-                            .collect();
-                        r.profiles.push(crate::eval::latency::run(
-                            GpuOptions {
-                                adapter: cli.adapter.clone(),
-                            },
-                            ws,
-                            samples.max(1) * 4,
-                            7000,
-                            true,
-                            |_| {},
-                        )?);
-                    }
-                }
-                if json {
-                    println!("{}", serde_json::to_string_pretty(&r)?);
-                } else {
-                    print!("{}", crate::bench::frame::table(&r));
-                }
-            }
-            BenchCmd::Engine {
-                json,
-                frames,
-                weights,
-                seed,
-                profile,
-            } => {
-                use crate::model::weights::Weights;
-                let ws = match weights {
-                    Some(list) => list
-                        .split(',')
-                        .map(|p| Weights::load(std::path::Path::new(p.trim())))
-                        .collect::<crate::Result<Vec<_>>>()?,
-                    None => {
-                        let cfg = crate::model::config::ModelConfig::small();
-                        use crate::model::arch::Variant;
-                        [Variant::Student, Variant::Teacher]
-                            .iter()
-                            .map(|&v| Weights::random(&cfg, v, 1))
-                            .collect()
-                    }
-                };
-                let bar = indicatif::ProgressBar::new(frames as u64);
-                let r = crate::eval::latency::run(
-                    GpuOptions {
-                        adapter: cli.adapter.clone(),
-                    },
-                    ws,
-                    frames,
-                    seed,
-                    profile,
-                    |n| bar.set_position(n as u64),
-                )?;
-                bar.finish_and_clear();
-                if json {
-                    println!("{}", serde_json::to_string_pretty(&r)?);
-                } else {
-                    print!("{}", crate::eval::latency::table(&r));
-                }
-            }
-            BenchCmd::Planner { json, samples } => {
-                let g = gpu(&cli.adapter)?;
-                let r = crate::bench::planner::run(&g, samples, |what| {
-                    if !json {
-                        eprintln!("  bench planner {what}");
-                    }
-                })?;
-                if json {
-                    println!("{}", serde_json::to_string_pretty(&r)?);
-                } else {
-                    print!("{}", crate::bench::planner::table(&r));
-                }
-            }
-            BenchCmd::Soak {
-                frames,
-                json,
-                weights,
-                seed,
-                hashes,
-                no_trim,
-            } => {
-                let w = match weights {
-                    Some(p) => crate::model::weights::Weights::load(&p)?,
-                    None => crate::engine::embedded_weights()?,
-                };
-                let mut file = match &hashes {
-                    Some(p) => Some(std::io::BufWriter::new(
-                        std::fs::File::create(p)
-                            .with_context(|| format!("creating {}", p.display()))?,
-                    )),
-                    None => None,
-                };
-                let bar = indicatif::ProgressBar::new(frames as u64);
-                let r = crate::bench::soak::run(
-                    GpuOptions {
-                        adapter: cli.adapter.clone(),
-                    },
-                    w,
-                    frames,
-                    seed,
-                    !no_trim,
-                    file.as_mut().map(|f| f as &mut dyn std::io::Write),
-                    |n| {
-                        bar.set_position(n as u64);
-                        // A log line every 1000 frames, so a cut soak still shows its trend.
-                        if n % 1000 == 0 {
-                            let (rss, peak) = crate::bench::soak::rss_kib();
-                            bar.suspend(|| {
-                                eprintln!("soak frame {n}: RSS {rss} KiB (peak {peak} KiB)")
-                            });
-                        }
-                    },
-                )?;
-                bar.finish_and_clear();
-                if let Some(mut f) = file {
-                    std::io::Write::flush(&mut f)?;
-                }
-                if json {
-                    println!("{}", serde_json::to_string_pretty(&r)?);
-                } else {
-                    println!(
-                        "{} frames ({} episodes) on {}: {} errors, step median {:.1} ms, p99 {:.1} ms; \
-                         RSS {} KiB after warm-up, {} KiB final ({:+.2} %), peak {} KiB; between episodes {} -> {} KiB ({:+.2} %), {}; GPU buffers {} B; last hash {}",
-                        r.frames,
-                        r.episodes,
-                        r.adapter,
-                        r.errors,
-                        r.median_ms,
-                        r.p99_ms,
-                        r.rss_after_warmup_kib,
-                        r.rss_final_kib,
-                        r.rss_growth_percent,
-                        r.rss_peak_kib,
-                        r.rss_between_episodes_warm_kib,
-                        r.rss_between_episodes_final_kib,
-                        r.rss_between_episodes_growth_percent,
-                        match (
-                            r.rss_trimmed_between_episodes_warm_kib,
-                            r.rss_trimmed_between_episodes_final_kib,
-                            r.rss_trimmed_between_episodes_growth_percent,
-                        ) {
-                            (Some(a), Some(b), Some(g)) =>
-                                format!("trimmed {a} -> {b} KiB ({g:+.2} %)"),
-                            _ => "not trimmed".into(),
-                        },
-                        r.gpu_buffer_bytes,
-                        r.last_hash
-                    );
-                }
-                if r.errors > 0 {
-                    anyhow::bail!(
-                        "{} of {} frames failed; first: {}",
-                        r.errors,
-                        r.frames,
-                        r.first_error.unwrap_or_default()
-                    );
-                }
-            }
-        },
-        Cmd::Dataset { what } => dataset::run_dataset(what)?,
-        Cmd::Sim { what } => dataset::run_sim(what)?,
-        Cmd::Demo {
-            out,
-            weights,
-            seed,
-            seconds,
-        } => {
-            let w = match weights {
-                Some(p) => crate::model::weights::Weights::load(&p)?,
-                None => crate::engine::embedded_weights()?,
-            };
-            let s = crate::eval::demo::run(crate::eval::demo::DemoOptions {
-                out: out.clone(),
-                seed,
-                seconds,
-                weights: w,
-            })?;
-            println!("{}", crate::eval::demo::describe(&s));
-            println!("pictures and costs.json in {}", out.display());
+        );
+        println!("features: {}", s.features_in_use.join(", "));
+        println!(
+            "limits:   storage binding {} MiB, buffer {} MiB, workgroup memory {} KiB, {} invocations/workgroup",
+            s.max_storage_buffer_binding_size >> 20,
+            s.max_buffer_size >> 20,
+            s.max_compute_workgroup_storage_size >> 10,
+            s.max_compute_invocations_per_workgroup
+        );
+        model::print_model_summary(&models);
+        match &embedded {
+            Some(e) => println!("embedded weights: {} (hash {})", e["variant"], e["hash"]),
+            None => println!("embedded weights: none (not trained yet)"),
         }
     }
+    Ok(())
+}
+
+/// `ivmp eval`: open-loop reports of the weights, the prior and the lift oracle on a split.
+fn cmd_eval(adapter: &Option<String>, a: EvalArgs) -> Result<()> {
+    let EvalArgs {
+        data,
+        weights,
+        samples,
+        prior,
+        lift_oracle,
+        model,
+        flow,
+        json,
+    } = a;
+    let flow = crate::data::flow_est::FlowInput::parse(&flow)
+        .ok_or_else(|| anyhow::anyhow!("--flow {flow:?}: expected estimator or exact"))?;
+    if weights.trim().is_empty() && prior.is_none() && !lift_oracle {
+        anyhow::bail!("ivmp eval needs --weights FILES, --prior TRAIN_DIR and/or --lift-oracle");
+    }
+    let ds = crate::data::Dataset::open(&data)?;
+    let oracle = if lift_oracle {
+        let cfg = crate::model::config::ModelConfig::by_name(&model)?;
+        Some(crate::eval::oracle::lift_oracle(&ds, &cfg, samples)?)
+    } else {
+        None
+    };
+    let prior = match &prior {
+        Some(p) => Some(
+            crate::eval::prior::Prior::fit(&crate::data::Dataset::open(p)?, usize::MAX)?
+                .score(&ds, samples)?,
+        ),
+        None => None,
+    };
+    let g = gpu(adapter)?;
+    let mut reports = Vec::new();
+    for p in weights.split(',').filter(|p| !p.trim().is_empty()) {
+        let w = crate::model::weights::Weights::load(std::path::Path::new(p.trim()))?;
+        reports.push(crate::eval::open_loop::evaluate(
+            &g,
+            &w,
+            &ds,
+            samples,
+            p.trim(),
+            flow,
+        )?);
+    }
+    if json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(
+                &serde_json::json!({ "adapter": g.info.name, "reports": reports, "prior": prior, "lift_oracle": oracle })
+            )?
+        );
+    } else {
+        print!(
+            "{}",
+            crate::eval::open_loop::table(&reports, prior.as_ref(), &g.info.name)
+        );
+        let intervals = crate::eval::report::ordering_intervals(&reports);
+        if !intervals.is_empty() {
+            print!("\n{}", crate::eval::report::ordering_table(&intervals));
+        }
+        if let Some(o) = &oracle {
+            print!("\n{}", o.table());
+        }
+    }
+    Ok(())
+}
+
+/// `ivmp drive merge`: combines `ivmp drive --json` shard files into one report on stdout.
+fn cmd_drive_merge(files: &[std::path::PathBuf]) -> Result<()> {
+    let mut parts = Vec::new();
+    for f in files {
+        let s = std::fs::read_to_string(f).with_context(|| format!("reading {}", f.display()))?;
+        parts.push(
+            serde_json::from_str::<crate::eval::drive::DriveReport>(&s)
+                .with_context(|| format!("{} is not a drive report", f.display()))?,
+        );
+    }
+    println!(
+        "{}",
+        serde_json::to_string_pretty(&crate::eval::drive::DriveReport::merge(parts)?)?
+    );
+    Ok(())
+}
+
+/// `ivmp drive`: the closed-loop benchmark of one policy (baseline or weights) on a shard.
+fn cmd_drive(a: DriveArgs) -> Result<()> {
+    let DriveArgs {
+        merge: _,
+        episodes,
+        towns,
+        variant,
+        seed,
+        shard,
+        json,
+    } = a;
+    anyhow::ensure!(
+        towns == "seen" || towns == "unseen",
+        "--towns {towns:?}: seen or unseen"
+    );
+    let (i, n) = shard
+        .split_once('/')
+        .and_then(|(a, b)| Some((a.parse::<usize>().ok()?, b.parse::<usize>().ok()?)))
+        .filter(|(i, n)| *n > 0 && i < n)
+        .with_context(|| format!("--shard {shard:?}: expected i/n with i < n"))?;
+    use crate::eval::drive::{Driver, Policy};
+    let baseline = match variant.as_str() {
+        "constant-velocity" => Some(Policy::ConstantVelocity),
+        "expert" => Some(Policy::Expert),
+        _ => None,
+    };
+    let (policy, cfg, name) = if let Some(policy) = baseline {
+        (
+            policy,
+            crate::model::config::ModelConfig::small(),
+            variant.clone(),
+        )
+    } else {
+        let w = crate::model::weights::Weights::load(std::path::Path::new(&variant))?;
+        let cfg = w.config.clone();
+        let name = w.variant.name().to_string();
+        (Policy::Net(Box::new(Driver::engine(w)?)), cfg, name)
+    };
+    let mut driver = Driver::new(policy, &cfg, seed)?;
+    let r = crate::eval::drive::run(&mut driver, &name, &towns, episodes, seed, (i, n))?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&r)?);
+    } else {
+        println!(
+            "{} in {} towns: {} episodes, success rate {:.3}, right-lane rate {:.3}, failures {:?}",
+            r.variant, r.towns, r.episodes, r.success_rate, r.right_lane_rate, r.failures
+        );
+    }
+    Ok(())
+}
+
+/// `ivmp report`: the markdown report (open loop, closed loop, latency) of the weights.
+fn cmd_report(adapter: &Option<String>, a: ReportArgs) -> Result<()> {
+    let ReportArgs {
+        data,
+        weights,
+        samples,
+        episodes,
+        seed,
+        out,
+        eval_json,
+        drive_json,
+        engine_json,
+        latency_frames,
+    } = a;
+    let g = gpu(adapter)?;
+    let ws: Vec<&std::path::Path> = weights
+        .split(',')
+        .filter(|p| !p.trim().is_empty())
+        .map(|p| std::path::Path::new(p.trim()))
+        .collect();
+    let list = |s: &Option<String>| -> Vec<std::path::PathBuf> {
+        s.iter()
+            .flat_map(|s| s.split(','))
+            .filter(|p| !p.trim().is_empty())
+            .map(|p| std::path::PathBuf::from(p.trim()))
+            .collect()
+    };
+    let opts = crate::eval::report::ReportOptions {
+        data: &data,
+        weights: ws,
+        samples,
+        episodes,
+        seed,
+        eval_json: list(&eval_json),
+        drive_json: list(&drive_json),
+        engine_json,
+        latency_frames,
+    };
+    print!("{}", crate::eval::report::run(&g, &opts, &out)?);
+    Ok(())
+}
+
+/// `ivmp weights-doc`: the weight schema as markdown.
+fn cmd_weights_doc() -> Result<()> {
+    print!("{}", crate::model::arch::schema_markdown());
+    Ok(())
+}
+
+/// `ivmp run`: one sample's window through the weights, maps as PNG plus JSON.
+fn cmd_run(adapter: &Option<String>, a: RunArgs) -> Result<()> {
+    let RunArgs {
+        weights,
+        data,
+        index,
+        out,
+        json,
+    } = a;
+    let g = gpu(adapter)?;
+    model::run(&g, &weights, &data, index, &out, json)?;
+    Ok(())
+}
+
+/// `ivmp bench ...`: runs one benchmark.
+fn cmd_bench(adapter: &Option<String>, what: BenchCmd) -> Result<()> {
+    match what {
+        BenchCmd::Kernels(a) => bench_kernels(adapter, a),
+        BenchCmd::Splat(a) => bench_splat(adapter, a),
+        BenchCmd::Frame(a) => bench_frame(adapter, a),
+        BenchCmd::Engine(a) => bench_engine(adapter, a),
+        BenchCmd::Planner(a) => bench_planner(adapter, a),
+        BenchCmd::Soak(a) => bench_soak(adapter, a),
+    }
+}
+
+/// `ivmp bench kernels`: the roofline and every kernel at the models' shapes.
+fn bench_kernels(
+    adapter: &Option<String>,
+    KernelsArgs { json, samples }: KernelsArgs,
+) -> Result<()> {
+    let g = gpu(adapter)?;
+    let r = crate::bench::kernels::run(&g, samples, |name| {
+        if !json {
+            eprintln!("  bench {name}");
+        }
+    })?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&r)?);
+    } else {
+        print!("{}", crate::bench::kernels::table(&r));
+    }
+    Ok(())
+}
+
+/// `ivmp bench splat`: lift + splat variants at the small and paper configs.
+fn bench_splat(adapter: &Option<String>, SplatArgs { json, samples }: SplatArgs) -> Result<()> {
+    let g = gpu(adapter)?;
+    let r = crate::bench::splat::run(&g, samples)?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&r)?);
+    } else {
+        print!("{}", crate::bench::splat::table(&r));
+    }
+    Ok(())
+}
+
+/// `ivmp bench frame`: per-frame latency of S and T per config, optionally profiled.
+fn bench_frame(adapter: &Option<String>, a: FrameArgs) -> Result<()> {
+    let FrameArgs {
+        json,
+        samples,
+        configs,
+        profile,
+    } = a;
+    let g = gpu(adapter)?;
+    let cfgs = configs
+        .split(',')
+        .map(|n| crate::model::config::ModelConfig::by_name(n.trim()))
+        .collect::<crate::Result<Vec<_>>>()?;
+    let mut r = crate::bench::frame::run(&g, &cfgs, samples.max(1), |what| {
+        if !json {
+            eprintln!("  bench frame {what}");
+        }
+    })?;
+    if profile {
+        use crate::model::arch::Variant;
+        for cfg in &cfgs {
+            if !json {
+                eprintln!("  bench frame --profile {}", cfg.name);
+            }
+            let ws = [Variant::Student, Variant::Teacher]
+                .iter()
+                .map(|&v| crate::model::weights::Weights::random(cfg, v, 1))
+                .collect();
+            r.profiles.push(crate::eval::latency::run(
+                GpuOptions {
+                    adapter: adapter.clone(),
+                },
+                ws,
+                samples.max(1) * 4,
+                7000,
+                true,
+                |_| {},
+            )?);
+        }
+    }
+    if json {
+        println!("{}", serde_json::to_string_pretty(&r)?);
+    } else {
+        print!("{}", crate::bench::frame::table(&r));
+    }
+    Ok(())
+}
+
+/// `ivmp bench engine`: deployed `Engine::step` latency of several weights, interleaved.
+fn bench_engine(adapter: &Option<String>, a: EngineArgs) -> Result<()> {
+    let EngineArgs {
+        json,
+        frames,
+        weights,
+        seed,
+        profile,
+    } = a;
+    use crate::model::weights::Weights;
+    let ws = match weights {
+        Some(list) => list
+            .split(',')
+            .map(|p| Weights::load(std::path::Path::new(p.trim())))
+            .collect::<crate::Result<Vec<_>>>()?,
+        None => {
+            let cfg = crate::model::config::ModelConfig::small();
+            use crate::model::arch::Variant;
+            [Variant::Student, Variant::Teacher]
+                .iter()
+                .map(|&v| Weights::random(&cfg, v, 1))
+                .collect()
+        }
+    };
+    let bar = indicatif::ProgressBar::new(frames as u64);
+    let r = crate::eval::latency::run(
+        GpuOptions {
+            adapter: adapter.clone(),
+        },
+        ws,
+        frames,
+        seed,
+        profile,
+        |n| bar.set_position(n as u64),
+    )?;
+    bar.finish_and_clear();
+    if json {
+        println!("{}", serde_json::to_string_pretty(&r)?);
+    } else {
+        print!("{}", crate::eval::latency::table(&r));
+    }
+    Ok(())
+}
+
+/// `ivmp bench planner`: GPU and CPU planner timings at three sample counts.
+fn bench_planner(
+    adapter: &Option<String>,
+    PlannerArgs { json, samples }: PlannerArgs,
+) -> Result<()> {
+    let g = gpu(adapter)?;
+    let r = crate::bench::planner::run(&g, samples, |what| {
+        if !json {
+            eprintln!("  bench planner {what}");
+        }
+    })?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&r)?);
+    } else {
+        print!("{}", crate::bench::planner::table(&r));
+    }
+    Ok(())
+}
+
+/// `ivmp bench soak`: drives the whole pipeline for many frames; fails if any frame failed.
+fn bench_soak(adapter: &Option<String>, a: SoakArgs) -> Result<()> {
+    let SoakArgs {
+        frames,
+        json,
+        weights,
+        seed,
+        hashes,
+        no_trim,
+    } = a;
+    let w = match weights {
+        Some(p) => crate::model::weights::Weights::load(&p)?,
+        None => crate::engine::embedded_weights()?,
+    };
+    let mut file = match &hashes {
+        Some(p) => Some(std::io::BufWriter::new(
+            std::fs::File::create(p).with_context(|| format!("creating {}", p.display()))?,
+        )),
+        None => None,
+    };
+    let bar = indicatif::ProgressBar::new(frames as u64);
+    let r = crate::bench::soak::run(
+        GpuOptions {
+            adapter: adapter.clone(),
+        },
+        w,
+        frames,
+        seed,
+        !no_trim,
+        file.as_mut().map(|f| f as &mut dyn std::io::Write),
+        |n| {
+            bar.set_position(n as u64);
+            // A log line every 1000 frames, so a cut soak still shows its trend.
+            if n % 1000 == 0 {
+                let (rss, peak) = crate::bench::soak::rss_kib();
+                bar.suspend(|| eprintln!("soak frame {n}: RSS {rss} KiB (peak {peak} KiB)"));
+            }
+        },
+    )?;
+    bar.finish_and_clear();
+    if let Some(mut f) = file {
+        std::io::Write::flush(&mut f)?;
+    }
+    if json {
+        println!("{}", serde_json::to_string_pretty(&r)?);
+    } else {
+        print_soak(&r);
+    }
+    if r.errors > 0 {
+        anyhow::bail!(
+            "{} of {} frames failed; first: {}",
+            r.errors,
+            r.frames,
+            r.first_error.unwrap_or_default()
+        );
+    }
+    Ok(())
+}
+
+/// The one-line text summary of a soak run.
+fn print_soak(r: &crate::bench::soak::SoakReport) {
+    println!(
+        "{} frames ({} episodes) on {}: {} errors, step median {:.1} ms, p99 {:.1} ms; \
+         RSS {} KiB after warm-up, {} KiB final ({:+.2} %), peak {} KiB; between episodes {} -> {} KiB ({:+.2} %), {}; GPU buffers {} B; last hash {}",
+        r.frames,
+        r.episodes,
+        r.adapter,
+        r.errors,
+        r.median_ms,
+        r.p99_ms,
+        r.rss_after_warmup_kib,
+        r.rss_final_kib,
+        r.rss_growth_percent,
+        r.rss_peak_kib,
+        r.rss_between_episodes_warm_kib,
+        r.rss_between_episodes_final_kib,
+        r.rss_between_episodes_growth_percent,
+        match (
+            r.rss_trimmed_between_episodes_warm_kib,
+            r.rss_trimmed_between_episodes_final_kib,
+            r.rss_trimmed_between_episodes_growth_percent,
+        ) {
+            (Some(a), Some(b), Some(g)) => format!("trimmed {a} -> {b} KiB ({g:+.2} %)"),
+            _ => "not trimmed".into(),
+        },
+        r.gpu_buffer_bytes,
+        r.last_hash
+    );
+}
+
+/// `ivmp demo`: drives a built-in scene with the weights and writes pictures and costs.
+fn cmd_demo(a: DemoArgs) -> Result<()> {
+    let DemoArgs {
+        out,
+        weights,
+        seed,
+        seconds,
+    } = a;
+    let w = match weights {
+        Some(p) => crate::model::weights::Weights::load(&p)?,
+        None => crate::engine::embedded_weights()?,
+    };
+    let s = crate::eval::demo::run(crate::eval::demo::DemoOptions {
+        out: out.clone(),
+        seed,
+        seconds,
+        weights: w,
+    })?;
+    println!("{}", crate::eval::demo::describe(&s));
+    println!("pictures and costs.json in {}", out.display());
     Ok(())
 }

@@ -464,7 +464,37 @@ pub struct Graph {
     errors: crate::gpu::ErrorSink,
 }
 
+/// What a node's bind group points into: the params buffer and each node's slot in it, and
+/// the tensors' placements in the arena and persistent buffers.
+struct Bindings<'a> {
+    params: &'a wgpu::Buffer,
+    slots: &'a [u64],
+    placements: &'a [Placement],
+    arenas: &'a [wgpu::Buffer],
+    persistent: &'a [wgpu::Buffer],
+}
+
+impl Bindings<'_> {
+    /// The buffer a placement lies in.
+    fn buffer_of(&self, p: &Placement) -> &wgpu::Buffer {
+        match p.pool {
+            Pool::Arena => &self.arenas[p.buffer],
+            Pool::Persistent => &self.persistent[p.buffer],
+        }
+    }
+}
+
+/// The outputs' readback layout: each output's byte offset in the staging buffer, its host
+/// vector, and the staging bytes all outputs need.
+struct Readback {
+    outputs: Vec<(TensorId, u64)>,
+    host: HashMap<TensorId, Vec<f32>>,
+    staging_size: u64,
+}
+
 impl Graph {
+    /// Turns a builder into a replayable graph: liveness, placement of every tensor, the
+    /// buffers, params, pipelines and bind groups, readback and timestamp resources.
     fn build(b: GraphBuilder, gpu: &Gpu, opts: BuildOptions) -> Result<Graph> {
         let device = &gpu.device;
         let n_nodes = b.nodes.len();
@@ -480,7 +510,59 @@ impl Graph {
             * align;
         let max_wg = gpu.limits.max_compute_workgroups_per_dimension;
 
-        // Liveness of inputs and transients.
+        let mut intervals = Self::liveness(&b)?;
+        let (mut placements, arena_sizes) = Self::place_arena(&b, &intervals, align, capacity)?;
+        let pers_sizes = Self::place_persistent(&b, &mut placements, align, capacity)?;
+        Self::place_aliases(&b, &mut placements, &mut intervals, align)?;
+
+        let arenas = Self::pool_buffers(device, "arena", &arena_sizes, align);
+        let persistent = Self::pool_buffers(device, "persistent", &pers_sizes, align);
+        Self::upload_init(gpu, &b.init, &placements, &persistent);
+        let (params, slots) = Self::upload_params(gpu, &b.nodes);
+
+        let bindings = Bindings {
+            params: &params,
+            slots: &slots,
+            placements: &placements,
+            arenas: &arenas,
+            persistent: &persistent,
+        };
+        let nodes = Self::compile_nodes(gpu, &b.nodes, &bindings, max_wg)?;
+
+        let Readback {
+            outputs,
+            host,
+            staging_size,
+        } = Self::output_slots(&b, &placements);
+        let profiler = Self::profiler(gpu, opts, n_nodes);
+        let staging = Self::staging_buffer(device, staging_size, profiler.as_ref());
+
+        Ok(Graph {
+            device: gpu.device.clone(),
+            queue: gpu.queue.clone(),
+            tensors: b.tensors,
+            placements,
+            intervals,
+            arenas,
+            persistent,
+            params,
+            nodes,
+            outputs,
+            host,
+            staging,
+            staging_size,
+            profiler,
+            timings: Vec::new(),
+            run_times: RunTimes::default(),
+            errors: gpu.errors.clone(),
+        })
+    }
+
+    /// Live intervals of inputs (the whole frame) and of transients (the nodes touching them
+    /// or their aliases; outputs until the readback); persistents have none. A transient no
+    /// node uses is an error.
+    fn liveness(b: &GraphBuilder) -> Result<Vec<Option<Interval>>> {
+        let n_nodes = b.nodes.len();
         let mut intervals: Vec<Option<Interval>> = b
             .tensors
             .iter()
@@ -523,8 +605,17 @@ impl Graph {
                 });
             }
         }
+        Ok(intervals)
+    }
 
-        // Arena placement for inputs and transients; sequential pools for persistents.
+    /// Arena placement of inputs and transients (aliases aside), sharing bytes by liveness:
+    /// the placements (other tensors still unplaced) and the size of each arena buffer.
+    fn place_arena(
+        b: &GraphBuilder,
+        intervals: &[Option<Interval>],
+        align: u64,
+        capacity: u64,
+    ) -> Result<(Vec<Placement>, Vec<u64>)> {
         let arena_ids: Vec<usize> = (0..b.tensors.len())
             .filter(|&i| {
                 b.tensors[i].kind != TensorKind::Persistent && b.tensors[i].alias.is_none()
@@ -566,6 +657,17 @@ impl Graph {
             }
             arena_sizes[buf] = arena_sizes[buf].max(off + align_up(size, align));
         }
+        Ok((placements, arena_sizes))
+    }
+
+    /// Sequential placement of persistent tensors (aliases aside) in pool buffers of at most
+    /// `capacity` bytes; returns each pool buffer's size.
+    fn place_persistent(
+        b: &GraphBuilder,
+        placements: &mut [Placement],
+        align: u64,
+        capacity: u64,
+    ) -> Result<Vec<u64>> {
         let mut pers_sizes: Vec<u64> = vec![0];
         for (i, t) in b.tensors.iter().enumerate() {
             if t.kind != TensorKind::Persistent || t.alias.is_some() {
@@ -590,7 +692,17 @@ impl Graph {
             };
             pers_sizes[buf] += size;
         }
+        Ok(pers_sizes)
+    }
 
+    /// Places each alias inside its root tensor's bytes (the offset must meet the storage
+    /// offset alignment); an alias has no interval of its own.
+    fn place_aliases(
+        b: &GraphBuilder,
+        placements: &mut [Placement],
+        intervals: &mut [Option<Interval>],
+        align: u64,
+    ) -> Result<()> {
         for (i, t) in b.tensors.iter().enumerate() {
             let Some((r, off)) = t.alias else { continue };
             let rp = placements[r.0];
@@ -611,121 +723,150 @@ impl Graph {
             };
             intervals[i] = None;
         }
+        Ok(())
+    }
 
+    /// Creates the storage buffers of one pool, labelled `"{pool} {index}"`.
+    fn pool_buffers(
+        device: &wgpu::Device,
+        pool: &str,
+        sizes: &[u64],
+        align: u64,
+    ) -> Vec<wgpu::Buffer> {
         let usage = wgpu::BufferUsages::STORAGE
             | wgpu::BufferUsages::COPY_DST
             | wgpu::BufferUsages::COPY_SRC;
-        let arenas: Vec<wgpu::Buffer> = arena_sizes
+        sizes
             .iter()
             .enumerate()
             .map(|(i, &s)| {
                 device.create_buffer(&wgpu::BufferDescriptor {
-                    label: Some(&format!("arena {i}")),
+                    label: Some(&format!("{pool} {i}")),
                     size: s.max(align),
                     usage,
                     mapped_at_creation: false,
                 })
             })
-            .collect();
-        let persistent: Vec<wgpu::Buffer> = pers_sizes
-            .iter()
-            .enumerate()
-            .map(|(i, &s)| {
-                device.create_buffer(&wgpu::BufferDescriptor {
-                    label: Some(&format!("persistent {i}")),
-                    size: s.max(align),
-                    usage,
-                    mapped_at_creation: false,
-                })
-            })
-            .collect();
-        for (&i, data) in &b.init {
+            .collect()
+    }
+
+    /// Writes the initial contents of persistent tensors (weights, indices) to their buffers.
+    fn upload_init(
+        gpu: &Gpu,
+        init: &HashMap<usize, Vec<u8>>,
+        placements: &[Placement],
+        persistent: &[wgpu::Buffer],
+    ) {
+        for (&i, data) in init {
             let p = placements[i];
             gpu.queue
                 .write_buffer(&persistent[p.buffer], p.offset, data.as_slice());
         }
+    }
 
-        // One uniform buffer holds every node's params at aligned slots.
+    /// One uniform buffer holds every node's params at aligned slots: the buffer, written,
+    /// and each node's slot offset.
+    fn upload_params(gpu: &Gpu, nodes: &[NodeDesc]) -> (wgpu::Buffer, Vec<u64>) {
         let ualign = gpu.limits.min_uniform_buffer_offset_alignment as u64;
-        let mut slots = Vec::with_capacity(n_nodes);
+        let mut slots = Vec::with_capacity(nodes.len());
         let mut usize_total = 0u64;
-        for n in &b.nodes {
+        for n in nodes {
             slots.push(usize_total);
             usize_total += align_up((n.params.len() as u64).max(16), ualign);
         }
-        let params = device.create_buffer(&wgpu::BufferDescriptor {
+        let params = gpu.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("node params"),
             size: usize_total.max(16),
             usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
         let mut bytes = vec![0u8; usize_total as usize];
-        for (n, &s) in b.nodes.iter().zip(&slots) {
+        for (n, &s) in nodes.iter().zip(&slots) {
             bytes[s as usize..s as usize + n.params.len()].copy_from_slice(&n.params);
         }
         gpu.queue.write_buffer(&params, 0, &bytes);
+        (params, slots)
+    }
 
-        let buffer_of = |p: &Placement| match p.pool {
-            Pool::Arena => &arenas[p.buffer],
-            Pool::Persistent => &persistent[p.buffer],
-        };
-
-        let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
-        let mut nodes = Vec::with_capacity(n_nodes);
-        for (ni, n) in b.nodes.iter().enumerate() {
-            if n.workgroups.iter().any(|&w| w > max_wg) {
-                return Err(Error::node(
-                    &n.name,
-                    format!(
-                        "dispatch {:?} exceeds the adapter's {} workgroups per dimension",
-                        n.workgroups, max_wg
-                    ),
-                ));
-            }
-            let pipeline = gpu
-                .pipeline(n.kernel, &n.constants)
-                .map_err(|e| Error::node(&n.name, e.to_string()))?;
-            let layout = gpu.layout(n.kernel);
-            let mut entries = vec![wgpu::BindGroupEntry {
-                binding: 0,
-                resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
-                    buffer: &params,
-                    offset: slots[ni],
-                    size: NonZeroU64::new(align_up((n.params.len() as u64).max(16), 16)),
-                }),
-            }];
-            for (k, &t) in n.tensors.iter().enumerate() {
-                let p = &placements[t.0];
-                entries.push(wgpu::BindGroupEntry {
-                    binding: 1 + k as u32,
-                    resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
-                        buffer: buffer_of(p),
-                        offset: p.offset,
-                        // Whole vec4s: kernels that bind `array<vec4<f32>>` see every element,
-                        // the last partial vec4 included (placements leave that room).
-                        size: NonZeroU64::new(align_up(p.size, 16)),
-                    }),
-                });
-            }
-            let bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
-                label: Some(&n.name),
-                layout: &layout.0,
-                entries: &entries,
-            });
-            nodes.push(CompiledNode {
-                name: n.name.clone(),
-                kernel: n.kernel,
-                pipeline,
-                bind_group,
-                workgroups: n.workgroups,
-                params_offset: slots[ni],
-                params_len: n.params.len(),
-            });
+    /// Pipelines and bind groups of all nodes, under one validation error scope.
+    fn compile_nodes(
+        gpu: &Gpu,
+        descs: &[NodeDesc],
+        bindings: &Bindings,
+        max_wg: u32,
+    ) -> Result<Vec<CompiledNode>> {
+        let scope = gpu.device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let mut nodes = Vec::with_capacity(descs.len());
+        for (ni, n) in descs.iter().enumerate() {
+            nodes.push(Self::compile_node(gpu, ni, n, bindings, max_wg)?);
         }
         if let Some(e) = pollster::block_on(scope.pop()) {
             return Err(Error::gpu("building bind groups", e));
         }
+        Ok(nodes)
+    }
 
+    /// Node `ni`'s pipeline and bind group (binding 0 its params slot, 1..=n its tensors),
+    /// after checking its dispatch against the adapter's `max_wg` workgroups per dimension.
+    fn compile_node(
+        gpu: &Gpu,
+        ni: usize,
+        n: &NodeDesc,
+        bindings: &Bindings,
+        max_wg: u32,
+    ) -> Result<CompiledNode> {
+        if n.workgroups.iter().any(|&w| w > max_wg) {
+            return Err(Error::node(
+                &n.name,
+                format!(
+                    "dispatch {:?} exceeds the adapter's {} workgroups per dimension",
+                    n.workgroups, max_wg
+                ),
+            ));
+        }
+        let pipeline = gpu
+            .pipeline(n.kernel, &n.constants)
+            .map_err(|e| Error::node(&n.name, e.to_string()))?;
+        let layout = gpu.layout(n.kernel);
+        let mut entries = vec![wgpu::BindGroupEntry {
+            binding: 0,
+            resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                buffer: bindings.params,
+                offset: bindings.slots[ni],
+                size: NonZeroU64::new(align_up((n.params.len() as u64).max(16), 16)),
+            }),
+        }];
+        for (k, &t) in n.tensors.iter().enumerate() {
+            let p = &bindings.placements[t.0];
+            entries.push(wgpu::BindGroupEntry {
+                binding: 1 + k as u32,
+                resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                    buffer: bindings.buffer_of(p),
+                    offset: p.offset,
+                    // Whole vec4s: kernels that bind `array<vec4<f32>>` see every element,
+                    // the last partial vec4 included (placements leave that room).
+                    size: NonZeroU64::new(align_up(p.size, 16)),
+                }),
+            });
+        }
+        let bind_group = gpu.device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some(&n.name),
+            layout: &layout.0,
+            entries: &entries,
+        });
+        Ok(CompiledNode {
+            name: n.name.clone(),
+            kernel: n.kernel,
+            pipeline,
+            bind_group,
+            workgroups: n.workgroups,
+            params_offset: bindings.slots[ni],
+            params_len: n.params.len(),
+        })
+    }
+
+    /// Where each output lands in the readback staging buffer, and its host vector.
+    fn output_slots(b: &GraphBuilder, placements: &[Placement]) -> Readback {
         let mut outputs = Vec::new();
         let mut host = HashMap::new();
         let mut staging_size = 0u64;
@@ -734,7 +875,18 @@ impl Graph {
             staging_size += placements[t.0].size;
             host.insert(t, vec![0f32; b.tensors[t.0].len()]);
         }
-        let profiler = if opts.profile && gpu.has_timestamps() {
+        Readback {
+            outputs,
+            host,
+            staging_size,
+        }
+    }
+
+    /// The per-node timestamp query set and its resolve buffer, when profiling was asked for
+    /// and the adapter has timestamps.
+    fn profiler(gpu: &Gpu, opts: BuildOptions, n_nodes: usize) -> Option<Profiler> {
+        if opts.profile && gpu.has_timestamps() {
+            let device = &gpu.device;
             let count = (2 * n_nodes).min(wgpu::QUERY_SET_MAX_QUERIES as usize) as u32;
             let queries = device.create_query_set(&wgpu::QuerySetDescriptor {
                 label: Some("node timestamps"),
@@ -755,33 +907,21 @@ impl Graph {
             })
         } else {
             None
-        };
-        let ts_bytes = profiler.as_ref().map_or(0, |p| p.nodes as u64 * 16);
-        let staging = device.create_buffer(&wgpu::BufferDescriptor {
+        }
+    }
+
+    /// The mappable buffer a run copies its outputs, then its timestamps, into for readback.
+    fn staging_buffer(
+        device: &wgpu::Device,
+        staging_size: u64,
+        profiler: Option<&Profiler>,
+    ) -> wgpu::Buffer {
+        let ts_bytes = profiler.map_or(0, |p| p.nodes as u64 * 16);
+        device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("readback staging"),
             size: (staging_size + ts_bytes).max(16),
             usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
-        });
-
-        Ok(Graph {
-            device: gpu.device.clone(),
-            queue: gpu.queue.clone(),
-            tensors: b.tensors,
-            placements,
-            intervals,
-            arenas,
-            persistent,
-            params,
-            nodes,
-            outputs,
-            host,
-            staging,
-            staging_size,
-            profiler,
-            timings: Vec::new(),
-            run_times: RunTimes::default(),
-            errors: gpu.errors.clone(),
         })
     }
 

@@ -427,10 +427,44 @@ pub fn boxes_overlap(c1: Vec2, d1: Vec2, h1: Vec2, c2: Vec2, d2: Vec2, h2: Vec2)
     true
 }
 
+/// A street of the junction grid before it becomes a road: (a, b, lanes per direction,
+/// shoulder).
+type Edge = (usize, usize, u8, bool);
+
 impl Town {
+    /// Builds a town from its parameters: junction grid, streets, roads, lanes, connectors,
+    /// raster, scenery. One seeded RNG is drawn from in this order, so a seed gives one town.
     pub fn generate(params: &TownParams) -> Town {
         let mut rng = Rng::new(params.seed.wrapping_mul(0xA24B_AED4_963E_E407) ^ 0x51);
         let (nx, ny) = (params.nx.max(2), params.ny.max(2));
+        let mut nodes = Self::place_junctions(params, &mut rng, nx, ny);
+        let edges = Self::grid_streets(params, &mut rng, nx, ny);
+        let edges = Self::drop_streets(params, &mut rng, edges, nodes.len());
+        Self::size_plazas(&mut nodes, &edges);
+        let mut roads = Self::lay_roads(params, &mut rng, &mut nodes, &edges);
+        let mut lanes = Self::road_lanes(&mut roads);
+        for (ni, node) in nodes.iter().enumerate() {
+            let first_conn = lanes.len();
+            Self::connect_junction(ni, node, &roads, &mut lanes);
+            Self::mark_conflicts(&mut lanes, first_conn);
+        }
+        Self::mark_live(&mut lanes);
+        Self::lane_curvatures(&mut lanes);
+        let raster = Self::rasterize(&nodes, &roads, &lanes);
+        let mut town = Town {
+            params: params.clone(),
+            nodes,
+            roads,
+            lanes,
+            raster,
+            props: vec![],
+        };
+        town.place_scenery(&mut rng);
+        town
+    }
+
+    /// Junctions on a jittered, rotated `nx` x `ny` grid (row-major), plazas not sized yet.
+    fn place_junctions(params: &TownParams, rng: &mut Rng, nx: usize, ny: usize) -> Vec<Node> {
         let rot = glam::Mat2::from_angle(params.rotation);
         let mut nodes: Vec<Node> = Vec::new();
         for j in 0..ny {
@@ -444,7 +478,12 @@ impl Town {
                 });
             }
         }
-        // Streets: every grid row and column is one street with one lane count.
+        nodes
+    }
+
+    /// Every grid edge as a street; each grid row and column is one street with one lane
+    /// count and one shoulder choice.
+    fn grid_streets(params: &TownParams, rng: &mut Rng, nx: usize, ny: usize) -> Vec<Edge> {
         let row_major: Vec<bool> = (0..ny).map(|_| rng.f32() < params.major_share).collect();
         let col_major: Vec<bool> = (0..nx).map(|_| rng.f32() < params.major_share).collect();
         let row_sh: Vec<bool> = (0..ny).map(|_| rng.f32() < params.shoulder_share).collect();
@@ -457,8 +496,7 @@ impl Town {
             }
             .clamp(1, 3)
         };
-        // (a, b, lanes, shoulder)
-        let mut edges: Vec<(usize, usize, u8, bool)> = Vec::new();
+        let mut edges: Vec<Edge> = Vec::new();
         for j in 0..ny {
             for i in 0..nx {
                 let id = j * nx + i;
@@ -470,7 +508,17 @@ impl Town {
                 }
             }
         }
-        // Drop edges while every junction keeps >= 2 roads and the graph stays connected.
+        edges
+    }
+
+    /// Drops streets (T junctions and corners) while every junction keeps >= 2 roads and the
+    /// graph of `n_nodes` junctions stays connected.
+    fn drop_streets(
+        params: &TownParams,
+        rng: &mut Rng,
+        edges: Vec<Edge>,
+        n_nodes: usize,
+    ) -> Vec<Edge> {
         let mut keep = vec![true; edges.len()];
         let mut order: Vec<usize> = (0..edges.len()).collect();
         for i in (1..order.len()).rev() {
@@ -484,7 +532,7 @@ impl Town {
                 .count()
         };
         let connected = |keep: &[bool]| {
-            let mut seen = vec![false; nodes.len()];
+            let mut seen = vec![false; n_nodes];
             let mut stack = vec![0];
             seen[0] = true;
             while let Some(n) = stack.pop() {
@@ -513,14 +561,16 @@ impl Town {
                 keep[e] = true;
             }
         }
-        let edges: Vec<_> = edges
+        edges
             .into_iter()
             .zip(keep)
             .filter(|(_, k)| *k)
             .map(|(e, _)| e)
-            .collect();
+            .collect()
+    }
 
-        // Plaza radius: wide enough for the widest road meeting there plus a turning corner.
+    /// Plaza radius: wide enough for the widest road meeting there plus a turning corner.
+    fn size_plazas(nodes: &mut [Node], edges: &[Edge]) {
         for (ni, n) in nodes.iter_mut().enumerate() {
             let hw = edges
                 .iter()
@@ -529,8 +579,18 @@ impl Town {
                 .fold(0.0f32, f32::max);
             n.radius = hw + 5.0;
         }
+    }
+
+    /// One road per street: a (maybe bent) quadratic centreline trimmed at both plazas and
+    /// sampled every metre, registered with both junctions; lanes come later.
+    fn lay_roads(
+        params: &TownParams,
+        rng: &mut Rng,
+        nodes: &mut [Node],
+        edges: &[Edge],
+    ) -> Vec<Road> {
         let mut roads = Vec::new();
-        for &(a, b, lanes, shoulder) in &edges {
+        for &(a, b, lanes, shoulder) in edges {
             let (pa, pb) = (nodes[a].pos, nodes[b].pos);
             let len = pa.distance(pb);
             let mid = (pa + pb) * 0.5;
@@ -564,9 +624,13 @@ impl Town {
                 bwd: vec![],
             });
         }
+        roads
+    }
 
-        // Road lanes share the centreline's point indices, which makes lane changes a blend of
-        // two offsets at the same index.
+    /// The road lanes of every road, both directions, with left/right neighbours. They share
+    /// the centreline's point indices, which makes lane changes a blend of two offsets at the
+    /// same index.
+    fn road_lanes(roads: &mut [Road]) -> Vec<Lane> {
         let mut lanes: Vec<Lane> = Vec::new();
         for (ri, r) in roads.iter_mut().enumerate() {
             for fwd in [true, false] {
@@ -614,139 +678,165 @@ impl Town {
                 }
             }
         }
+        lanes
+    }
 
-        // Connectors.
-        for (ni, node) in nodes.iter().enumerate() {
-            let incoming: Vec<(usize, Vec<usize>)> = node
-                .roads
-                .iter()
-                .map(|&r| {
-                    (
-                        r,
-                        if roads[r].b == ni {
-                            roads[r].fwd.clone()
-                        } else {
-                            roads[r].bwd.clone()
-                        },
-                    )
-                })
-                .collect();
-            let outgoing: Vec<(usize, Vec<usize>)> = node
-                .roads
-                .iter()
-                .map(|&r| {
-                    (
-                        r,
-                        if roads[r].a == ni {
-                            roads[r].fwd.clone()
-                        } else {
-                            roads[r].bwd.clone()
-                        },
-                    )
-                })
-                .collect();
-            let first_conn = lanes.len();
-            for (rin, lin) in &incoming {
-                let l_end = &lanes[lin[0]];
-                let n_in = l_end.pts.len();
-                let h_in = (l_end.pts[n_in - 1] - l_end.pts[n_in - 2]).to_angle();
-                // (turn angle, road, lanes)
-                let mut outs: Vec<(f32, usize, &Vec<usize>)> = outgoing
-                    .iter()
-                    .filter(|(r, _)| r != rin)
-                    .map(|(r, lo)| {
-                        let l = &lanes[lo[0]];
-                        (wrap_angle((l.pts[1] - l.pts[0]).to_angle() - h_in), *r, lo)
-                    })
-                    .collect();
-                outs.sort_by(|a, b| a.0.total_cmp(&b.0));
-                let only_one = outs.len() == 1;
-                let has_straight = outs.iter().any(|o| o.0.abs() < 0.6);
-                let k_in = lin.len();
-                let mut pairs: Vec<(usize, usize)> = Vec::new();
-                for (ang, _, lo) in &outs {
-                    let k_out = lo.len();
-                    let straight = only_one || ang.abs() < 0.6;
-                    if straight {
-                        for i in 0..k_in.min(k_out) {
-                            pairs.push((lin[i], lo[i]));
-                        }
-                    } else if has_straight {
-                        if *ang > 0.0 {
-                            pairs.push((lin[0], lo[0]));
-                        } else {
-                            pairs.push((lin[k_in - 1], lo[k_out - 1]));
-                        }
-                    } else if *ang > 0.0 {
-                        for i in 0..k_in.div_ceil(2).min(k_out) {
-                            pairs.push((lin[i], lo[i]));
-                        }
+    /// Connector lanes through junction `ni`: for each incoming road, the turns it may take
+    /// and which of its lanes feed which lanes of each outgoing road.
+    fn connect_junction(ni: usize, node: &Node, roads: &[Road], lanes: &mut Vec<Lane>) {
+        let incoming: Vec<(usize, Vec<usize>)> = node
+            .roads
+            .iter()
+            .map(|&r| {
+                (
+                    r,
+                    if roads[r].b == ni {
+                        roads[r].fwd.clone()
                     } else {
-                        for j in 0..(k_in - k_in.div_ceil(2)).max(1).min(k_out) {
-                            pairs.push((lin[k_in - 1 - j], lo[k_out - 1 - j]));
-                        }
-                    }
-                }
-                for (from, to) in pairs {
-                    let a = &lanes[from];
-                    let b = &lanes[to];
-                    let p0 = *a.pts.last().unwrap();
-                    let t0 = (p0 - a.pts[a.pts.len() - 2]).normalize();
-                    let p1 = b.pts[0];
-                    let t1 = (b.pts[1] - p1).normalize();
-                    let chord = p0.distance(p1);
-                    let curve = hermite(p0, t0 * chord, p1, t1 * chord, 40);
-                    let pts = resample(&curve, 1.0);
-                    let id = lanes.len();
-                    lanes.push(Lane {
-                        kind: LaneKind::Connector { node: ni },
-                        s: cumulative(&pts),
-                        pts,
-                        succ: vec![to],
-                        pred: vec![from],
-                        left: None,
-                        right: None,
-                        conflicts: vec![],
-                        live: false,
-                        kappa: vec![],
-                    });
-                    lanes[from].succ.push(id);
-                    lanes[to].pred.push(id);
-                }
+                        roads[r].bwd.clone()
+                    },
+                )
+            })
+            .collect();
+        let outgoing: Vec<(usize, Vec<usize>)> = node
+            .roads
+            .iter()
+            .map(|&r| {
+                (
+                    r,
+                    if roads[r].a == ni {
+                        roads[r].fwd.clone()
+                    } else {
+                        roads[r].bwd.clone()
+                    },
+                )
+            })
+            .collect();
+        for (rin, lin) in &incoming {
+            for (from, to) in Self::turn_pairs(lanes, *rin, lin, &outgoing) {
+                Self::add_connector(lanes, ni, from, to);
             }
-            // Conflicts: the swept boxes of a truck on the two connectors touch.
-            let conns: Vec<usize> = (first_conn..lanes.len()).collect();
-            let poses = |l: &Lane| -> Vec<(Vec2, Vec2)> {
-                let mut v = Vec::new();
-                let mut s = 0.0;
-                while s <= l.length() {
-                    v.push(l.at(s));
-                    s += 1.5;
+        }
+    }
+
+    /// (from lane, to lane) pairs from the incoming lanes `lin` of road `rin` to the other
+    /// roads' outgoing lanes: straight on lane by lane, left turns from the inner lanes,
+    /// right turns from the kerb-side ones.
+    fn turn_pairs(
+        lanes: &[Lane],
+        rin: usize,
+        lin: &[usize],
+        outgoing: &[(usize, Vec<usize>)],
+    ) -> Vec<(usize, usize)> {
+        let l_end = &lanes[lin[0]];
+        let n_in = l_end.pts.len();
+        let h_in = (l_end.pts[n_in - 1] - l_end.pts[n_in - 2]).to_angle();
+        // (turn angle, road, lanes)
+        let mut outs: Vec<(f32, usize, &Vec<usize>)> = outgoing
+            .iter()
+            .filter(|(r, _)| *r != rin)
+            .map(|(r, lo)| {
+                let l = &lanes[lo[0]];
+                (wrap_angle((l.pts[1] - l.pts[0]).to_angle() - h_in), *r, lo)
+            })
+            .collect();
+        outs.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let only_one = outs.len() == 1;
+        let has_straight = outs.iter().any(|o| o.0.abs() < 0.6);
+        let k_in = lin.len();
+        let mut pairs: Vec<(usize, usize)> = Vec::new();
+        for (ang, _, lo) in &outs {
+            let k_out = lo.len();
+            let straight = only_one || ang.abs() < 0.6;
+            if straight {
+                for i in 0..k_in.min(k_out) {
+                    pairs.push((lin[i], lo[i]));
                 }
-                v.push(l.at(l.length()));
-                v
-            };
-            let swept: Vec<Vec<(Vec2, Vec2)>> = conns.iter().map(|&c| poses(&lanes[c])).collect();
-            let half = Vec2::new(4.3, 1.55);
-            for i in 0..conns.len() {
-                for j in i + 1..conns.len() {
-                    if lanes[conns[i]].pred == lanes[conns[j]].pred {
-                        continue; // same start lane: car following handles it
-                    }
-                    let hit = swept[i].iter().any(|(c1, d1)| {
-                        swept[j].iter().any(|(c2, d2)| {
-                            c1.distance_squared(*c2) < 100.0
-                                && boxes_overlap(*c1, *d1, half, *c2, *d2, half)
-                        })
-                    });
-                    if hit {
-                        lanes[conns[i]].conflicts.push(conns[j]);
-                        lanes[conns[j]].conflicts.push(conns[i]);
-                    }
+            } else if has_straight {
+                if *ang > 0.0 {
+                    pairs.push((lin[0], lo[0]));
+                } else {
+                    pairs.push((lin[k_in - 1], lo[k_out - 1]));
+                }
+            } else if *ang > 0.0 {
+                for i in 0..k_in.div_ceil(2).min(k_out) {
+                    pairs.push((lin[i], lo[i]));
+                }
+            } else {
+                for j in 0..(k_in - k_in.div_ceil(2)).max(1).min(k_out) {
+                    pairs.push((lin[k_in - 1 - j], lo[k_out - 1 - j]));
                 }
             }
         }
-        // Live lanes: greatest fixpoint of "has a live successor".
+        pairs
+    }
+
+    /// Appends the connector of junction `ni` from lane `from` to lane `to` (a Hermite curve
+    /// between their ends) and links it to both.
+    fn add_connector(lanes: &mut Vec<Lane>, ni: usize, from: usize, to: usize) {
+        let a = &lanes[from];
+        let b = &lanes[to];
+        let p0 = *a.pts.last().unwrap();
+        let t0 = (p0 - a.pts[a.pts.len() - 2]).normalize();
+        let p1 = b.pts[0];
+        let t1 = (b.pts[1] - p1).normalize();
+        let chord = p0.distance(p1);
+        let curve = hermite(p0, t0 * chord, p1, t1 * chord, 40);
+        let pts = resample(&curve, 1.0);
+        let id = lanes.len();
+        lanes.push(Lane {
+            kind: LaneKind::Connector { node: ni },
+            s: cumulative(&pts),
+            pts,
+            succ: vec![to],
+            pred: vec![from],
+            left: None,
+            right: None,
+            conflicts: vec![],
+            live: false,
+            kappa: vec![],
+        });
+        lanes[from].succ.push(id);
+        lanes[to].pred.push(id);
+    }
+
+    /// Conflicts among one junction's connectors (`first_conn..`): the swept boxes of a truck
+    /// on the two connectors touch.
+    fn mark_conflicts(lanes: &mut [Lane], first_conn: usize) {
+        let conns: Vec<usize> = (first_conn..lanes.len()).collect();
+        let poses = |l: &Lane| -> Vec<(Vec2, Vec2)> {
+            let mut v = Vec::new();
+            let mut s = 0.0;
+            while s <= l.length() {
+                v.push(l.at(s));
+                s += 1.5;
+            }
+            v.push(l.at(l.length()));
+            v
+        };
+        let swept: Vec<Vec<(Vec2, Vec2)>> = conns.iter().map(|&c| poses(&lanes[c])).collect();
+        let half = Vec2::new(4.3, 1.55);
+        for i in 0..conns.len() {
+            for j in i + 1..conns.len() {
+                if lanes[conns[i]].pred == lanes[conns[j]].pred {
+                    continue; // same start lane: car following handles it
+                }
+                let hit = swept[i].iter().any(|(c1, d1)| {
+                    swept[j].iter().any(|(c2, d2)| {
+                        c1.distance_squared(*c2) < 100.0
+                            && boxes_overlap(*c1, *d1, half, *c2, *d2, half)
+                    })
+                });
+                if hit {
+                    lanes[conns[i]].conflicts.push(conns[j]);
+                    lanes[conns[j]].conflicts.push(conns[i]);
+                }
+            }
+        }
+    }
+
+    /// Live lanes: greatest fixpoint of "has a live successor" (one can drive on forever).
+    fn mark_live(lanes: &mut [Lane]) {
         for l in lanes.iter_mut() {
             l.live = true;
         }
@@ -762,21 +852,13 @@ impl Town {
                 break;
             }
         }
+    }
 
+    /// Absolute curvature at every lane point, for speed limits in bends.
+    fn lane_curvatures(lanes: &mut [Lane]) {
         for l in lanes.iter_mut() {
             l.kappa = curvature(&l.pts).iter().map(|k| k.abs()).collect();
         }
-        let raster = Self::rasterize(&nodes, &roads, &lanes);
-        let mut town = Town {
-            params: params.clone(),
-            nodes,
-            roads,
-            lanes,
-            raster,
-            props: vec![],
-        };
-        town.place_scenery(&mut rng);
-        town
     }
 
     fn rasterize(nodes: &[Node], roads: &[Road], lanes: &[Lane]) -> Raster {
