@@ -1,4 +1,4 @@
-//! The embedding API (DESIGN.md "Public API"): one `Engine` per vehicle. `step` takes the six
+//! The embedding API: one `Engine` per vehicle. `step` takes the six
 //! new camera images, the ego pose and state and the route, validates them, runs the streaming
 //! network and the planner in one submit, and returns the eleven maps, the plan with the cost of
 //! every term (the explanation), the runners-up and the fallback reason when the safe stop was

@@ -1,6 +1,8 @@
 //! ivmp: interpretable end-to-end vision-based motion planning (IVMP) with every numeric step in
-//! WGSL compute shaders on wgpu. Layers in data-flow order: `gpu` -> `ops` -> (model, plan) ->
-//! (eval) -> cli; each depends only on the ones before it.
+//! WGSL compute shaders on wgpu. Layers in data-flow order: `gpu` -> `geometry` -> `ops` ->
+//! (`model` | `plan`, which never use each other) -> `pipeline` -> `engine` -> tooling (`sim`,
+//! `data`, `eval`, `bench`) -> `cli`; each depends only on the ones before it
+//! (docs/architecture.md).
 
 pub mod bench;
 pub mod cli;

@@ -1,4 +1,4 @@
-//! The temporal part (DESIGN.md step 4): a ring buffer of the last five BEV feature maps
+//! The temporal part: a ring buffer of the last five BEV feature maps
 //! `[1, rows, cols, 5 * C]` (slot k = channels k*C..), each kept in its own frame's ego
 //! coordinates. Every frame the newest map is lifted into the next slot and all five are warped
 //! by their relative SE(2) pose into the current ego frame, straight into F_b

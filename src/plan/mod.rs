@@ -1,4 +1,4 @@
-//! Motion planner (paper "Motion Planning Module", eqs. 4-6; DESIGN.md step 7): ego state s_t0,
+//! Motion planner (paper "Motion Planning Module", eqs. 4-6): ego state s_t0,
 //! route and eleven maps `[11, H, W, 8]` -> the chosen trajectory `[10, 6]` (x, y, heading,
 //! curvature, speed, accel; 0.5 s apart, ego frame of t0), its per-term costs (the
 //! explanation), the top-k runners-up and the fallback reason when the safe stop was returned.
