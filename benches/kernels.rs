@@ -1,4 +1,5 @@
 //! `cargo bench --bench kernels`: the same benchmark as `ivmp bench kernels`, printed as a table.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 fn main() -> anyhow::Result<()> {
     let gpu = ivmp::gpu::Gpu::new(&ivmp::gpu::GpuOptions::default())?;

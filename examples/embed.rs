@@ -2,6 +2,7 @@
 //! cut. Runs on seeded random weights unless `--weights FILE` is given (pass trained weights).
 //!
 //! cargo run --release --example embed [-- --weights weights/ivmp-s.safetensors]
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use ivmp::engine::{Engine, EngineOptions, Frame};
 use ivmp::geometry::Se2;

@@ -1,4 +1,5 @@
 //! Per-node profile of one streaming frame of the small student (random weights).
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 use ivmp::model::{arch::Variant, config::ModelConfig, net::*, weights::Weights};
 fn main() {
     let gpu = ivmp::gpu::Gpu::new(&Default::default()).unwrap();

@@ -1,5 +1,6 @@
 //! Writes seeded random (UNTRAINED) weights, for trying the pipeline before training:
 //! cargo run --release --example random_weights -- OUT.safetensors [variant]
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().collect();
     let out = args

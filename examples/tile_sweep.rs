@@ -1,5 +1,6 @@
 //! Sweeps register tile and workgroup size of the 3x3 conv at the BEV fusion shape, each timed
 //! against an FMA run right before it (fraction of the measured peak, median of 9 pairs).
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 use ivmp::gpu::*;
 use ivmp::ops::{
     View,

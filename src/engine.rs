@@ -200,7 +200,11 @@ impl Engine {
     /// Rebuilds the device and the network after a GPU failure (or at any time); the temporal
     /// history starts again as after `reset`.
     pub fn recover(&mut self) -> Result<()> {
-        let weights = self.opts.weights.as_ref().expect("weights kept since new");
+        let weights = self
+            .opts
+            .weights
+            .as_ref()
+            .ok_or_else(|| Error::param("engine", "no weights kept to rebuild from"))?;
         let (gpu, pipe) = Self::build(&self.opts, weights)?;
         self.gpu = gpu;
         self.pipe = pipe;

@@ -4,11 +4,17 @@
 //! `data`, `eval`, `bench`) -> `cli`; each depends only on the ones before it
 //! (docs/architecture.md).
 
+// Tooling (benchmarks, CLI, data sets, evaluation, the synthetic world) is exempt from the
+// runtime lints of Cargo.toml: it runs offline, where a panic names its cause well enough.
+#[allow(missing_docs, clippy::unwrap_used, clippy::expect_used)]
 pub mod bench;
+#[allow(missing_docs, clippy::unwrap_used, clippy::expect_used)]
 pub mod cli;
+#[allow(missing_docs, clippy::unwrap_used, clippy::expect_used)]
 pub mod data;
 pub mod engine;
 pub mod error;
+#[allow(missing_docs, clippy::unwrap_used, clippy::expect_used)]
 pub mod eval;
 pub mod geometry;
 pub mod gpu;
@@ -16,6 +22,7 @@ pub mod model;
 pub mod ops;
 pub mod pipeline;
 pub mod plan;
+#[allow(missing_docs, clippy::unwrap_used, clippy::expect_used)]
 pub mod sim;
 pub mod util;
 

@@ -3,6 +3,7 @@
 //! into the network's own scratch. A counting global allocator measures the bytes every
 //! thread of the process allocates during a few streamed frames (the driver's and wgpu's
 //! small per-submit allocations included).
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 mod common;
 

@@ -1,5 +1,6 @@
 //! Episode rules of the closed-loop benchmark on scripted drivers: a stop times out, a hard
 //! turn leaves the road, driving blind into traffic collides; results are deterministic.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use ivmp::eval::drive::{Driver, Policy, episode_in};
 use ivmp::model::config::ModelConfig;

@@ -1,5 +1,6 @@
 //! The embedding API: a few streamed frames give maps and an evaluated plan; bad input is a
 //! typed error naming the field, never a panic.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 mod common;
 

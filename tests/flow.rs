@@ -1,5 +1,6 @@
 //! The optical flow estimator (teacher input): GPU against its CPU reference, endpoint error on
 //! synthetic textures with known motion and on the world's ground-truth flow (release mode).
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 mod common;
 

@@ -1,5 +1,6 @@
 //! The frame graph: multi-node composition vs composed CPU references, liveness aliasing,
 //! determinism, params layouts vs naga, and build-time errors that name node and tensor.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 mod common;
 

@@ -1,4 +1,5 @@
 //! Every WGSL kernel against its CPU reference on seeded random shapes and data (lavapipe in CI).
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 mod common;
 

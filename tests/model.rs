@@ -1,6 +1,7 @@
 //! The networks on lavapipe with seeded random (untrained) weights: GPU forward vs the CPU
 //! reference for S, T and IL; streaming equals full recompute at every frame; hostile weight
 //! files give clear errors.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 mod common;
 

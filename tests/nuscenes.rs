@@ -3,6 +3,7 @@
 //! within 1e-4), every table must follow the published schema with every foreign key
 //! resolving, and each broken input must give the typed error naming what is wrong while
 //! leaving no output behind.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;

@@ -1,5 +1,6 @@
 //! Planner on lavapipe: sampler, cost and selection kernels against their CPU references, the
 //! behaviours the cost must show, every fallback reason, and the controller's tracking error.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use std::collections::HashMap;
 use std::sync::OnceLock;

@@ -2,6 +2,7 @@
 //! the field and leaves the engine's state untouched; the dropped-camera policy (reuse once,
 //! then the flagged safe stop); injected device faults surface as errors and `recover` brings
 //! the engine back; the same frames give the same output hashes in separate processes.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 mod common;
 

@@ -1,5 +1,6 @@
 //! Lift + splat on lavapipe: geometry (rig -> pixel -> pillar), one-hot depth, gather and both
 //! scatter paths vs CPU references, bit-identical gather, the fixed-point overflow bound.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 mod common;
 

@@ -1,4 +1,5 @@
 //! Integration tests of the synthetic world, its labels, renderer and data set (release mode).
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use ivmp::sim::{TownFamily, World, WorldParams};
 

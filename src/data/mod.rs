@@ -1,7 +1,7 @@
 //! The on-disk data set (format in docs/dataset.md): each drive is stored once as a sequence of
 //! frames (six RGB8 PNGs, u16 depth PNGs, KITTI flow PNGs per frame; poses/agents/route in
 //! JSON) and a sample is a window into it: 5 past frames + 10 future steps, with 11 label maps
-//! [11][rows][cols] (bit c = class c) in one PNG per sample. `generate` writes it, `Dataset` /
+//! `[11][rows][cols]` (bit c = class c) in one PNG per sample. `generate` writes it, `Dataset` /
 //! `Sequence` read it lazily (one sequence, one frame at a time) and `check` validates all files.
 //! `nuscenes` imports nuScenes recordings into this format and exports it in nuScenes' schema.
 
@@ -610,7 +610,7 @@ impl Sequence {
         }
         Ok(())
     }
-    /// RGB8 [h][w][3] of one camera at one frame.
+    /// RGB8 `[h][w][3]` of one camera at one frame.
     pub fn image(&self, frame: usize, cam: usize) -> Result<Vec<u8>> {
         let p = self.cam_path(frame, cam, "");
         let img = load_png(&p)?;
@@ -620,7 +620,7 @@ impl Sequence {
             _ => Err(file_err(&p, "expected an 8-bit RGB PNG")),
         }
     }
-    /// Metric depth (m, 0 = sky) [h][w].
+    /// Metric depth (m, 0 = sky) `[h][w]`.
     pub fn depth(&self, frame: usize, cam: usize) -> Result<Vec<f32>> {
         let p = self.cam_path(frame, cam, "_depth");
         let img = load_png(&p)?;
@@ -632,7 +632,7 @@ impl Sequence {
             _ => Err(file_err(&p, "expected a 16-bit grey PNG")),
         }
     }
-    /// Flow (pixels) and validity [h][w] of one camera at one frame.
+    /// Flow (pixels) and validity `[h][w]` of one camera at one frame.
     pub fn flow(&self, frame: usize, cam: usize) -> Result<(Vec<[f32; 2]>, Vec<bool>)> {
         self.read_flow(&self.cam_path(frame, cam, "_flow"))
     }

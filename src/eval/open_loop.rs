@@ -29,7 +29,7 @@ pub struct EvalReport {
     pub samples: usize,
     /// Per class (drivable, lane_divider, vehicle, pedestrian) and mean, at t0.
     pub iou_t0: Vec<(String, f64)>,
-    /// [step][class] IoU, steps t0 .. t0 + 5 s.
+    /// `[step][class]` IoU, steps t0 .. t0 + 5 s.
     pub iou_per_step: Vec<Vec<f64>>,
     pub iou_all_steps: Vec<(String, f64)>,
     /// L2 (m) at 1..5 s, "at the step" convention.

@@ -344,7 +344,7 @@ impl Rig {
 
     pub fn save(&self, path: &Path) -> Result<()> {
         self.validate()?;
-        let s = serde_json::to_string_pretty(self).expect("rig serialises");
+        let s = serde_json::to_string_pretty(self).map_err(|e| Error::param("rig", e.to_string()))?;
         std::fs::write(path, s).map_err(|source| Error::Io {
             path: path.to_path_buf(),
             source,

@@ -237,8 +237,10 @@ impl Gpu {
         }
     }
 
+    // The caches below recover a lock poisoned by a panic on another thread: every entry is
+    // inserted whole, so the map is consistent either way.
     fn module(&self, family: Family) -> Result<Arc<wgpu::ShaderModule>> {
-        let mut m = self.modules.lock().expect("module cache poisoned");
+        let mut m = self.modules.lock().unwrap_or_else(|p| p.into_inner());
         if let Some(s) = m.get(&family) {
             return Ok(s.clone());
         }
@@ -262,7 +264,7 @@ impl Gpu {
     /// All storage is read-write because aliased tensors share arena buffers and wgpu forbids a
     /// buffer bound read-only and read-write in one dispatch.
     pub fn layout(&self, kernel: Kernel) -> Arc<(wgpu::BindGroupLayout, wgpu::PipelineLayout)> {
-        let mut m = self.layouts.lock().expect("layout cache poisoned");
+        let mut m = self.layouts.lock().unwrap_or_else(|p| p.into_inner());
         if let Some(l) = m.get(&kernel) {
             return l.clone();
         }
@@ -320,7 +322,7 @@ impl Gpu {
         if let Some(p) = self
             .pipelines
             .lock()
-            .expect("pipeline cache poisoned")
+            .unwrap_or_else(|p| p.into_inner())
             .get(&key)
         {
             return Ok(p.clone());
@@ -348,7 +350,7 @@ impl Gpu {
         let p = Arc::new(p);
         self.pipelines
             .lock()
-            .expect("pipeline cache poisoned")
+            .unwrap_or_else(|p| p.into_inner())
             .insert(key, p.clone());
         Ok(p)
     }
@@ -357,7 +359,7 @@ impl Gpu {
     pub fn pipeline_count(&self) -> usize {
         self.pipelines
             .lock()
-            .expect("pipeline cache poisoned")
+            .unwrap_or_else(|p| p.into_inner())
             .len()
     }
 }

@@ -341,7 +341,8 @@ pub fn plan_placements(
 ) -> std::result::Result<Vec<(usize, u64)>, usize> {
     let mut order: Vec<usize> = (0..sizes.len()).collect();
     order.sort_by_key(|&i| (std::cmp::Reverse(sizes[i]), i));
-    let mut placed: Vec<Option<(usize, u64)>> = vec![None; sizes.len()];
+    // Every index is in `order`, so every slot is set; a buffer's members are placed already.
+    let mut placed: Vec<(usize, u64)> = vec![(usize::MAX, 0); sizes.len()];
     let mut per_buffer: Vec<Vec<usize>> = Vec::new();
     for &i in &order {
         let size = align_up(sizes[i].max(4), align);
@@ -354,7 +355,7 @@ pub fn plan_placements(
                 .iter()
                 .filter(|&&j| intervals[j].overlaps(&intervals[i]))
                 .map(|&j| {
-                    let (_, off) = placed[j].expect("placed");
+                    let (_, off) = placed[j];
                     (off, off + align_up(sizes[j].max(4), align))
                 })
                 .collect();
@@ -376,9 +377,9 @@ pub fn plan_placements(
             (per_buffer.len() - 1, 0)
         });
         per_buffer[spot.0].push(i);
-        placed[i] = Some(spot);
+        placed[i] = spot;
     }
-    Ok(placed.into_iter().map(|p| p.expect("placed")).collect())
+    Ok(placed)
 }
 
 /// Returns the first pair of tensors that are live at the same time and share bytes.
@@ -624,8 +625,13 @@ impl Graph {
         let sizes: Vec<u64> = arena_ids.iter().map(|&i| b.tensors[i].bytes()).collect();
         let ivs: Vec<Interval> = arena_ids
             .iter()
-            .map(|&i| intervals[i].expect("live"))
-            .collect();
+            .map(|&i| {
+                intervals[i].ok_or_else(|| Error::Tensor {
+                    tensor: b.tensors[i].name.clone(),
+                    reason: "no node reads or writes it".into(),
+                })
+            })
+            .collect::<Result<_>>()?;
         let spots = plan_placements(&sizes, &ivs, align, capacity).map_err(|k| Error::Tensor {
             tensor: b.tensors[arena_ids[k]].name.clone(),
             reason: format!(
@@ -1085,10 +1091,9 @@ impl Graph {
             for &(t, off) in &self.outputs {
                 let n = self.tensors[t.0].len();
                 let src: &[f32] = bytemuck::cast_slice(&view[off as usize..off as usize + 4 * n]);
-                self.host
-                    .get_mut(&t)
-                    .expect("output buffer")
-                    .copy_from_slice(src);
+                if let Some(h) = self.host.get_mut(&t) {
+                    h.copy_from_slice(src);
+                }
             }
             if let Some(prof) = &self.profiler {
                 let ts: &[u64] = bytemuck::cast_slice(

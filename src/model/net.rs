@@ -761,7 +761,9 @@ impl Net {
                     return Err(Error::param("frames", "streaming takes one frame per call"));
                 }
                 self.write_images(frames)?;
-                let t = self.temporal.as_mut().expect("streaming has a ring");
+                let Some(t) = self.temporal.as_mut() else {
+                    return Err(Error::param("frames", "streaming network without a ring buffer"));
+                };
                 let slot = t.begin_frame(&self.graph, frames[0].pose)?;
                 self.splats[0].retarget(&self.graph, slot * self.arch.cfg.channels)?;
             }

@@ -101,7 +101,9 @@ impl Temporal {
                 a -= 1;
                 s = (slot + PAST_FRAMES - a) % PAST_FRAMES;
             }
-            let src_pose = self.poses[s].expect("slot filled");
+            let Some(src_pose) = self.poses[s] else {
+                return Err(Error::param("temporal", "ring slot without a pose"));
+            };
             // Cell of the current frame -> point in the current ego frame -> world -> slot frame.
             let prev_from_cur = src_pose.inverse().compose(&pose);
             let m = crate::geometry::warp_matrix(&self.grid, &prev_from_cur);

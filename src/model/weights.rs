@@ -188,12 +188,14 @@ impl Weights {
         let views: Vec<(String, TensorView)> = bytes
             .iter()
             .map(|(n, s, b)| {
-                (
-                    n.clone(),
-                    TensorView::new(Dtype::F32, s.clone(), b).expect("f32 view"),
-                )
+                TensorView::new(Dtype::F32, s.clone(), b)
+                    .map(|v| (n.clone(), v))
+                    .map_err(|e| Error::Tensor {
+                        tensor: n.clone(),
+                        reason: e.to_string(),
+                    })
             })
-            .collect();
+            .collect::<Result<_>>()?;
         safetensors::serialize(views, Some(md)).map_err(|e| Error::param("weights", e.to_string()))
     }
 

@@ -374,7 +374,8 @@ impl Conv2d {
         bias: &[f32],
         res: Option<&HostTensor>,
     ) -> HostTensor {
-        let (oh, ow) = self.out_hw(x.h, x.w).expect("conv shape");
+        // A shape the GPU path refuses gives an empty reference (compared, it fails).
+        let (oh, ow) = self.out_hw(x.h, x.w).unwrap_or((0, 0));
         let mut y = HostTensor::zeros(x.n, oh, ow, self.cout);
         let (cig, cog) = (self.cin_g(), self.cout_g());
         for n in 0..x.n {

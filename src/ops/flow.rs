@@ -107,7 +107,7 @@ impl FlowEstimator {
     pub fn level_sizes(&self, h: usize, w: usize) -> Vec<(usize, usize)> {
         let mut v = vec![(h, w)];
         while v.len() < self.levels {
-            let (lh, lw) = *v.last().expect("level");
+            let Some(&(lh, lw)) = v.last() else { break };
             if lh / 2 < MIN_SIDE || lw / 2 < MIN_SIDE {
                 break;
             }
@@ -315,11 +315,13 @@ impl FlowEstimator {
                 }
             }
         }
-        let mut pyr = vec![level];
+        let mut pyr = Vec::with_capacity(sizes.len());
+        let mut cur = level;
         for _ in 1..sizes.len() {
-            let next = down_cpu(pyr.last().expect("level"));
-            pyr.push(next);
+            let next = down_cpu(&cur);
+            pyr.push(std::mem::replace(&mut cur, next));
         }
+        pyr.push(cur);
         let mut flow: Option<HostTensor> = None;
         for l in (0..sizes.len()).rev() {
             let (lh, lw) = sizes[l];
@@ -334,7 +336,7 @@ impl FlowEstimator {
             }
             flow = Some(f);
         }
-        Ok(flow.expect("a level"))
+        flow.ok_or_else(|| Error::param("flow", "no pyramid level"))
     }
 }
 

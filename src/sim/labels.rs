@@ -1,6 +1,6 @@
 //! BEV labels on the model's output grid (`BevGrid`, crate convention: row r at ego x =
 //! x_max - (r+0.5)*cell, col q at y = y_max - (q+0.5)*cell), in the ego frame of t0:
-//! `LabelMaps` [steps][rows][cols] u8 with bit c set for class c of `CLASSES` (overlapping
+//! `LabelMaps` `[steps][rows][cols]` u8 with bit c set for class c of `CLASSES` (overlapping
 //! binary masks). Static classes come from the town raster, agents from their footprints.
 
 use glam::Vec2;
@@ -29,7 +29,7 @@ pub struct LabelMaps {
     pub steps: usize,
     pub rows: usize,
     pub cols: usize,
-    /// [steps][rows][cols], bit c = class c.
+    /// `[steps][rows][cols]`, bit c = class c.
     pub bits: Vec<u8>,
 }
 
@@ -37,7 +37,7 @@ impl LabelMaps {
     pub fn get(&self, step: usize, class: usize, r: usize, q: usize) -> bool {
         self.bits[(step * self.rows + r) * self.cols + q] >> class & 1 == 1
     }
-    /// One class of one step as 0/1 bytes [rows][cols].
+    /// One class of one step as 0/1 bytes `[rows][cols]`.
     pub fn mask(&self, step: usize, class: usize) -> Vec<u8> {
         let n = self.rows * self.cols;
         self.bits[step * n..(step + 1) * n]

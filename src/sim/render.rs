@@ -1,8 +1,8 @@
 //! CPU ray-cast renderer: per pixel, a ray against the ground (town raster: road, paint,
 //! sidewalk, grass), boxes/cylinders (vehicles, pedestrians, scenery) and the sky, with sun +
 //! ambient light, weather/time of day, headlights at night and sensor noise. Per camera it gives
-//! `CameraFrame`: RGB8 [h][w][3], metric depth f32 [h][w] (camera z, 0 = sky) and the ground-truth
-//! optical flow [h][w][2] (pixels): pixel p of this frame came from p - flow in the previous one.
+//! `CameraFrame`: RGB8 `[h][w][3]`, metric depth f32 `[h][w]` (camera z, 0 = sky) and the ground-truth
+//! optical flow `[h][w][2]` (pixels): pixel p of this frame came from p - flow in the previous one.
 //! Multi-threaded by image rows (std::thread::scope); results do not depend on the thread count.
 
 use glam::{Mat3, Vec2, Vec3};

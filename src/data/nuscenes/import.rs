@@ -5,7 +5,7 @@
 //! frame: six RGB8 images resized to the project's size (intrinsics scaled to match), the ego
 //! state (pose from ego_pose moved to the box centre; curvature, speed, acceleration by finite
 //! differences over the scene's ego poses), the vehicle.* and human.pedestrian.* boxes. Per
-//! sample: 11 label maps [11][rows][cols] in the ego frame of t0 (drivable area and dividers
+//! sample: 11 label maps `[11][rows][cols]` in the ego frame of t0 (drivable area and dividers
 //! rasterised from the map expansion, boxes drawn by `sim::labels::draw_agents`). The route is
 //! the ego's own path through the scene, a point every metre.
 
@@ -205,7 +205,7 @@ impl MapLayers {
         Ok(MapLayers { drivable, dividers })
     }
 
-    /// Drivable area and dividers [rows][cols] (bits DRIVABLE, LANE_DIVIDER) on `grid` around
+    /// Drivable area and dividers `[rows][cols]` (bits DRIVABLE, LANE_DIVIDER) on `grid` around
     /// the world pose `pose`: a cell is drivable when its centre is inside a polygon (even-odd
     /// over its rings), a divider when its centre is within 0.3 m of a divider line (the
     /// world's ~0.6 m bands).
