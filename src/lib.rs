@@ -5,15 +5,20 @@
 //! (docs/architecture.md).
 
 // Tooling (benchmarks, CLI, data sets, evaluation, the synthetic world) is exempt from the
-// runtime lints of Cargo.toml: it runs offline, where a panic names its cause well enough.
+// runtime lints of Cargo.toml: it runs offline, where a panic names its cause well enough. It
+// builds with the `tools` feature (default; the runtime alone: `--no-default-features`).
+#[cfg(feature = "tools")]
 #[allow(missing_docs, clippy::unwrap_used, clippy::expect_used)]
 pub mod bench;
+#[cfg(feature = "tools")]
 #[allow(missing_docs, clippy::unwrap_used, clippy::expect_used)]
 pub mod cli;
+#[cfg(feature = "tools")]
 #[allow(missing_docs, clippy::unwrap_used, clippy::expect_used)]
 pub mod data;
 pub mod engine;
 pub mod error;
+#[cfg(feature = "tools")]
 #[allow(missing_docs, clippy::unwrap_used, clippy::expect_used)]
 pub mod eval;
 pub mod geometry;
@@ -22,6 +27,7 @@ pub mod model;
 pub mod ops;
 pub mod pipeline;
 pub mod plan;
+#[cfg(feature = "tools")]
 #[allow(missing_docs, clippy::unwrap_used, clippy::expect_used)]
 pub mod sim;
 pub mod util;
@@ -34,14 +40,9 @@ pub use error::{Error, Result};
 const _: () = {
     assert!(model::config::CAMERAS == geometry::rig::NUM_CAMERAS);
     assert!(model::config::FUTURE_MAPS == plan::MAP_STEPS);
-    assert!(model::config::FUTURE_MAPS == data::FUTURE_STEPS + 1);
-    assert!(model::config::PAST_FRAMES == data::PAST_FRAMES);
-    assert!(model::config::CLASSES == sim::labels::CLASSES.len());
     assert!(model::arch::PLAN_STEPS == plan::STEPS);
     assert!(model::arch::S_CHANNELS == plan::MAP_CHANNELS);
-    assert!(model::config::FRAME_DT == sim::FRAME_DT);
     assert!(model::config::FRAME_DT == plan::DT);
-    assert!(model::config::FRAME_DT == eval::drive::PLAN_DT);
     // The cost weights a fresh model carries are the planner's defaults, in the planner's order.
     let d = plan::cost::CostWeights::DEFAULT;
     let want: [&[f32]; 4] = [&d.w_map, &[d.w_route], &[d.w_lane], &d.w_comfort];
@@ -66,4 +67,14 @@ const _: () = {
         }
         i += 1;
     }
+};
+
+// The same ties for the tooling's own names of these quantities.
+#[cfg(feature = "tools")]
+const _: () = {
+    assert!(model::config::FUTURE_MAPS == data::FUTURE_STEPS + 1);
+    assert!(model::config::PAST_FRAMES == data::PAST_FRAMES);
+    assert!(model::config::CLASSES == sim::labels::CLASSES.len());
+    assert!(model::config::FRAME_DT == sim::FRAME_DT);
+    assert!(model::config::FRAME_DT == eval::drive::PLAN_DT);
 };

@@ -321,3 +321,66 @@ fn teacher_with_the_wgsl_flow_estimator_matches_host_flow_from_its_cpu_reference
         prev = cur;
     }
 }
+
+/// `ivmp run` writes the maps it computed as `maps.safetensors`: decoded here by the format's
+/// specification (u64 little-endian header length, JSON header, little-endian f32 data), not by
+/// the `safetensors` crate, and compared bit for bit with a network run on the same sample; the
+/// plan's states are in `run.json`.
+#[test]
+fn run_writes_maps_safetensors_and_the_plan() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let weights = root.join("weights/ivmp-s.safetensors");
+    let data = root.join("train/tests/fixtures/tiny");
+    let out = std::env::temp_dir().join(format!("ivmp-test-run-{}", std::process::id()));
+    ivmp::cli::model::run(gpu(), &weights, &data, 0, &out, false).unwrap();
+
+    let bytes = std::fs::read(out.join("maps.safetensors")).unwrap();
+    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n]).unwrap();
+    let t = &header["maps"];
+    assert_eq!(t["dtype"], "F32");
+    let shape: Vec<usize> = t["shape"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_u64().unwrap() as usize)
+        .collect();
+    let (a, b) = (
+        t["data_offsets"][0].as_u64().unwrap() as usize,
+        t["data_offsets"][1].as_u64().unwrap() as usize,
+    );
+    let file: Vec<f32> = bytes[8 + n + a..8 + n + b]
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+        .collect();
+    assert_eq!(header["__metadata__"]["format"], "ivmp-maps");
+
+    let w = Weights::load(&weights).unwrap();
+    let g = w.config.output;
+    assert_eq!(shape, vec![11, g.rows, g.cols, 8]);
+    let ds = ivmp::data::Dataset::open(&data).unwrap();
+    let s = ds.sequence(0).unwrap().sample(0).unwrap();
+    let frames: Vec<FrameInput> = (0..PAST_FRAMES)
+        .map(|k| FrameInput {
+            images: std::array::from_fn(|c| s.images[k][c].as_slice()),
+            width: s.width as usize,
+            height: s.height as usize,
+            pose: s.past_poses[k],
+            flow: None,
+        })
+        .collect();
+    let opts = NetOptions::new(Mode::Full, s.width as usize, s.height as usize);
+    let mut net = Net::build(gpu(), &w, &ds.rig, &opts).unwrap();
+    let ego = [0.0, 0.0, 0.0, s.ego.curvature, s.ego.speed, s.ego.accel];
+    net.run(&frames, ego).unwrap();
+    let want = net.maps().unwrap();
+    assert_eq!(file.len(), want.len());
+    assert!(file.iter().zip(want).all(|(x, y)| x.to_bits() == y.to_bits()));
+
+    let run: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("run.json")).unwrap()).unwrap();
+    let states = run["plan"]["states"].as_array().unwrap();
+    assert_eq!(states.len(), 10);
+    assert!(states.iter().all(|s| s.as_array().unwrap().len() == 6));
+    std::fs::remove_dir_all(&out).ok();
+}

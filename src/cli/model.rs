@@ -1,4 +1,5 @@
-//! `ivmp run` (one sample's five-frame window through a network: maps as PNG + JSON) and the
+//! `ivmp run` (one sample's five-frame window through a network and the planner: maps as PNG
+//! and as `maps.safetensors`, the plan and a summary in `run.json`) and the
 //! model part of `ivmp info` (configs, variants, parameters, FLOPs per frame).
 
 use std::path::Path;
@@ -13,6 +14,9 @@ use crate::model::arch::{Arch, PLAN_STEPS, STATE, Variant};
 use crate::model::config::{CAMERAS, CLASS_NAMES, FUTURE_MAPS, ModelConfig, PAST_FRAMES};
 use crate::model::net::{FrameInput, Mode, Net, NetOptions};
 use crate::model::weights::Weights;
+use crate::pipeline::Pipeline;
+use crate::plan::PlannerConfig;
+use crate::plan::route::Route;
 
 /// Configs and variants with parameter counts and FLOPs per frame.
 pub fn model_summary() -> Result<serde_json::Value> {
@@ -123,11 +127,23 @@ pub fn run(
         })
         .collect();
     let opts = NetOptions::new(Mode::Full, s.width as usize, s.height as usize);
-    let mut net = Net::build(gpu, &w, &ds.rig, &opts)?;
-    let ego = [0.0, 0.0, 0.0, s.ego.curvature, s.ego.speed, s.ego.accel];
-    net.run(&frames, ego)?;
+    let mut planner = PlannerConfig::default();
+    planner.cost.grid = w.config.output;
+    let mut pipe = Pipeline::build(gpu, &w, &ds.rig, &opts, &planner)?;
+    // The same route the open-loop evaluation plans along: the expert's, 3.5 m lanes.
+    let route = Route {
+        centre: s.route.clone(),
+        lane_width: 3.5,
+        lanes_left: 0,
+        lanes_right: 0,
+        speed: 8.0,
+    };
+    let plan = pipe.step(&frames, &s.ego.in_own_frame(), &route)?;
+    let net = &pipe.net;
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let maps = net.maps()?;
+    let maps_file = out.join("maps.safetensors");
+    write_maps(&maps_file, maps, &w.config.output)?;
     let grid = cfg.output;
     let mut files = Vec::new();
     for t in 0..FUTURE_MAPS {
@@ -153,6 +169,13 @@ pub fn run(
         "maps": files,
         "mean_probability_t0": CLASS_NAMES.iter().zip(&cell_share).map(|(n, v)| (n.to_string(), *v)).collect::<std::collections::BTreeMap<_, _>>(),
         "il_trajectory": il,
+        "maps_safetensors": maps_file.display().to_string(),
+        "plan": {
+            "states": plan.chosen.trajectory.states.iter().map(|st| st.to_array()).collect::<Vec<_>>(),
+            "state_order": ["x", "y", "heading", "curvature", "speed", "accel"],
+            "costs": plan.chosen.costs,
+            "fallback": plan.fallback.map(|r| format!("{r:?}")),
+        },
         "expert_future": s.future,
     });
     let js = serde_json::to_string_pretty(&summary)?;
@@ -161,10 +184,35 @@ pub fn run(
         println!("{js}");
     } else {
         println!(
-            "wrote {} maps and run.json to {}",
+            "wrote {} maps, maps.safetensors and run.json to {}",
             FUTURE_MAPS,
             out.display()
         );
     }
+    Ok(())
+}
+
+/// Writes the maps `[11, X, Y, 8]` (f32 probabilities; channel 2c = class c of drivable, lane
+/// divider, vehicle, pedestrian, 2c + 1 = not class c; row r at ego x = x_max - (r + 0.5) cell,
+/// column q at y = y_max - (q + 0.5) cell) as one safetensors tensor `maps`, the grid in the
+/// metadata. Written under a temporary name and renamed: no partial file on failure.
+pub fn write_maps(path: &Path, maps: &[f32], grid: &crate::geometry::BevGrid) -> Result<()> {
+    use safetensors::tensor::{Dtype, TensorView};
+    let shape = vec![FUTURE_MAPS, grid.rows, grid.cols, 8];
+    anyhow::ensure!(
+        maps.len() == shape.iter().product::<usize>(),
+        "maps hold {} floats, expected {shape:?}",
+        maps.len()
+    );
+    let bytes: &[u8] = bytemuck::cast_slice(maps);
+    let view = TensorView::new(Dtype::F32, shape, bytes)?;
+    let mut md = std::collections::HashMap::new();
+    md.insert("format".to_string(), "ivmp-maps".to_string());
+    md.insert("layout".to_string(), "[step, row, col, channel]; channel 2c = p(class c), 2c+1 = 1 - p; classes drivable, lane_divider, vehicle, pedestrian; step k at t0 + 0.5 k s".to_string());
+    md.insert("grid".to_string(), serde_json::to_string(grid)?);
+    let data = safetensors::serialize([("maps", view)], Some(md))?;
+    let tmp = path.with_extension("safetensors.tmp");
+    std::fs::write(&tmp, data).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))?;
     Ok(())
 }
