@@ -31,23 +31,30 @@ use crate::plan::{Candidate, Plan, PlannerConfig, State, Trajectory};
 /// How to build an engine.
 #[derive(Clone)]
 pub struct EngineOptions {
+    /// Which adapter to open.
     pub gpu: GpuOptions,
     /// The network weights; `None` loads `weights/ivmp-s.safetensors` embedded in the binary.
     pub weights: Option<Weights>,
     /// Camera rig at the size of the images passed to `step`.
     pub rig: Rig,
-    /// Size of the images passed to `step`.
+    /// Width (pixels) of the images passed to `step`.
     pub image_width: usize,
+    /// Image height (pixels).
     pub image_height: usize,
+    /// Planner settings; `cost.grid` is replaced by the model's output grid.
     pub planner: PlannerConfig,
     /// Per-node GPU timestamps in `StepOutput::timings` (when the adapter has them).
     pub profile: bool,
 }
 
-/// Physical limits of the ego state `step` accepts (beyond them the input is a sensor fault).
+/// Physical limits of the ego state `step` accepts (beyond them the input is a sensor fault):
+/// the highest speed (m/s).
 pub const MAX_SPEED: f32 = 70.0;
+/// Lowest accepted ego speed (m/s; negative: reversing).
 pub const MIN_SPEED: f32 = -10.0;
+/// Largest accepted |ego acceleration| (m/s^2).
 pub const MAX_ABS_ACCEL: f32 = 20.0;
+/// Largest accepted |ego curvature| (1/m).
 pub const MAX_ABS_CURVATURE: f32 = 1.0;
 /// Fastest plausible ego motion between frames (m/s); a faster pose jump needs `reset()`.
 pub const MAX_POSE_SPEED: f64 = 100.0;
@@ -80,7 +87,9 @@ pub struct Frame<'a> {
     /// Six RGB8 images (`width * height * 3` bytes each), rig camera order. An empty slice
     /// marks a dropped frame of that camera (see the module's policy).
     pub images: [&'a [u8]; CAMERAS],
+    /// Image width (pixels); must equal [`EngineOptions::image_width`].
     pub width: usize,
+    /// Image height (pixels); must equal [`EngineOptions::image_height`].
     pub height: usize,
     /// Seconds; must increase from frame to frame.
     pub stamp: f64,
@@ -95,14 +104,18 @@ pub struct Frame<'a> {
     pub flow: Option<&'a [f32]>,
 }
 
+/// What one [`Engine::step`] returns.
 #[derive(Clone, Debug, Default, Serialize)]
 pub struct StepOutput {
     /// `[11, X, Y, 8]` probabilities: channel 2c = class c (drivable, lane divider, vehicle,
     /// pedestrian), 2c + 1 = not class c.
     pub maps: Vec<f32>,
+    /// The trajectory to drive (ten states 0.5 s apart, in the ego frame at this frame): the
+    /// argmin, or the safe stop when `fallback` is set.
     pub plan: Trajectory,
     /// Per-term costs of the chosen trajectory.
     pub explanation: crate::plan::cost::CostTerms,
+    /// The ranked runners-up (with a fallback: starting with the argmin that was not driven).
     pub top_k: Vec<Candidate>,
     /// `Some(reason)` when the safe stop was returned.
     pub fallback: Option<String>,
@@ -110,9 +123,11 @@ pub struct StepOutput {
     pub reused_cameras: Vec<String>,
     /// IL variant only: the regressed trajectory.
     pub il: Option<Trajectory>,
+    /// Per-node GPU times (empty unless built with `profile` on an adapter with timestamps).
     pub timings: Vec<NodeTiming>,
     /// Host wall time of this step by phase.
     pub phases: StepPhases,
+    /// Host wall time of the whole step (ms).
     pub wall_ms: f64,
 }
 
@@ -133,6 +148,8 @@ pub struct StepPhases {
     pub output_ms: f64,
 }
 
+/// One vehicle's planning engine: the GPU context, the frame graph (network + planner) and the
+/// streaming state (temporal history, last images, dropped-frame counts, fault state).
 pub struct Engine {
     gpu: Gpu,
     pipe: Pipeline,
@@ -145,7 +162,9 @@ pub struct Engine {
     dropped: [u32; CAMERAS],
     /// Set by a GPU failure: the engine refuses frames until `recover`.
     failed: Option<String>,
+    /// The network variant the weights hold.
     pub variant: Variant,
+    /// FNV-1a hash of the weights ([`Weights::hash`]), to tell runs with different weights apart.
     pub weights_hash: u64,
 }
 
@@ -161,6 +180,10 @@ pub fn embedded_weights() -> Result<Weights> {
 }
 
 impl Engine {
+    /// Opens the GPU and builds the frame graph for `opts` (the embedded student weights when
+    /// `opts.weights` is `None`). Errors: the embedded weights do not load, no adapter matches
+    /// or opens, the rig or the planner config is rejected (the error names the field), or
+    /// building the graph fails on the GPU.
     pub fn new(mut opts: EngineOptions) -> Result<Engine> {
         let weights = match opts.weights.take() {
             Some(w) => w,
@@ -229,6 +252,7 @@ impl Engine {
         a + p
     }
 
+    /// The GPU context the engine runs on.
     pub fn gpu(&self) -> &Gpu {
         &self.gpu
     }

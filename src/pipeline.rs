@@ -14,6 +14,7 @@ use crate::plan::{Plan, PlannerConfig, PlannerNodes, State};
 
 /// The network and the planner in one frame graph.
 pub struct Pipeline {
+    /// The network's nodes and the built frame graph (its outputs: maps, IL trajectory, timings).
     pub net: Net,
     planner: PlannerNodes,
     /// Host ms of the last step: the planner's inputs written, the plan decoded.

@@ -6,9 +6,11 @@
 pub struct Rng(u64);
 
 impl Rng {
+    /// A generator whose sequence is fixed by `seed`.
     pub fn new(seed: u64) -> Self {
         Rng(seed ^ 0x9E37_79B9_7F4A_7C15)
     }
+    /// The next 64 uniformly distributed bits.
     pub fn next_u64(&mut self) -> u64 {
         self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
         let mut z = self.0;
@@ -28,12 +30,12 @@ impl Rng {
     pub fn int(&mut self, lo: usize, hi: usize) -> usize {
         lo + (self.next_u64() % (hi - lo + 1) as u64) as usize
     }
+    /// `n` values uniform in [lo, hi).
     pub fn vec(&mut self, n: usize, lo: f32, hi: f32) -> Vec<f32> {
         (0..n).map(|_| self.range(lo, hi)).collect()
     }
 }
 
-/// Median of a non-empty slice (mean of the two middle values for even lengths).
 /// The sample at quantile `q` (nearest rank, 0..=1); NaN for no samples.
 pub fn percentile(v: &[f64], q: f64) -> f64 {
     if v.is_empty() {
@@ -44,6 +46,7 @@ pub fn percentile(v: &[f64], q: f64) -> f64 {
     s[((s.len() - 1) as f64 * q).round() as usize]
 }
 
+/// Median (mean of the two middle values for even lengths); NaN for no samples.
 pub fn median(v: &[f64]) -> f64 {
     let mut s = v.to_vec();
     s.sort_by(|a, b| a.total_cmp(b));
@@ -70,6 +73,7 @@ impl Default for Fnv {
 }
 
 impl Fnv {
+    /// Feeds `bytes` into the hash; chainable.
     pub fn write(&mut self, bytes: &[u8]) -> &mut Self {
         for &b in bytes {
             self.0 ^= b as u64;
@@ -77,6 +81,7 @@ impl Fnv {
         }
         self
     }
+    /// Feeds the native-endian bytes of `v` into the hash; chainable.
     pub fn write_f32(&mut self, v: &[f32]) -> &mut Self {
         self.write(bytemuck::cast_slice(v))
     }

@@ -6,21 +6,28 @@
 /// A planar rigid motion: rotation by `yaw` then translation by (x, y).
 #[derive(Clone, Copy, Debug, PartialEq, Default, serde::Serialize, serde::Deserialize)]
 pub struct Se2 {
+    /// Translation along x (m).
     pub x: f32,
+    /// Translation along y (m).
     pub y: f32,
+    /// Rotation (rad), counter-clockwise positive.
     pub yaw: f32,
 }
 
 impl Se2 {
+    /// No motion.
     pub const IDENTITY: Se2 = Se2 {
         x: 0.0,
         y: 0.0,
         yaw: 0.0,
     };
+    /// `R(yaw) p + (x, y)`: a point of the moved frame in the reference frame (for an ego pose:
+    /// ego frame -> world).
     pub fn apply(&self, p: [f32; 2]) -> [f32; 2] {
         let (s, c) = self.yaw.sin_cos();
         [c * p[0] - s * p[1] + self.x, s * p[0] + c * p[1] + self.y]
     }
+    /// The inverse motion: `inverse().apply(apply(p)) == p`.
     pub fn inverse(&self) -> Se2 {
         let (s, c) = self.yaw.sin_cos();
         Se2 {
@@ -43,10 +50,15 @@ impl Se2 {
 /// The BEV grid geometry (metres): `rows` along x, `cols` along y.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct BevGrid {
+    /// Ego x (m) of the grid's top edge: row r's centres lie at x = x_max - (r + 0.5) * cell.
     pub x_max: f32,
+    /// Ego y (m) of the grid's left edge: col q's centres lie at y = y_max - (q + 0.5) * cell.
     pub y_max: f32,
+    /// Cell size (m), the same along x and y.
     pub cell: f32,
+    /// Rows, along x: row 0 is the farthest forward.
     pub rows: usize,
+    /// Columns, along y: column 0 is the farthest left.
     pub cols: usize,
 }
 
@@ -58,6 +70,8 @@ impl BevGrid {
             (self.x_max - p[0]) / self.cell,
         ]
     }
+    /// The ego-frame point (x, y) at continuous (col, row) cell coordinates; the inverse of
+    /// [`BevGrid::to_cell`].
     pub fn to_ego(&self, cr: [f32; 2]) -> [f32; 2] {
         [
             self.x_max - cr[1] * self.cell,

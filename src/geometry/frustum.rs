@@ -17,27 +17,37 @@ use crate::geometry::rig::Rig;
 /// How the camera features are lifted and splatted.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct LiftConfig {
-    /// Network input size (pixels) and the feature stride.
+    /// Network input width (pixels).
     pub image_w: usize,
+    /// Network input height (pixels).
     pub image_h: usize,
+    /// Feature stride: the feature map is `image_h / stride` x `image_w / stride`.
     pub stride: usize,
-    /// Depth bin centres `depth_start + k * depth_step`, k < bins (metres along the optical axis).
+    /// First depth bin centre (m along the optical axis, camera z): bin k is at
+    /// `depth_start + k * depth_step`, k < bins.
     pub depth_start: f32,
+    /// Spacing of the depth bins (m).
     pub depth_step: f32,
+    /// Number of depth bins D (1 ..= 255: a point packs its bin in 8 bits).
     pub bins: usize,
     /// The pillar grid (same cell convention as every BEV map in the crate).
     pub grid: BevGrid,
+    /// Lowest ego z (m, up) of a kept point (inclusive).
     pub z_min: f32,
+    /// Highest ego z (m) of a kept point (exclusive).
     pub z_max: f32,
 }
 
 impl LiftConfig {
+    /// Feature-map height (rows).
     pub fn feat_h(&self) -> usize {
         self.image_h / self.stride
     }
+    /// Feature-map width (columns).
     pub fn feat_w(&self) -> usize {
         self.image_w / self.stride
     }
+    /// Centre of depth bin `k` (m along the optical axis).
     pub fn depth(&self, k: usize) -> f32 {
         self.depth_start + k as f32 * self.depth_step
     }
@@ -64,6 +74,7 @@ impl LiftConfig {
         let (c, r) = (c.floor() as usize, r.floor() as usize);
         (c < self.grid.cols && r < self.grid.rows).then_some(r * self.grid.cols + c)
     }
+    /// Checks the stride, bins and grid (`Error::Param` named `lift config`).
     pub fn validate(&self) -> Result<()> {
         let bad = |r: &str| Err(Error::param("lift config", r));
         if self.stride == 0 || self.feat_h() == 0 || self.feat_w() == 0 {
@@ -87,6 +98,7 @@ pub fn pack_point(pixel: usize, bin: usize) -> u32 {
     ((pixel as u32) << 8) | bin as u32
 }
 
+/// The (pixel, depth bin) of a packed point; the inverse of [`pack_point`].
 pub fn unpack_point(e: u32) -> (usize, usize) {
     ((e >> 8) as usize, (e & 0xff) as usize)
 }
@@ -94,10 +106,15 @@ pub fn unpack_point(e: u32) -> (usize, usize) {
 /// Per pillar, the points that fall in it, in ascending (camera, pixel, bin) order.
 #[derive(Clone, Debug, PartialEq)]
 pub struct PillarIndex {
+    /// Per pillar p, its points are `entries[offsets[p]..offsets[p + 1]]` (`pillars + 1` offsets).
     pub offsets: Vec<u32>,
+    /// Packed points ([`pack_point`]) of every non-empty pillar, pillar by pillar.
     pub entries: Vec<u32>,
+    /// Pillars: grid rows x cols, row-major.
     pub pillars: usize,
+    /// Points lifted in all (cameras x feature pixels x bins), kept or not.
     pub points_total: usize,
+    /// Most points in one pillar.
     pub max_per_pillar: usize,
 }
 
@@ -160,10 +177,12 @@ impl PillarIndex {
         Ok(ix)
     }
 
+    /// Pillars that hold at least one point.
     pub fn non_empty(&self) -> usize {
         self.offsets.windows(2).filter(|w| w[1] > w[0]).count()
     }
 
+    /// Points that fall inside a pillar (the length of `entries`).
     pub fn points_kept(&self) -> usize {
         self.entries.len()
     }

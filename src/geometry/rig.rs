@@ -1,6 +1,6 @@
 //! The six-camera rig: per camera intrinsics (fx, fy, cx, cy, width, height) and camera-to-ego
 //! extrinsics (quaternion w,x,y,z + translation, metres). Ego frame: x forward, y left, z up;
-//! camera frame: z forward, x right, y down (nuScenes). `project` takes an ego point [3] and
+//! camera frame: z forward, x right, y down (nuScenes). `project` takes an ego point `[3]` and
 //! gives (camera, u, v, depth); `unproject` is its inverse. Loads from / saves to JSON.
 
 use std::path::Path;
@@ -10,6 +10,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
 
+/// Cameras in a rig.
 pub const NUM_CAMERAS: usize = 6;
 
 /// Camera order used everywhere (images, rig files, tensors).
@@ -25,11 +26,17 @@ pub const CAMERA_NAMES: [&str; NUM_CAMERAS] = [
 /// Pinhole intrinsics in pixels; pixel centres are at integer + 0.5.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Intrinsics {
+    /// Focal length along u (pixels).
     pub fx: f32,
+    /// Focal length along v (pixels).
     pub fy: f32,
+    /// Principal point u (pixels from the left edge).
     pub cx: f32,
+    /// Principal point v (pixels from the top edge).
     pub cy: f32,
+    /// Image width (pixels).
     pub width: u32,
+    /// Image height (pixels).
     pub height: u32,
 }
 
@@ -38,41 +45,55 @@ pub struct Intrinsics {
 pub struct Extrinsics {
     /// Unit quaternion [w, x, y, z] (nuScenes order).
     pub rotation: [f32; 4],
+    /// Camera position in the ego frame (m; x forward, y left, z up from the ego origin).
     pub translation: [f32; 3],
 }
 
 impl Extrinsics {
+    /// The rotation as a normalised glam quaternion.
     pub fn quat(&self) -> Quat {
         let [w, x, y, z] = self.rotation;
         Quat::from_xyzw(x, y, z, w).normalize()
     }
+    /// The rotation matrix R (camera axes -> ego axes).
     pub fn rot(&self) -> Mat3 {
         Mat3::from_quat(self.quat())
     }
+    /// The translation t (m).
     pub fn t(&self) -> Vec3 {
         Vec3::from(self.translation)
     }
 }
 
+/// One camera of the rig.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Camera {
+    /// nuScenes channel name, e.g. `CAM_FRONT` (see [`CAMERA_NAMES`]).
     pub name: String,
+    /// Pinhole intrinsics at the rig's image size.
     pub intrinsics: Intrinsics,
+    /// Camera-to-ego transform.
     pub extrinsics: Extrinsics,
 }
 
 /// Where an ego point lands in the rig.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Projection {
+    /// Index of the camera in rig order.
     pub cam: usize,
+    /// Horizontal image coordinate (pixels from the left edge; pixel centres at +0.5).
     pub u: f32,
+    /// Vertical image coordinate (pixels from the top edge, y down).
     pub v: f32,
     /// Metric depth along the optical axis (camera z), as nuScenes and Lift-Splat use it.
     pub depth: f32,
 }
 
+/// The camera rig: six cameras in [`CAMERA_NAMES`] order, all at one image size (checked by
+/// [`Rig::validate`]).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Rig {
+    /// The cameras, in rig order.
     pub cameras: Vec<Camera>,
 }
 
@@ -164,9 +185,11 @@ impl Rig {
         r
     }
 
+    /// Number of cameras.
     pub fn len(&self) -> usize {
         self.cameras.len()
     }
+    /// Whether the rig has no cameras.
     pub fn is_empty(&self) -> bool {
         self.cameras.is_empty()
     }
@@ -182,6 +205,7 @@ impl Rig {
         let e = &self.cameras[cam].extrinsics;
         e.rot().transpose() * (p - e.t())
     }
+    /// A camera-frame point of camera `cam` in the ego frame.
     pub fn cam_to_ego(&self, cam: usize, p: Vec3) -> Vec3 {
         let e = &self.cameras[cam].extrinsics;
         e.rot() * p + e.t()
@@ -306,6 +330,8 @@ impl Rig {
         Ok(())
     }
 
+    /// Parses and validates rig JSON (`{"cameras": [...]}`); `path` names the source in errors,
+    /// which are `Error::File` naming the camera and field.
     pub fn from_json_str(s: &str, path: &Path) -> Result<Rig> {
         let bad = |reason: String| Error::File {
             path: path.to_path_buf(),
@@ -334,6 +360,7 @@ impl Rig {
         Ok(rig)
     }
 
+    /// Reads and validates a rig JSON file.
     pub fn load(path: &Path) -> Result<Rig> {
         let s = std::fs::read_to_string(path).map_err(|source| Error::Io {
             path: path.to_path_buf(),
@@ -342,6 +369,7 @@ impl Rig {
         Rig::from_json_str(&s, path)
     }
 
+    /// Validates the rig and writes it as pretty JSON.
     pub fn save(&self, path: &Path) -> Result<()> {
         self.validate()?;
         let s = serde_json::to_string_pretty(self).expect("rig serialises");

@@ -17,7 +17,9 @@ pub struct GpuOptions {
 /// Where the lavapipe thread count came from (shown by `ivmp info`).
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct LpThreads {
+    /// `LP_NUM_THREADS` as the process sees it (`None`: unset).
     pub value: Option<String>,
+    /// Whether ivmp set it (to the core count) because it was unset.
     pub set_by_ivmp: bool,
 }
 
@@ -57,30 +59,53 @@ struct PipelineKey {
 /// Summary of the adapter, as printed by `ivmp info`.
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct AdapterSummary {
+    /// Adapter name as the driver reports it.
     pub name: String,
+    /// wgpu backend, e.g. `Vulkan`, `Metal`, `Dx12`.
     pub backend: String,
+    /// wgpu device type: `DiscreteGpu`, `IntegratedGpu`, `VirtualGpu`, `Cpu` or `Other`.
     pub device_type: String,
+    /// Driver name.
     pub driver: String,
+    /// Driver version string.
     pub driver_info: String,
+    /// A CPU adapter (lavapipe, WARP, SwiftShader): kernels use register tiles.
     pub is_software: bool,
+    /// The lavapipe thread count and its origin.
     pub lp_num_threads: LpThreads,
+    /// Optional features enabled on the device (TIMESTAMP_QUERY, SHADER_FLOAT32_ATOMIC).
     pub features_in_use: Vec<String>,
+    /// Largest storage binding (bytes): the cap on one tensor and on one arena buffer.
     pub max_storage_buffer_binding_size: u64,
+    /// Largest buffer (bytes).
     pub max_buffer_size: u64,
+    /// Workgroup memory per workgroup (bytes).
     pub max_compute_workgroup_storage_size: u32,
+    /// Invocations per workgroup.
     pub max_compute_invocations_per_workgroup: u32,
+    /// Workgroups per dispatch dimension.
     pub max_compute_workgroups_per_dimension: u32,
+    /// Alignment (bytes) of storage binding offsets, which every alias offset must meet.
     pub min_storage_buffer_offset_alignment: u32,
+    /// Storage buffers one shader stage may bind.
     pub max_storage_buffers_per_shader_stage: u32,
 }
 
 /// The GPU context every graph is built on. Cheap to share by reference; `Sync`.
 pub struct Gpu {
+    /// The adapter the device was opened on.
     pub adapter: wgpu::Adapter,
+    /// The device every buffer and pipeline is created on.
     pub device: wgpu::Device,
+    /// Its queue: writes and submits.
     pub queue: wgpu::Queue,
+    /// Name, backend, device type and driver of the adapter.
     pub info: wgpu::AdapterInfo,
+    /// The limits the device was opened with (the adapter's own for bindings, buffers and
+    /// workgroups).
     pub limits: wgpu::Limits,
+    /// The optional features enabled ([`wgpu::Features::TIMESTAMP_QUERY`],
+    /// [`wgpu::Features::SHADER_FLOAT32_ATOMIC`]), whichever the adapter has.
     pub features: wgpu::Features,
     lp: LpThreads,
     pub(crate) errors: crate::gpu::ErrorSink,
@@ -203,15 +228,18 @@ impl Gpu {
         self.info.device_type == wgpu::DeviceType::Cpu
     }
 
+    /// Whether per-node GPU timestamps are available (TIMESTAMP_QUERY).
     pub fn has_timestamps(&self) -> bool {
         self.features.contains(wgpu::Features::TIMESTAMP_QUERY)
     }
 
+    /// Whether f32 atomic add is available (SHADER_FLOAT32_ATOMIC): the `splat_atomic` family.
     pub fn has_f32_atomics(&self) -> bool {
         self.features
             .contains(wgpu::Features::SHADER_FLOAT32_ATOMIC)
     }
 
+    /// The adapter, driver, limits and features in use (`ivmp info`).
     pub fn summary(&self) -> AdapterSummary {
         let l = &self.limits;
         AdapterSummary {

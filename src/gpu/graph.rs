@@ -19,12 +19,16 @@ pub struct TensorId(pub usize);
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub struct NodeId(pub usize);
 
+/// Element type of a tensor; both are 4 bytes.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum DType {
+    /// 32-bit float (activations, weights, most inputs).
     F32,
+    /// 32-bit unsigned integer (indices, packed images).
     U32,
 }
 
+/// How a tensor's memory is managed.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum TensorKind {
     /// Written by the host; never aliased, so it keeps its value until the next write.
@@ -35,11 +39,16 @@ pub enum TensorKind {
     Persistent,
 }
 
+/// A declared tensor.
 #[derive(Clone, Debug)]
 pub struct TensorInfo {
+    /// Unique name in the graph (it appears in errors and profiles).
     pub name: String,
+    /// Shape in elements (NHWC for activations).
     pub shape: Vec<usize>,
+    /// Element type.
     pub dtype: DType,
+    /// Input, transient or persistent (an alias has its root's kind).
     pub kind: TensorKind,
     /// A sub-range of another tensor: (root tensor, element offset). Shares its memory and
     /// liveness; used for batch slices (one step of a sequence) and reshapes.
@@ -47,12 +56,15 @@ pub struct TensorInfo {
 }
 
 impl TensorInfo {
+    /// Number of elements.
     pub fn len(&self) -> usize {
         self.shape.iter().product()
     }
+    /// Whether it has no elements (never true for a declared tensor).
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }
+    /// Size in bytes (4 per element).
     pub fn bytes(&self) -> u64 {
         (self.len() * 4) as u64
     }
@@ -61,16 +73,22 @@ impl TensorInfo {
 /// One dispatch.
 #[derive(Clone, Debug)]
 pub struct NodeDesc {
+    /// Node name (unique by convention; it appears in errors and profiles).
     pub name: String,
+    /// The entry point it dispatches.
     pub kernel: Kernel,
+    /// WGSL `override` constants specialising the pipeline (name, value).
     pub constants: Vec<(&'static str, f64)>,
+    /// Bytes of its params struct (binding 0), placed in the shared uniform buffer at build.
     pub params: Vec<u8>,
     /// Storage bindings 1..=n, in the kernel's order.
     pub tensors: Vec<TensorId>,
+    /// Workgroup counts (x, y, z), none zero.
     pub workgroups: [u32; 3],
 }
 
 impl NodeDesc {
+    /// A node without override constants; `params` is copied.
     pub fn new<P: GpuParams>(
         name: impl Into<String>,
         kernel: Kernel,
@@ -87,6 +105,7 @@ impl NodeDesc {
             workgroups,
         }
     }
+    /// Sets the node's override constants.
     pub fn with_constants(mut self, c: &[(&'static str, f64)]) -> Self {
         self.constants = c.to_vec();
         self
@@ -141,6 +160,8 @@ fn add_tensor(
 }
 
 impl GraphBuilder {
+    /// An empty builder tuned for a GPU with workgroup-memory tiles and no f32 atomics; prefer
+    /// [`GraphBuilder::for_gpu`].
     pub fn new() -> Self {
         Self::default()
     }
@@ -154,10 +175,14 @@ impl GraphBuilder {
         }
     }
 
+    /// A host-written tensor (F32 or U32): never shares bytes, so its contents persist until the
+    /// next write.
     pub fn input(&mut self, name: &str, shape: &[usize], dtype: DType) -> Result<TensorId> {
         add_tensor(self, name, shape, dtype, TensorKind::Input)
     }
 
+    /// An f32 tensor produced and consumed inside the frame; it shares arena bytes with tensors
+    /// whose live intervals do not overlap. One that no node uses is a build error.
     pub fn transient(&mut self, name: &str, shape: &[usize]) -> Result<TensorId> {
         add_tensor(self, name, shape, DType::F32, TensorKind::Transient)
     }
@@ -237,10 +262,12 @@ impl GraphBuilder {
         }
     }
 
+    /// The declaration of tensor `t` (panics for an id of another graph).
     pub fn info(&self, t: TensorId) -> &TensorInfo {
         &self.tensors[t.0]
     }
 
+    /// The tensor named `name`, if declared.
     pub fn tensor(&self, name: &str) -> Option<TensorId> {
         self.names.get(name).copied()
     }
@@ -260,6 +287,8 @@ impl GraphBuilder {
         Ok(())
     }
 
+    /// Adds a node after checking its binding count against the kernel, its tensor ids and its
+    /// workgroup counts; errors name the node.
     pub fn node(&mut self, n: NodeDesc) -> Result<NodeId> {
         if n.tensors.len() != n.kernel.storage_bindings() {
             return Err(Error::node(
@@ -283,6 +312,7 @@ impl GraphBuilder {
         Ok(id)
     }
 
+    /// The nodes added so far, in dispatch order.
     pub fn nodes(&self) -> &[NodeDesc] {
         &self.nodes
     }
@@ -293,6 +323,7 @@ impl GraphBuilder {
     }
 }
 
+/// Options of [`GraphBuilder::build`].
 #[derive(Clone, Copy, Debug, Default)]
 pub struct BuildOptions {
     /// Per-node timestamps (needs TIMESTAMP_QUERY; silently off otherwise).
@@ -302,26 +333,37 @@ pub struct BuildOptions {
 /// Where a tensor lives: arena (or persistent pool) buffer index and byte range.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Placement {
+    /// Arena (inputs, transients) or persistent pool.
     pub pool: Pool,
+    /// Index of the buffer within its pool.
     pub buffer: usize,
+    /// Byte offset in that buffer (a multiple of the storage offset alignment).
     pub offset: u64,
+    /// Bytes of the tensor (4 per element, not rounded up).
     pub size: u64,
 }
 
+/// The two kinds of device buffers tensors are placed in.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Pool {
+    /// Buffers shared by inputs and transients by liveness.
     Arena,
+    /// Buffers holding weights, rings and indices, one range each.
     Persistent,
 }
 
 /// Live interval of a transient tensor: first and last node index touching it (inclusive).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Interval {
+    /// First node index touching the tensor.
     pub first: usize,
+    /// Last node index touching it; the node count for tensors live until the readback (inputs,
+    /// outputs).
     pub last: usize,
 }
 
 impl Interval {
+    /// Whether the two intervals share a node index.
     pub fn overlaps(&self, o: &Interval) -> bool {
         self.first <= o.last && o.first <= self.last
     }
@@ -418,9 +460,11 @@ struct CompiledNode {
 /// Time of one node in the last profiled frame.
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct NodeTiming {
+    /// Node name.
     pub name: String,
     /// The kernel (entry point) the node runs, e.g. `Conv2dDepthwise`.
     pub kernel: String,
+    /// GPU time between the node's begin and end timestamps (ms).
     pub ms: f64,
 }
 
@@ -1155,12 +1199,16 @@ impl Graph {
         &self.timings
     }
 
+    /// Every tensor's declaration, indexed by [`TensorId`].
     pub fn tensors(&self) -> &[TensorInfo] {
         &self.tensors
     }
+    /// Every tensor's placement, indexed by [`TensorId`] (aliases lie inside their root's bytes).
     pub fn placements(&self) -> &[Placement] {
         &self.placements
     }
+    /// Every tensor's live interval, indexed by [`TensorId`]; `None` for persistent tensors and for
+    /// transient aliases (which live with their root).
     pub fn intervals(&self) -> &[Option<Interval>] {
         &self.intervals
     }
@@ -1180,6 +1228,7 @@ impl Graph {
             )
         })
     }
+    /// Node names in dispatch order.
     pub fn node_names(&self) -> impl Iterator<Item = &str> {
         self.nodes.iter().map(|n| n.name.as_str())
     }

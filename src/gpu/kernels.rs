@@ -1,5 +1,5 @@
-//! The kernel registry, declared once: [`family_table!`] lists every `.wgsl` family (the helper
-//! files it includes, then its own file) and [`kernel_table!`] every entry point (family, WGSL
+//! The kernel registry, declared once: `family_table!` lists every `.wgsl` family (the helper
+//! files it includes, then its own file) and `kernel_table!` every entry point (family, WGSL
 //! entry name, params struct, workgroup size, storage bindings in order). Enums, `ALL`, names,
 //! sources, binding counts and 1-D dispatch sizes are derived from the two tables;
 //! `params::check_bindings` holds each entry (bindings and workgroup size) against what naga
@@ -21,8 +21,10 @@ macro_rules! family_table {
         }
 
         impl Family {
+            /// Every family, in table order.
             pub const ALL: &'static [Family] = &[$(Family::$f),*];
 
+            /// The family's name: its own file in `shaders/` without `.wgsl`.
             pub fn name(self) -> &'static str {
                 match self {
                     $(Family::$f => $name,)*
@@ -40,21 +42,35 @@ macro_rules! family_table {
 }
 
 family_table! {
+    /// Lift + splat over the precomputed pillar index, and the fixed-point scatter fallback.
     Splat => "splat", ["splat_common.wgsl", "splat.wgsl"];
-    /// Needs SHADER_FLOAT32_ATOMIC.
+    /// The f32 scatter-add lift + splat. Needs SHADER_FLOAT32_ATOMIC.
     SplatAtomic => "splat_atomic", ["splat_common.wgsl", "splat_atomic.wgsl"];
+    /// The planner's trajectory sampler.
     PlanSample => "plan_sample", ["plan_sample.wgsl"];
+    /// Packs the eleven maps for the cost kernel and counts their non-finite values.
     PlanMaps => "plan_maps", ["plan_maps.wgsl"];
+    /// The planner's per-trajectory cost.
     PlanCost => "plan_cost", ["plan_cost.wgsl"];
+    /// Top-k selection over the cost keys.
     PlanSelect => "plan_select", ["plan_select.wgsl"];
+    /// FMA and copy peaks; the copy also keeps the teacher's previous frame.
     Roofline => "roofline", ["roofline.wgsl"];
+    /// Dense and depthwise 2-D convolution with fused bias, activation and residual.
     Conv2d => "conv2d", ["act.wgsl", "conv_common.wgsl", "conv2d.wgsl"];
+    /// 1x1 convolution as a GEMM over pixels.
     Gemm => "gemm", ["act.wgsl", "conv_common.wgsl", "gemm.wgsl"];
+    /// Squeeze-excitation and global mean pooling.
     Se => "se", ["act.wgsl", "se.wgsl"];
+    /// Bilinear 2x upsampling and 2x2 mean downsampling.
     Resample => "resample", ["lerp.wgsl", "resample.wgsl"];
+    /// Softmax over one strided axis (depth bins, class pairs).
     Softmax => "softmax", ["softmax.wgsl"];
+    /// Camera image crop, resize and normalisation into NHWC f32.
     Preprocess => "preprocess", ["lerp.wgsl", "preprocess.wgsl"];
+    /// SE(2) warp of BEV maps.
     Warp => "warp", ["lerp.wgsl", "warp.wgsl"];
+    /// The teacher's coarse-to-fine Lucas-Kanade optical flow.
     Flow => "flow", ["lerp.wgsl", "flow.wgsl"];
 }
 
@@ -76,18 +92,24 @@ macro_rules! kernel_table {
         /// 1..=`storage_bindings()` are read-write storage buffers (`bindings()` names them).
         #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
         pub enum Kernel {
-            $($k,)*
+            // The variants are the table's rows, named after their WGSL entry points; the
+            // rows mirror the shaders and cannot carry docs (`entry()` and `family()` say
+            // what each one is).
+            $(#[allow(missing_docs)] $k,)*
         }
 
         impl Kernel {
+            /// Every kernel, in table order.
             pub const ALL: &'static [Kernel] = &[$(Kernel::$k),*];
 
+            /// The family (`.wgsl` file) holding the entry point.
             pub fn family(self) -> Family {
                 match self {
                     $(Kernel::$k => Family::$fam,)*
                 }
             }
 
+            /// The WGSL entry point's name.
             pub fn entry(self) -> &'static str {
                 match self {
                     $(Kernel::$k => $entry,)*
@@ -108,6 +130,7 @@ macro_rules! kernel_table {
                 }
             }
 
+            /// Number n of storage bindings (bindings 1..=n; binding 0 is the params uniform).
             pub fn storage_bindings(self) -> usize {
                 self.bindings().len()
             }

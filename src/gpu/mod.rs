@@ -17,12 +17,14 @@ use std::sync::{Arc, Mutex};
 pub struct ErrorSink(Arc<Mutex<Option<String>>>);
 
 impl ErrorSink {
+    /// Records an error; only the first one since the last `take` is kept.
     pub fn push(&self, e: String) {
         let mut g = self.0.lock().unwrap_or_else(|p| p.into_inner());
         if g.is_none() {
             *g = Some(e);
         }
     }
+    /// The recorded error, if any, clearing it.
     pub fn take(&self) -> Option<String> {
         self.0.lock().unwrap_or_else(|p| p.into_inner()).take()
     }

@@ -45,12 +45,15 @@ pub enum Variant {
 }
 
 impl Variant {
+    /// Every variant.
     pub const ALL: [Variant; 4] = [
         Variant::Student,
         Variant::Teacher,
         Variant::StudentNd,
         Variant::Il,
     ];
+    /// The variant's name, as weights files store it in their metadata (`ivmp-s`, `ivmp-t`,
+    /// `ivmp-s-nd`, `ivmp-il`).
     pub fn name(self) -> &'static str {
         match self {
             Variant::Student => "ivmp-s",
@@ -59,6 +62,8 @@ impl Variant {
             Variant::Il => "ivmp-il",
         }
     }
+    /// Parses a variant name or its short forms (`student`/`s`, `teacher`/`t`, `student-nd`/`s-nd`,
+    /// `il`); an unknown name is an `Error::Param`.
     pub fn parse(s: &str) -> Result<Variant> {
         match s {
             "ivmp-s" | "student" | "s" => Ok(Variant::Student),
@@ -71,9 +76,11 @@ impl Variant {
             )),
         }
     }
+    /// Whether the network has the optical-flow branch (the teacher).
     pub fn has_flow(self) -> bool {
         self == Variant::Teacher
     }
+    /// Whether the network has the imitation-learning head.
     pub fn has_il(self) -> bool {
         self == Variant::Il
     }
@@ -83,18 +90,26 @@ impl Variant {
 /// project; residual when stride 1 and cin == cout. BN after every conv, SiLU after expand/dw.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct MbBlock {
+    /// Input channels.
     pub cin: usize,
+    /// Output channels.
     pub cout: usize,
+    /// Expansion ratio of the 1x1 expand conv (1: no expand conv).
     pub expand: usize,
+    /// Depthwise kernel size.
     pub k: usize,
+    /// Depthwise stride (1 or 2).
     pub stride: usize,
+    /// Hidden units of the SE block (cin / 4, at least 1).
     pub se_hidden: usize,
 }
 
 impl MbBlock {
+    /// Channels inside the block (`cin * expand`).
     pub fn mid(&self) -> usize {
         self.cin * self.expand
     }
+    /// Whether the block adds its input (stride 1 and cin == cout).
     pub fn residual(&self) -> bool {
         self.stride == 1 && self.cin == self.cout
     }
@@ -103,8 +118,11 @@ impl MbBlock {
 /// The layer hyper-parameters of one config.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Arch {
+    /// The config the architecture is for.
     pub cfg: ModelConfig,
+    /// Stem (3x3, stride 2) output channels.
     pub stem: usize,
+    /// The MBConv blocks, in order.
     pub blocks: Vec<MbBlock>,
     /// Fusion: channels of each of the two parallel branches (F_f has twice as many).
     pub fusion: usize,
@@ -112,15 +130,17 @@ pub struct Arch {
     pub hidden: usize,
     /// Flow backbone channels: one stride-2 3x3 conv each (log2(stride) of them).
     pub flow: Vec<usize>,
-    /// IL head: conv channels and hidden units.
+    /// IL head: channels of its three convs.
     pub il_conv: usize,
+    /// IL head: hidden units of `il.fc1`.
     pub il_hidden: usize,
 }
 
 /// Logit channels of S and M: two per class.
 pub const S_CHANNELS: usize = 2 * CLASSES;
-/// States per trajectory step: x, y, heading, curvature, speed, accel.
+/// Floats per trajectory state: x, y, heading, curvature, speed, accel.
 pub const STATE: usize = 6;
+/// States per planned trajectory (0.5 s apart).
 pub const PLAN_STEPS: usize = 10;
 /// PyTorch's BatchNorm eps.
 pub const BN_EPS: f32 = 1e-5;
@@ -137,6 +157,8 @@ fn mb(cin: usize, cout: usize, expand: usize, k: usize, stride: usize) -> MbBloc
 }
 
 impl Arch {
+    /// The architecture of `cfg`: EfficientNet-B0's trunk to stride 16 when `cfg.name` is `paper`,
+    /// else a narrow trunk to stride 8.
     pub fn new(cfg: &ModelConfig) -> Arch {
         let (stem, blocks) = if cfg.name == "paper" {
             // EfficientNet-B0 trunk up to stride 16 (stages 1-5).
@@ -207,9 +229,11 @@ impl Arch {
             self.cfg.depth_bins
         }
     }
+    /// Channels of the flow backbone's output (its last conv); 0 without one.
     pub fn flow_out(&self) -> usize {
         self.flow.last().copied().unwrap_or(0)
     }
+    /// Output channels of the backbone trunk before the head.
     pub fn last_channels(&self) -> usize {
         self.blocks.last().map_or(self.stem, |b| b.cout)
     }
@@ -217,6 +241,7 @@ impl Arch {
     pub fn ff(&self) -> usize {
         2 * self.fusion
     }
+    /// F_b channels: five frames of C context channels.
     pub fn fb(&self) -> usize {
         PAST_FRAMES * self.cfg.channels
     }
@@ -299,6 +324,7 @@ impl Arch {
         s
     }
 
+    /// Learned parameters of the variant (BN running statistics excluded).
     pub fn parameter_count(&self, variant: Variant) -> usize {
         self.schema(variant)
             .iter()

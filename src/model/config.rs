@@ -8,35 +8,54 @@ use crate::error::{Error, Result};
 use crate::geometry::BevGrid;
 use crate::geometry::frustum::LiftConfig;
 
+/// Cameras per frame (the rig's six, [`crate::geometry::CAMERA_NAMES`] order).
 pub const CAMERAS: usize = 6;
+/// Frames the temporal fusion concatenates: the current one and the four before it, `FRAME_DT`
+/// apart.
 pub const PAST_FRAMES: usize = 5;
+/// Maps per output: t0 and the ten future steps (t0 .. t0 + 5 s, `FRAME_DT` apart).
 pub const FUTURE_MAPS: usize = 11;
+/// Map classes: drivable, lane divider, vehicle, pedestrian.
 pub const CLASSES: usize = 4;
+/// Class names, in channel-pair order (channel 2c = class c).
 pub const CLASS_NAMES: [&str; CLASSES] = ["drivable", "lane_divider", "vehicle", "pedestrian"];
+/// Seconds between frames, between maps and between plan states.
 pub const FRAME_DT: f32 = 0.5;
 
+/// The sizes of one model: input, backbone stride, channels, depth bins and both BEV grids.
+/// Stored as JSON in every weights file.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ModelConfig {
+    /// `small`, `paper` or a custom name (only `paper` selects the paper's backbone trunk in
+    /// [`Arch::new`](crate::model::arch::Arch::new)).
     pub name: String,
-    /// Network input size per camera.
+    /// Network input width per camera (pixels).
     pub image_w: usize,
+    /// Network input height per camera (pixels).
     pub image_h: usize,
     /// Feature stride of the image backbone.
     pub stride: usize,
     /// Context channels C per camera pixel and BEV pillar.
     pub channels: usize,
+    /// First depth bin centre (m along the optical axis).
     pub depth_start: f32,
+    /// Depth bin spacing (m).
     pub depth_step: f32,
+    /// Depth bins D.
     pub depth_bins: usize,
     /// Pillars (lift-splat grid).
     pub pillars: BevGrid,
     /// Output maps (2x the pillar resolution).
     pub output: BevGrid,
+    /// Lowest ego z (m) of a lifted point (inclusive).
     pub z_min: f32,
+    /// Highest ego z (m) of a lifted point (exclusive).
     pub z_max: f32,
 }
 
 impl ModelConfig {
+    /// The shipped default: 176 x 64 input, stride 8, C = 32, 32 depth bins from 4 m, 64 x 64
+    /// pillars of 1 m, 128 x 128 output cells of 0.5 m (+-32 m).
     pub fn small() -> Self {
         ModelConfig {
             name: "small".into(),
@@ -66,6 +85,8 @@ impl ModelConfig {
         }
     }
 
+    /// The paper's scale: 352 x 128 input, stride 16, C = 64, 41 depth bins from 4 m, 100 x 100
+    /// pillars of 1 m, 200 x 200 output cells of 0.5 m (+-50 m).
     pub fn paper() -> Self {
         ModelConfig {
             name: "paper".into(),
@@ -95,6 +116,7 @@ impl ModelConfig {
         }
     }
 
+    /// `small` or `paper`; any other name is an `Error::Param`.
     pub fn by_name(name: &str) -> Result<Self> {
         match name {
             "small" => Ok(Self::small()),
@@ -106,6 +128,7 @@ impl ModelConfig {
         }
     }
 
+    /// The lift geometry of this config (input size, stride, depth bins, pillar grid, z bounds).
     pub fn lift(&self) -> LiftConfig {
         LiftConfig {
             image_w: self.image_w,

@@ -17,9 +17,14 @@ use crate::ops::softmax::{self, SoftmaxParams};
 use crate::ops::splat::{self, FeatLayout};
 use crate::ops::{Act, HostTensor, View, warp};
 
+/// What [`forward`] returns.
 pub struct CpuOutput {
+    /// S: logits `[11, X, Y, 8]` on the output grid, channels-last.
     pub logits: Vec<f32>,
+    /// M: the per-class two-way softmax of S, `[11, X, Y, 8]` (channel 2c = class c,
+    /// 2c + 1 = not c).
     pub maps: Vec<f32>,
+    /// IL variant only: the regressed trajectory `[10 * 6]` (ego frame of the last frame).
     pub il: Option<Vec<f32>>,
 }
 

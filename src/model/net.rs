@@ -21,6 +21,7 @@ use crate::ops::splat::{self, FeatLayout, SplatHandles, SplatMode};
 use crate::ops::warp::{self, WarpParams};
 use crate::ops::{Act, View};
 
+/// How the network gets the five frames it fuses.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Mode {
     /// Six new images per frame; older BEV maps from the ring buffer.
@@ -54,8 +55,11 @@ impl FlowSource {
 
 /// One frame of camera input: six RGB8 images of `width x height` (camera order of the rig).
 pub struct FrameInput<'a> {
+    /// The six RGB8 images (`width * height * 3` bytes each), rig camera order.
     pub images: [&'a [u8]; CAMERAS],
+    /// Image width (pixels): the source size the graph was built for.
     pub width: usize,
+    /// Image height (pixels).
     pub height: usize,
     /// Ego pose in the world (SE(2)) at this frame.
     pub pose: Se2,
@@ -375,9 +379,11 @@ impl Builder<'_> {
 /// How a network's nodes are built: mode, source image size, profiling, the teacher's flow.
 #[derive(Clone, Copy, Debug)]
 pub struct NetOptions {
+    /// Streaming (one new frame per call) or full recompute (five frames per call).
     pub mode: Mode,
-    /// Size of the source images (the preprocess nodes resize them to the network input).
+    /// Source image width (pixels); the preprocess nodes resize to the network input.
     pub src_w: usize,
+    /// Source image height (pixels).
     pub src_h: usize,
     /// GPU timestamps per node (`Graph::timings`).
     pub profile: bool,
@@ -400,10 +406,12 @@ impl NetOptions {
     pub fn native(weights: &Weights, mode: Mode) -> NetOptions {
         Self::new(mode, weights.config.image_w, weights.config.image_h)
     }
+    /// Sets per-node GPU timestamps.
     pub fn profile(mut self, on: bool) -> NetOptions {
         self.profile = on;
         self
     }
+    /// Sets where the teacher's optical flow comes from.
     pub fn flow(mut self, flow: FlowSource) -> NetOptions {
         self.flow = flow;
         self
@@ -414,8 +422,11 @@ impl NetOptions {
 /// frame once the graph is built ([`Net::new`]). `maps` is the handle later stages (the
 /// planner) read on the GPU.
 pub struct NetNodes {
+    /// The mode the nodes were built for.
     pub mode: Mode,
+    /// The variant of the weights.
     pub variant: Variant,
+    /// The architecture of the weights' config.
     pub arch: Arch,
     images: TensorId,
     src: (usize, usize),
@@ -423,8 +434,10 @@ pub struct NetNodes {
     temporal: Option<Temporal>,
     splats: Vec<SplatHandles>,
     full_warps: Vec<(NodeId, WarpParams)>,
-    /// S `[11, X, Y, 8]` and M `[11, X, Y, 8]`.
+    /// S `[11, X, Y, 8]`: the logits.
     pub logits: TensorId,
+    /// M `[11, X, Y, 8]`: per-class two-way probabilities (channel 2c = class c, 2c + 1 = not c),
+    /// the tensor the planner reads.
     pub maps: TensorId,
     /// IL only: (the input whose last 6 values are the ego state, the trajectory `[1, 1, 1, 60]`).
     pub il: Option<(TensorId, TensorId)>,
@@ -434,9 +447,13 @@ pub struct NetNodes {
 
 /// A built network: one frame graph plus the per-frame bookkeeping.
 pub struct Net {
+    /// The frame graph holding the network (and whatever later stages added).
     pub graph: Graph,
+    /// The mode the network was built for.
     pub mode: Mode,
+    /// The variant of the weights.
     pub variant: Variant,
+    /// The architecture of the weights' config.
     pub arch: Arch,
     images: TensorId,
     src: (usize, usize),
@@ -444,8 +461,12 @@ pub struct Net {
     temporal: Option<Temporal>,
     splats: Vec<SplatHandles>,
     full_warps: Vec<(NodeId, WarpParams)>,
+    /// S `[11, X, Y, 8]`: the logits (an output).
     pub logits: TensorId,
+    /// M `[11, X, Y, 8]`: the probabilities (an output).
     pub maps: TensorId,
+    /// IL only: (`il.in` `[1, 1, 1, 11 * il_conv + 6]`, whose last 6 values the host fills with
+    /// the ego state; `il.traj` `[1, 1, 1, 60]`, an output).
     pub il: Option<(TensorId, TensorId)>,
     /// Multiply-add FLOPs (2 per MAC) of one call of the network's nodes.
     pub flops: u64,
@@ -800,12 +821,15 @@ impl Net {
         Ok(())
     }
 
+    /// S `[11, X, Y, 8]` of the last run (logits, channels-last on the output grid).
     pub fn logits(&self) -> Result<&[f32]> {
         self.graph.read(self.logits)
     }
+    /// M `[11, X, Y, 8]` of the last run (probabilities; channel 2c = class c, 2c + 1 = not c).
     pub fn maps(&self) -> Result<&[f32]> {
         self.graph.read(self.maps)
     }
+    /// IL only: the trajectory `[10 * 6]` of the last run; `None` for the other variants.
     pub fn il_trajectory(&self) -> Result<Option<&[f32]>> {
         match self.il {
             Some((_, t)) => Ok(Some(self.graph.read(t)?)),

@@ -15,9 +15,14 @@ use crate::model::config::PAST_FRAMES;
 use crate::ops::View;
 use crate::ops::warp::{self, WarpParams};
 
+/// The BEV ring buffer and its five warp nodes inside a frame graph, plus the poses of the
+/// frames it holds.
 pub struct Temporal {
     name: String,
+    /// `{name}.ring` `[1, rows, cols, 5 * C]` (persistent): slot k holds channels
+    /// `k * C..(k + 1) * C`.
     pub ring: TensorId,
+    /// Channels C of one frame's BEV map.
     pub c: usize,
     grid: BevGrid,
     warps: Vec<(NodeId, WarpParams)>,

@@ -21,8 +21,11 @@ pub const EMBEDDED_STUDENT: Option<&[u8]> =
 /// One network's parameters, keyed by schema name.
 #[derive(Clone, Debug)]
 pub struct Weights {
+    /// The model config the tensors are shaped for (metadata `config`).
     pub config: ModelConfig,
+    /// Which network the file holds (metadata `variant`).
     pub variant: Variant,
+    /// Every tensor by schema name: (PyTorch shape, f32 data), unfolded (BN kept separate).
     pub tensors: BTreeMap<String, (Vec<usize>, Vec<f32>)>,
     /// Everything else the file's metadata said (training seeds, data, steps).
     pub metadata: BTreeMap<String, String>,
@@ -63,6 +66,7 @@ impl Weights {
         }
     }
 
+    /// The architecture of [`Weights::config`].
     pub fn arch(&self) -> Arch {
         Arch::new(&self.config)
     }
@@ -211,6 +215,7 @@ impl Weights {
         })
     }
 
+    /// The data of tensor `name`; `Error::Tensor` when the weights lack it.
     pub fn get(&self, name: &str) -> Result<&[f32]> {
         self.tensors
             .get(name)
@@ -259,7 +264,8 @@ impl Weights {
             .collect()
     }
 
-    /// FNV-1a hash of the serialised tensors (shown by `ivmp info`).
+    /// FNV-1a hash of the tensors in name order: each name's bytes, then its f32 data (shapes
+    /// and metadata are not hashed); shown by `ivmp info`.
     pub fn hash(&self) -> u64 {
         let mut h = crate::util::Fnv::default();
         for (n, (_, d)) in &self.tensors {

@@ -10,25 +10,47 @@ use crate::ops::{Act, HostTensor, View};
 gpu_params! {
     /// Mirrors `ConvParams` in conv2d.wgsl and gemm.wgsl.
     pub struct ConvParams {
+        /// Batch.
         pub n: u32,
+        /// Input height.
         pub ih: u32,
+        /// Input width.
         pub iw: u32,
+        /// Channel stride of the input view (its tensor's channels).
         pub in_cs: u32,
+        /// First channel of the input view.
         pub in_co: u32,
+        /// Output height.
         pub oh: u32,
+        /// Output width.
         pub ow: u32,
+        /// Channel stride of the output view.
         pub out_cs: u32,
+        /// First channel of the output view.
         pub out_co: u32,
+        /// Channel stride of the residual view (the output view's without a residual).
         pub res_cs: u32,
+        /// First channel of the residual view.
         pub res_co: u32,
+        /// Input channels per group.
         pub cin_g: u32,
+        /// Output channels per group.
         pub cout_g: u32,
+        /// Vec4 output channels per group after padding to a multiple of `TC4` (depthwise: of all
+        /// channels); the repacked weights' row length in vec4s.
         pub cout_g4: u32,
+        /// Groups (1 for the GEMM).
         pub groups: u32,
+        /// Zero padding at the top and bottom (rows).
         pub pad_y: u32,
+        /// Zero padding at the left and right (columns).
         pub pad_x: u32,
+        /// Pixel tiles of `TP` per output row (GEMM register kernel: tiles of `TM` pixels over all
+        /// `n * h * w` pixels).
         pub tiles_w: u32,
+        /// Vec4 channel blocks of `TC4` per group (`cout_g4 / TC4`).
         pub cblocks: u32,
+        /// Padding, 0.
         pub pad0: u32,
     }
 }
@@ -36,23 +58,36 @@ gpu_params! {
 /// Register tile of one invocation: `tp` output pixels x `tc4` vec4 output channels.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Tile {
+    /// Output pixels per invocation (`TP`: 4, 8 or 16).
     pub tp: usize,
+    /// Vec4 output channels per invocation (`TC4`: 1, 2 or 4).
     pub tc4: usize,
+    /// Invocations per workgroup (`WG`).
     pub wg: usize,
 }
 
 /// The hyper-parameters of one convolution layer.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Conv2d {
+    /// Input channels.
     pub cin: usize,
+    /// Output channels.
     pub cout: usize,
+    /// Kernel height (1 ..= 7).
     pub kh: usize,
+    /// Kernel width (1 ..= 7).
     pub kw: usize,
+    /// Stride along both axes (1 ..= 4).
     pub stride: usize,
+    /// Zero padding at the top and bottom (rows).
     pub pad_y: usize,
+    /// Zero padding at the left and right (columns).
     pub pad_x: usize,
+    /// Dilation along both axes (1 ..= 4).
     pub dil: usize,
+    /// Groups; must divide `cin` and `cout` (`cin == cout == groups` is depthwise).
     pub groups: usize,
+    /// Activation after the bias (before the residual add).
     pub act: Act,
 }
 
@@ -72,37 +107,46 @@ impl Conv2d {
             act: Act::None,
         }
     }
+    /// Sets the stride.
     pub fn stride(mut self, s: usize) -> Self {
         self.stride = s;
         self
     }
+    /// Sets the dilation and the matching "same" padding `d * (k - 1) / 2` (overrides an earlier
+    /// `padding`).
     pub fn dilation(mut self, d: usize) -> Self {
         self.dil = d;
         self.pad_y = d * (self.kh - 1) / 2;
         self.pad_x = d * (self.kw - 1) / 2;
         self
     }
+    /// Sets the padding (rows, columns).
     pub fn padding(mut self, py: usize, px: usize) -> Self {
         self.pad_y = py;
         self.pad_x = px;
         self
     }
+    /// Sets the groups.
     pub fn groups(mut self, g: usize) -> Self {
         self.groups = g;
         self
     }
+    /// Sets the fused activation.
     pub fn act(mut self, a: Act) -> Self {
         self.act = a;
         self
     }
 
+    /// Whether every group has one input and one output channel (groups == cin == cout > 1).
     pub fn is_depthwise(&self) -> bool {
         self.groups > 1 && self.groups == self.cin && self.groups == self.cout
     }
 
+    /// Input channels per group.
     pub fn cin_g(&self) -> usize {
         self.cin / self.groups
     }
+    /// Output channels per group.
     pub fn cout_g(&self) -> usize {
         self.cout / self.groups
     }
@@ -112,6 +156,8 @@ impl Conv2d {
         [self.cout, self.cin_g(), self.kh, self.kw]
     }
 
+    /// Checks groups, kernel size (1 ..= 7), stride and dilation (1 ..= 4); `Error::Param` named
+    /// `conv2d`.
     pub fn validate(&self) -> Result<()> {
         let bad = |r: String| Err(Error::param("conv2d", r));
         if self.groups == 0
@@ -135,6 +181,8 @@ impl Conv2d {
         Ok(())
     }
 
+    /// Output (height, width) on an `ih x iw` input; an error when the input is smaller than the
+    /// dilated kernel plus padding.
     pub fn out_hw(&self, ih: usize, iw: usize) -> Result<(usize, usize)> {
         let ek_y = self.dil * (self.kh - 1) + 1;
         let ek_x = self.dil * (self.kw - 1) + 1;

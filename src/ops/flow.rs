@@ -14,34 +14,43 @@ gpu_params! {
     pub struct FlowParams {
         /// Cameras (images per frame).
         pub n: u32,
-        /// Level (or image) size.
+        /// Level (or image) height.
         pub h: u32,
+        /// Level (or image) width.
         pub w: u32,
         /// flow_grey: channels averaged.
         pub c: u32,
-        /// flow_grey: input view channel stride and offset.
+        /// flow_grey: input view channel stride.
         pub in_cs: u32,
+        /// flow_grey: input view first channel.
         pub in_co: u32,
         /// flow_grey: first pyramid image written (0 for frame t-1, n for frame t).
         pub img_off: u32,
         /// Window radius of the box sums (window 2r+1).
         pub radius: u32,
-        /// Flow view channel stride and offset.
+        /// Flow view channel stride.
         pub f_cs: u32,
+        /// Flow view first channel (dx, then dy).
         pub f_co: u32,
-        /// flow_upsample: coarse level size and flow view.
+        /// flow_upsample: coarse level height.
         pub ch: u32,
+        /// flow_upsample: coarse level width.
         pub cw: u32,
+        /// flow_upsample: coarse flow view channel stride.
         pub c_cs: u32,
+        /// flow_upsample: coarse flow view first channel.
         pub c_co: u32,
         /// flow_upsample: write zeros (coarsest level).
         pub zero: u32,
+        /// Padding, 0.
         pub pad0: u32,
         /// Tikhonov weight per window pixel, in grey units squared.
         pub lambda: f32,
         /// Longest step of one iteration, in level pixels.
         pub max_step: f32,
+        /// Padding, 0.
         pub pad1: f32,
+        /// Padding, 0.
         pub pad2: f32,
     }
 }

@@ -12,7 +12,12 @@ use crate::ops::{View, vec4_constant};
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum GemmVariant {
     /// `tm` rows x `tc4` vec4 columns per invocation, no workgroup memory.
-    Register { tm: usize, tc4: usize },
+    Register {
+        /// Pixel rows per invocation (`TM`).
+        tm: usize,
+        /// Vec4 output-channel columns per invocation (`TC4`: 1, 2 or 4).
+        tc4: usize,
+    },
     /// 64x64 workgroup tile staged in workgroup memory.
     Workgroup,
 }

@@ -19,14 +19,19 @@ use crate::gpu::{GraphBuilder, TensorId};
 /// Fused activation applied after bias.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 pub enum Act {
+    /// Identity.
     #[default]
     None,
+    /// max(v, 0).
     Relu,
+    /// v * sigmoid(v) (swish).
     Silu,
+    /// 1 / (1 + exp(-v)).
     Sigmoid,
 }
 
 impl Act {
+    /// The value of the kernels' `ACT` override constant (as `act.wgsl` reads it).
     pub fn code(self) -> f64 {
         match self {
             Act::None => 0.0,
@@ -50,12 +55,19 @@ impl Act {
 /// works without a copy kernel (producers write at offsets, consumers read a slice).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct View {
+    /// The tensor viewed.
     pub t: TensorId,
+    /// Batch.
     pub n: usize,
+    /// Height (rows).
     pub h: usize,
+    /// Width (columns).
     pub w: usize,
+    /// Channels per pixel of the tensor: the view's pixel stride.
     pub c_total: usize,
+    /// First channel of the view.
     pub c_off: usize,
+    /// Channels in the view.
     pub c: usize,
 }
 
@@ -123,14 +135,20 @@ pub(crate) fn vec4_constant(views: &[View], channels: usize) -> f64 {
 /// Host-side NHWC tensor used by the CPU references.
 #[derive(Clone, Debug, PartialEq)]
 pub struct HostTensor {
+    /// Batch.
     pub n: usize,
+    /// Height (rows).
     pub h: usize,
+    /// Width (columns).
     pub w: usize,
+    /// Channels.
     pub c: usize,
+    /// `n * h * w * c` values, channels-last.
     pub data: Vec<f32>,
 }
 
 impl HostTensor {
+    /// A zero tensor `[n, h, w, c]`.
     pub fn zeros(n: usize, h: usize, w: usize, c: usize) -> Self {
         HostTensor {
             n,
@@ -140,14 +158,17 @@ impl HostTensor {
             data: vec![0.0; n * h * w * c],
         }
     }
+    /// Wraps `data` as `[n, h, w, c]`; panics when its length is not `n * h * w * c`.
     pub fn from_vec(n: usize, h: usize, w: usize, c: usize, data: Vec<f32>) -> Self {
         assert_eq!(data.len(), n * h * w * c, "host tensor size");
         HostTensor { n, h, w, c, data }
     }
+    /// Flat index of element (n, y, x, c).
     #[inline]
     pub fn idx(&self, n: usize, y: usize, x: usize, c: usize) -> usize {
         ((n * self.h + y) * self.w + x) * self.c + c
     }
+    /// Element (n, y, x, c).
     #[inline]
     pub fn at(&self, n: usize, y: usize, x: usize, c: usize) -> f32 {
         self.data[self.idx(n, y, x, c)]

@@ -10,39 +10,65 @@ use crate::ops::{HostTensor, View};
 gpu_params! {
     /// Mirrors `PreprocessParams` in preprocess.wgsl.
     pub struct PreprocessParams {
+        /// Source image width (pixels).
         pub src_w: u32,
+        /// Source image height (pixels).
         pub src_h: u32,
+        /// Word offset of the image in the images buffer (one RGBA8 word per pixel).
         pub src_off: u32,
+        /// Batch index of the image in the output view.
         pub img: u32,
+        /// Output width (pixels).
         pub dst_w: u32,
+        /// Output height (pixels).
         pub dst_h: u32,
+        /// Channel stride of the output view.
         pub out_cs: u32,
+        /// First channel of the output view.
         pub out_co: u32,
+        /// Left edge of the crop (source pixels).
         pub crop_x: f32,
+        /// Top edge of the crop (source pixels).
         pub crop_y: f32,
+        /// Crop width (source pixels), resized to `dst_w`.
         pub crop_w: f32,
+        /// Crop height (source pixels), resized to `dst_h`.
         pub crop_h: f32,
+        /// Mean of the red channel (on values in [0, 1]).
         pub mean_r: f32,
+        /// Mean of the green channel.
         pub mean_g: f32,
+        /// Mean of the blue channel.
         pub mean_b: f32,
+        /// Padding, 0.
         pub pad0: f32,
+        /// 1 / standard deviation of the red channel.
         pub inv_std_r: f32,
+        /// 1 / standard deviation of the green channel.
         pub inv_std_g: f32,
+        /// 1 / standard deviation of the blue channel.
         pub inv_std_b: f32,
+        /// Padding, 0.
         pub pad1: f32,
     }
 }
 
-/// ImageNet statistics, what EfficientNet backbones are trained with.
+/// ImageNet per-channel means (RGB, on values in [0, 1]): the statistics EfficientNet
+/// backbones are trained with.
 pub const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
+/// ImageNet per-channel standard deviations (RGB, on values in [0, 1]).
 pub const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
 
 /// A source-pixel crop rectangle.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Crop {
+    /// Left edge (source pixels).
     pub x: f32,
+    /// Top edge (source pixels).
     pub y: f32,
+    /// Width (source pixels).
     pub w: f32,
+    /// Height (source pixels).
     pub h: f32,
 }
 

@@ -9,28 +9,44 @@ use crate::ops::{HostTensor, View};
 gpu_params! {
     /// Mirrors `ResampleParams` in resample.wgsl.
     pub struct ResampleParams {
+        /// Batch.
         pub n: u32,
+        /// Input height.
         pub ih: u32,
+        /// Input width.
         pub iw: u32,
+        /// Channels resampled (the views' `c`).
         pub c: u32,
+        /// Channel stride of the input view.
         pub in_cs: u32,
+        /// First channel of the input view.
         pub in_co: u32,
+        /// Output height.
         pub oh: u32,
+        /// Output width.
         pub ow: u32,
+        /// Channel stride of the output view.
         pub out_cs: u32,
+        /// First channel of the output view.
         pub out_co: u32,
+        /// Padding, 0.
         pub pad0: u32,
+        /// Padding, 0.
         pub pad1: u32,
     }
 }
 
+/// A 2x resampling of an NHWC view.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Resample {
+    /// Bilinear 2x upsampling (PyTorch `align_corners=False`, edge-clamped).
     Up2x,
+    /// 2x2 mean (odd trailing rows / columns are dropped).
     Down2x,
 }
 
 impl Resample {
+    /// Output (height, width) for an `h x w` input.
     pub fn out_hw(self, h: usize, w: usize) -> (usize, usize) {
         match self {
             Resample::Up2x => (2 * h, 2 * w),
@@ -38,6 +54,7 @@ impl Resample {
         }
     }
 
+    /// Adds the node `x` -> `y`; `y` must be `[x.n, oh, ow, x.c]` ([`Resample::out_hw`]).
     pub fn add(self, g: &mut GraphBuilder, name: &str, x: View, y: View) -> Result<NodeId> {
         let (oh, ow) = self.out_hw(x.h, x.w);
         if oh == 0 || ow == 0 || (y.n, y.h, y.w, y.c) != (x.n, oh, ow, x.c) {

@@ -8,9 +8,13 @@ use crate::gpu_params;
 gpu_params! {
     /// Mirrors `RooflineParams` in roofline.wgsl.
     pub struct RooflineParams {
+        /// Invocations (`fma`) or vec4 elements copied (`copy`).
         pub n: u32,
+        /// Iterations of the eight FMA chains (`fma`; 0 for `copy`).
         pub iters: u32,
+        /// Start value of the FMA chains (offset per invocation by 1e-7 * index).
         pub seed: f32,
+        /// Padding, 0.
         pub pad0: u32,
     }
 }

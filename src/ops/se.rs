@@ -10,25 +10,40 @@ use crate::ops::{HostTensor, View};
 gpu_params! {
     /// Mirrors `SeParams` in se.wgsl.
     pub struct SeParams {
+        /// Batch (one squeeze workgroup per image).
         pub n: u32,
+        /// Pixels per image (h * w).
         pub hw: u32,
+        /// Channels of the views.
         pub c: u32,
+        /// Hidden units of the excitation (0 for the pool).
         pub hidden: u32,
+        /// Channel stride of the input view.
         pub in_cs: u32,
+        /// First channel of the input view.
         pub in_co: u32,
+        /// Channel stride of the output view.
         pub out_cs: u32,
+        /// First channel of the output view.
         pub out_co: u32,
     }
 }
 
+/// Most channels of an SE block (the squeeze kernel holds the channel means in workgroup
+/// memory; the pool has no limit).
 pub const MAX_CHANNELS: usize = 2048;
+/// Most hidden units of an SE block.
 pub const MAX_HIDDEN: usize = 512;
 
 /// Weights of one SE block (PyTorch layouts, flattened).
 pub struct SeWeights<'a> {
+    /// `fc1.weight` `[hidden, c, 1, 1]` (squeeze: mean -> hidden).
     pub w1: &'a [f32],
+    /// `fc1.bias` `[hidden]`.
     pub b1: &'a [f32],
+    /// `fc2.weight` `[c, hidden, 1, 1]` (excite: hidden -> channel scales).
     pub w2: &'a [f32],
+    /// `fc2.bias` `[c]`.
     pub b2: &'a [f32],
 }
 

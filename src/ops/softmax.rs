@@ -10,13 +10,21 @@ use crate::ops::View;
 gpu_params! {
     /// Mirrors `SoftmaxParams` in softmax.wgsl.
     pub struct SoftmaxParams {
+        /// Rows o (independent softmaxes).
         pub outer: u32,
+        /// Row o splits as (o1, o0) = (o / outer_div, o % outer_div).
         pub outer_div: u32,
+        /// Element stride per o0.
         pub stride0: u32,
+        /// Element stride per o1.
         pub stride1: u32,
+        /// Elements per row (the softmax axis).
         pub len: u32,
+        /// Element stride along the axis.
         pub axis_stride: u32,
+        /// Element offset of the input.
         pub in_off: u32,
+        /// Element offset of the output (the same as `in_off` in place).
         pub out_off: u32,
     }
 }

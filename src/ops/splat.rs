@@ -15,33 +15,61 @@ use crate::ops::View;
 gpu_params! {
     /// Mirrors `SplatParams` in splat.wgsl and splat_atomic.wgsl.
     pub struct SplatParams {
+        /// Pillars: grid rows x cols.
         pub pillars: u32,
+        /// Context channels C splatted (the BEV view's channels).
         pub c: u32,
+        /// Depth bins D.
         pub bins: u32,
+        /// Channel stride of the feature tensor.
         pub feat_cs: u32,
+        /// First depth-probability channel of the features.
         pub depth_off: u32,
+        /// First context channel of the features.
         pub ctx_off: u32,
+        /// Channel stride of the BEV output view.
         pub out_cs: u32,
+        /// First channel of the BEV output view (moved per frame by [`SplatHandles::retarget`]).
         pub out_co: u32,
+        /// Cameras (scatter paths).
         pub cams: u32,
+        /// Feature-map height (scatter paths).
         pub fh: u32,
+        /// Feature-map width (scatter paths).
         pub fw: u32,
+        /// Feature stride (pixels): feature pixel (i, j) is image point ((j + 0.5) s, (i + 0.5) s).
         pub stride: u32,
+        /// Grid rows (along x).
         pub rows: u32,
+        /// Grid columns (along y).
         pub cols: u32,
+        /// Fixed-point path: the most points one pillar may receive (0 otherwise).
         pub max_per_pillar: u32,
+        /// Words the `splat_clear` node zeroes.
         pub clear_words: u32,
+        /// First depth bin centre (m).
         pub depth_start: f32,
+        /// Depth bin spacing (m).
         pub depth_step: f32,
+        /// [`BevGrid::x_max`](crate::geometry::BevGrid::x_max) (m).
         pub x_max: f32,
+        /// [`BevGrid::y_max`](crate::geometry::BevGrid::y_max) (m).
         pub y_max: f32,
+        /// Cell size (m).
         pub cell: f32,
+        /// Lowest ego z (m) of a kept point (inclusive).
         pub z_min: f32,
+        /// Highest ego z (m) of a kept point (exclusive).
         pub z_max: f32,
+        /// Fixed-point scale, [`FIXED_SCALE`].
         pub scale: f32,
+        /// Fixed-point path: the largest |pi * f| accepted, `2^31 / (scale * max_per_pillar)`.
         pub max_abs: f32,
+        /// Padding, 0.
         pub pad0: u32,
+        /// Padding, 0.
         pub pad1: u32,
+        /// Padding, 0.
         pub pad2: u32,
     }
 }
@@ -49,8 +77,10 @@ gpu_params! {
 /// Fixed-point scale of the i32 scatter path: resolution 2^-16 ~ 1.5e-5 per added value.
 pub const FIXED_SCALE: f32 = 65536.0;
 
-/// Overflow flags of the fixed-point scatter (read back after each frame).
+/// Overflow flags of the fixed-point scatter (read back after each frame): set when a
+/// `pi * f` value exceeded `max_abs`.
 pub const FLAG_VALUE_BOUND: u32 = 1;
+/// Set when a pillar received more than `max_per_pillar` points.
 pub const FLAG_PILLAR_COUNT: u32 = 2;
 
 /// How the lift reaches the BEV grid, with what each path needs (so that a gather without an
@@ -63,14 +93,22 @@ pub enum SplatMode<'a> {
     ScatterF32,
     /// Per-point scatter with i32 fixed-point atomics: deterministic, bounded. Values above
     /// `2^31 / (scale * max_per_pillar)` set an overflow flag ([`check_flag`]).
-    ScatterFixed { max_per_pillar: usize },
+    ScatterFixed {
+        /// The most points one pillar may receive (0 is taken as 1); more set the
+        /// [`FLAG_PILLAR_COUNT`] flag.
+        max_per_pillar: usize,
+    },
 }
 
 /// Which path, without what it needs: what [`SplatPath::select`] decides for a rig.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum SplatPath {
+    /// Gather over a precomputed pillar index (static rig): deterministic.
     Gather,
+    /// Scatter-add with f32 atomics (dynamic rig, adapter with SHADER_FLOAT32_ATOMIC): the
+    /// summation order varies from run to run.
     ScatterF32,
+    /// Scatter-add in i32 fixed point (dynamic rig, no f32 atomics): deterministic, bounded.
     ScatterFixed,
 }
 
@@ -86,6 +124,7 @@ impl SplatPath {
 }
 
 impl SplatMode<'_> {
+    /// The path this mode takes.
     pub fn path(&self) -> SplatPath {
         match self {
             SplatMode::Gather(_) => SplatPath::Gather,
@@ -98,10 +137,15 @@ impl SplatMode<'_> {
 /// Where the camera features sit in their tensor.
 #[derive(Clone, Copy, Debug)]
 pub struct FeatLayout {
+    /// The feature tensor, `[cams, fh, fw, cs]`.
     pub t: TensorId,
+    /// Channels per feature pixel.
     pub cs: usize,
+    /// First of the D depth-probability channels (softmaxed).
     pub depth_off: usize,
+    /// First of the C context channels.
     pub ctx_off: usize,
+    /// Context channels C (the BEV channels).
     pub c: usize,
 }
 
@@ -109,8 +153,14 @@ pub struct FeatLayout {
 /// flag) and the nodes that write the BEV view, so it can be moved per frame (ring buffer slot).
 #[derive(Clone, Debug)]
 pub struct SplatHandles {
+    /// The scatter paths' rig matrices input `{name}.rig` `[cams * 16]`
+    /// ([`rig_matrices`](crate::geometry::rig_matrices) layout), written by the host per frame;
+    /// `None` for the gather.
     pub rig: Option<TensorId>,
+    /// The fixed-point path's overflow flag output `{name}.flag` `[4]`, for [`check_flag`] after a
+    /// run; `None` on the other paths.
     pub flag: Option<TensorId>,
+    /// The nodes that write the BEV view, with the params they were built with.
     pub out_nodes: Vec<(NodeId, SplatParams)>,
 }
 

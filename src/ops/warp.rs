@@ -10,26 +10,45 @@ use crate::ops::{HostTensor, View};
 gpu_params! {
     /// Mirrors `WarpParams` in warp.wgsl.
     pub struct WarpParams {
+        /// Batch.
         pub n: u32,
+        /// Height (rows), the same for input and output.
         pub h: u32,
+        /// Width (columns), the same for input and output.
         pub w: u32,
+        /// Channels warped.
         pub c: u32,
+        /// Channel stride of the input view.
         pub in_cs: u32,
+        /// First channel of the input view.
         pub in_co: u32,
+        /// Channel stride of the output view.
         pub out_cs: u32,
+        /// First channel of the output view.
         pub out_co: u32,
+        /// Input column per output column: row 0 of the 2x3 cell-space matrix, in
+        /// [`warp_matrix`](crate::geometry::warp_matrix) order.
         pub m00: f32,
+        /// Input column per output row.
         pub m01: f32,
+        /// Input column offset.
         pub m02: f32,
+        /// Padding, 0.
         pub pad0: f32,
+        /// Input row per output column (row 1 of the matrix).
         pub m10: f32,
+        /// Input row per output row.
         pub m11: f32,
+        /// Input row offset.
         pub m12: f32,
+        /// Padding, 0.
         pub pad1: f32,
     }
 }
 
 impl WarpParams {
+    /// Params warping view `x` into view `y` by the cell-space matrix `m`
+    /// ([`warp_matrix`](crate::geometry::warp_matrix)).
     pub fn new(x: View, y: View, m: [f32; 6]) -> Self {
         WarpParams {
             n: x.n as u32,

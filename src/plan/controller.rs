@@ -13,11 +13,13 @@ use crate::plan::{DT, State, Trajectory};
 pub struct Bicycle {
     /// Wheelbase (m).
     pub wheelbase: f32,
-    /// Front-wheel steering limit (rad) and steering rate limit (rad/s).
+    /// Front-wheel steering limit (rad), either side.
     pub max_steer: f32,
+    /// Steering rate limit of the front wheels (rad/s).
     pub max_steer_rate: f32,
-    /// Acceleration command range (m/s^2).
+    /// Braking limit of the acceleration command (m/s^2, negative).
     pub a_min: f32,
+    /// Throttle limit of the acceleration command (m/s^2).
     pub a_max: f32,
 }
 
@@ -36,16 +38,24 @@ impl Default for Bicycle {
 /// The simulated vehicle: rear-axle pose, speed, front-wheel angle.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct Vehicle {
+    /// Rear-axle x (m), in the frame the reference is given in.
     pub x: f32,
+    /// Rear-axle y (m), same frame.
     pub y: f32,
+    /// Heading (rad), counter-clockwise from +x.
     pub heading: f32,
+    /// Speed (m/s, >= 0: the bicycle does not reverse).
     pub speed: f32,
+    /// Current front-wheel angle (rad, left positive), within the bicycle's limits.
     pub steer: f32,
 }
 
+/// One control command; [`Bicycle::step`] clamps it to the limits.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct Command {
+    /// Acceleration (m/s^2).
     pub accel: f32,
+    /// Target front-wheel angle (rad, left positive); reached at the steering rate limit.
     pub steer: f32,
 }
 
@@ -73,14 +83,21 @@ impl Bicycle {
 /// Gains and rate; documented in docs/planner.md with the tracking error they reach.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ControllerConfig {
+    /// Control rate (Hz, >= 10): the controller steps the vehicle every 1 / rate_hz seconds.
     pub rate_hz: f32,
-    /// Pure-pursuit lookahead = clamp(lookahead_time * speed, min, max) (s, m, m).
+    /// Pure-pursuit lookahead = clamp(lookahead_time * speed, lookahead_min, lookahead_max);
+    /// this is the time (s).
     pub lookahead_time: f32,
+    /// Shortest lookahead (m).
     pub lookahead_min: f32,
+    /// Longest lookahead (m).
     pub lookahead_max: f32,
-    /// Speed PID on (v_ref - v), added to the reference acceleration.
+    /// Speed PID on (v_ref - v), added to the reference acceleration: the proportional gain
+    /// (m/s^2 per m/s of speed error).
     pub kp: f32,
+    /// Integral gain, on the speed error integrated over time (bounded by `i_max`).
     pub ki: f32,
+    /// Derivative gain, on the speed error's rate of change.
     pub kd: f32,
     /// Anti-windup bound of the integral (m/s * s).
     pub i_max: f32,
@@ -183,13 +200,16 @@ impl Reference {
 /// Pure pursuit + PID.
 #[derive(Clone, Debug)]
 pub struct Controller {
+    /// Gains and rate.
     pub cfg: ControllerConfig,
+    /// The vehicle model it commands (its wheelbase sets the pure-pursuit steering).
     pub vehicle: Bicycle,
     integral: f32,
     prev_err: Option<f32>,
 }
 
 impl Controller {
+    /// A controller with a cleared PID state; `cfg.rate_hz` below 10 Hz (or NaN) is an error.
     pub fn new(cfg: ControllerConfig, vehicle: Bicycle) -> Result<Controller> {
         if cfg.rate_hz.is_nan() || cfg.rate_hz < 10.0 {
             return Err(Error::param(
@@ -205,6 +225,7 @@ impl Controller {
         })
     }
 
+    /// Control period (s): 1 / `rate_hz`.
     pub fn dt(&self) -> f32 {
         1.0 / self.cfg.rate_hz
     }

@@ -2,8 +2,9 @@
 //! eleven maps `[11, H, W, 8]` (pairs (p_class, p_not) for drivable, lane divider, vehicle,
 //! pedestrian): per-term costs `[N, 12]` and order-preserving keys `[N]`. Every term is its
 //! learned weight times a feature, so the cost is linear in the weights (what the max-margin
-//! trainer needs). GPU kernels `plan_maps` + `plan_cost` in plan_cost.wgsl; [`evaluate`] is the
-//! CPU reference, a pure function of (trajectory, route, maps, weights, config).
+//! trainer needs). GPU kernels `plan_maps` (plan_maps.wgsl) + `plan_cost` (plan_cost.wgsl);
+//! [`evaluate`] is the CPU reference, a pure function of (trajectory, route, maps, weights,
+//! config).
 
 use std::collections::HashMap;
 
@@ -26,49 +27,94 @@ pub const MAPS_PER: usize = 8;
 gpu_params! {
     /// Mirrors `CostParams` in plan_cost.wgsl.
     pub struct CostParams {
+        /// Trajectories to score (one invocation each).
         pub n: u32,
+        /// Maps per plan, [`MAP_STEPS`] (not read by the shader: state k reads map k + 1).
         pub t_maps: u32,
+        /// Grid rows (along x).
         pub rows: u32,
+        /// Grid columns (along y).
         pub cols: u32,
+        /// Points of the resampled route in the ctx tensor ([`ROUTE_POINTS`]).
         pub route_n: u32,
+        /// Padding, 0.
         pub pad_u0: u32,
+        /// Padding, 0.
         pub pad_u1: u32,
+        /// Padding, 0.
         pub pad_u2: u32,
+        /// [`BevGrid::x_max`]: ego x (m) of the grid's top edge.
         pub x_max: f32,
+        /// [`BevGrid::y_max`]: ego y (m) of the grid's left edge.
         pub y_max: f32,
+        /// Cell size (m).
         pub cell: f32,
+        /// Footprint length (m).
         pub fp_len: f32,
+        /// Footprint width (m).
         pub fp_wid: f32,
+        /// Footprint centre ahead of the trajectory point (m).
         pub fp_off: f32,
+        /// Arc length of the first route point ([`ROUTE_S0`], m).
         pub route_s0: f32,
+        /// Route point spacing ([`ROUTE_DS`], m).
         pub route_ds: f32,
+        /// Route goal x (m, ego frame of t0), set per plan.
         pub goal_x: f32,
+        /// Route goal y (m), set per plan.
         pub goal_y: f32,
+        /// Lane width (m) that lane changes are counted in, set per plan.
         pub lane_width: f32,
+        /// The ego's lateral offset from the route (m, left positive): the starting lane, set per
+        /// plan.
         pub d0: f32,
+        /// Weight of the vehicle term (`w_map[0]`).
         pub w_veh: f32,
+        /// Weight of the pedestrian term (`w_map[1]`).
         pub w_ped: f32,
+        /// Weight of the non-drivable term (`w_map[2]`).
         pub w_nd: f32,
+        /// Weight per metre from the end point to the goal.
         pub w_route: f32,
+        /// Weight per lane change.
         pub w_lane: f32,
+        /// Weight of longitudinal acceleration above its threshold (`w_comfort[0]`).
         pub w_lon: f32,
+        /// Weight of lateral acceleration above its threshold (`w_comfort[1]`).
         pub w_lat: f32,
+        /// Weight of jerk above its threshold (`w_comfort[2]`).
         pub w_jerk: f32,
+        /// Weight of curvature above its threshold (`w_comfort[3]`).
         pub w_curv: f32,
+        /// Longitudinal acceleration threshold (m/s^2).
         pub thr_lon: f32,
+        /// Lateral acceleration threshold (m/s^2).
         pub thr_lat: f32,
+        /// Jerk threshold (m/s^3).
         pub thr_jerk: f32,
+        /// Curvature threshold (1/m).
         pub thr_curv: f32,
+        /// The ego's acceleration at t0 (m/s^2), the first jerk step's start, set per plan.
         pub a0: f32,
+        /// Feasibility: curvature limit (1/m).
         pub kappa_max: f32,
+        /// Feasibility: braking limit (m/s^2).
         pub a_min: f32,
+        /// Feasibility: throttle limit (m/s^2).
         pub a_max: f32,
+        /// Feasibility: speed limit (m/s).
         pub v_max: f32,
+        /// Blocking probability (read by `plan_select` from its own params, not by `plan_cost`).
         pub p_block: f32,
+        /// Ego x (m) where the first route projection starts, set per plan.
         pub ego_x: f32,
+        /// Ego y (m), set per plan.
         pub ego_y: f32,
+        /// Padding, 0.
         pub pad0: f32,
+        /// Padding, 0.
         pub pad1: f32,
+        /// Padding, 0.
         pub pad2: f32,
     }
 }
@@ -76,9 +122,13 @@ gpu_params! {
 gpu_params! {
     /// Mirrors `MapsParams` in plan_maps.wgsl.
     pub struct MapsParams {
+        /// Map cells in all: 11 * rows * cols.
         pub n_cells: u32,
+        /// Invocations ([`prep_groups`]): each packs [`MAPS_PER`] cells strided by this count.
         pub n_inv: u32,
+        /// Grid columns (the shader's `MAP_COLS` override must equal it).
         pub cols: u32,
+        /// Padding, 0.
         pub pad0: u32,
     }
 }
@@ -153,6 +203,7 @@ impl CostWeights {
         Ok(w)
     }
 
+    /// The weights as `planner.*` tensors (the inverse of [`CostWeights::from_tensors`]).
     pub fn to_tensors(&self) -> HashMap<String, Vec<f32>> {
         HashMap::from([
             (Self::NAMES[0].to_string(), self.w_map.to_vec()),
@@ -166,13 +217,16 @@ impl CostWeights {
 /// The ego box and where the map is read on it.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Footprint {
-    /// Box length and width (m).
+    /// Box length (m).
     pub length: f32,
+    /// Box width (m).
     pub width: f32,
     /// Box centre ahead of the trajectory point (the rear axle), metres.
     pub offset: f32,
-    /// Read points: an `n_long x n_lat` grid of cell centres over the box.
+    /// Read points along the box: the points are the centres of an `n_long x n_lat` grid of
+    /// cells over the box (1 ..= 64 points in all).
     pub n_long: u32,
+    /// Read points across the box.
     pub n_lat: u32,
 }
 
@@ -229,10 +283,14 @@ impl Default for Thresholds {
     }
 }
 
+/// Everything the cost is built with besides the learned weights.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct CostConfig {
+    /// The grid of the maps the cost reads (the model's output grid in a pipeline).
     pub grid: BevGrid,
+    /// The ego box the maps are read over.
     pub footprint: Footprint,
+    /// Where the comfort terms start to cost.
     pub thresholds: Thresholds,
     /// A footprint read at or above this vehicle/pedestrian probability is a collision (the
     /// "all samples blocked" fallback).
@@ -262,15 +320,27 @@ impl Default for CostConfig {
 /// The explanation of one trajectory: each weighted term of its cost.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct CostTerms {
+    /// Sum of the nine weighted terms below.
     pub total: f32,
+    /// Vehicle term: `w_map[0]` x the footprint's mean vehicle probability, summed over the ten
+    /// steps.
     pub vehicle: f32,
+    /// Pedestrian term: `w_map[1]` x mean pedestrian probability, summed over the steps.
     pub pedestrian: f32,
+    /// Non-drivable term: `w_map[2]` x mean (1 - p_drivable), summed over the steps.
     pub non_drivable: f32,
+    /// Route term: `w_route` x the distance (m) from the end point to the route goal.
     pub route: f32,
+    /// Lane-change term: `w_lane` x the lanes crossed (changes of round(route offset / lane
+    /// width) from step to step, starting from the ego's own offset).
     pub lane_change: f32,
+    /// `w_comfort[0]` x longitudinal acceleration above its threshold, summed over the steps.
     pub comfort_lon: f32,
+    /// `w_comfort[1]` x lateral acceleration (|v^2 kappa|) above its threshold, summed.
     pub comfort_lat: f32,
+    /// `w_comfort[2]` x jerk above its threshold, summed.
     pub comfort_jerk: f32,
+    /// `w_comfort[3]` x curvature above its threshold, summed.
     pub comfort_curvature: f32,
     /// Highest vehicle/pedestrian probability read on the footprint (not a cost).
     pub max_obstacle_p: f32,
@@ -279,6 +349,8 @@ pub struct CostTerms {
 }
 
 impl CostTerms {
+    /// Reads one row of the costs tensor (`[COST_STRIDE]`, the order of the fields; feasible is
+    /// 1/0); panics when `v` is shorter.
     pub fn from_slice(v: &[f32]) -> CostTerms {
         CostTerms {
             total: v[0],
@@ -295,6 +367,7 @@ impl CostTerms {
             feasible: v[11] != 0.0,
         }
     }
+    /// The row of the costs tensor (`[COST_STRIDE]`, the order of the fields; feasible as 1/0).
     pub fn to_array(&self) -> [f32; COST_STRIDE] {
         [
             self.total,
@@ -320,7 +393,9 @@ impl CostTerms {
 /// Maps on the host, `[11, H, W, 8]` channels-last, for the CPU reference and tests.
 #[derive(Clone, Debug, PartialEq)]
 pub struct HostMaps {
+    /// The grid the maps are on.
     pub grid: BevGrid,
+    /// `[11, rows, cols, 8]` floats, channels-last (pairs (p, 1 - p) per class).
     pub data: Vec<f32>,
 }
 
@@ -335,10 +410,12 @@ impl HostMaps {
         HostMaps { grid, data }
     }
 
+    /// Floats of the maps on `grid`: 11 * rows * cols * 8.
     pub fn len(grid: &BevGrid) -> usize {
         MAP_STEPS * grid.rows * grid.cols * MAP_CHANNELS
     }
 
+    /// Index of the first channel of cell (row `r`, col `q`) of map `t` in `data`.
     pub fn index(&self, t: usize, r: usize, q: usize) -> usize {
         ((t * self.grid.rows + r) * self.grid.cols + q) * MAP_CHANNELS
     }
@@ -408,6 +485,7 @@ pub fn unorm16(x: f32) -> f32 {
 /// The per-plan context of the cost besides maps and weights.
 #[derive(Clone, Copy, Debug)]
 pub struct CostContext<'a> {
+    /// The resampled route (goal, lane width, starting offset).
     pub route: &'a RouteFrame,
     /// The ego's acceleration at t0 (the first jerk step).
     pub a0: f32,
@@ -524,6 +602,9 @@ pub fn evaluate_all(
 }
 
 impl CostParams {
+    /// The plan-independent params for `n` trajectories; the per-plan fields are placeholders until
+    /// [`CostParams::with_context`]. Errors: footprint read points outside 1..=64, a grid under
+    /// 2 x 2 or a cell size that is not positive.
     pub fn new(n: usize, cfg: &CostConfig, w: &CostWeights) -> Result<CostParams> {
         let g = &cfg.grid;
         let fp = &cfg.footprint;

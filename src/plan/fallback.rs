@@ -1,6 +1,7 @@
 //! Safe fallback policy: when the plan cannot be trusted the planner returns sample 0, the safe
 //! stop (route-following lateral, comfortable deceleration to standstill), which was sampled and
-//! scored with every other sample, flagged with the reason. Checked in this order.
+//! scored with every other sample, flagged with the reason. [`decide`] checks the planner's
+//! reasons in the order of [`FallbackReason`]'s variants; the engine adds `CameraDropped`.
 
 use serde::{Deserialize, Serialize};
 
@@ -8,24 +9,44 @@ use serde::{Deserialize, Serialize};
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub enum FallbackReason {
     /// The maps hold `count` NaN/Inf values (any channel, any step).
-    NonFiniteMaps { count: u32 },
+    NonFiniteMaps {
+        /// NaN/Inf values counted over all channels and steps.
+        count: u32,
+    },
     /// No sample is feasible with a finite cost.
     NoFeasibleSample,
     /// Every selectable sample reads a vehicle/pedestrian probability >= `p_block` somewhere on
     /// its footprint.
-    AllBlocked { p_block: f32 },
+    AllBlocked {
+        /// The blocking probability of the cost config.
+        p_block: f32,
+    },
     /// The best cost exceeds the configured ceiling.
-    CostAboveThreshold { best: f32, threshold: f32 },
+    CostAboveThreshold {
+        /// Total cost of the argmin.
+        best: f32,
+        /// [`FallbackConfig::max_cost`].
+        threshold: f32,
+    },
     /// Camera `camera` (rig order) delivered no image for `frames` frames in a row (the engine's
     /// dropped-frame policy: the first drop reuses the last image, a second one stops).
-    CameraDropped { camera: u32, frames: u32 },
+    CameraDropped {
+        /// Index of the camera in rig order ([`crate::geometry::CAMERA_NAMES`]).
+        camera: u32,
+        /// Consecutive frames without an image (>= 2).
+        frames: u32,
+    },
 }
 
 /// What selection counted.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct SelectionStats {
+    /// NaN/Inf values in the maps (all channels, all eleven steps).
     pub non_finite_map_values: u32,
+    /// Samples that are feasible with a finite cost (may be selected).
     pub n_selectable: u32,
+    /// Selectable samples whose highest vehicle/pedestrian footprint probability is below
+    /// `p_block`.
     pub n_clear: u32,
 }
 

@@ -32,24 +32,36 @@ pub const STATE_FLOATS: usize = STEPS * 6;
 pub const MAP_STEPS: usize = 11;
 /// Channels per map cell: (p, 1 - p) for drivable, lane divider, vehicle, pedestrian.
 pub const MAP_CHANNELS: usize = 8;
-/// Layout of the ctx tensor: route (x, y, heading, curvature) x 128, lateral end offsets [8],
-/// end times [4], longitudinal profiles (target speed, accel magnitude) x 16.
+/// Layout of the ctx tensor: route (x, y, heading, curvature) x 128, lateral end offsets `[8]`,
+/// end times `[4]`, longitudinal profiles (target speed, accel magnitude) x 16.
 pub const CTX_OFFS: usize = 4 * route::ROUTE_POINTS;
+/// Offset in the ctx tensor of the lateral transition end times (s): 4 floats, unused ones 0.
 pub const CTX_TE: usize = CTX_OFFS + 8;
+/// Offset in the ctx tensor of the longitudinal profiles: 16 (target speed m/s, accel magnitude
+/// m/s^2) pairs; the sampler fills the first 9, the rest are 0.
 pub const CTX_LON: usize = CTX_TE + 4;
+/// Floats in the ctx tensor `plan.ctx` (556).
 pub const CTX_LEN: usize = CTX_LON + 32;
 
 /// One vehicle state; also the ego state s_t0.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct State {
+    /// Forward position (m), ego frame of t0; 0 for the ego state s_t0 itself.
     pub x: f32,
+    /// Leftward position (m), ego frame of t0.
     pub y: f32,
+    /// Heading (rad) from the +x axis, counter-clockwise (left) positive.
     pub heading: f32,
+    /// Path curvature (1/m, d heading / d arc length), left turns positive.
     pub curvature: f32,
+    /// Speed along the heading (m/s); planned states stay in [0, v_max] (no reversing).
     pub speed: f32,
+    /// Longitudinal acceleration (m/s^2).
     pub accel: f32,
 }
 
+/// The ego's state: the same six values (the world keeps it in world coordinates; the planner
+/// takes it in the ego's own frame, see [`State::in_own_frame`]).
 pub type EgoState = State;
 
 impl State {
@@ -61,6 +73,7 @@ impl State {
             yaw: self.heading,
         }
     }
+    /// The position (x, y) in metres.
     pub fn pos(&self) -> glam::Vec2 {
         glam::Vec2::new(self.x, self.y)
     }
@@ -80,6 +93,8 @@ impl State {
             ..State::default()
         }
     }
+    /// Reads `[x, y, heading, curvature, speed, accel]` from the first six floats of `v` (panics
+    /// when `v` is shorter).
     pub fn from_slice(v: &[f32]) -> State {
         State {
             x: v[0],
@@ -90,6 +105,7 @@ impl State {
             accel: v[5],
         }
     }
+    /// The six floats `[x, y, heading, curvature, speed, accel]`: the layout of a state on the GPU.
     pub fn to_array(&self) -> [f32; 6] {
         [
             self.x,
@@ -100,6 +116,7 @@ impl State {
             self.accel,
         ]
     }
+    /// Whether all six values are finite.
     pub fn is_finite(&self) -> bool {
         self.to_array().iter().all(|v| v.is_finite())
     }
@@ -108,15 +125,19 @@ impl State {
 /// Ten future states, 0.5 s apart.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct Trajectory {
+    /// The states at t0 + 0.5 s .. t0 + 5 s: `states[k]` is (k + 1) * [`DT`] after t0.
     pub states: [State; STEPS],
 }
 
 impl Trajectory {
+    /// Reads ten states from the first 60 floats of `v` (`[10, 6]`, the layout of `plan.traj`);
+    /// panics when `v` is shorter.
     pub fn from_slice(v: &[f32]) -> Trajectory {
         Trajectory {
             states: std::array::from_fn(|k| State::from_slice(&v[6 * k..6 * k + 6])),
         }
     }
+    /// The 60 floats `[10, 6]`, in state order.
     pub fn to_vec(&self) -> Vec<f32> {
         self.states.iter().flat_map(|s| s.to_array()).collect()
     }
@@ -125,8 +146,12 @@ impl Trajectory {
 /// Everything the planner is built with.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct PlannerConfig {
+    /// Sample count, vehicle limits and the lattice tables.
     pub sampler: SamplerConfig,
+    /// Footprint, thresholds, blocking probability and the maps' grid (which must be the grid of
+    /// the maps the planner reads).
     pub cost: CostConfig,
+    /// When the safe stop replaces the argmin.
     pub fallback: FallbackConfig,
     /// Runners-up returned besides the winner (<= 15).
     pub top_k: usize,
@@ -149,9 +174,13 @@ impl Default for PlannerConfig {
 /// One scored sample.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Candidate {
+    /// Sample index in `0..N`; 0 is the safe stop.
     pub index: usize,
+    /// The family the index belongs to (safe stop, route lattice, clothoid).
     pub kind: SampleKind,
+    /// The sampled trajectory, ego frame of t0.
     pub trajectory: Trajectory,
+    /// Its weighted cost terms (the explanation).
     pub costs: CostTerms,
 }
 
@@ -163,7 +192,9 @@ pub struct Plan {
     /// The ranked samples after the winner (when `fallback` is set: the argmin's ranking
     /// itself, starting with the sample that would have won).
     pub runners_up: Vec<Candidate>,
+    /// Why the safe stop was chosen; `None` when `chosen` is the argmin.
     pub fallback: Option<FallbackReason>,
+    /// The counts selection made, on which the fallback policy decided.
     pub stats: SelectionStats,
     /// Sample 0, the safe stop, scored like every other sample (what a fallback drives).
     pub safe_stop: Candidate,
@@ -180,9 +211,11 @@ impl Plan {
         self.fallback = Some(reason);
     }
 
+    /// The trajectory to drive.
     pub fn trajectory(&self) -> &Trajectory {
         &self.chosen.trajectory
     }
+    /// The cost terms of the trajectory to drive.
     pub fn costs(&self) -> &CostTerms {
         &self.chosen.costs
     }
@@ -201,11 +234,18 @@ pub enum Maps<'a> {
 /// The planner's nodes inside a frame graph (so that a model graph can append them after the
 /// nodes producing the maps, keeping one submit per frame).
 pub struct PlannerNodes {
+    /// The configuration the nodes were built with.
     pub cfg: PlannerConfig,
     weights: CostWeights,
+    /// `plan.ctx` `[CTX_LEN]`, an input: the resampled route and the sampler's tables, written by
+    /// `prepare`.
     pub ctx: TensorId,
+    /// `plan.traj` `[N * 60]`: every sampled trajectory (read back only with `read_all`).
     pub traj: TensorId,
+    /// `plan.costs` `[N * COST_STRIDE]`: each sample's cost terms (read back only with `read_all`).
     pub costs: TensorId,
+    /// `plan.out` `[HEADER + (top_k + 2) * SLOT]`: counts, ranked samples and the safe stop, read
+    /// back after every run and turned into a [`Plan`] by `decode`.
     pub out: TensorId,
     sample: NodeId,
     cost: NodeId,
@@ -359,6 +399,7 @@ impl PlannerNodes {
         })
     }
 
+    /// The cost weights the planner scores with.
     pub fn weights(&self) -> &CostWeights {
         &self.weights
     }
@@ -384,10 +425,14 @@ pub struct Planner {
 }
 
 impl Planner {
+    /// Builds a planner with its own graph on `gpu` (maps input `plan.maps_in` `[11, H, W, 8]` on
+    /// `cfg.cost.grid`), without profiling. Errors name the invalid setting (sampler, `top_k` above
+    /// 15, footprint, grid) or the GPU step that failed.
     pub fn new(gpu: &Gpu, cfg: &PlannerConfig, weights: &CostWeights) -> Result<Planner> {
         Self::with_options(gpu, cfg, weights, BuildOptions::default())
     }
 
+    /// [`Planner::new`] with explicit build options (`profile: true` for per-node timestamps).
     pub fn with_options(
         gpu: &Gpu,
         cfg: &PlannerConfig,
@@ -407,6 +452,7 @@ impl Planner {
         Ok(Planner { graph, nodes, maps })
     }
 
+    /// The configuration the planner was built with.
     pub fn config(&self) -> &PlannerConfig {
         &self.nodes.cfg
     }
@@ -416,6 +462,8 @@ impl Planner {
         self.graph.write(self.maps, maps)
     }
 
+    /// Changes the learned cost weights (takes effect at the next `plan`). Errors as
+    /// [`CostParams::new`].
     pub fn set_weights(&mut self, w: &CostWeights) -> Result<()> {
         self.nodes.set_weights(w)
     }
@@ -440,10 +488,12 @@ impl Planner {
         self.graph.read(self.nodes.costs)
     }
 
+    /// The planner's nodes and tensor handles inside its graph.
     pub fn nodes(&self) -> &PlannerNodes {
         &self.nodes
     }
 
+    /// The planner's graph, for timing (`run_repeated`) and its per-node timings.
     pub fn graph_mut(&mut self) -> &mut Graph {
         &mut self.graph
     }
@@ -465,6 +515,8 @@ pub struct CostEvaluator {
 }
 
 impl CostEvaluator {
+    /// Builds cost + selection over `n` host trajectories on `cfg.grid`, returning `top_k`
+    /// runners-up (<= 15). Its maps, trajectories and ctx are persistent inputs written by `load`.
     pub fn new(
         gpu: &Gpu,
         n: usize,
@@ -541,7 +593,8 @@ impl CostEvaluator {
         self.graph.set_params(self.cost, &p)
     }
 
-    /// Runs cost + selection: (cost rows, ranked indices).
+    /// Runs cost + selection: (every sample's cost terms, the ranked indices of the best
+    /// `top_k + 1` selectable samples, the selection counts).
     pub fn run(&mut self) -> Result<(Vec<CostTerms>, Vec<usize>, SelectionStats)> {
         self.graph.run()?;
         let costs = self.graph.read(self.costs)?;
@@ -563,10 +616,12 @@ impl CostEvaluator {
         Ok((rows, ranked, stats))
     }
 
+    /// Trajectories per evaluation.
     pub fn n(&self) -> usize {
         self.n
     }
 
+    /// The evaluator's graph, for timing (`run_repeated`) and its per-node timings.
     pub fn graph_mut(&mut self) -> &mut Graph {
         &mut self.graph
     }

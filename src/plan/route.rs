@@ -28,8 +28,10 @@ pub struct Route {
     pub centre: Vec<[f32; 2]>,
     /// Lane width (m).
     pub lane_width: f32,
-    /// Same-direction lanes to the left / right of the route lane (lane-change targets).
+    /// Same-direction lanes to the left of the route lane (lane-change targets; the sampler
+    /// offers changes of up to two lanes either way).
     pub lanes_left: u32,
+    /// Same-direction lanes to the right of the route lane.
     pub lanes_right: u32,
     /// Reference speed along the route (m/s): the goal point is where a car starting at the
     /// ego's speed and moving toward this speed at `GOAL_ACCEL` is after `HORIZON` seconds.
@@ -79,11 +81,15 @@ pub struct RouteFrame {
     pub d0: f32,
     /// Ego heading minus route heading at the projection (rad, wrapped).
     pub dpsi: f32,
+    /// [`Route::lane_width`] (m).
     pub lane_width: f32,
+    /// [`Route::lanes_left`].
     pub lanes_left: u32,
+    /// [`Route::lanes_right`].
     pub lanes_right: u32,
     /// Where the route term measures the end point against (see [`Route::speed`]).
     pub goal: [f32; 2],
+    /// [`Route::speed`] (m/s).
     pub speed: f32,
     /// The ego position the frame was built for (where the first projection starts).
     pub ego: [f32; 2],
@@ -95,6 +101,9 @@ fn wrap(a: f32) -> f32 {
 }
 
 impl RouteFrame {
+    /// Resamples `route` around the ego (`ego`'s x, y, heading in the route's frame). Errors name
+    /// the field: a lane width that is not finite or not above 0.5 m, a negative or non-finite
+    /// speed, a non-finite coordinate, or fewer than two distinct centre points.
     pub fn new(route: &Route, ego: &State) -> Result<RouteFrame> {
         if !(route.lane_width.is_finite() && route.lane_width > 0.5) {
             return Err(Error::param(

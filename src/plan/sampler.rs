@@ -17,37 +17,71 @@ use crate::plan::{CTX_LEN, CTX_LON, CTX_OFFS, CTX_TE, STATE_FLOATS, State};
 gpu_params! {
     /// Mirrors `SampleParams` in plan_sample.wgsl.
     pub struct SampleParams {
+        /// Samples N (one invocation each).
         pub n: u32,
+        /// Seed of the lattice jitter and the clothoid draws ([`rand01`]).
         pub seed: u32,
+        /// Samples `0..n_lattice` are the safe stop and the route lattice, the rest clothoids.
         pub n_lattice: u32,
+        /// Lateral end offsets in the ctx table (<= 8).
         pub n_off: u32,
+        /// End times in the ctx table (1 ..= 4).
         pub n_te: u32,
+        /// Longitudinal profiles in the ctx table.
         pub n_lon: u32,
+        /// Route points in the ctx tensor ([`ROUTE_POINTS`]).
         pub route_n: u32,
+        /// Padding, 0.
         pub pad0: u32,
+        /// Arc length of the first route point ([`ROUTE_S0`], m).
         pub route_s0: f32,
+        /// Route point spacing ([`ROUTE_DS`], m).
         pub route_ds: f32,
+        /// The ego's lateral offset from the route (m, left positive): where the lateral quintics
+        /// start.
         pub d0: f32,
+        /// Ego heading minus route heading (rad); the quintics use it clamped to +-0.5.
         pub dpsi: f32,
+        /// Start speed (m/s): the ego's, clamped to [0, v_max].
         pub v0: f32,
+        /// Start acceleration (m/s^2): the ego's, clamped to [a_min, a_max].
         pub a0: f32,
+        /// The ego's curvature (1/m), where the clothoids' curvature ramps start.
         pub k0: f32,
+        /// [`Limits::v_max`] (m/s).
         pub v_max: f32,
+        /// [`Limits::a_min`] (m/s^2).
         pub a_min: f32,
+        /// [`Limits::a_max`] (m/s^2).
         pub a_max: f32,
+        /// [`Limits::j_max`] (m/s^3).
         pub j_max: f32,
+        /// [`Limits::kappa_max`] (1/m).
         pub kappa_max: f32,
+        /// [`SamplerConfig::clothoid_a_lat`] (m/s^2): clothoid end curvatures stay within
+        /// `a_lat_max / max(v0^2, 1)`.
         pub a_lat_max: f32,
+        /// [`SamplerConfig::stop_decel`] (m/s^2).
         pub stop_decel: f32,
+        /// [`SamplerConfig::lat_kappa`] (1/m).
         pub lat_kappa: f32,
+        /// [`SamplerConfig::kv_gain`] (1/s).
         pub kv_gain: f32,
+        /// Start x of the clothoids (m): the ego's, 0 in its own frame.
         pub ego_x: f32,
+        /// Start y of the clothoids (m).
         pub ego_y: f32,
+        /// Start heading of the clothoids (rad).
         pub ego_h: f32,
+        /// Lowest clothoid acceleration (m/s^2).
         pub clo_a_min: f32,
+        /// Highest clothoid acceleration (m/s^2).
         pub clo_a_max: f32,
+        /// Shortest clothoid curvature ramp (s).
         pub clo_t_min: f32,
+        /// Longest clothoid curvature ramp (s).
         pub clo_t_max: f32,
+        /// Lane width (m): scales the lateral jitter of the lattice copies (+-0.3 lane widths).
         pub lane_width: f32,
     }
 }
@@ -58,8 +92,9 @@ gpu_params! {
 pub struct Limits {
     /// Speed range is [0, v_max] (m/s); no reversing.
     pub v_max: f32,
-    /// Acceleration range (m/s^2): braking limit, throttle limit.
+    /// Braking limit (m/s^2, negative).
     pub a_min: f32,
+    /// Throttle limit (m/s^2).
     pub a_max: f32,
     /// Jerk limit of the generated profiles (m/s^3).
     pub j_max: f32,
@@ -82,10 +117,14 @@ impl Default for Limits {
 /// Sampler settings; defaults documented in docs/planner.md.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct SamplerConfig {
+    /// Samples N per plan (64 ..= 1048576); 4096 by default.
     pub n: usize,
+    /// Seed of the jittered lattice copies and the clothoid draws: each draw is a pure function
+    /// of (seed, sample index), the same on every run and on GPU and CPU.
     pub seed: u32,
     /// Share of N given to clothoid samples (the rest is the route lattice).
     pub clothoid_share: f32,
+    /// Vehicle limits every sample respects.
     pub limits: Limits,
     /// Lateral transition end times (s), at most 4; the first is also the safe stop's.
     pub end_times: Vec<f32>,
@@ -100,8 +139,9 @@ pub struct SamplerConfig {
     pub kv_gain: f32,
     /// Lateral acceleration that bounds clothoid curvature at the current speed (m/s^2).
     pub clothoid_a_lat: f32,
-    /// Clothoid constant-acceleration range (m/s^2) and curvature ramp-time range (s).
+    /// Clothoid constant-acceleration range (m/s^2).
     pub clothoid_accel: [f32; 2],
+    /// Clothoid curvature ramp-time range (s): the time to reach the end curvature.
     pub clothoid_ramp: [f32; 2],
 }
 
@@ -127,12 +167,18 @@ impl Default for SamplerConfig {
 /// Which family a sample index belongs to.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub enum SampleKind {
+    /// Sample 0: back to the lane centre over the first end time while braking at
+    /// `stop_decel` to standstill.
     SafeStop,
+    /// A route-relative lattice sample (lateral offset x end time x longitudinal profile).
     Lattice,
+    /// A clothoid with constant acceleration, independent of the route.
     Clothoid,
 }
 
 impl SamplerConfig {
+    /// Checks N, the end times (1 to 4), the nudges (at most 3) and `clothoid_share` (0 ..= 0.9);
+    /// errors name the field.
     pub fn validate(&self) -> Result<()> {
         if !(64..=1 << 20).contains(&self.n) {
             return Err(Error::param(
@@ -157,6 +203,7 @@ impl SamplerConfig {
         self.n - (self.n as f32 * self.clothoid_share) as usize
     }
 
+    /// The family of sample `i`.
     pub fn kind(&self, i: usize) -> SampleKind {
         match i {
             0 => SampleKind::SafeStop,

@@ -12,13 +12,23 @@ use crate::plan::cost::{COST_STRIDE, CostTerms};
 gpu_params! {
     /// Mirrors `SelectParams` in plan_select.wgsl.
     pub struct SelectParams {
+        /// Samples N (keys, cost rows, trajectories).
         pub n: u32,
+        /// Ranks to return: the winner and `top_k` runners-up (1 ..= 16); one more slot holds the
+        /// safe stop.
         pub k_total: u32,
+        /// Entries of the maps' non-finite count tensor (`plan.map_flags`), summed into the header.
         pub n_flags: u32,
+        /// Padding, 0.
         pub pad0: u32,
+        /// A selectable sample whose highest vehicle/pedestrian probability is below this counts as
+        /// collision-free (`n_clear`).
         pub p_block: f32,
+        /// Padding, 0.
         pub pad1: f32,
+        /// Padding, 0.
         pub pad2: f32,
+        /// Padding, 0.
         pub pad3: f32,
     }
 }
