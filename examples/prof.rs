@@ -2,6 +2,7 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 use ivmp::model::{arch::Variant, config::ModelConfig, net::*, weights::Weights};
 fn main() {
+    ivmp::cli::ensure_lp_threads();
     let gpu = ivmp::gpu::Gpu::new(&Default::default()).unwrap();
     let cfg = ModelConfig::small();
     let rig = ivmp::geometry::rig::Rig::nuscenes_like(176, 64);

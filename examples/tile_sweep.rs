@@ -8,6 +8,7 @@ use ivmp::ops::{
     roofline,
 };
 fn main() -> anyhow::Result<()> {
+    ivmp::cli::ensure_lp_threads();
     let gpu = Gpu::new(&Default::default())?;
     let (mut fma, fflops) = roofline::fma_graph(&gpu, 16384, 1024)?;
     let conv = Conv2d::new(160, 64, 3);

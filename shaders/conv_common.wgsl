@@ -1,5 +1,5 @@
 // conv_common.wgsl: what the dense/depthwise conv (conv2d.wgsl) and the GEMM (gemm.wgsl)
-// share, prefixed to both families after common.wgsl: the params layout, the bindings, the
+// share, prefixed to both families after act.wgsl: the params layout, the bindings, the
 // register-tile accumulate and weight load, and the fused epilogue store.
 
 struct ConvParams {

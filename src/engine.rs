@@ -45,6 +45,9 @@ pub struct EngineOptions {
     pub planner: PlannerConfig,
     /// Per-node GPU timestamps in `StepOutput::timings` (when the adapter has them).
     pub profile: bool,
+    /// Longest wait for a frame's GPU work and readback; past it `step` returns
+    /// [`Error::Timeout`] and the engine needs `recover`. `None` waits without a deadline.
+    pub readback_timeout: Option<std::time::Duration>,
 }
 
 /// Physical limits of the ego state `step` accepts (beyond them the input is a sensor fault):
@@ -82,26 +85,52 @@ pub fn camera_images<'a>(images: &[&'a [u8]]) -> Result<[&'a [u8]; CAMERAS]> {
     })
 }
 
+/// The ego's motion at a frame. Its pose in its own frame is zero by definition, so only the
+/// motion is given; the world pose is [`Frame::ego_pose`].
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, serde::Deserialize)]
+pub struct EgoMotion {
+    /// Path curvature (1/m, left positive).
+    pub curvature: f32,
+    /// Speed along the heading (m/s).
+    pub speed: f32,
+    /// Longitudinal acceleration (m/s^2).
+    pub accel: f32,
+}
+
+impl EgoMotion {
+    /// Driving straight at `speed` m/s, no acceleration.
+    pub fn at_speed(speed: f32) -> EgoMotion {
+        EgoMotion {
+            speed,
+            ..EgoMotion::default()
+        }
+    }
+
+    /// The planner's state: this motion at the origin of the ego frame.
+    pub fn state(&self) -> State {
+        State {
+            curvature: self.curvature,
+            speed: self.speed,
+            accel: self.accel,
+            ..State::default()
+        }
+    }
+}
+
 /// One frame of input.
 pub struct Frame<'a> {
-    /// Six RGB8 images (`width * height * 3` bytes each), rig camera order. An empty slice
-    /// marks a dropped frame of that camera (see the module's policy).
+    /// Six RGB8 images of [`EngineOptions::image_width`] x
+    /// [`EngineOptions::image_height`] pixels (`width * height * 3` bytes each), rig camera
+    /// order. An empty slice marks a dropped frame of that camera (see the module's policy).
     pub images: [&'a [u8]; CAMERAS],
-    /// Image width (pixels); must equal [`EngineOptions::image_width`].
-    pub width: usize,
-    /// Image height (pixels); must equal [`EngineOptions::image_height`].
-    pub height: usize,
     /// Seconds; must increase from frame to frame.
     pub stamp: f64,
     /// Ego pose in the world.
     pub ego_pose: Se2,
-    /// Ego state in its own frame (x = y = heading = 0), speed and acceleration.
-    pub ego_state: State,
+    /// Ego motion (curvature, speed, acceleration).
+    pub ego: EgoMotion,
     /// Lane centre to follow, in the ego frame.
     pub route: &'a Route,
-    /// Unused (the engine's teacher estimates its flow on the GPU); kept for stacks that
-    /// bring their own flow to `Net` directly.
-    pub flow: Option<&'a [f32]>,
 }
 
 /// What one [`Engine::step`] returns.
@@ -118,7 +147,7 @@ pub struct StepOutput {
     /// The ranked runners-up (with a fallback: starting with the argmin that was not driven).
     pub top_k: Vec<Candidate>,
     /// `Some(reason)` when the safe stop was returned.
-    pub fallback: Option<String>,
+    pub fallback: Option<FallbackReason>,
     /// Cameras whose dropped frame was replaced by their last image this step.
     pub reused_cameras: Vec<String>,
     /// IL variant only: the regressed trajectory.
@@ -150,6 +179,39 @@ pub struct StepPhases {
 
 /// One vehicle's planning engine: the GPU context, the frame graph (network + planner) and the
 /// streaming state (temporal history, last images, dropped-frame counts, fault state).
+///
+/// `Engine` is `Send` (asserted at compile time), not `Sync`: one thread steps it at a time.
+///
+/// ```no_run
+/// use ivmp::engine::{EgoMotion, Engine, EngineOptions, Frame};
+/// use ivmp::geometry::{Se2, rig::Rig};
+/// use ivmp::plan::{PlannerConfig, route::Route};
+///
+/// # fn main() -> ivmp::Result<()> {
+/// let (w, h) = (176, 64); // the shipped student's input size
+/// let mut engine = Engine::new(EngineOptions {
+///     gpu: Default::default(),
+///     weights: None, // the student embedded in the library
+///     rig: Rig::nuscenes_like(w as u32, h as u32),
+///     image_width: w,
+///     image_height: h,
+///     planner: PlannerConfig::default(),
+///     profile: false,
+///     readback_timeout: Some(std::time::Duration::from_secs(1)),
+/// })?;
+/// let images = vec![vec![128u8; w * h * 3]; 6]; // six RGB8 cameras, rig order
+/// let route = Route::straight(3.5, 1, 1, 10.0);
+/// let out = engine.step(&Frame {
+///     images: std::array::from_fn(|c| images[c].as_slice()),
+///     stamp: 0.0,
+///     ego_pose: Se2::IDENTITY,
+///     ego: EgoMotion::at_speed(8.0),
+///     route: &route,
+/// })?;
+/// println!("plan ends at {:?}, fallback {:?}", out.plan.states[9], out.fallback);
+/// # Ok(())
+/// # }
+/// ```
 pub struct Engine {
     gpu: Gpu,
     pipe: Pipeline,
@@ -184,12 +246,20 @@ impl Engine {
     /// `opts.weights` is `None`). Errors: the embedded weights do not load, no adapter matches
     /// or opens, the rig or the planner config is rejected (the error names the field), or
     /// building the graph fails on the GPU.
-    pub fn new(mut opts: EngineOptions) -> Result<Engine> {
+    pub fn new(opts: EngineOptions) -> Result<Engine> {
+        let gpu = Gpu::new(&opts.gpu)?;
+        Self::with_gpu(gpu, opts)
+    }
+
+    /// Like [`Engine::new`] on a GPU context the caller made, e.g. around the device its stack
+    /// already renders or computes on ([`Gpu::from_wgpu`]); `opts.gpu` is not used. `recover`
+    /// on such an engine rebuilds the frame graph on the same device.
+    pub fn with_gpu(gpu: Gpu, mut opts: EngineOptions) -> Result<Engine> {
         let weights = match opts.weights.take() {
             Some(w) => w,
             None => embedded_weights()?,
         };
-        let (gpu, pipe) = Self::build(&opts, &weights)?;
+        let pipe = Self::build(&gpu, &opts, &weights)?;
         let variant = weights.variant;
         let weights_hash = weights.hash();
         opts.weights = Some(weights);
@@ -207,8 +277,7 @@ impl Engine {
         })
     }
 
-    fn build(opts: &EngineOptions, weights: &Weights) -> Result<(Gpu, Pipeline)> {
-        let gpu = Gpu::new(&opts.gpu)?;
+    fn build(gpu: &Gpu, opts: &EngineOptions, weights: &Weights) -> Result<Pipeline> {
         let mut planner = opts.planner.clone();
         planner.cost.grid = weights.config.output;
         // The teacher computes its optical flow on the GPU from consecutive frames.
@@ -216,21 +285,24 @@ impl Engine {
         let net = NetOptions::new(Mode::Streaming, opts.image_width, opts.image_height)
             .profile(opts.profile)
             .flow(flow);
-        let pipe = Pipeline::build(&gpu, weights, &opts.rig, &net, &planner)?;
-        Ok((gpu, pipe))
+        let mut pipe = Pipeline::build(gpu, weights, &opts.rig, &net, &planner)?;
+        pipe.net.graph.set_deadline(opts.readback_timeout);
+        Ok(pipe)
     }
 
     /// Rebuilds the device and the network after a GPU failure (or at any time); the temporal
-    /// history starts again as after `reset`.
+    /// history starts again as after `reset`. An engine made [`Engine::with_gpu`] on a device
+    /// that was lost needs a new engine on a new device instead.
     pub fn recover(&mut self) -> Result<()> {
         let weights = self
             .opts
             .weights
             .as_ref()
             .ok_or_else(|| Error::param("engine", "no weights kept to rebuild from"))?;
-        let (gpu, pipe) = Self::build(&self.opts, weights)?;
-        self.gpu = gpu;
-        self.pipe = pipe;
+        if self.gpu.owns_device() {
+            self.gpu = Gpu::new(&self.opts.gpu)?;
+        }
+        self.pipe = Self::build(&self.gpu, &self.opts, weights)?;
         self.failed = None;
         self.reset();
         Ok(())
@@ -308,27 +380,20 @@ impl Engine {
                 ));
             }
         }
-        let e = &f.ego_state;
-        if !e.is_finite() {
-            return Err(Error::param(
-                "ego_state",
-                format!("non-finite state {:?}", f.ego_state),
-            ));
+        let e = &f.ego;
+        if !(e.curvature.is_finite() && e.speed.is_finite() && e.accel.is_finite()) {
+            return Err(Error::param("ego", format!("non-finite motion {e:?}")));
         }
         let range = |name: &str, v: f32, lo: f32, hi: f32| {
             if v < lo || v > hi {
                 Err(Error::param(
-                    format!("ego_state.{name}"),
+                    format!("ego.{name}"),
                     format!("{v} is outside [{lo}, {hi}]"),
                 ))
             } else {
                 Ok(())
             }
         };
-        // The state is in the ego's own frame: its position and heading are zero by definition.
-        range("x", e.x, -1e-3, 1e-3)?;
-        range("y", e.y, -1e-3, 1e-3)?;
-        range("heading", e.heading, -1e-3, 1e-3)?;
         range("speed", e.speed, MIN_SPEED, MAX_SPEED)?;
         range("accel", e.accel, -MAX_ABS_ACCEL, MAX_ABS_ACCEL)?;
         range(
@@ -347,15 +412,6 @@ impl Engine {
             ));
         }
         let (w, h) = (self.opts.image_width, self.opts.image_height);
-        if (f.width, f.height) != (w, h) {
-            return Err(Error::param(
-                "images",
-                format!(
-                    "frame is {}x{}, the engine was built for {w}x{h} (EngineOptions)",
-                    f.width, f.height
-                ),
-            ));
-        }
         for (cam, img) in f.images.iter().enumerate() {
             let name = crate::geometry::CAMERA_NAMES[cam];
             if img.is_empty() {
@@ -414,16 +470,16 @@ impl Engine {
         });
         let input = FrameInput {
             images,
-            width: f.width,
-            height: f.height,
+            width: self.opts.image_width,
+            height: self.opts.image_height,
             pose: f.ego_pose,
-            flow: f.flow,
+            flow: None,
         };
-        let run = self.pipe.step(&[input], &f.ego_state, f.route);
+        let run = self.pipe.step(&[input], &f.ego.state(), f.route);
         let mut plan: Plan = match run {
             Ok(p) => p,
             Err(e) => {
-                if matches!(e, Error::Gpu { .. }) {
+                if matches!(e, Error::Gpu { .. } | Error::Timeout { .. }) {
                     self.failed = Some(e.to_string());
                 }
                 return Err(e);
@@ -468,7 +524,7 @@ impl Engine {
         out.explanation = plan.chosen.costs;
         out.top_k.clear();
         out.top_k.extend_from_slice(&plan.runners_up);
-        out.fallback = plan.fallback.map(|r| format!("{r:?}"));
+        out.fallback = plan.fallback;
         out.il = il;
         out.timings.clear();
         out.timings.extend_from_slice(self.pipe.net.graph.timings());
@@ -488,3 +544,11 @@ impl Engine {
         Ok(())
     }
 }
+
+// A stack moves its engine to the thread that owns the cameras: it must be `Send`. It is not
+// `Sync` by design (`step` takes `&mut self`); share one behind a mutex if needed.
+const _: () = {
+    const fn assert_send<T: Send>() {}
+    assert_send::<Engine>();
+    assert_send::<StepOutput>();
+};

@@ -34,6 +34,16 @@ pub enum Error {
         reason: String,
     },
 
+    /// The GPU did not finish a frame within the deadline (`EngineOptions::readback_timeout`).
+    /// From `Engine::step` it leaves the engine refusing frames until `recover`.
+    #[error("timed out after {ms} ms waiting for {what}")]
+    Timeout {
+        /// What was waited for.
+        what: String,
+        /// The deadline (ms).
+        ms: f64,
+    },
+
     /// A wgpu failure: shader or pipeline validation, device loss, a failed submit or
     /// readback. From `Engine::step` it leaves the engine refusing frames until `recover`.
     #[error("GPU error in {context}: {reason}")]
@@ -77,7 +87,7 @@ pub enum Error {
     },
 
     /// An invalid argument or setting, including malformed input to `Engine::step` (the name
-    /// is the field, e.g. `ego_state.speed`, `images`, `route.lane_width`).
+    /// is the field, e.g. `ego.speed`, `images`, `route.lane_width`).
     #[error("invalid parameter {name}: {reason}")]
     Param {
         /// The parameter or input field.

@@ -67,3 +67,103 @@ fn streamed_frames_give_maps_and_an_evaluated_plan_and_bad_input_is_refused() {
     // The engine still works after refused input.
     assert!(e.step(&common::frame(&imgs, 12, &route, w, h)).is_ok());
 }
+
+/// A stack that opened its own device hands it over (`Gpu::from_wgpu`, `Engine::with_gpu`):
+/// the engine gives the bits an engine on its own device gives, and `recover` rebuilds on the
+/// host's device.
+#[test]
+fn an_engine_on_the_hosts_device_equals_one_on_its_own() {
+    common::lavapipe_env();
+    let instance =
+        wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
+    let adapters = pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all()));
+    let own = engine();
+    let name = &own.gpu().info.name;
+    let adapter = adapters
+        .into_iter()
+        .find(|a| &a.get_info().name == name)
+        .expect("the engine's adapter");
+    let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+        label: Some("host"),
+        required_limits: adapter.limits(),
+        ..Default::default()
+    }))
+    .unwrap();
+    let gpu = ivmp::gpu::Gpu::from_wgpu(&adapter, &device, &queue).unwrap();
+    assert!(!gpu.owns_device());
+    let cfg = ModelConfig::small();
+    let opts = ivmp::engine::EngineOptions {
+        gpu: Default::default(),
+        weights: Some(ivmp::model::weights::Weights::random(
+            &cfg,
+            ivmp::model::arch::Variant::Student,
+            2,
+        )),
+        rig: ivmp::geometry::rig::Rig::nuscenes_like(cfg.image_w as u32, cfg.image_h as u32),
+        image_width: cfg.image_w,
+        image_height: cfg.image_h,
+        planner: ivmp::plan::PlannerConfig::default(),
+        profile: false,
+        readback_timeout: None,
+    };
+    let mut hosted = Engine::with_gpu(gpu, opts).unwrap();
+    let mut own = own;
+    let route = Route::straight(3.5, 1, 1, 10.0);
+    let imgs: Vec<Vec<u8>> = (0..6)
+        .map(|c| vec![(25 * c) as u8; cfg.image_w * cfg.image_h * 3])
+        .collect();
+    for k in 0..3 {
+        if k == 2 {
+            hosted.recover().unwrap();
+            own.reset();
+        }
+        let f = common::frame(&imgs, k, &route, cfg.image_w, cfg.image_h);
+        let (a, b) = (own.step(&f).unwrap(), hosted.step(&f).unwrap());
+        assert!(
+            a.maps
+                .iter()
+                .zip(&b.maps)
+                .all(|(x, y)| x.to_bits() == y.to_bits())
+        );
+        assert_eq!(a.plan, b.plan);
+    }
+}
+
+/// A deadline the GPU cannot meet is a typed timeout error, and the engine then refuses frames
+/// until `recover`.
+#[test]
+fn a_missed_readback_deadline_is_a_typed_timeout() {
+    common::lavapipe_env();
+    let cfg = ModelConfig::small();
+    let mut e = Engine::new(ivmp::engine::EngineOptions {
+        gpu: Default::default(),
+        weights: Some(ivmp::model::weights::Weights::random(
+            &cfg,
+            ivmp::model::arch::Variant::Student,
+            3,
+        )),
+        rig: ivmp::geometry::rig::Rig::nuscenes_like(cfg.image_w as u32, cfg.image_h as u32),
+        image_width: cfg.image_w,
+        image_height: cfg.image_h,
+        planner: ivmp::plan::PlannerConfig::default(),
+        profile: false,
+        readback_timeout: Some(std::time::Duration::from_nanos(1)),
+    })
+    .unwrap();
+    let route = Route::straight(3.5, 1, 1, 10.0);
+    let imgs: Vec<Vec<u8>> = (0..6)
+        .map(|_| vec![90u8; cfg.image_w * cfg.image_h * 3])
+        .collect();
+    let err = e
+        .step(&common::frame(&imgs, 0, &route, cfg.image_w, cfg.image_h))
+        .unwrap_err();
+    assert!(
+        matches!(err, ivmp::Error::Timeout { .. }),
+        "expected a timeout, got {err}"
+    );
+    assert!(e.failure().is_some());
+    let again = e
+        .step(&common::frame(&imgs, 1, &route, cfg.image_w, cfg.image_h))
+        .unwrap_err();
+    assert!(again.to_string().contains("recover()"), "{again}");
+}

@@ -332,7 +332,7 @@ fn run_writes_maps_safetensors_and_the_plan() {
     let weights = root.join("weights/ivmp-s.safetensors");
     let data = root.join("train/tests/fixtures/tiny");
     let out = std::env::temp_dir().join(format!("ivmp-test-run-{}", std::process::id()));
-    ivmp::cli::model::run(gpu(), &weights, &data, 0, &out, false).unwrap();
+    ivmp::cli::model::run(gpu(), &weights, &data, 0, &out, false, None).unwrap();
 
     let bytes = std::fs::read(out.join("maps.safetensors")).unwrap();
     let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
@@ -375,7 +375,11 @@ fn run_writes_maps_safetensors_and_the_plan() {
     net.run(&frames, ego).unwrap();
     let want = net.maps().unwrap();
     assert_eq!(file.len(), want.len());
-    assert!(file.iter().zip(want).all(|(x, y)| x.to_bits() == y.to_bits()));
+    assert!(
+        file.iter()
+            .zip(want)
+            .all(|(x, y)| x.to_bits() == y.to_bits())
+    );
 
     let run: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("run.json")).unwrap()).unwrap();
@@ -383,4 +387,69 @@ fn run_writes_maps_safetensors_and_the_plan() {
     assert_eq!(states.len(), 10);
     assert!(states.iter().all(|s| s.as_array().unwrap().len() == 6));
     std::fs::remove_dir_all(&out).ok();
+}
+
+/// A file the way PyTorch's `state_dict` saves it (`safetensors.torch.save_file`): the same
+/// tensors plus an int64 `num_batches_tracked` per BatchNorm and no ivmp metadata. Read with
+/// the config and variant named, it gives the shipped file's tensors and maps bit for bit.
+#[test]
+fn a_pytorch_state_dict_file_loads_and_gives_the_shipped_maps() {
+    use safetensors::tensor::{Dtype, TensorView};
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let shipped = Weights::load(&root.join("weights/ivmp-s.safetensors")).unwrap();
+    let mut blobs: Vec<(String, Vec<usize>, Dtype, Vec<u8>)> = Vec::new();
+    for (name, (shape, data)) in &shipped.tensors {
+        blobs.push((
+            name.to_string(),
+            shape.to_vec(),
+            Dtype::F32,
+            bytemuck::cast_slice(data).to_vec(),
+        ));
+        if let Some(bn) = name.strip_suffix(".running_var") {
+            blobs.push((
+                format!("{bn}.num_batches_tracked"),
+                vec![],
+                Dtype::I64,
+                12345i64.to_le_bytes().to_vec(),
+            ));
+        }
+    }
+    assert!(
+        blobs.iter().any(|b| b.2 == Dtype::I64),
+        "no BatchNorm found"
+    );
+    let views: Vec<(String, TensorView)> = blobs
+        .iter()
+        .map(|(n, s, d, b)| (n.clone(), TensorView::new(*d, s.clone(), b).unwrap()))
+        .collect();
+    let bytes = safetensors::serialize(views, None).unwrap();
+    let src = std::path::Path::new("state_dict.safetensors");
+    // Without metadata and without a named config it is refused, saying what to do.
+    let e = Weights::from_bytes(&bytes, src).unwrap_err().to_string();
+    assert!(e.contains("config") && e.contains("--variant"), "{e}");
+    let cfg = ModelConfig::small();
+    let w = Weights::from_bytes_as(&bytes, src, Some((&cfg, Variant::Student))).unwrap();
+    // Naming another variant than a file's metadata says is refused.
+    let meta = shipped.to_bytes().unwrap();
+    let e = Weights::from_bytes_as(&meta, src, Some((&cfg, Variant::Teacher)))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("ivmp-s") && e.contains("ivmp-t"), "{e}");
+
+    let rig = Rig::nuscenes_like(cfg.image_w as u32, cfg.image_h as u32);
+    let seq = sequence(&cfg, PAST_FRAMES, 21);
+    let frames = window(&seq, &cfg, PAST_FRAMES - 1, false);
+    let maps = |w: &Weights| {
+        let mut net = Net::build(gpu(), w, &rig, &NetOptions::native(w, Mode::Full)).unwrap();
+        net.run(&frames, [0.0, 0.0, 0.0, 0.0, 8.0, 0.0]).unwrap();
+        net.maps()
+            .unwrap()
+            .iter()
+            .map(|v| v.to_bits())
+            .collect::<Vec<u32>>()
+    };
+    assert!(
+        maps(&w) == maps(&shipped),
+        "maps differ from the shipped file's"
+    );
 }

@@ -20,7 +20,10 @@ use ivmp::util::Rng;
 
 fn gpu() -> &'static Gpu {
     static G: OnceLock<Gpu> = OnceLock::new();
-    G.get_or_init(|| Gpu::new(&GpuOptions::default()).expect("a GPU adapter (lavapipe)"))
+    G.get_or_init(|| {
+        ivmp::cli::ensure_lp_threads();
+        Gpu::new(&GpuOptions::default()).expect("a GPU adapter (lavapipe)")
+    })
 }
 
 /// Sampler states: positions up to ~100 m, f32 and GPU transcendental differences.

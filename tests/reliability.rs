@@ -6,10 +6,10 @@
 
 mod common;
 
-use ivmp::engine::{Engine, Fault, Frame, StepOutput, camera_images};
+use ivmp::engine::{EgoMotion, Engine, Fault, Frame, StepOutput, camera_images};
 use ivmp::geometry::Se2;
 use ivmp::model::config::ModelConfig;
-use ivmp::plan::State;
+use ivmp::plan::fallback::FallbackReason;
 use ivmp::plan::route::Route;
 use ivmp::util::Rng;
 
@@ -31,20 +31,16 @@ fn images(k: usize) -> Vec<Vec<u8>> {
 }
 
 fn frame<'a>(imgs: &'a [Vec<u8>], k: usize, route: &'a Route) -> Frame<'a> {
-    let cfg = ModelConfig::small();
     Frame {
         images: std::array::from_fn(|c| imgs[c].as_slice()),
-        width: cfg.image_w,
-        height: cfg.image_h,
         stamp: k as f64 * 0.5,
         ego_pose: Se2 {
             x: k as f32 * 4.0,
             y: 0.1 * k as f32,
             yaw: 0.01 * k as f32,
         },
-        ego_state: State::at_speed(8.0),
+        ego: EgoMotion::at_speed(8.0),
         route,
-        flow: None,
     }
 }
 
@@ -86,18 +82,15 @@ fn every_malformed_input_is_a_named_error_and_leaves_the_state_untouched() {
         m.contains("expected 6 cameras") && m.contains("found 5"),
         "{m}"
     );
-    // Image sizes: a frame of another size than the engine's, a zero size, a wrong byte count.
+    // Image sizes: a wrong byte count for the engine's image size, an image one row longer.
+    let long = vec![7u8; w * (h + 1) * 3];
     let mut f = frame(&frames[2], 2, &route);
-    f.width = w + 1;
+    f.images[0] = &long;
     let m = err(&mut e, &f);
     assert!(
-        m.contains("images") && m.contains(&format!("{}x{h}", w + 1)),
+        m.contains("CAM_FRONT") && m.contains(&format!("{w}x{h}")),
         "{m}"
     );
-    let mut f = frame(&frames[2], 2, &route);
-    f.width = 0;
-    f.height = 0;
-    assert!(err(&mut e, &f).contains("images"));
     let short = vec![7u8; w * h * 3 - 3];
     let mut f = frame(&frames[2], 2, &route);
     f.images[2] = &short;
@@ -118,20 +111,19 @@ fn every_malformed_input_is_a_named_error_and_leaves_the_state_untouched() {
     f.ego_pose.x = 500.0;
     let m = err(&mut e, &f);
     assert!(m.contains("ego_pose") && m.contains("reset()"), "{m}");
-    // Ego state: non-finite, out of physical range, not in its own frame.
-    type Spoil = fn(&mut State);
-    let cases: [(&str, Spoil); 7] = [
-        ("ego_state", |s| s.speed = f32::NAN),
-        ("ego_state.speed", |s| s.speed = 120.0),
-        ("ego_state.speed", |s| s.speed = -30.0),
-        ("ego_state.accel", |s| s.accel = 45.0),
-        ("ego_state.curvature", |s| s.curvature = 3.0),
-        ("ego_state.x", |s| s.x = 2.0),
-        ("ego_state.heading", |s| s.heading = 0.5),
+    // Ego motion: non-finite, out of physical range.
+    type Spoil = fn(&mut EgoMotion);
+    let cases: [(&str, Spoil); 6] = [
+        ("ego", |s| s.speed = f32::NAN),
+        ("ego", |s| s.curvature = f32::INFINITY),
+        ("ego.speed", |s| s.speed = 120.0),
+        ("ego.speed", |s| s.speed = -30.0),
+        ("ego.accel", |s| s.accel = 45.0),
+        ("ego.curvature", |s| s.curvature = 3.0),
     ];
     for (field, bad) in cases {
         let mut f = frame(&frames[2], 2, &route);
-        bad(&mut f.ego_state);
+        bad(&mut f.ego);
         let m = err(&mut e, &f);
         assert!(m.contains(field), "{field}: {m}");
     }
@@ -196,12 +188,13 @@ fn a_dropped_camera_frame_reuses_the_last_image_once_then_stops_safely() {
     let mut patched = frames[3].clone();
     patched[3] = frames[1][3].clone();
     let b = reference.step(&frame(&patched, 3, &route)).unwrap();
-    let reason = a.fallback.clone().expect("a second drop must stop");
-    assert!(
-        reason.contains("CameraDropped")
-            && reason.contains("camera: 3")
-            && reason.contains("frames: 2"),
-        "{reason}"
+    let reason = a.fallback.expect("a second drop must stop");
+    assert_eq!(
+        reason,
+        FallbackReason::CameraDropped {
+            camera: 3,
+            frames: 2
+        }
     );
     assert!(
         a.maps
@@ -225,7 +218,7 @@ fn a_dropped_camera_frame_reuses_the_last_image_once_then_stops_safely() {
     let a = e.step(&frame(&frames[4], 4, &route)).unwrap();
     assert!(a.reused_cameras.is_empty());
     assert!(
-        !a.fallback.unwrap_or_default().contains("CameraDropped"),
+        !matches!(a.fallback, Some(FallbackReason::CameraDropped { .. })),
         "the policy must clear once the camera delivers"
     );
 }

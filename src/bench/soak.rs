@@ -147,7 +147,7 @@ pub fn frame_hash(out: &crate::engine::StepOutput) -> u64 {
         h.write_f32(&s.to_array());
     }
     if let Some(r) = &out.fallback {
-        h.write(r.as_bytes());
+        h.write(format!("{r:?}").as_bytes());
     }
     h.0
 }

@@ -1,7 +1,7 @@
 //! Command-line interface: `ivmp info`, `ivmp bench kernels`, `ivmp demo`, `ivmp dataset`, `ivmp sim`.
 
 mod dataset;
-mod model;
+pub mod model;
 
 use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand};
@@ -159,6 +159,13 @@ struct RunArgs {
     out: std::path::PathBuf,
     #[arg(long)]
     json: bool,
+    /// Model config to read a weights file without ivmp metadata as (e.g. one saved from a
+    /// PyTorch state_dict); needs --variant.
+    #[arg(long, requires = "variant")]
+    config: Option<String>,
+    /// Variant to read such a file as: ivmp-t, ivmp-s, ivmp-s-nd or ivmp-il; needs --config.
+    #[arg(long, requires = "config")]
+    variant: Option<String>,
 }
 
 /// Arguments of `ivmp demo`.
@@ -295,8 +302,29 @@ fn gpu(adapter: &Option<String>) -> Result<Gpu> {
     .context("opening the GPU")
 }
 
+/// Whether [`ensure_lp_threads`] set `LP_NUM_THREADS` (shown by `ivmp info`).
+static LP_SET: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// lavapipe renders on one thread unless `LP_NUM_THREADS` is set before the first Vulkan
+/// instance; the CLI sets it to the core count when unset (the library never touches the
+/// environment). Also silences the Vulkan loader's warning about a missing XDG_RUNTIME_DIR.
+pub fn ensure_lp_threads() {
+    if std::env::var_os("LP_NUM_THREADS").is_none() {
+        let n = std::thread::available_parallelism().map_or(1, |n| n.get());
+        // SAFETY: called first thing in `main`, before any other thread or wgpu instance
+        // exists; the driver reads the variable only when an instance is created.
+        unsafe { std::env::set_var("LP_NUM_THREADS", n.to_string()) };
+        LP_SET.store(true, std::sync::atomic::Ordering::SeqCst);
+    }
+    if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
+        // SAFETY: as above.
+        unsafe { std::env::set_var("XDG_RUNTIME_DIR", std::env::temp_dir()) };
+    }
+}
+
 /// Parses the command line and runs the subcommand.
 pub fn main() -> Result<()> {
+    ensure_lp_threads();
     let cli = Cli::parse();
     let adapter = &cli.adapter;
     match cli.cmd {
@@ -320,7 +348,8 @@ pub fn main() -> Result<()> {
 /// `ivmp info`: the adapter, the model configs and the embedded weights, as text or JSON.
 fn cmd_info(adapter: &Option<String>, InfoArgs { json }: InfoArgs) -> Result<()> {
     let g = gpu(adapter)?;
-    let s = g.summary();
+    let mut s = g.summary();
+    s.lp_num_threads.set_by_ivmp = LP_SET.load(std::sync::atomic::Ordering::SeqCst);
     let models = model::model_summary()?;
     let embedded = crate::engine::embedded_weights().ok().map(|w| {
         serde_json::json!({ "variant": w.variant.name(), "hash": format!("{:016x}", w.hash()) })
@@ -554,9 +583,18 @@ fn cmd_run(adapter: &Option<String>, a: RunArgs) -> Result<()> {
         index,
         out,
         json,
+        config,
+        variant,
     } = a;
+    let assumed = match (config, variant) {
+        (Some(c), Some(v)) => Some((
+            crate::model::config::ModelConfig::by_name(&c)?,
+            crate::model::arch::Variant::parse(&v)?,
+        )),
+        _ => None,
+    };
     let g = gpu(adapter)?;
-    model::run(&g, &weights, &data, index, &out, json)?;
+    model::run(&g, &weights, &data, index, &out, json, assumed)?;
     Ok(())
 }
 

@@ -68,7 +68,8 @@ pub fn print_model_summary(v: &serde_json::Value) {
     }
 }
 
-/// `ivmp run`: sample `index` of the data set through the network (full recompute).
+/// `ivmp run`: sample `index` of the data set through the network (full recompute) and the
+/// planner; `assumed` names the config and variant of a file without ivmp metadata.
 pub fn run(
     gpu: &Gpu,
     weights: &Path,
@@ -76,8 +77,9 @@ pub fn run(
     index: usize,
     out: &Path,
     json_out: bool,
+    assumed: Option<(ModelConfig, Variant)>,
 ) -> Result<()> {
-    let w = Weights::load(weights)?;
+    let w = Weights::load_as(weights, assumed.as_ref().map(|(c, v)| (c, *v)))?;
     let ds = Dataset::open(data)?;
     let (mut seq_i, mut j) = (0, index);
     while seq_i < ds.num_sequences() && j >= ds.meta.sequences[seq_i].samples {

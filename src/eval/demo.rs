@@ -149,7 +149,7 @@ pub fn run(opts: DemoOptions) -> Result<DemoSummary> {
         strips.push(s);
         records.push(PlanRecord {
             time: world.time,
-            fallback: out.fallback.clone(),
+            fallback: out.fallback.map(|r| format!("{r:?}")),
             chosen: out.explanation,
             runners_up: out.top_k.iter().map(|c| c.costs).collect(),
             plan_end: [out.plan.states[9].x, out.plan.states[9].y],

@@ -7,7 +7,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::engine::{Engine, EngineOptions, Frame, StepOutput};
+use crate::engine::{EgoMotion, Engine, EngineOptions, Frame, StepOutput};
 use crate::error::{Error, Result};
 use crate::geometry::Se2;
 use crate::geometry::rig::Rig;
@@ -56,8 +56,6 @@ pub struct Driver {
     controller: Controller,
     threads: usize,
     prev: Option<Snapshot>,
-    width: usize,
-    height: usize,
 }
 
 /// What one planning step saw and did.
@@ -97,8 +95,6 @@ impl Driver {
             controller: Controller::new(ControllerConfig::default(), Bicycle::default())?,
             threads: std::thread::available_parallelism().map_or(2, |n| n.get()),
             prev: None,
-            width: weights_cfg.image_w,
-            height: weights_cfg.image_h,
         })
     }
 
@@ -124,6 +120,7 @@ impl Driver {
             image_height: cfg.image_h,
             planner: PlannerConfig::default(),
             profile,
+            readback_timeout: None,
         })
     }
 
@@ -162,13 +159,14 @@ impl Driver {
             Policy::Net(engine) => {
                 let out = engine.step(&Frame {
                     images: std::array::from_fn(|c| frames[c].rgb.as_slice()),
-                    width: self.width,
-                    height: self.height,
                     stamp: world.time,
                     ego_pose: pose,
-                    ego_state: ego,
+                    ego: EgoMotion {
+                        curvature: ego.curvature,
+                        speed: ego.speed,
+                        accel: ego.accel,
+                    },
                     route: &route,
-                    flow: None,
                 })?;
                 // IL drives its regressed trajectory with the same controller.
                 let plan = out.il.unwrap_or(out.plan);

@@ -372,7 +372,8 @@ impl Rig {
     /// Validates the rig and writes it as pretty JSON.
     pub fn save(&self, path: &Path) -> Result<()> {
         self.validate()?;
-        let s = serde_json::to_string_pretty(self).map_err(|e| Error::param("rig", e.to_string()))?;
+        let s =
+            serde_json::to_string_pretty(self).map_err(|e| Error::param("rig", e.to_string()))?;
         std::fs::write(path, s).map_err(|source| Error::Io {
             path: path.to_path_buf(),
             source,

@@ -2,7 +2,7 @@
 //! pipeline caches keyed by (kernel, override constants).
 
 use std::collections::HashMap;
-use std::sync::{Arc, Mutex, Once};
+use std::sync::{Arc, Mutex};
 
 use crate::error::{Error, Result};
 use crate::gpu::kernels::{Family, Kernel};
@@ -23,30 +23,16 @@ pub struct LpThreads {
     pub set_by_ivmp: bool,
 }
 
-static LP_ONCE: Once = Once::new();
-static LP_SET: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
-
-/// lavapipe renders on one thread unless `LP_NUM_THREADS` is set (measured here: FMA throughput
-/// 25 -> 48 GFLOP/s with 2 threads on 2 cores). It reads the variable when the Vulkan instance
-/// is created, so this must run before the first instance.
-pub fn ensure_lp_threads() -> LpThreads {
-    LP_ONCE.call_once(|| {
-        if std::env::var_os("LP_NUM_THREADS").is_none() {
-            let n = std::thread::available_parallelism().map_or(1, |n| n.get());
-            // SAFETY: runs once, before any wgpu instance exists; the variable is read by the
-            // Vulkan driver only when an instance is created, which happens after this returns.
-            unsafe { std::env::set_var("LP_NUM_THREADS", n.to_string()) };
-            LP_SET.store(true, std::sync::atomic::Ordering::SeqCst);
+impl LpThreads {
+    /// What the process environment says now. The library never sets the variable: lavapipe
+    /// renders on one thread unless `LP_NUM_THREADS` is set before the first Vulkan instance
+    /// (measured here: FMA throughput 25 -> 48 GFLOP/s with 2 threads on 2 cores), so an
+    /// embedder sets it at start-up (the `ivmp` CLI does, when it is unset).
+    pub fn from_env() -> LpThreads {
+        LpThreads {
+            value: std::env::var("LP_NUM_THREADS").ok(),
+            set_by_ivmp: false,
         }
-        if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
-            // The Vulkan loader prints a warning without it; any writable folder silences it.
-            // SAFETY: as above, before the first instance.
-            unsafe { std::env::set_var("XDG_RUNTIME_DIR", std::env::temp_dir()) };
-        }
-    });
-    LpThreads {
-        value: std::env::var("LP_NUM_THREADS").ok(),
-        set_by_ivmp: LP_SET.load(std::sync::atomic::Ordering::SeqCst),
     }
 }
 
@@ -108,6 +94,9 @@ pub struct Gpu {
     /// [`wgpu::Features::SHADER_FLOAT32_ATOMIC`]), whichever the adapter has.
     pub features: wgpu::Features,
     lp: LpThreads,
+    /// False when the device came from the caller ([`Gpu::from_wgpu`]): `Engine::recover`
+    /// then rebuilds on it instead of opening a new one.
+    owns_device: bool,
     pub(crate) errors: crate::gpu::ErrorSink,
     modules: Mutex<HashMap<Family, Arc<wgpu::ShaderModule>>>,
     layouts: Mutex<HashMap<Kernel, Arc<(wgpu::BindGroupLayout, wgpu::PipelineLayout)>>>,
@@ -133,7 +122,6 @@ const OPTIONAL_FEATURES: [wgpu::Features; 2] = [
 impl Gpu {
     /// Picks an adapter (discrete > integrated > virtual > other > CPU, or by name) and opens it.
     pub fn new(opts: &GpuOptions) -> Result<Gpu> {
-        let lp = ensure_lp_threads();
         let instance =
             wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
         let adapters = pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all()));
@@ -200,6 +188,61 @@ impl Gpu {
             adapter: info.name.clone(),
             reason: e.to_string(),
         })?;
+        Ok(Self::assemble(
+            adapter, device, queue, limits, features, true,
+        ))
+    }
+
+    /// A context on the caller's adapter, device and queue (a stack that already renders or
+    /// computes on its GPU shares it). The device must have been opened with limits the
+    /// kernels need (at least 7 storage buffers per stage; the large BEV tensors want the
+    /// adapter's own binding size), else the error names the limit. ivmp installs its
+    /// uncaptured-error and device-lost callbacks on the device (so a failed frame is an error
+    /// from `step`, not wgpu's default panic); a host that needs its own should wrap them.
+    pub fn from_wgpu(
+        adapter: &wgpu::Adapter,
+        device: &wgpu::Device,
+        queue: &wgpu::Queue,
+    ) -> Result<Gpu> {
+        let limits = device.limits();
+        let need = crate::gpu::Kernel::ALL
+            .iter()
+            .map(|k| k.storage_bindings() as u32)
+            .max()
+            .unwrap_or(0);
+        if limits.max_storage_buffers_per_shader_stage < need {
+            return Err(Error::Device {
+                adapter: adapter.get_info().name,
+                reason: format!(
+                    "max_storage_buffers_per_shader_stage is {}, the kernels need {need}",
+                    limits.max_storage_buffers_per_shader_stage
+                ),
+            });
+        }
+        let mut features = wgpu::Features::empty();
+        for f in OPTIONAL_FEATURES {
+            if device.features().contains(f) {
+                features |= f;
+            }
+        }
+        Ok(Self::assemble(
+            adapter.clone(),
+            device.clone(),
+            queue.clone(),
+            limits,
+            features,
+            false,
+        ))
+    }
+
+    fn assemble(
+        adapter: wgpu::Adapter,
+        device: wgpu::Device,
+        queue: wgpu::Queue,
+        limits: wgpu::Limits,
+        features: wgpu::Features,
+        owns_device: bool,
+    ) -> Gpu {
         let errors = crate::gpu::ErrorSink::default();
         let sink = errors.clone();
         device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| sink.push(e.to_string())));
@@ -207,23 +250,30 @@ impl Gpu {
         device.set_device_lost_callback(move |reason, msg| {
             sink.push(format!("device lost ({reason:?}): {msg}"))
         });
-        Ok(Gpu {
+        Gpu {
             errors,
+            info: adapter.get_info(),
             adapter,
             device,
             queue,
-            info,
             limits,
             features,
-            lp,
+            lp: LpThreads::from_env(),
+            owns_device,
             modules: Mutex::new(HashMap::new()),
             layouts: Mutex::new(HashMap::new()),
             pipelines: Mutex::new(HashMap::new()),
-        })
+        }
+    }
+
+    /// Whether this context opened its device itself ([`Gpu::new`]) rather than being given
+    /// one ([`Gpu::from_wgpu`]).
+    pub fn owns_device(&self) -> bool {
+        self.owns_device
     }
 
     /// True for CPU adapters (lavapipe, WARP, SwiftShader): they want register tiles, not
-    /// workgroup-memory tiles (measured, see shared notes).
+    /// workgroup-memory tiles (measured: docs/design.md).
     pub fn is_software(&self) -> bool {
         self.info.device_type == wgpu::DeviceType::Cpu
     }

@@ -492,6 +492,8 @@ struct Profiler {
 pub struct Graph {
     device: wgpu::Device,
     queue: wgpu::Queue,
+    /// Longest wait for a frame in `run` (`None`: no deadline).
+    deadline: Option<std::time::Duration>,
     tensors: Vec<TensorInfo>,
     placements: Vec<Placement>,
     intervals: Vec<Option<Interval>>,
@@ -585,6 +587,7 @@ impl Graph {
         Ok(Graph {
             device: gpu.device.clone(),
             queue: gpu.queue.clone(),
+            deadline: None,
             tensors: b.tensors,
             placements,
             intervals,
@@ -1090,6 +1093,13 @@ impl Graph {
         Ok(())
     }
 
+    /// Bounds how long [`Graph::run`] waits for the GPU and the readback: past `deadline` it
+    /// returns [`Error::Timeout`] (the frame's results are then lost and the graph's staging
+    /// buffer stays pending: rebuild the graph). `None` waits as long as it takes.
+    pub fn set_deadline(&mut self, deadline: Option<std::time::Duration>) {
+        self.deadline = deadline;
+    }
+
     /// Runs one frame: all nodes in one encoder, one submit, one readback of the outputs.
     pub fn run(&mut self) -> Result<()> {
         let t_start = std::time::Instant::now();
@@ -1120,9 +1130,17 @@ impl Graph {
         slice.map_async(wgpu::MapMode::Read, move |r| {
             let _ = tx.send(r);
         });
-        self.device
-            .poll(wgpu::PollType::wait_indefinitely())
-            .map_err(|e| Error::gpu("waiting for the frame", e))?;
+        let wait = wgpu::PollType::Wait {
+            submission_index: None,
+            timeout: self.deadline,
+        };
+        self.device.poll(wait).map_err(|e| match e {
+            wgpu::PollError::Timeout => Error::Timeout {
+                what: "the frame's GPU work and readback".into(),
+                ms: self.deadline.map_or(0.0, |d| d.as_secs_f64() * 1e3),
+            },
+            e => Error::gpu("waiting for the frame", e),
+        })?;
         self.take_error("frame")?;
         let t_done = std::time::Instant::now();
         rx.recv()

@@ -783,7 +783,10 @@ impl Net {
                 }
                 self.write_images(frames)?;
                 let Some(t) = self.temporal.as_mut() else {
-                    return Err(Error::param("frames", "streaming network without a ring buffer"));
+                    return Err(Error::param(
+                        "frames",
+                        "streaming network without a ring buffer",
+                    ));
                 };
                 let slot = t.begin_frame(&self.graph, frames[0].pose)?;
                 self.splats[0].retarget(&self.graph, slot * self.arch.cfg.channels)?;

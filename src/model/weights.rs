@@ -73,15 +73,33 @@ impl Weights {
 
     /// Reads and validates a weights file.
     pub fn load(path: &Path) -> Result<Weights> {
+        Self::load_as(path, None)
+    }
+
+    /// [`Weights::load`] for a file that may lack ivmp's metadata (e.g. saved from a PyTorch
+    /// `state_dict`): `assumed` gives the model config and variant to read it as. A file whose
+    /// metadata names others is refused, naming both.
+    pub fn load_as(path: &Path, assumed: Option<(&ModelConfig, Variant)>) -> Result<Weights> {
         let bytes = std::fs::read(path).map_err(|e| Error::Io {
             path: path.to_path_buf(),
             source: e,
         })?;
-        Self::from_bytes(&bytes, path)
+        Self::from_bytes_as(&bytes, path, assumed)
     }
 
     /// Parses and validates safetensors bytes; `source` names them in errors.
     pub fn from_bytes(bytes: &[u8], source: &Path) -> Result<Weights> {
+        Self::from_bytes_as(bytes, source, None)
+    }
+
+    /// [`Weights::from_bytes`] with the config and variant to assume where the metadata has
+    /// none ([`Weights::load_as`]). BatchNorm's `*.num_batches_tracked` counters (any integer
+    /// dtype), which a PyTorch `state_dict` carries and inference does not use, are skipped.
+    pub fn from_bytes_as(
+        bytes: &[u8],
+        source: &Path,
+        assumed: Option<(&ModelConfig, Variant)>,
+    ) -> Result<Weights> {
         let file_err = |reason: String| Error::File {
             path: source.to_path_buf(),
             reason,
@@ -96,25 +114,57 @@ impl Weights {
             .unwrap_or_default()
             .into_iter()
             .collect();
-        let config: ModelConfig = match md.get("config") {
-            Some(c) => serde_json::from_str(c)
+        let config: ModelConfig = match (md.get("config"), assumed) {
+            (Some(c), _) => serde_json::from_str(c)
                 .map_err(|e| file_err(format!("metadata `config` is not a model config: {e}")))?,
-            None => {
+            (None, Some((c, _))) => c.clone(),
+            (None, None) => {
                 return Err(file_err(
-                    "metadata has no `config` (model config JSON)".into(),
+                    "metadata has no `config` (model config JSON); name the config and \
+                     variant to read it as (e.g. --config small --variant ivmp-s)"
+                        .into(),
                 ));
             }
         };
-        let variant = Variant::parse(
-            md.get("variant")
-                .ok_or_else(|| file_err("metadata has no `variant`".into()))?,
-        )
-        .map_err(|e| file_err(e.to_string()))?;
+        let variant = match (md.get("variant"), assumed) {
+            (Some(v), _) => Variant::parse(v).map_err(|e| file_err(e.to_string()))?,
+            (None, Some((_, v))) => v,
+            (None, None) => {
+                return Err(file_err(
+                    "metadata has no `variant`; name the config and variant to read it as".into(),
+                ));
+            }
+        };
+        if let Some((c, v)) = assumed
+            && (c.name != config.name || v != variant)
+        {
+            return Err(file_err(format!(
+                "its metadata says config {} variant {}, not {} {}",
+                config.name,
+                variant.name(),
+                c.name,
+                v.name()
+            )));
+        }
         let schema: HashMap<String, Vec<usize>> =
             Arch::new(&config).schema(variant).into_iter().collect();
         let mut problems = Vec::new();
         let mut tensors = BTreeMap::new();
         for (name, view) in st.tensors() {
+            let counter = matches!(
+                view.dtype(),
+                Dtype::I64
+                    | Dtype::I32
+                    | Dtype::I16
+                    | Dtype::I8
+                    | Dtype::U64
+                    | Dtype::U32
+                    | Dtype::U16
+                    | Dtype::U8
+            );
+            if name.ends_with(".num_batches_tracked") && counter {
+                continue;
+            }
             let Some(want) = schema.get(&name) else {
                 problems.push(format!("unexpected tensor {name:?} {:?}", view.shape()));
                 continue;

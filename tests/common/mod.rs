@@ -8,12 +8,16 @@ use ivmp::gpu::{Gpu, GpuOptions};
 pub fn gpu() -> &'static Gpu {
     static GPU: OnceLock<Gpu> = OnceLock::new();
     GPU.get_or_init(|| {
-        if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
-            // SAFETY: set before the first Vulkan instance exists; silences a loader warning.
-            unsafe { std::env::set_var("XDG_RUNTIME_DIR", std::env::temp_dir()) };
-        }
+        lavapipe_env();
         Gpu::new(&GpuOptions::default()).expect("a GPU adapter (install mesa-vulkan-drivers)")
     })
+}
+
+/// What the CLI does at start (the library never touches the environment): lavapipe on all
+/// cores (it renders on one thread without LP_NUM_THREADS) and no Vulkan loader warning.
+pub fn lavapipe_env() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(ivmp::cli::ensure_lp_threads);
 }
 
 /// Asserts |a - b| <= atol + rtol * |b| elementwise with a helpful message.
@@ -35,7 +39,7 @@ pub fn assert_close(what: &str, got: &[f32], want: &[f32], atol: f32, rtol: f32)
 
 /// An engine on the small config with seeded random student weights.
 pub fn engine(seed: u64) -> ivmp::engine::Engine {
-    let _ = gpu(); // sets XDG_RUNTIME_DIR before the engine's own instance
+    lavapipe_env();
     let cfg = ivmp::model::config::ModelConfig::small();
     ivmp::engine::Engine::new(ivmp::engine::EngineOptions {
         gpu: Default::default(),
@@ -49,6 +53,7 @@ pub fn engine(seed: u64) -> ivmp::engine::Engine {
         image_height: cfg.image_h,
         planner: ivmp::plan::PlannerConfig::default(),
         profile: false,
+        readback_timeout: None,
     })
     .unwrap()
 }
@@ -61,18 +66,16 @@ pub fn frame<'a>(
     w: usize,
     h: usize,
 ) -> ivmp::engine::Frame<'a> {
+    let _ = (w, h); // the engine knows its image size (EngineOptions)
     ivmp::engine::Frame {
         images: std::array::from_fn(|c| imgs[c].as_slice()),
-        width: w,
-        height: h,
         stamp: k as f64 * 0.5,
         ego_pose: ivmp::geometry::Se2 {
             x: k as f32 * 4.0,
             y: 0.0,
             yaw: 0.0,
         },
-        ego_state: ivmp::plan::State::at_speed(8.0),
+        ego: ivmp::engine::EgoMotion::at_speed(8.0),
         route,
-        flow: None,
     }
 }

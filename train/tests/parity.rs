@@ -22,10 +22,7 @@ use ivmp_train::train::{self, Setup, TrainConfig};
 fn gpu() -> &'static Gpu {
     static GPU: OnceLock<Gpu> = OnceLock::new();
     GPU.get_or_init(|| {
-        if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
-            // SAFETY: set before the first Vulkan instance exists; silences a loader warning.
-            unsafe { std::env::set_var("XDG_RUNTIME_DIR", std::env::temp_dir()) };
-        }
+        ivmp::cli::ensure_lp_threads();
         Gpu::new(&GpuOptions::default()).expect("a GPU adapter (install mesa-vulkan-drivers)")
     })
 }
