@@ -248,12 +248,12 @@ fn weights_round_trip_and_hostile_files_are_clear_errors() {
 }
 
 #[test]
-fn weights_readme_is_current() {
+fn weights_schema_doc_is_current() {
     let doc =
-        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/weights/README.md")).unwrap();
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/weights/SCHEMA.md")).unwrap();
     assert!(
         doc == ivmp::model::arch::schema_markdown(),
-        "weights/README.md is stale: cargo run --release -- weights-doc > weights/README.md"
+        "weights/SCHEMA.md is stale: cargo run --release -- weights-doc > weights/SCHEMA.md"
     );
 }
 

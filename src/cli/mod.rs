@@ -49,7 +49,7 @@ enum Cmd {
     Drive(DriveArgs),
     /// Open-loop evaluation + closed-loop benchmark of the given weights into a markdown report.
     Report(ReportArgs),
-    /// Print the weight schema as markdown (weights/README.md).
+    /// Print the weight schema as markdown (weights/SCHEMA.md).
     WeightsDoc,
     /// Run one sample's five-frame window: the eleven maps as PNG plus JSON.
     Run(RunArgs),
