@@ -21,7 +21,7 @@ use std::ffi::{CStr, CString, c_char};
 use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::path::PathBuf;
 
-use ivmp_rt::engine::{Engine, EngineOptions, Frame, StepOutput};
+use ivmp_rt::engine::{EgoMotion, Engine, EngineOptions, Frame, StepOutput};
 use ivmp_rt::error::Error;
 use ivmp_rt::geometry::Se2;
 use ivmp_rt::geometry::rig::{CAMERA_NAMES, Rig};
@@ -340,7 +340,9 @@ pub fn status_of(e: &Error) -> ivmp_status {
         Error::NoAdapter { .. }
         | Error::AdapterNotFound { .. }
         | Error::Device { .. }
-        | Error::Gpu { .. } => IVMP_ERR_GPU,
+        | Error::Gpu { .. }
+        // A missed readback deadline leaves the engine like a GPU failure: recover.
+        | Error::Timeout { .. } => IVMP_ERR_GPU,
         // A frame (or a value) the engine refuses.
         Error::Param { .. } => IVMP_ERR_BAD_INPUT,
         // The rig is made from the options' image size.
@@ -579,8 +581,6 @@ unsafe fn frame_from_c<'a>(
     let m = &f.ego_motion;
     Ok(Frame {
         images,
-        width,
-        height,
         stamp: f.stamp,
         // The engine keeps the pose in f32 (the header says so).
         ego_pose: Se2 {
@@ -588,16 +588,12 @@ unsafe fn frame_from_c<'a>(
             y: f.ego_pose.y as f32,
             yaw: f.ego_pose.yaw as f32,
         },
-        ego_state: State {
-            x: 0.0,
-            y: 0.0,
-            heading: 0.0,
+        ego: EgoMotion {
             curvature: m.curvature,
             speed: m.speed,
             accel: m.accel,
         },
         route,
-        flow: None,
     })
 }
 
@@ -635,59 +631,6 @@ fn fallback_to_c(reason: Option<FallbackReason>) -> ivmp_fallback {
     }
 }
 
-/// At this engine version `StepOutput::fallback` is the `Debug` text of the `FallbackReason`
-/// (`CameraDropped { camera: 1, frames: 2 }`); this reads it back. It goes when the engine
-/// returns the reason itself.
-fn fallback_from_text(text: &str) -> Result<FallbackReason, Failure> {
-    let unknown = || {
-        fail(
-            IVMP_ERR_INTERNAL,
-            format!("the engine reported a fallback this library does not know: {text:?}"),
-        )
-    };
-    let (name, fields) = match text.split_once(' ') {
-        Some((n, rest)) => {
-            let inner = rest
-                .trim()
-                .strip_prefix('{')
-                .and_then(|s| s.strip_suffix('}'))
-                .ok_or_else(unknown)?;
-            (n, inner.trim())
-        }
-        None => (text, ""),
-    };
-    let mut values = Vec::new();
-    for kv in fields.split(',').map(str::trim).filter(|s| !s.is_empty()) {
-        let (k, v) = kv.split_once(':').ok_or_else(unknown)?;
-        values.push((k.trim(), v.trim()));
-    }
-    let get = |key: &str| -> Result<&str, Failure> {
-        values
-            .iter()
-            .find(|(k, _)| *k == key)
-            .map(|(_, v)| *v)
-            .ok_or_else(unknown)
-    };
-    let u = |key: &str| get(key)?.parse::<u32>().map_err(|_| unknown());
-    let x = |key: &str| get(key)?.parse::<f32>().map_err(|_| unknown());
-    Ok(match name {
-        "NonFiniteMaps" => FallbackReason::NonFiniteMaps { count: u("count")? },
-        "NoFeasibleSample" => FallbackReason::NoFeasibleSample,
-        "AllBlocked" => FallbackReason::AllBlocked {
-            p_block: x("p_block")?,
-        },
-        "CostAboveThreshold" => FallbackReason::CostAboveThreshold {
-            best: x("best")?,
-            threshold: x("threshold")?,
-        },
-        "CameraDropped" => FallbackReason::CameraDropped {
-            camera: u("camera")?,
-            frames: u("frames")?,
-        },
-        _ => return Err(unknown()),
-    })
-}
-
 /// The engine's output as the C plan: the one place that knows `StepOutput`'s fields (the maps
 /// are copied by the caller).
 fn plan_from_output(out: &StepOutput) -> Result<ivmp_plan, Failure> {
@@ -700,12 +643,7 @@ fn plan_from_output(out: &StepOutput) -> Result<ivmp_plan, Failure> {
         accel: s.accel,
     };
     let e = &out.explanation;
-    let fallback = fallback_to_c(
-        out.fallback
-            .as_deref()
-            .map(fallback_from_text)
-            .transpose()?,
-    );
+    let fallback = fallback_to_c(out.fallback);
     let mut reused_cameras = 0u32;
     for name in &out.reused_cameras {
         let c = CAMERA_NAMES
@@ -782,6 +720,7 @@ fn create(options: &ivmp_options) -> Result<Box<ivmp_engine>, Failure> {
         image_height: height,
         planner: PlannerConfig::default(),
         profile: options.profile != 0,
+        readback_timeout: None,
     })?;
     Ok(Box::new(ivmp_engine {
         engine,
@@ -1040,14 +979,9 @@ mod tests {
             ),
         ];
         for (reason, c) in cases {
-            let back = fallback_from_text(&format!("{reason:?}")).unwrap();
-            assert_eq!(back, reason);
-            assert_eq!(fallback_to_c(Some(back)), c);
+            assert_eq!(fallback_to_c(Some(reason)), c);
         }
         assert_eq!(fallback_to_c(None), none);
-        let err = fallback_from_text("Meteor { size: 3 }").unwrap_err();
-        assert_eq!(err.status, IVMP_ERR_INTERNAL);
-        assert!(err.message.contains("Meteor"), "{}", err.message);
     }
 
     #[test]

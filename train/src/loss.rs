@@ -286,7 +286,7 @@ impl PlanSet {
 }
 
 /// Eq. 6 on costs `[>= n]` (rows 0..n samples): max over feasible i of
-/// [f(target) - f(i) + l1[i]]_+.
+/// `[f(target) - f(i) + l1[i]]_+`.
 pub fn max_margin(costs: Tensor<1>, target: usize, l1: Vec<f32>, feasible: &[bool]) -> Tensor<1> {
     let dev = costs.device();
     let n = l1.len();
