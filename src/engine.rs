@@ -16,6 +16,7 @@ use serde::Serialize;
 
 use crate::error::{Error, Result};
 use crate::geometry::Se2;
+use crate::geometry::frustum::PillarIndex;
 use crate::geometry::rig::Rig;
 use crate::gpu::graph::NodeTiming;
 use crate::gpu::{Gpu, GpuOptions};
@@ -35,7 +36,9 @@ pub struct EngineOptions {
     pub gpu: GpuOptions,
     /// The network weights; `None` loads `weights/ivmp-s.safetensors` embedded in the binary.
     pub weights: Option<Weights>,
-    /// Camera rig at the size of the images passed to `step`.
+    /// Camera rig at the size of the images passed to `step` (its intrinsics' `width` x
+    /// `height` must be `image_width` x `image_height`); the engine scales it with the images
+    /// to the network's input.
     pub rig: Rig,
     /// Width (pixels) of the images passed to `step`.
     pub image_width: usize,
@@ -224,6 +227,9 @@ pub struct Engine {
     dropped: [u32; CAMERAS],
     /// Set by a GPU failure: the engine refuses frames until `recover`.
     failed: Option<String>,
+    /// The lift's pillar index for the rig, built once and reused by `recover` (the engine's
+    /// own: a recalibrated rig means a new engine, and nothing stays behind in the process).
+    index: std::sync::Arc<PillarIndex>,
     /// The network variant the weights hold.
     pub variant: Variant,
     /// FNV-1a hash of the weights ([`Weights::hash`]), to tell runs with different weights apart.
@@ -259,7 +265,14 @@ impl Engine {
             Some(w) => w,
             None => embedded_weights()?,
         };
-        let pipe = Self::build(&gpu, &opts, &weights)?;
+        let rig = crate::model::net::network_rig(
+            &opts.rig,
+            &weights,
+            opts.image_width,
+            opts.image_height,
+        )?;
+        let index = std::sync::Arc::new(PillarIndex::build(&rig, &weights.config.lift())?);
+        let pipe = Self::build(&gpu, &opts, &weights, &index)?;
         let variant = weights.variant;
         let weights_hash = weights.hash();
         opts.weights = Some(weights);
@@ -271,20 +284,27 @@ impl Engine {
             last_images: vec![Vec::new(); CAMERAS],
             dropped: [0; CAMERAS],
             failed: None,
+            index,
             variant,
             weights_hash,
             opts,
         })
     }
 
-    fn build(gpu: &Gpu, opts: &EngineOptions, weights: &Weights) -> Result<Pipeline> {
+    fn build(
+        gpu: &Gpu,
+        opts: &EngineOptions,
+        weights: &Weights,
+        index: &std::sync::Arc<PillarIndex>,
+    ) -> Result<Pipeline> {
         let mut planner = opts.planner.clone();
         planner.cost.grid = weights.config.output;
         // The teacher computes its optical flow on the GPU from consecutive frames.
         let flow = FlowSource::deployed(weights.variant);
         let net = NetOptions::new(Mode::Streaming, opts.image_width, opts.image_height)
             .profile(opts.profile)
-            .flow(flow);
+            .flow(flow)
+            .index(index.clone());
         let mut pipe = Pipeline::build(gpu, weights, &opts.rig, &net, &planner)?;
         pipe.net.graph.set_deadline(opts.readback_timeout);
         Ok(pipe)
@@ -302,7 +322,7 @@ impl Engine {
         if self.gpu.owns_device() {
             self.gpu = Gpu::new(&self.opts.gpu)?;
         }
-        self.pipe = Self::build(&self.gpu, &self.opts, weights)?;
+        self.pipe = Self::build(&self.gpu, &self.opts, weights, &self.index)?;
         self.failed = None;
         self.reset();
         Ok(())

@@ -270,7 +270,13 @@ fn teacher_with_the_wgsl_flow_estimator_matches_host_flow_from_its_cpu_reference
     let (iw, ih) = (cfg.image_w, cfg.image_h);
     let est = FlowEstimator::default();
     let opts = NetOptions::new(Mode::Streaming, iw, ih);
-    let mut gpu_flow = Net::build(gpu(), &w, &rig, &opts.flow(FlowSource::Estimator(est))).unwrap();
+    let mut gpu_flow = Net::build(
+        gpu(),
+        &w,
+        &rig,
+        &opts.clone().flow(FlowSource::Estimator(est)),
+    )
+    .unwrap();
     let mut host_flow = Net::build(gpu(), &w, &rig, &opts).unwrap();
     let probe = ivmp::ops::View {
         t: ivmp::gpu::TensorId(0),
@@ -451,5 +457,73 @@ fn a_pytorch_state_dict_file_loads_and_gives_the_shipped_maps() {
     assert!(
         maps(&w) == maps(&shipped),
         "maps differ from the shipped file's"
+    );
+}
+
+/// Source images of another size than the network's: the rig describes them and the network
+/// scales it with the images. Images at twice the size (every pixel doubled, which the
+/// bilinear resize maps back to the same values up to rounding) with the rig scaled by 2 give
+/// the native maps; a rig for another size than the images is refused.
+#[test]
+fn a_rig_for_larger_source_images_is_scaled_with_them() {
+    let cfg = ModelConfig::small();
+    let (w, h) = (cfg.image_w, cfg.image_h);
+    let rig = Rig::nuscenes_like(w as u32, h as u32);
+    let weights = Weights::random(&cfg, Variant::Student, 31);
+    let seq = sequence(&cfg, PAST_FRAMES, 32);
+    let frames = window(&seq, &cfg, PAST_FRAMES - 1, false);
+    let ego = [0.0, 0.0, 0.0, 0.0, 8.0, 0.0];
+    let mut native = Net::build(
+        gpu(),
+        &weights,
+        &rig,
+        &NetOptions::native(&weights, Mode::Full),
+    )
+    .unwrap();
+    native.run(&frames, ego).unwrap();
+
+    let double = |img: &[u8]| -> Vec<u8> {
+        let mut out = vec![0u8; 4 * img.len()];
+        for y in 0..2 * h {
+            for x in 0..2 * w {
+                let (s, d) = (((y / 2) * w + x / 2) * 3, (y * 2 * w + x) * 3);
+                out[d..d + 3].copy_from_slice(&img[s..s + 3]);
+            }
+        }
+        out
+    };
+    let big: Vec<Vec<Vec<u8>>> = frames
+        .iter()
+        .map(|f| f.images.iter().map(|i| double(i)).collect())
+        .collect();
+    let big_frames: Vec<FrameInput> = frames
+        .iter()
+        .zip(&big)
+        .map(|(f, b)| FrameInput {
+            images: std::array::from_fn(|c| b[c].as_slice()),
+            width: 2 * w,
+            height: 2 * h,
+            pose: f.pose,
+            flow: None,
+        })
+        .collect();
+    let big_rig = rig.crop_resize(2.0, 2.0, 0.0, 0.0, 2 * w as u32, 2 * h as u32);
+    let opts = NetOptions::new(Mode::Full, 2 * w, 2 * h);
+    let mut scaled = Net::build(gpu(), &weights, &big_rig, &opts).unwrap();
+    scaled.run(&big_frames, ego).unwrap();
+    // The resize's four-tap sums of equal values round differently from a copy at the last bit;
+    // a rig left at the source size would put every pillar elsewhere (differences of order 1).
+    let (a, b) = (native.maps().unwrap(), scaled.maps().unwrap());
+    let (max, _) = ivmp::ops::compare(b, a, 0.0, 0.0);
+    println!("max abs difference of the maps: {max:.2e}");
+    assert_close("maps from 2x source images", b, a, 1e-5, 1e-4);
+
+    let e = Net::build(gpu(), &weights, &rig, &opts)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        e.contains("rig") && e.contains(&format!("{}x{}", 2 * w, 2 * h)),
+        "{e}"
     );
 }

@@ -151,7 +151,7 @@ typedef struct ivmp_frame {
     /* Pose in the world; a jump faster than 100 m/s between frames is refused (reset after a
      * relocalisation). */
     ivmp_pose ego_pose;
-    /* Engine messages call this ego_state (ego_state.speed, ...). */
+    /* Engine messages call this ego (ego.speed, ...). */
     ivmp_motion ego_motion;
     ivmp_route route;
 } ivmp_frame;

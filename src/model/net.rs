@@ -377,7 +377,7 @@ impl Builder<'_> {
 }
 
 /// How a network's nodes are built: mode, source image size, profiling, the teacher's flow.
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Debug)]
 pub struct NetOptions {
     /// Streaming (one new frame per call) or full recompute (five frames per call).
     pub mode: Mode,
@@ -389,6 +389,9 @@ pub struct NetOptions {
     pub profile: bool,
     /// Where the teacher's optical flow comes from (ignored by the other variants).
     pub flow: FlowSource,
+    /// The lift's pillar index for this rig and config, when the caller keeps one (the engine
+    /// does, across `recover`); `None` builds it.
+    pub index: Option<std::sync::Arc<PillarIndex>>,
 }
 
 impl NetOptions {
@@ -400,6 +403,7 @@ impl NetOptions {
             src_h,
             profile: false,
             flow: FlowSource::Host,
+            index: None,
         }
     }
     /// `mode` on images of the network's own input size.
@@ -416,6 +420,30 @@ impl NetOptions {
         self.flow = flow;
         self
     }
+    /// Reuse this pillar index (it must be the one of the rig and config built for).
+    pub fn index(mut self, index: std::sync::Arc<PillarIndex>) -> NetOptions {
+        self.index = Some(index);
+        self
+    }
+}
+
+/// The rig as the network sees it: `rig` describes the source images (`src_w x src_h`), which
+/// the preprocess nodes resize (whole image, no crop) to the network input, so the intrinsics
+/// scale with them. Errors when the rig's own image size is not the source size.
+pub fn network_rig(rig: &Rig, weights: &Weights, src_w: usize, src_h: usize) -> Result<Rig> {
+    let (rw, rh) = rig.image_size();
+    if (rw as usize, rh as usize) != (src_w, src_h) {
+        return Err(Error::param(
+            "rig",
+            format!("the rig is for {rw}x{rh} images, the source images are {src_w}x{src_h}"),
+        ));
+    }
+    let (w, h) = (weights.config.image_w, weights.config.image_h);
+    if (src_w, src_h) == (w, h) {
+        return Ok(rig.clone());
+    }
+    let (sx, sy) = (w as f32 / src_w as f32, h as f32 / src_h as f32);
+    Ok(rig.crop_resize(sx, sy, 0.0, 0.0, w as u32, h as u32))
 }
 
 /// The network's nodes in a graph under construction, and what the host needs of them per
@@ -557,7 +585,12 @@ impl Net {
         let frames = if mode == Mode::Full { PAST_FRAMES } else { 1 };
         let n = frames * CAMERAS;
         let lift = cfg.lift();
-        let index = PillarIndex::cached(rig, &lift)?;
+        let net_rig = network_rig(rig, weights, src_w, src_h)?;
+        let rig = &net_rig;
+        let index = match &opts.index {
+            Some(ix) => ix.clone(),
+            None => std::sync::Arc::new(PillarIndex::build(rig, &lift)?),
+        };
         if rig.len() != CAMERAS {
             return Err(Error::param(
                 "rig",
