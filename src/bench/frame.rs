@@ -92,8 +92,8 @@ pub fn run(
                     variant: variant.name().into(),
                     mode: format!("{mode:?}").to_lowercase(),
                     median_ms: med,
-                    gflop: net.flops as f64 / 1e9,
-                    gflops: net.flops as f64 / med / 1e6,
+                    gflop: net.nodes.flops as f64 / 1e9,
+                    gflops: net.nodes.flops as f64 / med / 1e6,
                     nodes: net.graph.node_names().count(),
                     slowest: t,
                 });

@@ -477,27 +477,8 @@ pub struct NetNodes {
 pub struct Net {
     /// The frame graph holding the network (and whatever later stages added).
     pub graph: Graph,
-    /// The mode the network was built for.
-    pub mode: Mode,
-    /// The variant of the weights.
-    pub variant: Variant,
-    /// The architecture of the weights' config.
-    pub arch: Arch,
-    images: TensorId,
-    src: (usize, usize),
-    flow: Option<TensorId>,
-    temporal: Option<Temporal>,
-    splats: Vec<SplatHandles>,
-    full_warps: Vec<(NodeId, WarpParams)>,
-    /// S `[11, X, Y, 8]`: the logits (an output).
-    pub logits: TensorId,
-    /// M `[11, X, Y, 8]`: the probabilities (an output).
-    pub maps: TensorId,
-    /// IL only: (`il.in` `[1, 1, 1, 11 * il_conv + 6]`, whose last 6 values the host fills with
-    /// the ego state; `il.traj` `[1, 1, 1, 60]`, an output).
-    pub il: Option<(TensorId, TensorId)>,
-    /// Multiply-add FLOPs (2 per MAC) of one call of the network's nodes.
-    pub flops: u64,
+    /// The network's handles in it: mode, variant, architecture, S, M, the IL tensors, FLOPs.
+    pub nodes: NetNodes,
     frames_seen: usize,
     /// Host ms of the last call's uploads (images written, packing included; the ego state).
     upload_ms: f64,
@@ -528,36 +509,9 @@ impl Net {
     /// The network around a graph built from a builder that [`Net::add`] filled (and that
     /// later stages may have added nodes to).
     pub fn new(graph: Graph, nodes: NetNodes) -> Net {
-        let NetNodes {
-            mode,
-            variant,
-            arch,
-            images,
-            src,
-            flow,
-            temporal,
-            splats,
-            full_warps,
-            logits,
-            maps,
-            il,
-            flops,
-        } = nodes;
         Net {
             graph,
-            mode,
-            variant,
-            arch,
-            images,
-            src,
-            flow,
-            temporal,
-            splats,
-            full_warps,
-            logits,
-            maps,
-            il,
-            flops,
+            nodes,
             frames_seen: 0,
             upload_ms: 0.0,
             packed: Vec::new(),
@@ -745,14 +699,14 @@ impl Net {
 
     /// Forgets the temporal history (streaming); the next frame starts a new sequence.
     pub fn reset(&mut self) {
-        if let Some(t) = self.temporal.as_mut() {
+        if let Some(t) = self.nodes.temporal.as_mut() {
             t.reset();
         }
         self.frames_seen = 0;
     }
 
     fn write_images(&mut self, frames: &[FrameInput]) -> Result<()> {
-        let (w, h) = self.src;
+        let (w, h) = self.nodes.src;
         for (fi, f) in frames.iter().enumerate() {
             if (f.width, f.height) != (w, h) {
                 return Err(Error::param(
@@ -777,12 +731,15 @@ impl Net {
                 }
                 preprocess::pack_rgb8_into(img, &mut self.packed);
                 let off = ((fi * CAMERAS + cam) * w * h * 4) as u64;
-                self.graph
-                    .write_bytes(self.images, off, bytemuck::cast_slice(&self.packed))?;
+                self.graph.write_bytes(
+                    self.nodes.images,
+                    off,
+                    bytemuck::cast_slice(&self.packed),
+                )?;
             }
         }
-        if let Some(ft) = self.flow {
-            let per = self.arch.cfg.image_h * self.arch.cfg.image_w * 2 * CAMERAS;
+        if let Some(ft) = self.nodes.flow {
+            let per = self.nodes.arch.cfg.image_h * self.nodes.arch.cfg.image_w * 2 * CAMERAS;
             for (fi, f) in frames.iter().enumerate() {
                 let fl = f.flow.ok_or_else(|| {
                     Error::param("flow", "the teacher needs optical flow for every frame")
@@ -809,20 +766,20 @@ impl Net {
     /// Streaming: one new frame. Full: exactly five frames, oldest first.
     pub fn run(&mut self, frames: &[FrameInput], ego_state: [f32; STATE]) -> Result<()> {
         let t0 = std::time::Instant::now();
-        match self.mode {
+        match self.nodes.mode {
             Mode::Streaming => {
                 if frames.len() != 1 {
                     return Err(Error::param("frames", "streaming takes one frame per call"));
                 }
                 self.write_images(frames)?;
-                let Some(t) = self.temporal.as_mut() else {
+                let Some(t) = self.nodes.temporal.as_mut() else {
                     return Err(Error::param(
                         "frames",
                         "streaming network without a ring buffer",
                     ));
                 };
                 let slot = t.begin_frame(&self.graph, frames[0].pose)?;
-                self.splats[0].retarget(&self.graph, slot * self.arch.cfg.channels)?;
+                self.nodes.splats[0].retarget(&self.graph, slot * self.nodes.arch.cfg.channels)?;
             }
             Mode::Full => {
                 if frames.len() != PAST_FRAMES {
@@ -836,8 +793,8 @@ impl Net {
                 }
                 self.write_images(frames)?;
                 let cur = frames[PAST_FRAMES - 1].pose;
-                let grid = self.arch.cfg.pillars;
-                for (k, (node, base)) in self.full_warps.iter().enumerate() {
+                let grid = self.nodes.arch.cfg.pillars;
+                for (k, (node, base)) in self.nodes.full_warps.iter().enumerate() {
                     let m = crate::geometry::warp_matrix(
                         &grid,
                         &frames[k].pose.inverse().compose(&cur),
@@ -848,8 +805,8 @@ impl Net {
                 }
             }
         }
-        if let Some((il_in, _)) = self.il {
-            let off = (FUTURE_MAPS * self.arch.il_conv * 4) as u64;
+        if let Some((il_in, _)) = self.nodes.il {
+            let off = (FUTURE_MAPS * self.nodes.arch.il_conv * 4) as u64;
             self.graph
                 .write_bytes(il_in, off, bytemuck::cast_slice(&ego_state))?;
         }
@@ -861,15 +818,15 @@ impl Net {
 
     /// S `[11, X, Y, 8]` of the last run (logits, channels-last on the output grid).
     pub fn logits(&self) -> Result<&[f32]> {
-        self.graph.read(self.logits)
+        self.graph.read(self.nodes.logits)
     }
     /// M `[11, X, Y, 8]` of the last run (probabilities; channel 2c = class c, 2c + 1 = not c).
     pub fn maps(&self) -> Result<&[f32]> {
-        self.graph.read(self.maps)
+        self.graph.read(self.nodes.maps)
     }
     /// IL only: the trajectory `[10 * 6]` of the last run; `None` for the other variants.
     pub fn il_trajectory(&self) -> Result<Option<&[f32]>> {
-        match self.il {
+        match self.nodes.il {
             Some((_, t)) => Ok(Some(self.graph.read(t)?)),
             None => Ok(None),
         }
