@@ -92,20 +92,7 @@ fn an_engine_on_the_hosts_device_equals_one_on_its_own() {
     let gpu = ivmp::gpu::Gpu::from_wgpu(&adapter, &device, &queue).unwrap();
     assert!(!gpu.owns_device());
     let cfg = ModelConfig::small();
-    let opts = ivmp::engine::EngineOptions {
-        gpu: Default::default(),
-        weights: Some(ivmp::model::weights::Weights::random(
-            &cfg,
-            ivmp::model::arch::Variant::Student,
-            2,
-        )),
-        rig: ivmp::geometry::rig::Rig::nuscenes_like(cfg.image_w as u32, cfg.image_h as u32),
-        image_width: cfg.image_w,
-        image_height: cfg.image_h,
-        planner: ivmp::plan::PlannerConfig::default(),
-        profile: false,
-        readback_timeout: None,
-    };
+    let opts = common::options(2);
     let mut hosted = Engine::with_gpu(gpu, opts).unwrap();
     let mut own = own;
     let route = Route::straight(3.5, 1, 1, 10.0);
@@ -136,18 +123,8 @@ fn a_missed_readback_deadline_is_a_typed_timeout() {
     common::lavapipe_env();
     let cfg = ModelConfig::small();
     let mut e = Engine::new(ivmp::engine::EngineOptions {
-        gpu: Default::default(),
-        weights: Some(ivmp::model::weights::Weights::random(
-            &cfg,
-            ivmp::model::arch::Variant::Student,
-            3,
-        )),
-        rig: ivmp::geometry::rig::Rig::nuscenes_like(cfg.image_w as u32, cfg.image_h as u32),
-        image_width: cfg.image_w,
-        image_height: cfg.image_h,
-        planner: ivmp::plan::PlannerConfig::default(),
-        profile: false,
         readback_timeout: Some(std::time::Duration::from_nanos(1)),
+        ..common::options(3)
     })
     .unwrap();
     let route = Route::straight(3.5, 1, 1, 10.0);

@@ -40,8 +40,14 @@ pub fn assert_close(what: &str, got: &[f32], want: &[f32], atol: f32, rtol: f32)
 /// An engine on the small config with seeded random student weights.
 pub fn engine(seed: u64) -> ivmp::engine::Engine {
     lavapipe_env();
+    ivmp::engine::Engine::new(options(seed)).unwrap()
+}
+
+/// The options of [`engine`]: the small config at its own image size, seeded random student
+/// weights, the default planner, no profiling, no readback deadline.
+pub fn options(seed: u64) -> ivmp::engine::EngineOptions {
     let cfg = ivmp::model::config::ModelConfig::small();
-    ivmp::engine::Engine::new(ivmp::engine::EngineOptions {
+    ivmp::engine::EngineOptions {
         gpu: Default::default(),
         weights: Some(ivmp::model::weights::Weights::random(
             &cfg,
@@ -54,8 +60,7 @@ pub fn engine(seed: u64) -> ivmp::engine::Engine {
         planner: ivmp::plan::PlannerConfig::default(),
         profile: false,
         readback_timeout: None,
-    })
-    .unwrap()
+    }
 }
 
 /// Frame `k` of a straight drive at 8 m/s (4 m and 0.5 s per frame) with the same images.
