@@ -100,6 +100,7 @@ fn merge_combines_shards_and_refuses_mixed_benchmarks() {
         reason: if success { "goal" } else { "collision" }.into(),
         seconds: 10.0,
         right_lane_rate: 0.5,
+        ..Default::default()
     };
     let shard = |variant: &str, towns: &str, eps: Vec<EpisodeResult>| {
         DriveReport::from_results(variant, towns, eps)

@@ -410,7 +410,10 @@ pub fn run_sim(cmd: SimCmd) -> Result<()> {
                     "fog" => Weather::Fog,
                     "dusk" => Weather::Dusk,
                     "night" => Weather::Night,
-                    _ => bail!("--weather {w:?}: use clear, overcast, fog, dusk or night"),
+                    "night-fog" => Weather::NightFog,
+                    _ => {
+                        bail!("--weather {w:?}: use clear, overcast, fog, dusk, night or night-fog")
+                    }
                 };
                 if env.weather == Weather::Dusk {
                     env.sun_elevation = 0.08;

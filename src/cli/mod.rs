@@ -113,6 +113,16 @@ struct DriveArgs {
     shard: String,
     #[arg(long)]
     json: bool,
+    /// A scripted scenario (see `--list-scenarios`) or `all`; `--episodes` seeds each.
+    #[arg(long)]
+    scenario: Option<String>,
+    /// Print the scenarios with what each tests and its success rule, and exit.
+    #[arg(long)]
+    list_scenarios: bool,
+    /// With `--scenario` and a weights file: write `<DIR>/<scenario>.png`, the network's maps
+    /// and plan at the most critical moment of the shard's first episode.
+    #[arg(long)]
+    pictures: Option<std::path::PathBuf>,
 }
 
 /// Arguments of `ivmp report`.
@@ -459,20 +469,31 @@ fn cmd_eval(adapter: &Option<String>, a: EvalArgs) -> Result<()> {
     Ok(())
 }
 
-/// `ivmp drive merge`: combines `ivmp drive --json` shard files into one report on stdout.
+/// `ivmp drive merge`: combines `ivmp drive --json` shard files into one report on stdout (a
+/// list, one report per scenario, when the shards hold several scenarios).
 fn cmd_drive_merge(files: &[std::path::PathBuf]) -> Result<()> {
+    use crate::eval::drive::DriveReport;
     let mut parts = Vec::new();
     for f in files {
-        let s = std::fs::read_to_string(f).with_context(|| format!("reading {}", f.display()))?;
-        parts.push(
-            serde_json::from_str::<crate::eval::drive::DriveReport>(&s)
-                .with_context(|| format!("{} is not a drive report", f.display()))?,
-        );
+        parts.extend(crate::eval::drive::read_reports(f)?);
     }
-    println!(
-        "{}",
-        serde_json::to_string_pretty(&crate::eval::drive::DriveReport::merge(parts)?)?
-    );
+    let mut groups: Vec<(String, Vec<DriveReport>)> = Vec::new();
+    for p in parts {
+        match groups.iter_mut().find(|g| g.0 == p.scenario) {
+            Some(g) => g.1.push(p),
+            None => groups.push((p.scenario.clone(), vec![p])),
+        }
+    }
+    let mut merged = groups
+        .into_iter()
+        .map(|(_, g)| DriveReport::merge(g))
+        .collect::<crate::Result<Vec<_>>>()?;
+    let text = if merged.len() == 1 {
+        serde_json::to_string_pretty(&merged.remove(0))?
+    } else {
+        serde_json::to_string_pretty(&merged)?
+    };
+    println!("{text}");
     Ok(())
 }
 
@@ -486,7 +507,28 @@ fn cmd_drive(a: DriveArgs) -> Result<()> {
         seed,
         shard,
         json,
+        scenario,
+        list_scenarios,
+        pictures,
     } = a;
+    use crate::sim::ScenarioKind;
+    if list_scenarios {
+        for k in ScenarioKind::ALL {
+            println!("{:<20} {}", k.name(), k.description());
+        }
+        return Ok(());
+    }
+    let kinds: Option<Vec<ScenarioKind>> = match scenario.as_deref() {
+        None => None,
+        Some("all") => Some(ScenarioKind::ALL.to_vec()),
+        Some(n) => Some(vec![ScenarioKind::parse(n).with_context(|| {
+            format!("--scenario {n:?}: not a scenario (`ivmp drive --list-scenarios`, or all)")
+        })?]),
+    };
+    anyhow::ensure!(
+        pictures.is_none() || kinds.is_some(),
+        "--pictures needs --scenario"
+    );
     anyhow::ensure!(
         towns == "seen" || towns == "unseen",
         "--towns {towns:?}: seen or unseen"
@@ -515,6 +557,19 @@ fn cmd_drive(a: DriveArgs) -> Result<()> {
         (Policy::Net(Box::new(Driver::engine(w)?)), cfg, name)
     };
     let mut driver = Driver::new(policy, &cfg, seed)?;
+    if let Some(kinds) = kinds {
+        return drive_scenarios(
+            &mut driver,
+            &name,
+            &towns,
+            &kinds,
+            episodes,
+            seed,
+            (i, n),
+            json,
+            pictures.as_deref(),
+        );
+    }
     let r = crate::eval::drive::run(&mut driver, &name, &towns, episodes, seed, (i, n))?;
     if json {
         println!("{}", serde_json::to_string_pretty(&r)?);
@@ -523,6 +578,57 @@ fn cmd_drive(a: DriveArgs) -> Result<()> {
             "{} in {} towns: {} episodes, success rate {:.3}, right-lane rate {:.3}, failures {:?}",
             r.variant, r.towns, r.episodes, r.success_rate, r.right_lane_rate, r.failures
         );
+    }
+    Ok(())
+}
+
+/// `ivmp drive --scenario`: each scenario's report (a JSON list for several), and the pictures.
+#[allow(clippy::too_many_arguments)]
+fn drive_scenarios(
+    driver: &mut crate::eval::drive::Driver,
+    name: &str,
+    towns: &str,
+    kinds: &[crate::sim::ScenarioKind],
+    episodes: usize,
+    seed: u64,
+    shard: (usize, usize),
+    json: bool,
+    pictures: Option<&std::path::Path>,
+) -> Result<()> {
+    let mut reports = Vec::new();
+    for &k in kinds {
+        let mut critical = None;
+        let keep = pictures.is_some().then_some(&mut critical);
+        let r =
+            crate::eval::drive::run_scenario(driver, name, towns, k, episodes, seed, shard, keep)?;
+        if let (Some(dir), Some(c)) = (pictures, &critical) {
+            std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+            let p = dir.join(format!("{}.png", k.name()));
+            crate::eval::demo::critical_strip(c)
+                .save(&p)
+                .with_context(|| format!("writing {}", p.display()))?;
+        }
+        if !json {
+            println!(
+                "{:<20} {} in {} towns: {} episodes, success rate {:.3}, min TTC {}, failures {:?}",
+                k.name(),
+                r.variant,
+                r.towns,
+                r.episodes,
+                r.success_rate,
+                r.min_ttc.map_or("-".into(), |t| format!("{t:.1} s")),
+                r.failures
+            );
+        }
+        reports.push(r);
+    }
+    if json {
+        let text = if reports.len() == 1 {
+            serde_json::to_string_pretty(&reports[0])?
+        } else {
+            serde_json::to_string_pretty(&reports)?
+        };
+        println!("{text}");
     }
     Ok(())
 }

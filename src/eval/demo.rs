@@ -91,6 +91,24 @@ fn strip(
     picture::hstack(&imgs)
 }
 
+/// The picture of a scenario's critical moment: CAM_FRONT as the network got it, then the
+/// ground truth and the predicted maps (t0, +1, +2, +3, +5 s) with the plan and runners-up.
+pub fn critical_strip(c: &crate::eval::drive::CriticalMoment) -> RgbImage {
+    let gt = picture::labels_image(&c.labels, &c.grid, 0);
+    let maps = strip(&c.out, &gt, &c.grid, &c.route_ego);
+    let (w, h, rgb) = &c.front;
+    let cam = RgbImage::from_raw(*w as u32, *h as u32, rgb.clone())
+        .unwrap_or_else(|| RgbImage::new(1, 1));
+    let scale = maps.height() as f32 / cam.height().max(1) as f32;
+    let cam = image::imageops::resize(
+        &cam,
+        ((cam.width() as f32 * scale).round() as u32).max(1),
+        maps.height().max(1),
+        image::imageops::FilterType::Triangle,
+    );
+    picture::hstack(&[cam, maps])
+}
+
 fn save(img: &RgbImage, p: &Path, files: &mut Vec<String>) -> Result<()> {
     img.save(p).map_err(|e| Error::File {
         path: p.to_path_buf(),

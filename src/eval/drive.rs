@@ -4,6 +4,9 @@
 //! An episode succeeds when the goal (`GOAL_DISTANCE` along the route) is reached before the
 //! timeout with no collision, no off-road and no route deviation above `MAX_DEVIATION`; the right-lane rate is the share of
 //! ticks within half a lane of the route's lane centre (a lane of the route's direction).
+//! Scripted scenarios (`sim::scenario`) run through the same loop with their own world, goal,
+//! lighting and success rule (`run_scenario`). Every episode also reports the minimum
+//! time-to-collision and distance to any agent, the hard-brake count and the fallbacks.
 
 use serde::{Deserialize, Serialize};
 
@@ -15,22 +18,30 @@ use crate::model::weights::Weights;
 use crate::plan::controller::{Bicycle, Controller, ControllerConfig, Reference, Vehicle};
 use crate::plan::route::Route;
 use crate::plan::{PlannerConfig, State, Trajectory};
+use crate::sim::agents::{footprint_distance, time_to_collision};
 use crate::sim::render::{CameraFrame, Environment};
 use crate::sim::town::{LANE_W, TownFamily};
-use crate::sim::{EgoControl, Snapshot, World, WorldParams};
+use crate::sim::{EgoControl, ScenarioKind, Snapshot, World, WorldParams};
 
 /// Route deviation that ends an episode as failed (m from the route polyline).
 pub const MAX_DEVIATION: f32 = 4.0;
 /// Episode timeout (simulated seconds after the 2 s history).
-pub const TIMEOUT: f32 = 40.0;
+pub const TIMEOUT: f32 = crate::sim::scenario::ROUTE_TIMEOUT;
 /// The goal: this far along the route from the start (m). The world's route runs on past it
 /// (the planner always has a route ahead), and the expert reaches it well inside `TIMEOUT`
 /// (its success rate is a row of the benchmark).
-pub const GOAL_DISTANCE: f32 = 100.0;
+pub const GOAL_DISTANCE: f32 = crate::sim::scenario::ROUTE_GOAL_DISTANCE;
+/// A deceleration above this is a hard brake (m/s^2, about 0.4 g).
+pub const HARD_BRAKE: f32 = 4.0;
+/// Time-to-collision horizon (s) and the range of agents it is computed for (m).
+pub const TTC_HORIZON: f32 = 5.0;
+const TTC_RANGE: f32 = 40.0;
 
-/// Whether the ego has driven `GOAL_DISTANCE` along its route (or reached the route's end).
+/// Whether the ego has driven to its goal along the route (`GOAL_DISTANCE`, or the scenario's
+/// goal), or reached the route's end.
 pub fn goal_reached(world: &World) -> bool {
-    world.ego.s >= GOAL_DISTANCE || world.goal_reached()
+    let goal = world.scenario.as_ref().map_or(GOAL_DISTANCE, |s| s.goal_s);
+    world.ego.s >= goal || world.goal_reached()
 }
 /// Planning period (s).
 pub const PLAN_DT: f32 = 0.5;
@@ -55,7 +66,11 @@ pub struct Driver {
     env: Environment,
     controller: Controller,
     threads: usize,
+    /// The network's output grid (labels of critical moments are sampled on it).
+    grid: crate::geometry::BevGrid,
     prev: Option<Snapshot>,
+    /// Whether the ego was braking harder than `HARD_BRAKE` at the last control step.
+    braking: bool,
 }
 
 /// What one planning step saw and did.
@@ -69,6 +84,34 @@ pub struct Tick {
     pub in_route_lane: usize,
     pub ticks: usize,
     pub deviation: f32,
+    /// Minimum over the control steps of the time to collision with any agent (s).
+    pub min_ttc: Option<f32>,
+    /// Minimum footprint distance to any agent within range (m).
+    pub min_distance: Option<f32>,
+    /// Hard brakes begun in this period.
+    pub hard_brakes: usize,
+}
+
+fn min_opt(a: Option<f32>, b: Option<f32>) -> Option<f32> {
+    match (a, b) {
+        (Some(x), Some(y)) => Some(x.min(y)),
+        (x, None) => x,
+        (None, y) => y,
+    }
+}
+
+/// (time to collision, footprint distance) of the ego against the nearest agents now.
+fn safety(world: &World) -> (Option<f32>, Option<f32>) {
+    let me = world.ego.agent();
+    let (mut ttc, mut dist) = (None, None);
+    for a in world.agents() {
+        if a.pos().distance(me.pos()) > TTC_RANGE {
+            continue;
+        }
+        dist = min_opt(dist, Some(footprint_distance(&me, &a)));
+        ttc = min_opt(ttc, time_to_collision(&me, &a, TTC_HORIZON, 0.1));
+    }
+    (ttc, dist)
 }
 
 fn to_ego(pose: &Se2, pts: &[glam::Vec2]) -> Vec<[f32; 2]> {
@@ -94,8 +137,15 @@ impl Driver {
             env: Environment::sample(seed),
             controller: Controller::new(ControllerConfig::default(), Bicycle::default())?,
             threads: std::thread::available_parallelism().map_or(2, |n| n.get()),
+            grid: weights_cfg.output,
             prev: None,
+            braking: false,
         })
+    }
+
+    /// Renders the cameras with `env` from now on (scenarios set their own lighting).
+    pub fn set_environment(&mut self, env: Environment) {
+        self.env = env;
     }
 
     /// A network policy from weights (the engine is built once and reused across episodes).
@@ -124,9 +174,25 @@ impl Driver {
         })
     }
 
+    /// The six cameras as the network gets them now: rendered with this driver's lighting, with
+    /// CAM_FRONT black inside a scenario's blackout window.
+    pub fn cameras(&self, world: &World) -> Vec<CameraFrame> {
+        let mut frames = world.render(&self.rig, self.prev.as_ref(), &self.env, self.threads);
+        if let Some(front) = frames.first_mut()
+            && world
+                .scenario
+                .as_ref()
+                .is_some_and(|s| s.front_camera_black(world.time))
+        {
+            front.rgb.fill(0);
+        }
+        frames
+    }
+
     /// Starts an episode (clears the network's history).
     pub fn reset(&mut self) {
         self.prev = None;
+        self.braking = false;
         if let Policy::Net(e) = &mut self.policy {
             e.reset();
         }
@@ -137,7 +203,7 @@ impl Driver {
     pub fn tick(&mut self, world: &mut World, expert: bool) -> Result<Tick> {
         // Baselines plan without cameras: rendering for them would only cost time.
         let frames = match self.policy {
-            Policy::Net(_) => world.render(&self.rig, self.prev.as_ref(), &self.env, self.threads),
+            Policy::Net(_) => self.cameras(world),
             _ => Vec::new(),
         };
         let pose = world.ego_pose();
@@ -195,6 +261,9 @@ impl Driver {
             in_route_lane: 0,
             ticks: 0,
             deviation: 0.0,
+            min_ttc: None,
+            min_distance: None,
+            hard_brakes: 0,
         };
         if expert {
             world.step(PLAN_DT, None);
@@ -230,6 +299,12 @@ impl Driver {
             t.deviation = t.deviation.max(d);
             t.in_route_lane += (d <= 0.5 * LANE_W) as usize;
             t.ticks += 1;
+            let (ttc, dist) = safety(world);
+            t.min_ttc = min_opt(t.min_ttc, ttc);
+            t.min_distance = min_opt(t.min_distance, dist);
+            let braking = world.ego_state().accel < -HARD_BRAKE;
+            t.hard_brakes += (braking && !self.braking) as usize;
+            self.braking = braking;
         }
         Ok(t)
     }
@@ -240,10 +315,30 @@ pub struct EpisodeResult {
     pub seed: u64,
     pub family: String,
     pub success: bool,
-    /// "goal", "collision", "off_road", "route_deviation", "timeout".
+    /// "goal", "collision", "off_road", "route_deviation", "timeout"; a scenario's own
+    /// success ("stopped_behind").
     pub reason: String,
     pub seconds: f32,
     pub right_lane_rate: f32,
+    /// The scenario (`ScenarioKind::name`), empty for the route benchmark.
+    #[serde(default)]
+    pub scenario: String,
+    /// Minimum time to collision with any agent (s, constant velocities, up to
+    /// `TTC_HORIZON`); None when no agent came within it.
+    #[serde(default)]
+    pub min_ttc: Option<f32>,
+    /// Minimum footprint distance to any agent within 40 m (m).
+    #[serde(default)]
+    pub min_distance: Option<f32>,
+    /// Hard brakes (decelerations above `HARD_BRAKE`) begun.
+    #[serde(default)]
+    pub hard_brakes: usize,
+    /// Planning periods in which the engine returned its safe stop.
+    #[serde(default)]
+    pub fallbacks: usize,
+    /// When the scenario's event was triggered (s after the history; negative: during it).
+    #[serde(default)]
+    pub event_seconds: Option<f32>,
 }
 
 /// The seeded town family of episode `i` (seen families rotate; unseen is one family).
@@ -262,19 +357,84 @@ pub fn episode(driver: &mut Driver, seed: u64, family: TownFamily) -> Result<Epi
 
 /// Runs one episode in a world with explicit parameters.
 pub fn episode_in(driver: &mut Driver, seed: u64, params: WorldParams) -> Result<EpisodeResult> {
-    let family = params.town.family;
-    let mut world = World::new(params);
+    drive_world(driver, seed, World::new(params), None)
+}
+
+/// The planning period of a network policy's episode where it came closest to a collision
+/// (smallest time to collision, else smallest distance): what `ivmp drive --pictures` draws.
+pub struct CriticalMoment {
+    /// Seconds after the history.
+    pub seconds: f32,
+    pub min_ttc: Option<f32>,
+    pub min_distance: Option<f32>,
+    /// The grid of the maps and labels.
+    pub grid: crate::geometry::BevGrid,
+    pub out: StepOutput,
+    /// Ground-truth labels (bits) at the start of the period, on the maps' grid.
+    pub labels: Vec<u8>,
+    pub route_ego: Vec<[f32; 2]>,
+    /// The front camera's image as the network got it (RGB8, width x height).
+    pub front: (usize, usize, Vec<u8>),
+}
+
+/// Orders (ttc, distance) pairs: a smaller TTC is more critical; without TTC, smaller distance.
+fn more_critical(a: (Option<f32>, Option<f32>), b: (Option<f32>, Option<f32>)) -> bool {
+    match (a.0, b.0) {
+        (Some(x), Some(y)) => x < y,
+        (Some(_), None) => true,
+        (None, Some(_)) => false,
+        (None, None) => a.1.unwrap_or(f32::INFINITY) < b.1.unwrap_or(f32::INFINITY),
+    }
+}
+
+/// Runs one episode in `world` to its end; with `critical`, keeps the network's most critical
+/// planning period.
+pub fn drive_world(
+    driver: &mut Driver,
+    seed: u64,
+    mut world: World,
+    mut critical: Option<&mut Option<CriticalMoment>>,
+) -> Result<EpisodeResult> {
+    let family = world.params.town.family;
+    let scenario = world.scenario.as_ref().map(|s| s.kind);
     driver.reset();
     world.step(1.0, None);
     for _ in 0..4 {
         driver.tick(&mut world, true)?;
     }
+    let t0 = world.time;
+    debug_assert!((t0 - crate::sim::scenario::EVENTS_FROM).abs() < 1e-6);
     let (mut t_sim, mut in_lane, mut ticks) = (0f32, 0usize, 0usize);
+    let (mut min_ttc, mut min_distance) = (None, None);
+    let (mut hard_brakes, mut fallbacks) = (0, 0);
+    let grid = driver.grid;
     let reason = loop {
+        let labels = critical.as_ref().map(|_| world.labels(&grid).bits);
         let t = driver.tick(&mut world, false)?;
         t_sim += PLAN_DT;
         in_lane += t.in_route_lane;
         ticks += t.ticks;
+        hard_brakes += t.hard_brakes;
+        fallbacks += t.out.as_ref().is_some_and(|o| o.fallback.is_some()) as usize;
+        if let (Some(slot), Some(out), Some(labels)) = (critical.as_deref_mut(), &t.out, labels) {
+            let worse = slot.as_ref().is_none_or(|c: &CriticalMoment| {
+                more_critical((t.min_ttc, t.min_distance), (c.min_ttc, c.min_distance))
+            });
+            if worse && let Some(f) = t.frames.first() {
+                *slot = Some(CriticalMoment {
+                    seconds: t_sim - PLAN_DT,
+                    min_ttc: t.min_ttc,
+                    min_distance: t.min_distance,
+                    grid,
+                    out: out.clone(),
+                    labels,
+                    route_ego: t.route_ego.clone(),
+                    front: (f.width, f.height, f.rgb.clone()),
+                });
+            }
+        }
+        min_ttc = min_opt(min_ttc, t.min_ttc);
+        min_distance = min_opt(min_distance, t.min_distance);
         if t.collided {
             break "collision";
         }
@@ -284,31 +444,57 @@ pub fn episode_in(driver: &mut Driver, seed: u64, params: WorldParams) -> Result
         if t.deviation > MAX_DEVIATION {
             break "route_deviation";
         }
+        if let Some(r) = world.scenario.as_ref().and_then(|s| s.success(&world.ego)) {
+            break r;
+        }
         if goal_reached(&world) {
             break "goal";
         }
-        if t_sim >= TIMEOUT {
+        if t_sim >= world.scenario.as_ref().map_or(TIMEOUT, |s| s.timeout) {
             break "timeout";
         }
     };
     Ok(EpisodeResult {
         seed,
         family: format!("{family:?}"),
-        success: reason == "goal",
+        success: SUCCESS.contains(&reason),
         reason: reason.into(),
         seconds: t_sim,
         right_lane_rate: in_lane as f32 / ticks.max(1) as f32,
+        scenario: scenario.map_or(String::new(), |k| k.name().to_string()),
+        min_ttc,
+        min_distance,
+        hard_brakes,
+        fallbacks,
+        event_seconds: world
+            .scenario
+            .as_ref()
+            .and_then(|s| s.triggered_at)
+            .map(|t| (t - t0) as f32),
     })
 }
+
+/// Episode end reasons that count as success.
+pub const SUCCESS: [&str; 2] = ["goal", "stopped_behind"];
 
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
 pub struct DriveReport {
     pub variant: String,
     pub towns: String,
+    /// The scenario (`ScenarioKind::name`), empty for the route benchmark.
+    #[serde(default)]
+    pub scenario: String,
     pub episodes: usize,
     pub success_rate: f32,
     pub right_lane_rate: f32,
     pub failures: std::collections::BTreeMap<String, usize>,
+    /// Minimum time to collision over the episodes (s), when any agent came within the horizon.
+    #[serde(default)]
+    pub min_ttc: Option<f32>,
+    /// Median over the episodes of each episode's minimum time to collision (episodes without
+    /// one count as the horizon).
+    #[serde(default)]
+    pub median_min_ttc: Option<f32>,
     pub results: Vec<EpisodeResult>,
 }
 
@@ -319,13 +505,23 @@ impl DriveReport {
         for r in results.iter().filter(|r| !r.success) {
             *failures.entry(r.reason.clone()).or_insert(0) += 1;
         }
+        let mut ttcs: Vec<f64> = results
+            .iter()
+            .map(|r| r.min_ttc.unwrap_or(TTC_HORIZON) as f64)
+            .collect();
+        ttcs.sort_by(f64::total_cmp);
         DriveReport {
             variant: variant.into(),
             towns: towns.into(),
+            scenario: results
+                .first()
+                .map_or(String::new(), |r| r.scenario.clone()),
             episodes: results.len(),
             success_rate: results.iter().filter(|r| r.success).count() as f32 / n,
             right_lane_rate: results.iter().map(|r| r.right_lane_rate).sum::<f32>() / n,
             failures,
+            min_ttc: results.iter().fold(None, |m, r| min_opt(m, r.min_ttc)),
+            median_min_ttc: (!ttcs.is_empty()).then(|| crate::util::median(&ttcs) as f32),
             results,
         }
     }
@@ -338,15 +534,16 @@ impl DriveReport {
             return Err(Error::param("drive merge", "no shard reports given"));
         };
         let (variant, towns) = (first.variant.clone(), first.towns.clone());
+        let scenario = first.scenario.clone();
         if let Some(p) = parts
             .iter()
-            .find(|p| p.variant != variant || p.towns != towns)
+            .find(|p| p.variant != variant || p.towns != towns || p.scenario != scenario)
         {
             return Err(Error::param(
                 "drive merge",
                 format!(
-                    "shards of different benchmarks: {variant:?} in {towns:?} towns and {:?} in {:?} towns",
-                    p.variant, p.towns
+                    "shards of different benchmarks: {variant:?} in {towns:?} towns (scenario {scenario:?}) and {:?} in {:?} towns (scenario {:?})",
+                    p.variant, p.towns, p.scenario
                 ),
             ));
         }
@@ -369,6 +566,24 @@ impl DriveReport {
     }
 }
 
+/// Reads an `ivmp drive --json` output: one report, or a list (`--scenario all`).
+pub fn read_reports(p: &std::path::Path) -> Result<Vec<DriveReport>> {
+    let s = std::fs::read_to_string(p).map_err(|e| Error::Io {
+        path: p.to_path_buf(),
+        source: e,
+    })?;
+    let bad = |e: serde_json::Error| Error::File {
+        path: p.to_path_buf(),
+        reason: format!("not an `ivmp drive --json` report: {e}"),
+    };
+    let v: serde_json::Value = serde_json::from_str(&s).map_err(bad)?;
+    if v.is_array() {
+        serde_json::from_value(v).map_err(bad)
+    } else {
+        serde_json::from_value(v).map(|r| vec![r]).map_err(bad)
+    }
+}
+
 /// Episodes `shard.0` of every `shard.1` among `0..episodes`, seeds `seed + i`.
 pub fn run(
     driver: &mut Driver,
@@ -384,4 +599,37 @@ pub fn run(
         results.push(episode(driver, s, family(towns, s))?);
     }
     Ok(DriveReport::from_results(variant, towns, results))
+}
+
+/// Episodes `shard.0` of every `shard.1` among `0..episodes` of scenario `kind`, seeds
+/// `seed + i`; `critical` receives the most critical moment of the first episode run (network
+/// policies only).
+#[allow(clippy::too_many_arguments)]
+pub fn run_scenario(
+    driver: &mut Driver,
+    variant: &str,
+    towns: &str,
+    kind: ScenarioKind,
+    episodes: usize,
+    seed: u64,
+    shard: (usize, usize),
+    mut critical: Option<&mut Option<CriticalMoment>>,
+) -> Result<DriveReport> {
+    let mut results = Vec::new();
+    for i in (0..episodes).filter(|i| i % shard.1 == shard.0) {
+        let s = seed + i as u64;
+        let world = crate::sim::Scenario::world(kind, s, family(towns, s))?;
+        if let Some(sc) = &world.scenario {
+            driver.set_environment(sc.environment.clone());
+        }
+        let keep = if results.is_empty() {
+            critical.as_deref_mut()
+        } else {
+            None
+        };
+        results.push(drive_world(driver, s, world, keep)?);
+    }
+    let mut r = DriveReport::from_results(variant, towns, results);
+    r.scenario = kind.name().to_string();
+    Ok(r)
 }

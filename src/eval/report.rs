@@ -367,6 +367,95 @@ fn l2_plot(rs: &[EvalReport]) -> RgbImage {
     img
 }
 
+/// The scenario table: per scenario and variant the success rate over the seeds and the median
+/// of the episodes' minimum time to collision; then the student's picture of each scenario's
+/// critical moment where `out/scenarios/<name>.png` exists (`ivmp drive --pictures`).
+pub fn scenario_table(reports: &[DriveReport]) -> String {
+    let mut variants: Vec<&str> = Vec::new();
+    for r in reports {
+        if !variants.contains(&r.variant.as_str()) {
+            variants.push(&r.variant);
+        }
+    }
+    // Baselines last, in a fixed order.
+    variants.sort_by_key(|v| match *v {
+        "constant-velocity" => 1,
+        "expert" => 2,
+        _ => 0,
+    });
+    let mut md = String::from("| scenario |");
+    for v in &variants {
+        md += &format!(" {v} |");
+    }
+    md += "\n|---|";
+    md += &"---|".repeat(variants.len());
+    md += "\n";
+    for k in crate::sim::ScenarioKind::ALL {
+        let rows: Vec<Option<&DriveReport>> = variants
+            .iter()
+            .map(|v| {
+                reports
+                    .iter()
+                    .find(|r| r.scenario == k.name() && r.variant == *v)
+            })
+            .collect();
+        if rows.iter().all(Option::is_none) {
+            continue;
+        }
+        md += &format!("| {} |", k.name());
+        for r in rows {
+            md += &match r {
+                Some(r) => format!(
+                    " {:.2} ({} seeds), {} |",
+                    r.success_rate,
+                    r.episodes,
+                    r.median_min_ttc.map_or("-".into(), |t| format!("{t:.1} s"))
+                ),
+                None => " - |".into(),
+            };
+        }
+        md += "\n";
+    }
+    md
+}
+
+fn scenario_section(reports: &[DriveReport], out: &Path) -> String {
+    if reports.is_empty() {
+        return String::new();
+    }
+    let mut md = format!(
+        "\n## Scenarios\n\n`ivmp drive --scenario all`: scripted events placed relative to the ego's route (traffic density {} besides), seeds {}+i. Each cell: the success rate over the seeds, then the median over the episodes of the minimum time to collision (both keeping their velocity, horizon {} s; an episode that never came within it counts as {} s).\n\n",
+        crate::sim::scenario::SCENARIO_DENSITY,
+        reports
+            .iter()
+            .flat_map(|r| r.results.first())
+            .map(|e| e.seed)
+            .min()
+            .unwrap_or(0),
+        drive::TTC_HORIZON,
+        drive::TTC_HORIZON
+    );
+    md += &scenario_table(reports);
+    md += "\n";
+    for k in crate::sim::ScenarioKind::ALL {
+        if reports.iter().any(|r| r.scenario == k.name()) {
+            md += &format!("- `{}`: {}.\n", k.name(), k.description());
+        }
+    }
+    let mut pics = String::new();
+    for k in crate::sim::ScenarioKind::ALL {
+        let rel = format!("scenarios/{}.png", k.name());
+        if out.join(&rel).exists() {
+            pics += &format!("**{}**\n\n![{}]({rel})\n\n", k.name(), k.name());
+        }
+    }
+    if !pics.is_empty() {
+        md += "\nThe student at the most critical moment of each scenario's first seed (smallest time to collision): CAM_FRONT as the network got it, the ground truth, and the predicted maps at t0, +1, +2, +3 and +5 s with the chosen plan (white), the runners-up (orange) and the route (green).\n\n";
+        md += &pics;
+    }
+    md
+}
+
 pub fn run(gpu: &Gpu, opts: &ReportOptions, out: &Path) -> Result<String> {
     std::fs::create_dir_all(out).map_err(|e| Error::Io {
         path: out.to_path_buf(),
@@ -382,8 +471,15 @@ pub fn run(gpu: &Gpu, opts: &ReportOptions, out: &Path) -> Result<String> {
         evals.extend(f.reports);
         prior = prior.or(f.prior);
     }
+    let mut scenarios: Vec<DriveReport> = Vec::new();
     for p in &opts.drive_json {
-        drives.push(read_json(p)?);
+        for r in drive::read_reports(p)? {
+            if r.scenario.is_empty() {
+                drives.push(r);
+            } else {
+                scenarios.push(r);
+            }
+        }
     }
     let mut engine = match &opts.engine_json {
         Some(p) => Some(read_json::<EngineReport>(p)?),
@@ -503,6 +599,7 @@ pub fn run(gpu: &Gpu, opts: &ReportOptions, out: &Path) -> Result<String> {
             md += &format!("| {v} | {n} | {sr:.3} | {rl:.3} |\n");
         }
     }
+    md += &scenario_section(&scenarios, out);
     md += "\n## Deployed latency\n\n";
     match &engine {
         Some(e) => {

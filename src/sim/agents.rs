@@ -232,3 +232,46 @@ pub fn idm(
     let g = gap.max(0.05);
     free - a_max * (s_star / g).powi(2)
 }
+
+/// Distance (m) between the footprints of `a` and `b` (0 when they overlap). Pedestrians count
+/// as their bounding squares, as in `AgentState::overlaps` against boxes.
+pub fn footprint_distance(a: &AgentState, b: &AgentState) -> f32 {
+    if a.overlaps(b, 0.0) {
+        return 0.0;
+    }
+    fn point_segment(p: Vec2, s0: Vec2, s1: Vec2) -> f32 {
+        let d = s1 - s0;
+        let t = ((p - s0).dot(d) / d.length_squared().max(1e-12)).clamp(0.0, 1.0);
+        p.distance(s0 + d * t)
+    }
+    let (ca, cb) = (a.corners(), b.corners());
+    let mut best = f32::INFINITY;
+    for (pts, poly) in [(&ca, &cb), (&cb, &ca)] {
+        for &p in pts.iter() {
+            for k in 0..4 {
+                best = best.min(point_segment(p, poly[k], poly[(k + 1) % 4]));
+            }
+        }
+    }
+    best
+}
+
+/// Time to collision (s): when the footprints of `a` and `b` would first overlap if both kept
+/// their current velocity (straight, at constant speed), checked every `step` seconds up to
+/// `horizon`; 0 when they overlap now, None when not within the horizon.
+pub fn time_to_collision(a: &AgentState, b: &AgentState, horizon: f32, step: f32) -> Option<f32> {
+    let (va, vb) = (a.vel(), b.vel());
+    let n = (horizon / step).round() as usize;
+    let (mut pa, mut pb) = (a.clone(), b.clone());
+    for k in 0..=n {
+        let t = k as f32 * step;
+        pa.x = a.x + va.x * t;
+        pa.y = a.y + va.y * t;
+        pb.x = b.x + vb.x * t;
+        pb.y = b.y + vb.y * t;
+        if pa.overlaps(&pb, 0.0) {
+            return Some(t);
+        }
+    }
+    None
+}

@@ -9,6 +9,7 @@ pub mod expert;
 pub mod labels;
 pub mod mosaic;
 pub mod render;
+pub mod scenario;
 pub mod town;
 pub mod traffic;
 
@@ -19,6 +20,7 @@ pub use agents::{AgentKind, AgentState, EGO_LENGTH, EGO_WIDTH, EgoState, Snapsho
 pub use expert::{Ego, EgoControl};
 pub use labels::{CLASSES, DEFAULT_GRID, LabelMaps};
 pub use render::{CameraFrame, Environment, Weather};
+pub use scenario::{Scenario, ScenarioKind};
 pub use town::{Town, TownFamily, TownParams};
 pub use traffic::Traffic;
 
@@ -58,6 +60,8 @@ pub struct World {
     pub traffic: Traffic,
     pub ego: Ego,
     pub time: f64,
+    /// The scripted scenario this world runs (`Scenario::world`), if any.
+    pub scenario: Option<Scenario>,
 }
 
 impl World {
@@ -103,6 +107,7 @@ impl World {
             traffic,
             ego,
             time: 0.0,
+            scenario: None,
         }
     }
 
@@ -111,7 +116,10 @@ impl World {
         let n = (dt / SIM_DT).round().max(1.0) as usize;
         let h = dt / n as f32;
         for _ in 0..n {
-            let others = self.traffic.agents(&self.town);
+            if let Some(sc) = self.scenario.as_mut() {
+                sc.step(&self.town, &mut self.traffic, &self.ego, self.time, h);
+            }
+            let others = self.agents();
             let now = self.time as f32;
             self.ego.step(
                 &self.town,
@@ -121,8 +129,12 @@ impl World {
                 &mut self.traffic.reservations,
                 now,
             );
-            let me = self.ego.agent();
-            self.traffic.step(&self.town, h, now, &me);
+            // Traffic yields to the ego and to the scenario's scripted agents.
+            let mut fixed = vec![self.ego.agent()];
+            if let Some(sc) = &self.scenario {
+                fixed.extend(sc.agents());
+            }
+            self.traffic.step(&self.town, h, now, &fixed);
             self.time += h as f64;
         }
     }
@@ -133,8 +145,14 @@ impl World {
     pub fn ego_pose(&self) -> Se2 {
         self.ego.state.pose()
     }
+    /// Every agent but the ego (traffic and the scenario's scripted agents), sorted by id.
     pub fn agents(&self) -> Vec<AgentState> {
-        self.traffic.agents(&self.town)
+        let mut v = self.traffic.agents(&self.town);
+        if let Some(sc) = &self.scenario {
+            v.extend(sc.agents());
+            v.sort_by_key(|a| a.id);
+        }
+        v
     }
     pub fn snapshot(&self) -> Snapshot {
         Snapshot {

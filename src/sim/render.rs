@@ -22,6 +22,8 @@ pub enum Weather {
     Fog,
     Dusk,
     Night,
+    /// Night with fog (the `night-fog` scenario; not sampled for data sets).
+    NightFog,
 }
 
 impl Weather {
@@ -403,6 +405,16 @@ fn light(env: &Environment) -> Light {
             fog_col: Vec3::new(0.7, 0.5, 0.45),
             headlights: true,
         },
+        Weather::NightFog => Light {
+            sun: Vec3::Z,
+            sun_col: Vec3::ZERO,
+            ambient: Vec3::new(0.08, 0.085, 0.11),
+            sky_top: Vec3::new(0.05, 0.05, 0.06),
+            sky_hor: Vec3::new(0.08, 0.08, 0.09),
+            fog: 0.03,
+            fog_col: Vec3::new(0.07, 0.07, 0.08),
+            headlights: true,
+        },
         Weather::Night => Light {
             sun: Vec3::Z,
             sun_col: Vec3::ZERO,
@@ -637,13 +649,14 @@ fn shade_pixel(
         let dn = d.normalize();
         let up = dn.z.max(0.0).powf(0.6);
         let mut c = lt.sky_hor.lerp(lt.sky_top, up);
-        if env.weather != Weather::Night {
+        let night = matches!(env.weather, Weather::Night | Weather::NightFog);
+        if !night {
             let sd = dn.dot(lt.sun).max(0.0);
             c += lt.sun_col * sd.powi(200) * 2.0;
         }
         color = c.lerp(
             lt.fog_col,
-            if env.weather == Weather::Fog {
+            if matches!(env.weather, Weather::Fog | Weather::NightFog) {
                 0.7
             } else {
                 0.0
@@ -697,7 +710,7 @@ fn shade_pixel(
             }
         }
         let mut c = albedo * light;
-        if env.weather == Weather::Night
+        if matches!(env.weather, Weather::Night | Weather::NightFog)
             && let Some((pi, _)) = hit
             && prims[pi].material == 3
             && p.z > 0.5

@@ -296,10 +296,11 @@ impl Traffic {
         v
     }
 
-    /// Advances by `dt`; `ego` is the ego as an agent (others follow and yield to it).
-    pub fn step(&mut self, town: &Town, dt: f32, now: f32, ego: &AgentState) {
+    /// Advances by `dt`; `fixed` are the agents traffic does not move (the ego, scripted
+    /// agents): vehicles follow and yield to them, pedestrians keep clear of them.
+    pub fn step(&mut self, town: &Town, dt: f32, now: f32, fixed: &[AgentState]) {
         let mut all = self.agents(town);
-        all.push(ego.clone());
+        all.extend_from_slice(fixed);
         // Vehicles, in id order (deterministic; each sees the others' start-of-step state).
         for vi in 0..self.vehicles.len() {
             if self.vehicles[vi].parked.is_some() {
