@@ -3,6 +3,9 @@
 //! collision, footprint distance) on hand-made cases; the blackout reaches the cameras.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+#[path = "common/png.rs"]
+mod png;
+
 use ivmp::eval::drive::{DriveReport, Driver, Policy, run_scenario};
 use ivmp::model::config::ModelConfig;
 use ivmp::sim::agents::{AgentKind, AgentState, footprint_distance, time_to_collision};
@@ -125,4 +128,83 @@ fn merging_shards_of_different_scenarios_is_an_error() {
     assert!(e.contains("lead-braking") && e.contains("cut-in"), "{e}");
     let m = DriveReport::merge(vec![a.clone(), a]).unwrap();
     assert_eq!(m.episodes, 1);
+}
+
+#[test]
+fn the_critical_moment_picture_reads_back_with_an_independent_png_reader() {
+    use ivmp::eval::drive::CriticalMoment;
+    let grid = ModelConfig::small().output;
+    let n = 11 * grid.rows * grid.cols * 8;
+    let mut rng = ivmp::util::Rng::new(5);
+    let (w, h) = (176usize, 64usize);
+    let c = CriticalMoment {
+        seconds: 4.5,
+        min_ttc: Some(1.2),
+        min_distance: Some(0.8),
+        grid,
+        out: ivmp::engine::StepOutput {
+            maps: rng.vec(n, 0.0, 1.0),
+            ..Default::default()
+        },
+        labels: (0..11 * grid.rows * grid.cols)
+            .map(|_| rng.int(0, 15) as u8)
+            .collect(),
+        route_ego: vec![[0.0, 0.0], [20.0, 1.0]],
+        front: (
+            w,
+            h,
+            (0..w * h * 3).map(|_| rng.int(0, 255) as u8).collect(),
+        ),
+    };
+    let dir = std::env::temp_dir().join(format!("ivmp-critical-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let p = dir.join("strip.png");
+    ivmp::eval::demo::save_critical(&c, &p).unwrap();
+    let want = ivmp::eval::demo::critical_strip(&c);
+    let got = png::read(&p);
+    assert_eq!(
+        (got.width, got.height),
+        (want.width() as usize, want.height() as usize)
+    );
+    assert_eq!((got.bit_depth, got.channels), (8, 3));
+    let want: Vec<u16> = want.as_raw().iter().map(|&v| v as u16).collect();
+    assert_eq!(got.samples, want);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn scenario_reports_read_back_as_written() {
+    let a = expert(ScenarioKind::StalledVehicle, 1, 20, "seen");
+    let b = expert(ScenarioKind::NightFog, 1, 21, "unseen");
+    let dir = std::env::temp_dir().join(format!("ivmp-scen-json-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let (one, list) = (dir.join("one.json"), dir.join("list.json"));
+    std::fs::write(&one, serde_json::to_string_pretty(&a).unwrap()).unwrap();
+    std::fs::write(
+        &list,
+        serde_json::to_string_pretty(&vec![a.clone(), b.clone()]).unwrap(),
+    )
+    .unwrap();
+    let r1 = ivmp::eval::drive::read_reports(&one).unwrap();
+    let r2 = ivmp::eval::drive::read_reports(&list).unwrap();
+    let js = |r: &DriveReport| serde_json::to_string(r).unwrap();
+    assert_eq!(r1.iter().map(js).collect::<Vec<_>>(), vec![js(&a)]);
+    assert_eq!(r2.iter().map(js).collect::<Vec<_>>(), vec![js(&a), js(&b)]);
+    // A generic JSON reader sees the fields the issue names, per episode.
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&list).unwrap()).unwrap();
+    let e = &v[0]["results"][0];
+    for k in [
+        "reason",
+        "min_ttc",
+        "min_distance",
+        "hard_brakes",
+        "fallbacks",
+        "scenario",
+    ] {
+        assert!(e.get(k).is_some(), "episode field {k} missing: {e}");
+    }
+    assert_eq!(v[1]["scenario"], "night-fog");
+    assert!(ivmp::eval::drive::read_reports(&dir.join("missing.json")).is_err());
+    std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -604,9 +604,7 @@ fn drive_scenarios(
         if let (Some(dir), Some(c)) = (pictures, &critical) {
             std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
             let p = dir.join(format!("{}.png", k.name()));
-            crate::eval::demo::critical_strip(c)
-                .save(&p)
-                .with_context(|| format!("writing {}", p.display()))?;
+            crate::eval::demo::save_critical(c, &p)?;
         }
         if !json {
             println!(

@@ -109,6 +109,14 @@ pub fn critical_strip(c: &crate::eval::drive::CriticalMoment) -> RgbImage {
     picture::hstack(&[cam, maps])
 }
 
+/// Writes `critical_strip(c)` to `path` as PNG.
+pub fn save_critical(c: &crate::eval::drive::CriticalMoment, path: &Path) -> Result<()> {
+    critical_strip(c).save(path).map_err(|e| Error::File {
+        path: path.to_path_buf(),
+        reason: e.to_string(),
+    })
+}
+
 fn save(img: &RgbImage, p: &Path, files: &mut Vec<String>) -> Result<()> {
     img.save(p).map_err(|e| Error::File {
         path: p.to_path_buf(),
