@@ -717,6 +717,38 @@ mod tests {
     }
 
     #[test]
+    fn the_scenario_table_has_a_row_per_scenario_and_baselines_last() {
+        let mut rows = Vec::new();
+        for (v, k, sr, ttc) in [
+            ("expert", "cut-in", 1.0, Some(2.5)),
+            ("ivmp-s", "cut-in", 0.25, Some(0.5)),
+            ("constant-velocity", "pedestrian-crossing", 0.0, None),
+            ("ivmp-s", "pedestrian-crossing", 0.5, Some(1.25)),
+        ] {
+            let mut d = drive(v, "seen", sr, 4);
+            d.scenario = k.into();
+            d.median_min_ttc = ttc;
+            rows.push(d);
+        }
+        let t = scenario_table(&rows);
+        let lines: Vec<&str> = t.lines().collect();
+        assert_eq!(
+            lines[0],
+            "| scenario | ivmp-s | constant-velocity | expert |"
+        );
+        // Rows in the suite's order (pedestrian-crossing before cut-in).
+        assert_eq!(
+            lines[2],
+            "| pedestrian-crossing | 0.50 (4 seeds), 1.2 s | 0.00 (4 seeds), - | - |"
+        );
+        assert_eq!(
+            lines[3],
+            "| cut-in | 0.25 (4 seeds), 0.5 s | - | 1.00 (4 seeds), 2.5 s |"
+        );
+        assert_eq!(lines.len(), 4);
+    }
+
+    #[test]
     fn claims_follow_the_measured_numbers() {
         let evals = vec![
             eval("ivmp-t", 0.5, 1.0, 300.0),
