@@ -1,11 +1,21 @@
 // plan_cost.wgsl: the planner's learned cost, one trajectory per invocation: the map term read
-// bilinearly from the packed maps (plan_maps.wgsl) at FP_LONG x FP_LAT points over the
+// bilinearly from the packed maps (map_pack.wgsl) at FP_LONG x FP_LAT points over the
 // heading-rotated ego box (step k against map k), the route, lane-change and comfort terms, and
 // a feasibility check. Footprint counts are override constants so that the point loops unroll.
-// CPU reference: `plan::cost::evaluate`; keep the arithmetic in the same order.
+// The storage loads live in the variant file after this one (plan_cost_u32.wgsl, or
+// plan_cost_u64.wgsl where the adapter has SHADER_INT64: `traj4`, `map_words`). CPU reference:
+// `plan::cost::evaluate`; keep the arithmetic in the same order.
+//
+// What it costs on llvmpipe, where every 32-bit component of a storage access is a scalar loop
+// over the lanes: a uniform-buffer read with a per-lane index is a gather without that loop,
+// so the route (read twice per state) comes from the params uniform there (ROUTE_UNIFORM;
+// GPUs keep it in storage, where divergent uniform reads serialise); one bilinear read is one
+// 24-byte entry; the trajectory is read as 15 vec4 and the costs written as 3 vec4.
 
 override FP_LONG: u32 = 3u;
 override FP_LAT: u32 = 2u;
+// 1: the route points come from `cp.route` (software adapters), 0: from `pc_route` (storage).
+override ROUTE_UNIFORM: u32 = 0u;
 
 struct CostParams {
     n: u32,
@@ -52,45 +62,56 @@ struct CostParams {
     pad0: f32,
     pad1: f32,
     pad2: f32,
+    // The resampled route (x, y, heading, curvature) per point, the same as ctx[0..512]; read
+    // when ROUTE_UNIFORM is 1.
+    route: array<vec4<f32>, 128>,
 }
 
 const COST_STRIDE: u32 = 12u;
 const KEY_INVALID: u32 = 0xffffffffu;
 
 @group(0) @binding(0) var<uniform> cp: CostParams;
-@group(0) @binding(1) var<storage, read_write> pc_packed: array<vec4<u32>>;
-@group(0) @binding(2) var<storage, read_write> pc_traj: array<f32>;
+// Bindings 1 (pc_packed) and 2 (pc_traj) are declared by the variant file.
 // ctx: route points (x, y, heading, curvature) first, then the sampler's tables.
 @group(0) @binding(3) var<storage, read_write> pc_route: array<vec4<f32>>;
-@group(0) @binding(4) var<storage, read_write> pc_costs: array<f32>;
+@group(0) @binding(4) var<storage, read_write> pc_costs: array<vec4<f32>>;
 @group(0) @binding(5) var<storage, read_write> pc_keys: array<u32>;
 
 fn non_finite(v: f32) -> bool {
     return (bitcast<u32>(v) & 0x7f800000u) == 0x7f800000u;
 }
 
-// (p_vehicle, p_pedestrian, 1 - p_drivable) of a packed pair: (left cell, right cell).
-fn unpack_pair(q: vec4<u32>, t: f32) -> vec3<f32> {
-    let l = vec3<f32>(unpack2x16unorm(q.x), unpack2x16unorm(q.y).x);
-    let r = vec3<f32>(unpack2x16unorm(q.z), unpack2x16unorm(q.w).x);
-    return mix(l, r, t);
+// The six words of one packed entry (map_pack.wgsl): the four taps' (p_vehicle, p_pedestrian)
+// and the two rows' (1 - p_drivable) pairs.
+struct MapWords {
+    v: vec4<u32>,
+    p: vec2<u32>,
 }
 
 // Bilinear read of packed map t at ego point (px, py), clamped to the edge cells outside the
 // grid (no evidence there: neither a reward nor a penalty for leaving it). Clamping the cell
-// coordinate to [0, n - 1] is the same as clamping each tap to the edge.
+// coordinate to [0, n - 1] is the same as clamping each tap to the edge: at the clamp the far
+// taps get weight 0 (and hold 0).
 fn map_at(t: u32, px: f32, py: f32) -> vec3<f32> {
     let cc = clamp((cp.y_max - py) / cp.cell - 0.5, 0.0, f32(cp.cols - 1u));
     let rr = clamp((cp.x_max - px) / cp.cell - 0.5, 0.0, f32(cp.rows - 1u));
     let fc = floor(cc);
     let fr = floor(rr);
-    let c0 = u32(fc);
-    let r0 = u32(fr);
-    let r1 = min(r0 + 1u, cp.rows - 1u);
-    let base = t * cp.rows * cp.cols + c0;
-    let top = unpack_pair(pc_packed[base + r0 * cp.cols], cc - fc);
-    let bot = unpack_pair(pc_packed[base + r1 * cp.cols], cc - fc);
+    let w = map_words((t * cp.rows + u32(fr)) * cp.cols + u32(fc));
+    let n0 = unpack2x16unorm(w.p.x);
+    let n1 = unpack2x16unorm(w.p.y);
+    let top = mix(vec3<f32>(unpack2x16unorm(w.v.x), n0.x), vec3<f32>(unpack2x16unorm(w.v.y), n0.y),
+        cc - fc);
+    let bot = mix(vec3<f32>(unpack2x16unorm(w.v.z), n1.x), vec3<f32>(unpack2x16unorm(w.v.w), n1.y),
+        cc - fc);
     return mix(top, bot, rr - fr);
+}
+
+fn route_point(idx: u32) -> vec4<f32> {
+    if (ROUTE_UNIFORM != 0u) {
+        return cp.route[idx];
+    }
+    return pc_route[idx];
 }
 
 // Arc length (.x) and signed lateral offset (.y) of (px, py) from the route: two Newton steps
@@ -103,8 +124,8 @@ fn route_project(px: f32, py: f32, s_in: f32) -> vec2<f32> {
         let rs = (s - cp.route_s0) / cp.route_ds;
         let idx = u32(clamp(floor(rs), 0.0, last));
         let f = rs - f32(idx);
-        let a = pc_route[idx];
-        let b = pc_route[idx + 1u];
+        let a = route_point(idx);
+        let b = route_point(idx + 1u);
         let tx = (b.x - a.x) / cp.route_ds;
         let ty = (b.y - a.y) / cp.route_ds;
         let ex = px - (a.x + tx * f * cp.route_ds);
@@ -119,7 +140,7 @@ fn route_project(px: f32, py: f32, s_in: f32) -> vec2<f32> {
 fn plan_cost(@builtin(global_invocation_id) gid: vec3<u32>) {
     let i = gid.x + gid.y * 65535u * 64u;
     if (i >= cp.n) { return; }
-    let base = i * 60u;
+    let base = i * 15u;
     var acc = vec3<f32>(0.0);
     var pmax = 0.0;
     var f_lon = 0.0;
@@ -134,14 +155,20 @@ fn plan_cost(@builtin(global_invocation_id) gid: vec3<u32>) {
     let inv_pts = 1.0 / f32(FP_LONG * FP_LAT);
     var px_prev = cp.ego_x;
     var py_prev = cp.ego_y;
-    for (var k = 0u; k < 10u; k++) {
-        let b = base + 6u * k;
-        let x = pc_traj[b];
-        let y = pc_traj[b + 1u];
-        let h = pc_traj[b + 2u];
-        let kap = pc_traj[b + 3u];
-        let v = pc_traj[b + 4u];
-        let a = pc_traj[b + 5u];
+    // Ten states of six floats = 15 vec4: states 2 k2 and 2 k2 + 1 are vec4s 3 k2 .. 3 k2 + 2.
+    for (var k2 = 0u; k2 < 5u; k2++) {
+      let q0 = traj4(base + 3u * k2);
+      let q1 = traj4(base + 3u * k2 + 1u);
+      let q2 = traj4(base + 3u * k2 + 2u);
+      for (var kk = 0u; kk < 2u; kk++) {
+        let k = 2u * k2 + kk;
+        let odd = kk == 1u;
+        let x = select(q0.x, q1.z, odd);
+        let y = select(q0.y, q1.w, odd);
+        let h = select(q0.z, q2.x, odd);
+        let kap = select(q0.w, q2.y, odd);
+        let v = select(q1.x, q2.z, odd);
+        let a = select(q1.y, q2.w, odd);
         let ch = cos(h);
         let sh = sin(h);
         var m = vec3<f32>(0.0);
@@ -172,10 +199,12 @@ fn plan_cost(@builtin(global_invocation_id) gid: vec3<u32>) {
             && a <= cp.a_max + 0.05 && v >= 0.0 && v <= cp.v_max + 0.05
             && !non_finite(x) && !non_finite(y) && !non_finite(h);
         feasible = feasible && ok;
+      }
     }
-    let bl = base + 54u;
-    let ex = pc_traj[bl] - cp.goal_x;
-    let ey = pc_traj[bl + 1u] - cp.goal_y;
+    // The end point (state 9: x, y in components z, w of vec4 13).
+    let qe = traj4(base + 13u);
+    let ex = qe.z - cp.goal_x;
+    let ey = qe.w - cp.goal_y;
     let t_veh = cp.w_veh * acc.x;
     let t_ped = cp.w_ped * acc.y;
     let t_nd = cp.w_nd * acc.z;
@@ -186,19 +215,10 @@ fn plan_cost(@builtin(global_invocation_id) gid: vec3<u32>) {
     let t_jerk = cp.w_jerk * f_jerk;
     let t_curv = cp.w_curv * f_curv;
     let total = t_veh + t_ped + t_nd + t_route + t_lane + t_lon + t_lat + t_jerk + t_curv;
-    let o = i * COST_STRIDE;
-    pc_costs[o] = total;
-    pc_costs[o + 1u] = t_veh;
-    pc_costs[o + 2u] = t_ped;
-    pc_costs[o + 3u] = t_nd;
-    pc_costs[o + 4u] = t_route;
-    pc_costs[o + 5u] = t_lane;
-    pc_costs[o + 6u] = t_lon;
-    pc_costs[o + 7u] = t_lat;
-    pc_costs[o + 8u] = t_jerk;
-    pc_costs[o + 9u] = t_curv;
-    pc_costs[o + 10u] = pmax;
-    pc_costs[o + 11u] = select(0.0, 1.0, feasible);
+    let o = i * (COST_STRIDE / 4u);
+    pc_costs[o] = vec4<f32>(total, t_veh, t_ped, t_nd);
+    pc_costs[o + 1u] = vec4<f32>(t_route, t_lane, t_lon, t_lat);
+    pc_costs[o + 2u] = vec4<f32>(t_jerk, t_curv, pmax, select(0.0, 1.0, feasible));
     // Order-preserving u32 of the total (negative floats flip all bits), so that the argmin is
     // an integer (key, index) minimum; infeasible or non-finite samples never win.
     let bits = bitcast<u32>(total);

@@ -1,53 +1,58 @@
-// plan_maps.wgsl: packs the eleven maps [11, H, W, 8] (pairs (p_class, p_not) for drivable,
-// lane divider, vehicle, pedestrian) for the cost kernel and counts NaN/Inf values (all eight
-// channels). Cell (r, c) becomes a vec4<u32> holding the 16-bit unorm (p_vehicle, p_pedestrian)
-// and (1 - p_drivable, 0) of itself and of its right neighbour (clamped at the edge), so that
-// one bilinear read is two 16-byte loads instead of four: gathers dominate on llvmpipe. Each
-// invocation handles MAPS_PER cells strided by the invocation count (neighbouring lanes read
-// neighbouring cells) and writes its own count: no barriers or atomics, which are costly on
-// llvmpipe. CPU reference: `plan::cost::HostMaps::{sample, non_finite}`.
+// plan_maps.wgsl: packs the eleven maps M [11, H, W, 8] (pairs (p_class, p_not) for drivable,
+// lane divider, vehicle, pedestrian) into the cost kernel's layout (map_pack.wgsl) and counts
+// their NaN/Inf values (all eight channels), for maps that did not come from the network's
+// fused softmax (`softmax_maps`, which writes the same words itself). Invocation g handles the
+// runs g, g + n_inv, .. (RUNS_PER of them; neighbouring lanes take neighbouring runs), each
+// PACK_RUN cells of one row walked right to left so that the right neighbour's 1 - p_drivable
+// is at hand, and writes its own non-finite count: no barriers or atomics, which are costly on
+// llvmpipe. CPU reference: `ops::map_pack::pack`.
 
 struct MapsParams {
-    n_cells: u32,
+    n_runs: u32,
     n_inv: u32,
-    cols: u32,
     pad0: u32,
+    pad1: u32,
 }
-
-const MAPS_PER: u32 = 8u;
-// Row length of the grid: a constant so that the column index is not a runtime modulo.
-override MAP_COLS: u32 = 128u;
 
 @group(0) @binding(0) var<uniform> mp: MapsParams;
 @group(0) @binding(1) var<storage, read_write> mp_raw: array<vec4<f32>>;
-@group(0) @binding(2) var<storage, read_write> mp_packed: array<vec4<u32>>;
+@group(0) @binding(2) var<storage, read_write> mp_packed: array<u32>;
 @group(0) @binding(3) var<storage, read_write> mp_bad: array<f32>;
 
-fn bad4(v: vec4<f32>) -> u32 {
-    let e = vec4<u32>(0x7f800000u);
-    let m = (bitcast<vec4<u32>>(v) & e) == e;
-    return dot(select(vec4<u32>(0u), vec4<u32>(1u), m), vec4<u32>(1u));
+fn mp_store(cell: u32, vp: u32, nd: u32) {
+    let d = pack_dst(cell);
+    mp_packed[d.w0] = vp;
+    mp_packed[d.w1] = select(vp, 0u, d.first_col);
+    mp_packed[d.w2] = select(vp, 0u, d.first_row);
+    mp_packed[d.w3] = select(vp, 0u, d.first_col || d.first_row);
+    mp_packed[d.w4] = nd;
+    mp_packed[d.w5] = select(nd, 0u, d.first_row);
 }
 
 @compute @workgroup_size(64)
 fn plan_maps(@builtin(global_invocation_id) gid: vec3<u32>) {
-    let g = gid.x;
+    let g = gid.x + gid.y * 65535u * 64u;
     if (g >= mp.n_inv) { return; }
     var bad = 0u;
-    for (var j = 0u; j < MAPS_PER; j++) {
-        let i = g + j * mp.n_inv;
-        if (i < mp.n_cells) {
-            let a = mp_raw[2u * i];
-            let b = mp_raw[2u * i + 1u];
-            bad = bad + bad4(a) + bad4(b);
-            // Right neighbour: the same cell in the last column (clamp to edge).
-            let q = i % MAP_COLS;
-            let ir = select(i + 1u, i, q + 1u == MAP_COLS);
-            let ar = mp_raw[2u * ir];
-            let br = mp_raw[2u * ir + 1u];
-            mp_packed[i] = vec4<u32>(
-                pack2x16unorm(vec2<f32>(b.x, b.z)), pack2x16unorm(vec2<f32>(1.0 - a.x, 0.0)),
-                pack2x16unorm(vec2<f32>(br.x, br.z)), pack2x16unorm(vec2<f32>(1.0 - ar.x, 0.0)));
+    for (var j = 0u; j < RUNS_PER; j++) {
+        let run = g + j * mp.n_inv;
+        if (run < mp.n_runs) {
+            let c0 = run * PACK_RUN;
+            // 1 - p_drivable right of the run; 0 past the last column (map_pack.wgsl).
+            var nd_r = 0.0;
+            let right = c0 + PACK_RUN;
+            if (right % MAP_COLS != 0u) {
+                nd_r = 1.0 - mp_raw[2u * right].x;
+            }
+            for (var k = PACK_RUN; k > 0u; k--) {
+                let cell = c0 + k - 1u;
+                let a = mp_raw[2u * cell];
+                let b = mp_raw[2u * cell + 1u];
+                bad = bad + bad4(a) + bad4(b);
+                let nd = 1.0 - a.x;
+                mp_store(cell, pack_vp(b.x, b.z), pack_nd(nd, nd_r));
+                nd_r = nd;
+            }
         }
     }
     mp_bad[g] = f32(bad);

@@ -70,3 +70,63 @@ fn softmax(@builtin(global_invocation_id) gid: vec3<u32>) {
         sm_y[i >> 2u][i & 3u] = v;
     }
 }
+
+// softmax_maps: the M maps' two-way softmax (PAIRS4 layout, exactly the class pairs of
+// SoftmaxParams::class_pairs with four classes) fused with the planner's map packing: besides
+// M it writes the packed words (map_pack.wgsl) and the non-finite count of M, so that the
+// planner needs no pass of its own over M. The probabilities are the ones `softmax` computes
+// (pair2, same order); invocation g takes the runs g, g + n_inv, .. of PACK_RUN cells (RUNS_PER
+// of them, n_inv = ceil(cells / (PACK_RUN * RUNS_PER))), each walked right to left so that the
+// right neighbour's 1 - p_drivable is at hand (one two-float load and a pair2 per run).
+@group(0) @binding(3) var<storage, read_write> sm_packed: array<u32>;
+@group(0) @binding(4) var<storage, read_write> sm_bad: array<f32>;
+
+fn sm_store(cell: u32, vp: u32, nd: u32) {
+    let d = pack_dst(cell);
+    sm_packed[d.w0] = vp;
+    sm_packed[d.w1] = select(vp, 0u, d.first_col);
+    sm_packed[d.w2] = select(vp, 0u, d.first_row);
+    sm_packed[d.w3] = select(vp, 0u, d.first_col || d.first_row);
+    sm_packed[d.w4] = nd;
+    sm_packed[d.w5] = select(nd, 0u, d.first_row);
+}
+
+@compute @workgroup_size(64)
+fn softmax_maps(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let g = gid.x + gid.y * 65535u * 64u;
+    // Four class pairs per cell.
+    let n_runs = sm.outer / (4u * PACK_RUN);
+    let n_inv = (n_runs + RUNS_PER - 1u) / RUNS_PER;
+    if (g >= n_inv) { return; }
+    let xo = sm.in_off >> 2u;
+    let yo = sm.out_off >> 2u;
+    let st = sm.stride1 >> 2u;
+    var bad = 0u;
+    for (var j = 0u; j < RUNS_PER; j++) {
+        let run = g + j * n_inv;
+        if (run < n_runs) {
+            let c0 = run * PACK_RUN;
+            // 1 - p_drivable right of the run; 0 past the last column (map_pack.wgsl).
+            var nd_r = 0.0;
+            let right = c0 + PACK_RUN;
+            if (right % MAP_COLS != 0u) {
+                let q = xo + right * st;
+                nd_r = 1.0 - pair2(sm_x[q].x, sm_x[q].y).x;
+            }
+            for (var k = PACK_RUN; k > 0u; k--) {
+                let cell = c0 + k - 1u;
+                let va = sm_x[xo + cell * st];
+                let vb = sm_x[xo + cell * st + 1u];
+                let a = vec4<f32>(pair2(va.x, va.y), pair2(va.z, va.w));
+                let b = vec4<f32>(pair2(vb.x, vb.y), pair2(vb.z, vb.w));
+                sm_y[yo + cell * st] = a;
+                sm_y[yo + cell * st + 1u] = b;
+                bad = bad + bad4(a) + bad4(b);
+                let nd = 1.0 - a.x;
+                sm_store(cell, pack_vp(b.x, b.z), pack_nd(nd, nd_r));
+                nd_r = nd;
+            }
+        }
+    }
+    sm_bad[g] = f32(bad);
+}

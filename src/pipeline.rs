@@ -1,7 +1,10 @@
 //! One frame's graph composed from its stages: the model adds the network's nodes (images in,
-//! S and M `[11, X, Y, 8]` out) and hands back the maps handle, the planner adds its nodes on
-//! that handle (M read on the GPU: one submit and one readback per frame for maps and plan),
-//! then the graph is built. Neither `model` nor `plan` knows the other; this module does.
+//! S and M `[11, X, Y, 8]` out; its maps softmax also writes the planner's packed maps
+//! `[11 * X * Y * 6]` u32 and their non-finite counts, `NetOptions::pack_maps`) and hands back
+//! their handles, the planner adds its nodes on the packed maps (read on the GPU, no pass of
+//! its own over M: one submit and one readback per frame for maps and plan), then the graph is
+//! built. Neither `model` nor `plan` knows the other; this module does, and `ops::map_pack` is
+//! the layout both sides share.
 
 use crate::error::{Error, Result};
 use crate::geometry::rig::Rig;
@@ -39,9 +42,12 @@ impl Pipeline {
             ));
         }
         let mut g = GraphBuilder::for_gpu(gpu);
-        let nodes = Net::add(&mut g, weights, rig, opts)?;
+        let nodes = Net::add(&mut g, weights, rig, &opts.clone().pack_maps(true))?;
         let cost = cost_weights(weights)?;
-        let planner = PlannerNodes::add(&mut g, nodes.maps, planner, &cost)?;
+        let packed = nodes
+            .packed
+            .ok_or_else(|| Error::param("pipeline", "the network did not pack its maps"))?;
+        let planner = PlannerNodes::add_packed(&mut g, &packed, planner, &cost)?;
         let graph = g.build(
             gpu,
             BuildOptions {

@@ -7,6 +7,7 @@ use common::{assert_close, gpu};
 use ivmp::gpu::{BuildOptions, DType, GraphBuilder, TensorId};
 use ivmp::ops::conv2d::{Conv2d, Tile};
 use ivmp::ops::gemm::{self, GemmVariant};
+use ivmp::ops::map_pack::{self, PackShape, PackedMaps};
 use ivmp::ops::preprocess::{self, Crop, PreprocessParams};
 use ivmp::ops::resample::Resample;
 use ivmp::ops::se::{self, SeWeights};
@@ -425,6 +426,95 @@ fn softmax_matches_cpu_reference_and_is_stable() {
             "softmax produced NaN/Inf at scale {scale}"
         );
         assert_close(&format!("softmax seed {seed}"), got, &want, 1e-6, 1e-4);
+    }
+}
+
+/// The maps' softmax fused with the planner's packing (`softmax_maps`) writes the probabilities
+/// the plain softmax writes, bit for bit (and the CPU reference's within 1e-6 + 1e-4 |x|), the
+/// packing reference's words of them bit for bit, and their non-finite count; on grids whose
+/// column counts take each run length, strided views, NaN/Inf logits; twice with the same bits.
+#[test]
+fn fused_maps_softmax_matches_softmax_and_the_packing_reference() {
+    let gpu = gpu();
+    for (seed, n, rows, cols, pre, post) in [
+        (700u64, 11, 128, 128, 0, 0),
+        (701, 3, 9, 10, 4, 4),
+        (702, 2, 6, 7, 4, 0),
+        (703, 1, 2, 2, 0, 4),
+    ] {
+        let mut rng = Rng::new(seed);
+        let ct = pre + 8 + post;
+        let mut data = rng.vec(n * rows * cols * ct, -9.0, 9.0);
+        let shape = PackShape { n, rows, cols };
+        // NaN and +-Inf logits in a few cells (a pair with Inf is NaN after the softmax).
+        for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+            let cell = rng.int(0, shape.cells() - 1);
+            data[cell * ct + pre + rng.int(0, 7)] = bad;
+        }
+        let mut g = GraphBuilder::for_gpu(gpu);
+        let xt = g.input("s", &[n, rows, cols, ct], DType::F32).unwrap();
+        let plain = g
+            .input("m.plain", &[n, rows, cols, ct], DType::F32)
+            .unwrap();
+        let fused = g
+            .input("m.fused", &[n, rows, cols, ct], DType::F32)
+            .unwrap();
+        let pm = PackedMaps::declare(&mut g, "m.packed", "m.flags", shape).unwrap();
+        for t in [plain, fused, pm.packed, pm.flags] {
+            g.output(t);
+        }
+        let v = View::of(&g, xt).unwrap().slice(pre, 8).unwrap();
+        let p = SoftmaxParams::class_pairs(v, 4);
+        softmax::add(&mut g, "plain", xt, plain, p).unwrap();
+        softmax::add_maps(&mut g, "fused", xt, fused, p, &pm).unwrap();
+        let mut graph = g.build(gpu, BuildOptions::default()).unwrap();
+        graph.write(xt, &data).unwrap();
+        for t in [plain, fused] {
+            graph.write(t, &vec![SENTINEL; data.len()]).unwrap();
+        }
+        let mut first: Option<Vec<u32>> = None;
+        for _ in 0..2 {
+            graph.run().unwrap();
+            let bits =
+                |t| -> Vec<u32> { graph.read(t).unwrap().iter().map(|v| v.to_bits()).collect() };
+            let (m_plain, m_fused) = (bits(plain), bits(fused));
+            assert_eq!(
+                m_fused, m_plain,
+                "seed {seed}: fused M differs from the softmax's"
+            );
+            let m: Vec<f32> = graph.read(fused).unwrap().to_vec();
+            let mut want = vec![SENTINEL; data.len()];
+            softmax::cpu(&mut data.clone(), &p, &mut want);
+            let finite: Vec<usize> = (0..m.len()).filter(|&i| want[i].is_finite()).collect();
+            let pick = |v: &[f32]| finite.iter().map(|&i| v[i]).collect::<Vec<f32>>();
+            assert_close(
+                &format!("fused softmax seed {seed}"),
+                &pick(&m),
+                &pick(&want),
+                1e-6,
+                1e-4,
+            );
+            // The packing reference on the GPU's own M (the view's eight channels per cell).
+            let cells: Vec<f32> = m
+                .chunks(ct)
+                .flat_map(|c| c[pre..pre + 8].to_vec())
+                .collect();
+            let (words, flags) = map_pack::pack(&cells, shape);
+            let got = bits(pm.packed);
+            assert_eq!(got, words, "seed {seed}: packed words");
+            assert_eq!(
+                graph.read(pm.flags).unwrap(),
+                flags.as_slice(),
+                "seed {seed}: flags"
+            );
+            let bad: f32 = flags.iter().sum();
+            assert!(bad >= 2.0, "seed {seed}: {bad} non-finite values counted");
+            let all: Vec<u32> = m_fused.iter().chain(&got).copied().collect();
+            if let Some(f) = &first {
+                assert_eq!(f, &all, "seed {seed}: not bit-identical run to run");
+            }
+            first = Some(all);
+        }
     }
 }
 

@@ -6,7 +6,8 @@ use std::collections::HashMap;
 use std::sync::OnceLock;
 
 use ivmp::gpu::params::check_layout;
-use ivmp::gpu::{BuildOptions, Family, Gpu, GpuOptions};
+use ivmp::gpu::{BuildOptions, DType, Family, Gpu, GpuOptions, GraphBuilder};
+use ivmp::ops::map_pack::{self, PackShape, PackedMaps};
 use ivmp::plan::controller::{Bicycle, Controller, ControllerConfig, Reference, Vehicle};
 use ivmp::plan::cost::{
     self, CostConfig, CostContext, CostParams, CostTerms, CostWeights, HostMaps,
@@ -15,7 +16,9 @@ use ivmp::plan::fallback::FallbackReason;
 use ivmp::plan::route::{Route, RouteFrame};
 use ivmp::plan::sampler::{self, SampleKind, SampleParams};
 use ivmp::plan::select::{self, SelectParams};
-use ivmp::plan::{CostEvaluator, Maps, Planner, PlannerConfig, STATE_FLOATS, State, Trajectory};
+use ivmp::plan::{
+    CostEvaluator, EvalMaps, Maps, Planner, PlannerConfig, STATE_FLOATS, State, Trajectory,
+};
 use ivmp::util::Rng;
 
 fn gpu() -> &'static Gpu {
@@ -299,6 +302,117 @@ fn gpu_argmin_equals_cpu_argmin_on_random_maps() {
         assert_eq!(best.trajectory, trajectory_row(&traj, best.index));
     }
     eprintln!("cost max |gpu - cpu| = {worst:.2e}");
+}
+
+/// The planner's own packing node (`plan_maps`) writes the CPU reference's words bit for bit
+/// (16-bit unorm, clamped, NaN as 0, taps past the edges 0) and counts every non-finite value,
+/// on grids whose column counts take each run length; twice with the same bits.
+#[test]
+fn map_packing_matches_the_cpu_reference() {
+    for (seed, rows, cols) in [(1u64, 128, 128), (2, 9, 10), (3, 6, 7), (4, 2, 2)] {
+        let shape = PackShape { n: 11, rows, cols };
+        let mut rng = Rng::new(seed);
+        let mut maps = rng.vec(shape.cells() * 8, -0.2, 1.2);
+        // Exact rounding ties of x * 65535, the ends, and non-finite values.
+        for k in 0..64 {
+            let i = rng.int(0, maps.len() - 1);
+            maps[i] = (rng.int(0, 65534) as f32 + 0.5) / 65535.0;
+            let j = rng.int(0, maps.len() - 1);
+            maps[j] = [0.0, 1.0, f32::NAN, f32::INFINITY, f32::NEG_INFINITY, -0.0][k % 6];
+        }
+        let mut g = GraphBuilder::for_gpu(gpu());
+        let m = g.input("maps", &[11, rows, cols, 8], DType::F32).unwrap();
+        let pm = PackedMaps::declare(&mut g, "packed", "flags", shape).unwrap();
+        cost::add_prep(&mut g, "pack", m, &pm).unwrap();
+        g.output(pm.packed);
+        g.output(pm.flags);
+        let mut graph = g.build(gpu(), BuildOptions::default()).unwrap();
+        graph.write(m, &maps).unwrap();
+        let (want, flags) = map_pack::pack(&maps, shape);
+        for run in 0..2 {
+            graph.run().unwrap();
+            let got: Vec<u32> = graph
+                .read(pm.packed)
+                .unwrap()
+                .iter()
+                .map(|v| v.to_bits())
+                .collect();
+            let diff = got.iter().zip(&want).position(|(a, b)| a != b);
+            assert!(
+                diff.is_none(),
+                "seed {seed} run {run}: word {diff:?}: gpu {:#x} cpu {:#x}",
+                got[diff.unwrap_or(0)],
+                want[diff.unwrap_or(0)]
+            );
+            assert_eq!(
+                graph.read(pm.flags).unwrap(),
+                flags.as_slice(),
+                "seed {seed}"
+            );
+        }
+        let bad = maps.iter().filter(|v| !v.is_finite()).count() as f32;
+        assert_eq!(flags.iter().sum::<f32>(), bad);
+    }
+}
+
+/// Cost + argmin on maps packed on the host by the CPU reference (what a planner behind the
+/// network's fused softmax reads) equal cost + argmin on maps packed by the GPU node, bit for
+/// bit, and the CPU reference of the cost within tolerance.
+#[test]
+fn host_packed_and_gpu_packed_maps_give_the_same_costs() {
+    let w = CostWeights::default();
+    let c = cfg(1024);
+    let route = Route {
+        lanes_left: 1,
+        lanes_right: 1,
+        ..Route::arc(0.015, 3.5, 9.0)
+    };
+    let e = ego(7.0);
+    let mut p = Planner::new(gpu(), &c, &w).unwrap();
+    let maps = random_maps(31);
+    p.plan(&e, &route, Maps::Host(&maps.data)).unwrap();
+    let traj = p.trajectories().unwrap().to_vec();
+    let rf = RouteFrame::new(&route, &e).unwrap();
+    let ctx = CostContext {
+        route: &rf,
+        a0: e.accel,
+    };
+    let mut runs = Vec::new();
+    for how in [EvalMaps::Gpu, EvalMaps::Host] {
+        let mut ev = CostEvaluator::with_maps(
+            gpu(),
+            1024,
+            &c.cost,
+            &w,
+            c.top_k,
+            BuildOptions::default(),
+            how,
+        )
+        .unwrap();
+        ev.load(&maps.data, &traj, &ctx).unwrap();
+        runs.push(ev.run().unwrap());
+    }
+    let bits = |v: &[CostTerms]| -> Vec<u32> {
+        v.iter()
+            .flat_map(|t| t.to_array())
+            .map(f32::to_bits)
+            .collect()
+    };
+    assert_eq!(bits(&runs[0].0), bits(&runs[1].0));
+    assert_eq!(runs[0].1, runs[1].1);
+    let cpu = cost::evaluate_all(&traj, &ctx, &maps, &w, &c.cost, 2);
+    for (i, (g, r)) in runs[1].0.iter().zip(&cpu).enumerate() {
+        let (ga, ra) = (g.to_array(), r.to_array());
+        for j in 0..12 {
+            assert!(
+                close(ga[j], ra[j], COST_ATOL, COST_RTOL),
+                "sample {i} term {j}: gpu {} cpu {}",
+                ga[j],
+                ra[j]
+            );
+        }
+    }
+    assert_eq!(runs[1].1, select::select_cpu(&cpu, c.top_k + 1));
 }
 
 #[test]

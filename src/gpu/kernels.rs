@@ -48,10 +48,11 @@ family_table! {
     SplatAtomic => "splat_atomic", ["splat_common.wgsl", "splat_atomic.wgsl"];
     /// The planner's trajectory sampler.
     PlanSample => "plan_sample", ["plan_sample.wgsl"];
-    /// Packs the eleven maps for the cost kernel and counts their non-finite values.
-    PlanMaps => "plan_maps", ["plan_maps.wgsl"];
-    /// The planner's per-trajectory cost.
-    PlanCost => "plan_cost", ["plan_cost.wgsl"];
+    /// Packs the eleven maps for the cost kernel and counts their non-finite values (for maps
+    /// that did not come from `softmax_maps`).
+    PlanMaps => "plan_maps", ["map_pack.wgsl", "plan_maps.wgsl"];
+    /// The planner's per-trajectory cost, 32-bit storage loads (every adapter).
+    PlanCost => "plan_cost", ["map_pack.wgsl", "plan_cost.wgsl", "plan_cost_u32.wgsl"];
     /// Top-k selection over the cost keys.
     PlanSelect => "plan_select", ["plan_select.wgsl"];
     /// FMA and copy peaks; the copy also keeps the teacher's previous frame.
@@ -64,8 +65,9 @@ family_table! {
     Se => "se", ["act.wgsl", "se.wgsl"];
     /// Bilinear 2x upsampling and 2x2 mean downsampling.
     Resample => "resample", ["lerp.wgsl", "resample.wgsl"];
-    /// Softmax over one strided axis (depth bins, class pairs).
-    Softmax => "softmax", ["softmax.wgsl"];
+    /// Softmax over one strided axis (depth bins, class pairs); the maps' class pairs fused
+    /// with the planner's map packing.
+    Softmax => "softmax", ["map_pack.wgsl", "softmax.wgsl"];
     /// Camera image crop, resize and normalisation into NHWC f32.
     Preprocess => "preprocess", ["lerp.wgsl", "preprocess.wgsl"];
     /// SE(2) warp of BEV maps.
@@ -197,6 +199,7 @@ kernel_table! {
     Upsample2x => Resample, "upsample2x", "ResampleParams", Wg::Fixed([8, 8, 1]), ["rs_x", "rs_y"];
     Downsample2x => Resample, "downsample2x", "ResampleParams", Wg::Fixed([8, 8, 1]), ["rs_x", "rs_y"];
     Softmax => Softmax, "softmax", "SoftmaxParams", Wg::Fixed([64, 1, 1]), ["sm_x", "sm_y"];
+    SoftmaxMaps => Softmax, "softmax_maps", "SoftmaxParams", Wg::Fixed([64, 1, 1]), ["sm_x", "sm_y", "sm_packed", "sm_bad"];
     Preprocess => Preprocess, "preprocess", "PreprocessParams", Wg::Fixed([64, 1, 1]), ["pp_img", "pp_y"];
     BevWarp => Warp, "bev_warp", "WarpParams", Wg::Fixed([64, 1, 1]), ["wp_x", "wp_y"];
     FlowGrey => Flow, "flow_grey", "FlowParams", Wg::Fixed([8, 8, 1]), ["fg_x", "fg_y"];

@@ -13,6 +13,7 @@ use crate::model::config::{CAMERAS, CLASSES, FUTURE_MAPS, PAST_FRAMES};
 use crate::model::temporal::Temporal;
 use crate::model::weights::Weights;
 use crate::ops::conv2d::Conv2d;
+use crate::ops::map_pack::{PackShape, PackedMaps};
 use crate::ops::preprocess::{self, Crop, PreprocessParams};
 use crate::ops::resample::Resample;
 use crate::ops::se::{self, SeWeights};
@@ -197,8 +198,14 @@ impl Builder<'_> {
         self.conv("flow.mix", "flow.mix", mix, false, src, dst, None)
     }
 
-    /// F_b -> F_f -> S_t0 .. S_t10 (batch slices of `s`) -> M; returns (S, M).
-    fn bev(&mut self, arch: &Arch, fb: View) -> Result<(TensorId, TensorId)> {
+    /// F_b -> F_f -> S_t0 .. S_t10 (batch slices of `s`) -> M (and, with `pack`, the planner's
+    /// packed maps from the same softmax); returns (S, M, packed maps).
+    fn bev(
+        &mut self,
+        arch: &Arch,
+        fb: View,
+        pack: bool,
+    ) -> Result<(TensorId, TensorId, Option<PackedMaps>)> {
         let grid = arch.cfg.pillars;
         let out = arch.cfg.output;
         let (ff, hid) = (arch.ff(), arch.hidden);
@@ -282,14 +289,19 @@ impl Builder<'_> {
             .transient("M", &[FUTURE_MAPS, out.rows, out.cols, S_CHANNELS])?;
         self.g.output(m);
         let sv = View::of(self.g, s)?;
-        softmax::add(
-            self.g,
-            "M.softmax",
-            s,
-            m,
-            SoftmaxParams::class_pairs(sv, CLASSES),
-        )?;
-        Ok((s, m))
+        let p = SoftmaxParams::class_pairs(sv, CLASSES);
+        if !pack {
+            softmax::add(self.g, "M.softmax", s, m, p)?;
+            return Ok((s, m, None));
+        }
+        let shape = PackShape {
+            n: FUTURE_MAPS,
+            rows: out.rows,
+            cols: out.cols,
+        };
+        let pm = PackedMaps::declare(self.g, "M.packed", "M.flags", shape)?;
+        softmax::add_maps(self.g, "M.softmax", s, m, p, &pm)?;
+        Ok((s, m, Some(pm)))
     }
 
     /// up2x -> conv1 3x3 (ReLU) -> conv2 1x1 [+ residual] into `y`.
@@ -392,6 +404,10 @@ pub struct NetOptions {
     /// The lift's pillar index for this rig and config, when the caller keeps one (the engine
     /// does, across `recover`); `None` builds it.
     pub index: Option<std::sync::Arc<PillarIndex>>,
+    /// Also write the maps in the planner's packed layout (`ops::map_pack`, [`NetNodes::packed`])
+    /// from the maps' softmax itself, for a planner appended to the same graph (the pipeline
+    /// sets it): the planner then needs no pass of its own over M.
+    pub pack_maps: bool,
 }
 
 impl NetOptions {
@@ -404,6 +420,7 @@ impl NetOptions {
             profile: false,
             flow: FlowSource::Host,
             index: None,
+            pack_maps: false,
         }
     }
     /// `mode` on images of the network's own input size.
@@ -423,6 +440,11 @@ impl NetOptions {
     /// Reuse this pillar index (it must be the one of the rig and config built for).
     pub fn index(mut self, index: std::sync::Arc<PillarIndex>) -> NetOptions {
         self.index = Some(index);
+        self
+    }
+    /// Sets whether the maps' softmax also writes the planner's packed maps.
+    pub fn pack_maps(mut self, on: bool) -> NetOptions {
+        self.pack_maps = on;
         self
     }
 }
@@ -467,6 +489,9 @@ pub struct NetNodes {
     /// M `[11, X, Y, 8]`: per-class two-way probabilities (channel 2c = class c, 2c + 1 = not c),
     /// the tensor the planner reads.
     pub maps: TensorId,
+    /// With [`NetOptions::pack_maps`]: M in the planner's packed layout `[11 * X * Y * 6]` and
+    /// its non-finite counts, written by the same softmax node as M.
+    pub packed: Option<PackedMaps>,
     /// IL only: (the input whose last 6 values are the ego state, the trajectory `[1, 1, 1, 60]`).
     pub il: Option<(TensorId, TensorId)>,
     /// Multiply-add FLOPs (2 per MAC) of one call of these nodes.
@@ -674,7 +699,7 @@ impl Net {
                 }
             }
         }
-        let (logits, maps) = b.bev(&arch, fb)?;
+        let (logits, maps, packed) = b.bev(&arch, fb, opts.pack_maps)?;
         let il = if variant.has_il() {
             Some(b.il(&arch, maps)?)
         } else {
@@ -692,6 +717,7 @@ impl Net {
             full_warps,
             logits,
             maps,
+            packed,
             il,
             flops: b.g.flops - flops0,
         })

@@ -1,11 +1,14 @@
 //! Numerically stable softmax over one strided axis of a flat f32 tensor (see softmax.wgsl for
 //! the addressing). Helpers build the two layouts the model needs: the depth bins of every
 //! pixel of an NHWC view, and the per-class two-way (class / not class) pairs of a BEV map.
+//! [`add_maps`] is the maps' softmax `[n, H, W, 8]` fused with the planner's map packing
+//! (`ops::map_pack`: packed words `[n * H * W * 6]`, non-finite counts).
 
 use crate::error::{Error, Result};
 use crate::gpu::{GraphBuilder, Kernel, NodeDesc, NodeId, TensorId};
 use crate::gpu_params;
 use crate::ops::View;
+use crate::ops::map_pack::{self, PackedMaps};
 
 gpu_params! {
     /// Mirrors `SoftmaxParams` in softmax.wgsl.
@@ -121,6 +124,65 @@ pub fn add(
             ("LEN", p.len as f64),
             ("PAIRS4", if pairs4 { 1.0 } else { 0.0 }),
         ]),
+    )
+}
+
+/// Adds the maps' two-way softmax fused with the planner's map packing (`softmax_maps`): `y`
+/// gets what [`add`] would write (the same pair2 arithmetic), `pm` the packed words and the
+/// non-finite counts of `y`, so the planner reads the maps without a pass of its own. `p` must
+/// be [`SoftmaxParams::class_pairs`] of four classes on a view whose vec4s are whole
+/// ([`SoftmaxParams::pairs4`]), `x` and `y` distinct, covering `pm.shape`'s cells.
+pub fn add_maps(
+    g: &mut GraphBuilder,
+    name: &str,
+    x: TensorId,
+    y: TensorId,
+    p: SoftmaxParams,
+    pm: &PackedMaps,
+) -> Result<NodeId> {
+    let classes = map_pack::CHANNELS as u32 / 2;
+    if !p.pairs4() || p.outer_div != classes || p.stride1 < map_pack::CHANNELS as u32 {
+        return Err(Error::node(
+            name,
+            format!("the fused maps softmax takes {classes} whole class pairs per cell, got {p:?}"),
+        ));
+    }
+    if x == y {
+        return Err(Error::node(
+            name,
+            "the fused maps softmax cannot run in place",
+        ));
+    }
+    let cells = (p.outer / classes) as usize;
+    if cells != pm.shape.cells() {
+        return Err(Error::node(
+            name,
+            format!("{cells} cells, the packed maps hold {:?}", pm.shape),
+        ));
+    }
+    for (t, off) in [(x, p.in_off), (y, p.out_off)] {
+        let info = g.info(t);
+        if off as usize + p.max_index() >= info.len() {
+            return Err(Error::node(
+                name,
+                format!(
+                    "softmax reaches past the end of tensor {:?} {:?}",
+                    info.name, info.shape
+                ),
+            ));
+        }
+    }
+    g.expect_shape(name, pm.packed, &[pm.shape.words()])?;
+    g.expect_shape(name, pm.flags, &[pm.shape.invocations()])?;
+    g.node(
+        NodeDesc::new(
+            name,
+            Kernel::SoftmaxMaps,
+            &p,
+            vec![x, y, pm.packed, pm.flags],
+            Kernel::SoftmaxMaps.flat_dispatch(pm.shape.invocations())?,
+        )
+        .with_constants(&pm.shape.constants()),
     )
 }
 

@@ -2,9 +2,10 @@
 //! eleven maps `[11, H, W, 8]` (pairs (p_class, p_not) for drivable, lane divider, vehicle,
 //! pedestrian): per-term costs `[N, 12]` and order-preserving keys `[N]`. Every term is its
 //! learned weight times a feature, so the cost is linear in the weights (what the max-margin
-//! trainer needs). GPU kernels `plan_maps` (plan_maps.wgsl) + `plan_cost` (plan_cost.wgsl);
-//! [`evaluate`] is the CPU reference, a pure function of (trajectory, route, maps, weights,
-//! config).
+//! trainer needs). GPU kernels: `plan_cost` (plan_cost.wgsl) on the packed maps
+//! (`ops::map_pack`), which the network's fused softmax writes or, for maps from anywhere else,
+//! `plan_maps` (plan_maps.wgsl, [`add_prep`]); [`evaluate`] is the CPU reference, a pure
+//! function of (trajectory, route, maps, weights, config).
 
 use std::collections::HashMap;
 
@@ -14,6 +15,7 @@ use crate::error::{Error, Result};
 use crate::geometry::BevGrid;
 use crate::gpu::{GraphBuilder, Kernel, NodeDesc, NodeId, TensorId};
 use crate::gpu_params;
+use crate::ops::map_pack::{self, PackShape, PackedMaps};
 use crate::plan::route::{ROUTE_DS, ROUTE_POINTS, ROUTE_S0, RouteFrame, mix};
 use crate::plan::sampler::Limits;
 use crate::plan::{MAP_CHANNELS, MAP_STEPS, STATE_FLOATS, STEPS, Trajectory};
@@ -21,8 +23,19 @@ use crate::plan::{MAP_CHANNELS, MAP_STEPS, STATE_FLOATS, STEPS, Trajectory};
 /// Floats per trajectory in the costs tensor: total, 9 weighted terms, max obstacle
 /// probability, feasible (1/0).
 pub const COST_STRIDE: usize = 12;
-/// Cells per `plan_maps` invocation (one non-finite count per invocation).
-pub const MAPS_PER: usize = 8;
+
+/// The resampled route's points (x, y, heading, curvature) as the cost params carry them
+/// (`CostParams::route`): a uniform-buffer read with a per-lane index is a cheap gather on
+/// llvmpipe, a storage read a loop over the lanes.
+#[repr(transparent)]
+#[derive(Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct RoutePoints(pub [[f32; 4]; ROUTE_POINTS]);
+
+impl Default for RoutePoints {
+    fn default() -> Self {
+        RoutePoints([[0.0; 4]; ROUTE_POINTS])
+    }
+}
 
 gpu_params! {
     /// Mirrors `CostParams` in plan_cost.wgsl.
@@ -116,20 +129,24 @@ gpu_params! {
         pub pad1: f32,
         /// Padding, 0.
         pub pad2: f32,
+        /// The route points, the same as the ctx tensor's first 512 floats, set per plan; read
+        /// instead of the ctx on software adapters (`ROUTE_UNIFORM`).
+        pub route: RoutePoints,
     }
 }
 
 gpu_params! {
     /// Mirrors `MapsParams` in plan_maps.wgsl.
     pub struct MapsParams {
-        /// Map cells in all: 11 * rows * cols.
-        pub n_cells: u32,
-        /// Invocations ([`prep_groups`]): each packs [`MAPS_PER`] cells strided by this count.
+        /// Runs of `PACK_RUN` cells in all maps ([`PackShape::runs`]).
+        pub n_runs: u32,
+        /// Invocations ([`PackShape::invocations`]): each packs `RUNS_PER` runs strided by this
+        /// count.
         pub n_inv: u32,
-        /// Grid columns (the shader's `MAP_COLS` override must equal it).
-        pub cols: u32,
         /// Padding, 0.
         pub pad0: u32,
+        /// Padding, 0.
+        pub pad1: u32,
     }
 }
 
@@ -443,8 +460,8 @@ impl HostMaps {
         }
     }
 
-    /// (p_vehicle, p_pedestrian, 1 - p_drivable) of one cell as `plan_maps` stores them:
-    /// 16-bit unorm (WGSL `pack2x16unorm`, step 1/65535, clamped to [0, 1]).
+    /// (p_vehicle, p_pedestrian, 1 - p_drivable) of one cell as the packed maps hold them
+    /// (`ops::map_pack`): 16-bit unorm (step 1/65535, clamped to [0, 1]).
     fn packed(&self, t: usize, r: usize, q: usize) -> [f32; 3] {
         let b = self.index(t, r, q);
         [
@@ -454,7 +471,9 @@ impl HostMaps {
         ]
     }
 
-    /// Bilinear read at an ego point, clamped to the edge cells (same as `map_at` in WGSL).
+    /// Bilinear read at an ego point, clamped to the edge cells (same as `map_at` in WGSL: at
+    /// the clamp the edge tap's neighbour has weight 0, so the 0 the packed maps hold past the
+    /// edge and the edge value read here give the same result).
     pub fn sample(&self, t: usize, p: [f32; 2]) -> [f32; 3] {
         let g = &self.grid;
         let cc = ((g.y_max - p[1]) / g.cell - 0.5).clamp(0.0, (g.cols - 1) as f32);
@@ -474,12 +493,10 @@ impl HostMaps {
     }
 }
 
-/// WGSL `pack2x16unorm` then `unpack2x16unorm` of one value.
+/// One value packed (`ops::map_pack::unorm16_bits`: NaN -> 0, clamp, round to nearest) and
+/// unpacked (WGSL `unpack2x16unorm`).
 pub fn unorm16(x: f32) -> f32 {
-    if x.is_nan() {
-        return x;
-    }
-    (0.5 + 65535.0 * x.clamp(0.0, 1.0)).floor() / 65535.0
+    map_pack::unorm16_bits(x) as f32 / 65535.0
 }
 
 /// The per-plan context of the cost besides maps and weights.
@@ -663,11 +680,15 @@ impl CostParams {
             pad0: 0.0,
             pad1: 0.0,
             pad2: 0.0,
+            route: RoutePoints::default(),
         })
     }
 
     /// The per-plan fields.
     pub fn with_context(mut self, ctx: &CostContext) -> CostParams {
+        for (d, s) in self.route.0.iter_mut().zip(&ctx.route.pts) {
+            *d = *s;
+        }
         self.goal_x = ctx.route.goal[0];
         self.goal_y = ctx.route.goal[1];
         self.lane_width = ctx.route.lane_width;
@@ -679,68 +700,75 @@ impl CostParams {
     }
 }
 
-/// Invocations of `plan_maps` (= entries of its non-finite count tensor).
-pub fn prep_groups(grid: &BevGrid) -> usize {
-    (MAP_STEPS * grid.rows * grid.cols).div_ceil(MAPS_PER)
+/// The packed maps' geometry for maps on `grid` (the eleven of a plan).
+pub fn pack_shape(grid: &BevGrid) -> PackShape {
+    PackShape {
+        n: MAP_STEPS,
+        rows: grid.rows,
+        cols: grid.cols,
+    }
 }
 
-/// Adds `plan_maps`: maps `[11, H, W, 8]` -> packed `[11 * H * W * 4]`, flags `[invocations]`.
+/// Adds `plan_maps`: maps `[11, H, W, 8]` -> `pm` (packed words and non-finite counts), for
+/// maps that did not come from the network's fused softmax.
 pub fn add_prep(
     g: &mut GraphBuilder,
     name: &str,
-    grid: &BevGrid,
     maps: TensorId,
-    packed: TensorId,
-    flags: TensorId,
+    pm: &PackedMaps,
 ) -> Result<NodeId> {
-    let cells = MAP_STEPS * grid.rows * grid.cols;
-    if g.info(maps).len() != cells * MAP_CHANNELS {
-        return Err(Error::node(
-            name,
-            format!(
-                "maps tensor {:?} has shape {:?}, expected [{MAP_STEPS}, {}, {}, {MAP_CHANNELS}]",
-                g.info(maps).name,
-                g.info(maps).shape,
-                grid.rows,
-                grid.cols
-            ),
-        ));
-    }
-    let n_inv = prep_groups(grid);
-    g.expect_shape(name, packed, &[cells * 4])?;
-    g.expect_shape(name, flags, &[n_inv])?;
+    pm.check_maps(g, name, maps)?;
+    g.expect_shape(name, pm.packed, &[pm.shape.words()])?;
+    g.expect_shape(name, pm.flags, &[pm.shape.invocations()])?;
+    let n_inv = pm.shape.invocations();
     let p = MapsParams {
-        n_cells: cells as u32,
+        n_runs: pm.shape.runs() as u32,
         n_inv: n_inv as u32,
-        cols: grid.cols as u32,
         pad0: 0,
+        pad1: 0,
     };
     g.node(
         NodeDesc::new(
             name,
             Kernel::PlanMaps,
             &p,
-            vec![maps, packed, flags],
+            vec![maps, pm.packed, pm.flags],
             Kernel::PlanMaps.flat_dispatch(n_inv)?,
         )
-        .with_constants(&[("MAP_COLS", grid.cols as f64)]),
+        .with_constants(&pm.shape.constants()),
     )
 }
 
-/// Adds `plan_cost`: packed maps, traj `[N * 60]`, ctx -> costs `[N * 12]`, keys `[N]`.
+/// Adds `plan_cost`: packed maps, traj `[N * 60]`, ctx -> costs `[N * 12]`, keys `[N]`. The
+/// route comes from the params uniform on software adapters, from ctx on GPUs (plan_cost.wgsl).
 #[allow(clippy::too_many_arguments)]
 pub fn add_cost(
     g: &mut GraphBuilder,
     name: &str,
     p: &CostParams,
     fp: &Footprint,
-    packed: TensorId,
+    packed: &PackedMaps,
     traj: TensorId,
     ctx: TensorId,
     costs: TensorId,
     keys: TensorId,
 ) -> Result<NodeId> {
     let n = p.n as usize;
+    if packed.shape
+        != (PackShape {
+            n: MAP_STEPS,
+            rows: p.rows as usize,
+            cols: p.cols as usize,
+        })
+    {
+        return Err(Error::node(
+            name,
+            format!(
+                "packed maps {:?} are not the cost grid's {} x {}",
+                packed.shape, p.rows, p.cols
+            ),
+        ));
+    }
     g.expect_shape(name, traj, &[n * STATE_FLOATS])?;
     g.expect_shape(name, costs, &[n * COST_STRIDE])?;
     g.expect_shape(name, keys, &[n])?;
@@ -749,9 +777,13 @@ pub fn add_cost(
             name,
             Kernel::PlanCost,
             p,
-            vec![packed, traj, ctx, costs, keys],
+            vec![packed.packed, traj, ctx, costs, keys],
             Kernel::PlanCost.flat_dispatch(n)?,
         )
-        .with_constants(&[("FP_LONG", fp.n_long as f64), ("FP_LAT", fp.n_lat as f64)]),
+        .with_constants(&[
+            ("FP_LONG", fp.n_long as f64),
+            ("FP_LAT", fp.n_lat as f64),
+            ("ROUTE_UNIFORM", if g.software { 1.0 } else { 0.0 }),
+        ]),
     )
 }

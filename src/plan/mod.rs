@@ -2,8 +2,10 @@
 //! route and eleven maps `[11, H, W, 8]` -> the chosen trajectory `[10, 6]` (x, y, heading,
 //! curvature, speed, accel; 0.5 s apart, ego frame of t0), its per-term costs (the
 //! explanation), the top-k runners-up and the fallback reason when the safe stop was returned.
-//! On the GPU: sample -> pack maps -> cost -> select, nodes of one frame graph, one submit and
-//! one small readback per plan. Independent of the network: any maps will do.
+//! On the GPU: sample -> cost -> select on packed maps (`ops::map_pack`, written by the
+//! network's fused softmax, or by the planner's own packing node for maps from anywhere else),
+//! nodes of one frame graph, one submit and one small readback per plan. Independent of the
+//! network: any maps will do.
 
 pub mod controller;
 pub mod cost;
@@ -16,6 +18,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
 use crate::gpu::{BuildOptions, DType, Gpu, Graph, GraphBuilder, NodeId, TensorId};
+use crate::ops::map_pack::{self, PackedMaps};
 use cost::{COST_STRIDE, CostConfig, CostContext, CostParams, CostTerms, CostWeights};
 use fallback::{FallbackConfig, FallbackReason, SelectionStats};
 use route::{Route, RouteFrame};
@@ -257,10 +260,29 @@ pub struct PlannerNodes {
 
 impl PlannerNodes {
     /// Appends the planner to `g`, reading the maps from `maps` (`[11, H, W, 8]` on
-    /// `cfg.cost.grid`).
+    /// `cfg.cost.grid`): its own packing node `plan.maps` first, then [`PlannerNodes::add_packed`].
     pub fn add(
         g: &mut GraphBuilder,
         maps: TensorId,
+        cfg: &PlannerConfig,
+        weights: &CostWeights,
+    ) -> Result<PlannerNodes> {
+        let pm = PackedMaps::declare(
+            g,
+            "plan.maps_packed",
+            "plan.map_flags",
+            cost::pack_shape(&cfg.cost.grid),
+        )?;
+        cost::add_prep(g, "plan.maps", maps, &pm)?;
+        Self::add_packed(g, &pm, cfg, weights)
+    }
+
+    /// Appends the planner to `g` on maps already packed by their producer (the network's
+    /// fused softmax, `ops::softmax::add_maps`, on `cfg.cost.grid`): sample, cost and select,
+    /// no pass of its own over the maps.
+    pub fn add_packed(
+        g: &mut GraphBuilder,
+        pm: &PackedMaps,
         cfg: &PlannerConfig,
         weights: &CostWeights,
     ) -> Result<PlannerNodes> {
@@ -272,11 +294,8 @@ impl PlannerNodes {
             ));
         }
         let n = cfg.sampler.n;
-        let grid = cfg.cost.grid;
         let ctx = g.input("plan.ctx", &[CTX_LEN], DType::F32)?;
         let traj = g.transient("plan.traj", &[n * STATE_FLOATS])?;
-        let packed = g.transient("plan.maps_packed", &[MAP_STEPS * grid.rows * grid.cols * 4])?;
-        let flags = g.transient("plan.map_flags", &[cost::prep_groups(&grid)])?;
         let costs = g.transient("plan.costs", &[n * COST_STRIDE])?;
         let keys = g.transient("plan.keys", &[n])?;
         let out = g.transient("plan.out", &[HEADER + (cfg.top_k + 2) * SLOT])?;
@@ -293,27 +312,16 @@ impl PlannerNodes {
         let sp = cfg.sampler.params(&ego, &rf, &mut ctx_host);
         let cost_base = CostParams::new(n, &cfg.cost, weights)?;
         let sample = sampler::add(g, "plan.sample", &sp, ctx, traj)?;
-        cost::add_prep(g, "plan.maps", &grid, maps, packed, flags)?;
         let fp = cfg.cost.footprint;
-        let cost = cost::add_cost(
-            g,
-            "plan.cost",
-            &cost_base,
-            &fp,
-            packed,
-            traj,
-            ctx,
-            costs,
-            keys,
-        )?;
+        let cost = cost::add_cost(g, "plan.cost", &cost_base, &fp, pm, traj, ctx, costs, keys)?;
         let selp = SelectParams {
             n: n as u32,
             k_total: cfg.top_k as u32 + 1,
-            n_flags: cost::prep_groups(&grid) as u32,
+            n_flags: pm.shape.invocations() as u32,
             p_block: cfg.cost.p_block,
             ..Default::default()
         };
-        select::add(g, "plan.select", &selp, keys, costs, traj, flags, out)?;
+        select::add(g, "plan.select", &selp, keys, costs, traj, pm.flags, out)?;
         Ok(PlannerNodes {
             cfg: cfg.clone(),
             weights: *weights,
@@ -499,11 +507,23 @@ impl Planner {
     }
 }
 
+/// Where a [`CostEvaluator`] packs the maps it is given.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum EvalMaps {
+    /// On the GPU, by the planner's own packing node `eval.maps` (what a planner on maps from
+    /// anywhere pays).
+    Gpu,
+    /// On the host, by the CPU reference (`ops::map_pack::pack`), uploaded by `load`: the
+    /// graph is cost + selection alone, what a planner behind the network's fused softmax pays.
+    Host,
+}
+
 /// Cost + selection alone over trajectories from the host (`[n * 60]`): for tests of the cost
 /// kernels on hand-made trajectories and for timing cost + argmin without the sampler.
 pub struct CostEvaluator {
     graph: Graph,
-    maps: TensorId,
+    maps: Option<TensorId>,
+    packed: PackedMaps,
     traj: TensorId,
     ctx: TensorId,
     costs: TensorId,
@@ -515,8 +535,9 @@ pub struct CostEvaluator {
 }
 
 impl CostEvaluator {
-    /// Builds cost + selection over `n` host trajectories on `cfg.grid`, returning `top_k`
-    /// runners-up (<= 15). Its maps, trajectories and ctx are persistent inputs written by `load`.
+    /// Builds packing + cost + selection over `n` host trajectories on `cfg.grid`, returning
+    /// `top_k` runners-up (<= 15). Its maps, trajectories and ctx are persistent inputs written
+    /// by `load`.
     pub fn new(
         gpu: &Gpu,
         n: usize,
@@ -525,34 +546,66 @@ impl CostEvaluator {
         top_k: usize,
         opts: BuildOptions,
     ) -> Result<CostEvaluator> {
+        Self::with_maps(gpu, n, cfg, weights, top_k, opts, EvalMaps::Gpu)
+    }
+
+    /// [`CostEvaluator::new`] with the maps packed where `maps` says.
+    pub fn with_maps(
+        gpu: &Gpu,
+        n: usize,
+        cfg: &CostConfig,
+        weights: &CostWeights,
+        top_k: usize,
+        opts: BuildOptions,
+        maps: EvalMaps,
+    ) -> Result<CostEvaluator> {
         if top_k > MAX_TOP_K {
             return Err(Error::param("top_k", format!("{top_k} (<= {MAX_TOP_K})")));
         }
         let grid = cfg.grid;
+        let shape = cost::pack_shape(&grid);
         let mut g = GraphBuilder::for_gpu(gpu);
-        let maps = g.persistent(
-            "eval.maps",
-            &[MAP_STEPS, grid.rows, grid.cols, MAP_CHANNELS],
-            None,
-        )?;
+        let (maps, packed) = match maps {
+            EvalMaps::Gpu => {
+                let m = g.persistent(
+                    "eval.maps",
+                    &[MAP_STEPS, grid.rows, grid.cols, MAP_CHANNELS],
+                    None,
+                )?;
+                let pm = PackedMaps::declare(&mut g, "eval.packed", "eval.flags", shape)?;
+                cost::add_prep(&mut g, "eval.maps", m, &pm)?;
+                (Some(m), pm)
+            }
+            EvalMaps::Host => {
+                shape.validate("eval.packed")?;
+                let packed =
+                    g.persistent_u32("eval.packed", &[shape.words()], &vec![0; shape.words()])?;
+                let flags = g.persistent("eval.flags", &[shape.invocations()], None)?;
+                (
+                    None,
+                    PackedMaps {
+                        packed,
+                        flags,
+                        shape,
+                    },
+                )
+            }
+        };
         let traj = g.persistent("eval.traj", &[n * STATE_FLOATS], None)?;
         let ctx = g.persistent("eval.ctx", &[CTX_LEN], None)?;
-        let packed = g.transient("eval.packed", &[MAP_STEPS * grid.rows * grid.cols * 4])?;
-        let flags = g.transient("eval.flags", &[cost::prep_groups(&grid)])?;
         let costs = g.transient("eval.costs", &[n * COST_STRIDE])?;
         let keys = g.transient("eval.keys", &[n])?;
         let out = g.transient("eval.out", &[HEADER + (top_k + 2) * SLOT])?;
         g.output(out);
         g.output(costs);
         let base = CostParams::new(n, cfg, weights)?;
-        cost::add_prep(&mut g, "eval.maps", &grid, maps, packed, flags)?;
         let fp = cfg.footprint;
         let cost = cost::add_cost(
             &mut g,
             "eval.cost",
             &base,
             &fp,
-            packed,
+            &packed,
             traj,
             ctx,
             costs,
@@ -561,14 +614,24 @@ impl CostEvaluator {
         let selp = SelectParams {
             n: n as u32,
             k_total: top_k as u32 + 1,
-            n_flags: cost::prep_groups(&grid) as u32,
+            n_flags: shape.invocations() as u32,
             p_block: cfg.p_block,
             ..Default::default()
         };
-        select::add(&mut g, "eval.select", &selp, keys, costs, traj, flags, out)?;
+        select::add(
+            &mut g,
+            "eval.select",
+            &selp,
+            keys,
+            costs,
+            traj,
+            packed.flags,
+            out,
+        )?;
         Ok(CostEvaluator {
             graph: g.build(gpu, opts)?,
             maps,
+            packed,
             traj,
             ctx,
             costs,
@@ -580,9 +643,25 @@ impl CostEvaluator {
         })
     }
 
-    /// Uploads maps, trajectories and the route context (not timed by `graph_mut` runs).
+    /// Uploads maps (packed on the host first with [`EvalMaps::Host`]), trajectories and the
+    /// route context (not timed by `graph_mut` runs).
     pub fn load(&mut self, maps: &[f32], traj: &[f32], ctx: &CostContext) -> Result<()> {
-        self.graph.write(self.maps, maps)?;
+        match self.maps {
+            Some(m) => self.graph.write(m, maps)?,
+            None => {
+                if maps.len() != self.packed.shape.cells() * map_pack::CHANNELS {
+                    return Err(Error::Shape {
+                        tensor: "eval.maps".into(),
+                        expected: vec![self.packed.shape.cells() * map_pack::CHANNELS],
+                        found: vec![maps.len()],
+                    });
+                }
+                let (words, flags) = map_pack::pack(maps, self.packed.shape);
+                self.graph
+                    .write_bytes(self.packed.packed, 0, bytemuck::cast_slice(&words))?;
+                self.graph.write(self.packed.flags, &flags)?;
+            }
+        }
         self.graph.write(self.traj, traj)?;
         let mut c = vec![0f32; CTX_LEN];
         for (d, s) in c.iter_mut().zip(ctx.route.ctx()) {
