@@ -11,6 +11,7 @@
 // so the route (read twice per state) comes from the params uniform there (ROUTE_UNIFORM;
 // GPUs keep it in storage, where divergent uniform reads serialise); one bilinear read is one
 // 24-byte entry; the trajectory is read as 15 vec4 and the costs written as 3 vec4.
+// `store_costs` is also the variant file's.
 
 override FP_LONG: u32 = 3u;
 override FP_LAT: u32 = 2u;
@@ -71,10 +72,9 @@ const COST_STRIDE: u32 = 12u;
 const KEY_INVALID: u32 = 0xffffffffu;
 
 @group(0) @binding(0) var<uniform> cp: CostParams;
-// Bindings 1 (pc_packed) and 2 (pc_traj) are declared by the variant file.
+// Bindings 1 (pc_packed), 2 (pc_traj) and 4 (pc_costs) are declared by the variant file.
 // ctx: route points (x, y, heading, curvature) first, then the sampler's tables.
 @group(0) @binding(3) var<storage, read_write> pc_route: array<vec4<f32>>;
-@group(0) @binding(4) var<storage, read_write> pc_costs: array<vec4<f32>>;
 @group(0) @binding(5) var<storage, read_write> pc_keys: array<u32>;
 
 fn non_finite(v: f32) -> bool {
@@ -215,10 +215,8 @@ fn plan_cost(@builtin(global_invocation_id) gid: vec3<u32>) {
     let t_jerk = cp.w_jerk * f_jerk;
     let t_curv = cp.w_curv * f_curv;
     let total = t_veh + t_ped + t_nd + t_route + t_lane + t_lon + t_lat + t_jerk + t_curv;
-    let o = i * (COST_STRIDE / 4u);
-    pc_costs[o] = vec4<f32>(total, t_veh, t_ped, t_nd);
-    pc_costs[o + 1u] = vec4<f32>(t_route, t_lane, t_lon, t_lat);
-    pc_costs[o + 2u] = vec4<f32>(t_jerk, t_curv, pmax, select(0.0, 1.0, feasible));
+    store_costs(i, vec4<f32>(total, t_veh, t_ped, t_nd), vec4<f32>(t_route, t_lane, t_lon, t_lat),
+        vec4<f32>(t_jerk, t_curv, pmax, select(0.0, 1.0, feasible)));
     // Order-preserving u32 of the total (negative floats flip all bits), so that the argmin is
     // an integer (key, index) minimum; infeasible or non-finite samples never win.
     let bits = bitcast<u32>(total);

@@ -1,8 +1,13 @@
-// plan_select.wgsl: deterministic top-(k+1) selection over the cost keys in one workgroup:
-// round r finds the lexicographic minimum (key, index) strictly above round r-1's winner, so
-// ties go to the lowest index. Also counts valid and collision-free samples, sums the maps'
-// non-finite counts, and gathers the winners' (and the safe stop's) costs and states into one
-// small output for a single readback. CPU reference: `plan::select::select_cpu`.
+// plan_select.wgsl: deterministic top-(k+1) selection over the cost keys in one workgroup. One
+// pass over the keys: each lane keeps its own best k_total (key, index) pairs sorted in a
+// private list (ties to the lowest index: a lane meets its indices in increasing order); then
+// round r takes the lexicographic minimum of the lanes' list heads (tree reduction in workgroup
+// memory) and the lane holding it moves on, so the global ranking is the merge of the lanes'
+// lists. Reading each key once matters on llvmpipe, where every storage load is a loop over
+// the lanes (the earlier version rescanned all keys every round); a private array with a
+// per-lane index is a gather there. Also counts valid and collision-free samples, sums the
+// maps' non-finite counts, and gathers the winners' (and the safe stop's) costs and states
+// into one small output for a single readback. CPU reference: `plan::select::select_cpu`.
 
 struct SelectParams {
     n: u32,
@@ -15,7 +20,9 @@ struct SelectParams {
     pad3: f32,
 }
 
-const SEL_WG: u32 = 256u;
+// Workgroup size (override): 32 on software adapters (a workgroup runs on one thread there and
+// every barrier switches between its SIMD groups: fewer groups, cheaper barriers), 256 on GPUs.
+override SEL_WG: u32 = 256u;
 const NONE: u32 = 0xffffffffu;
 const COST_STRIDE: u32 = 12u;
 // Output: [bad, n_valid, n_clear, n_selected], then k_total + 1 slots of SLOT floats:
@@ -42,7 +49,7 @@ fn before(ka: u32, ia: u32, kb: u32, ib: u32) -> bool {
     return ka < kb || (ka == kb && ia < ib);
 }
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(SEL_WG)
 fn plan_select(@builtin(local_invocation_index) lid: u32) {
     if (lid == 0u) {
         atomicStore(&n_valid, 0u);
@@ -53,28 +60,45 @@ fn plan_select(@builtin(local_invocation_index) lid: u32) {
     var bad = 0u;
     for (var f = lid; f < sel.n_flags; f += SEL_WG) { bad = bad + u32(sl_flags[f]); }
     atomicAdd(&n_bad, bad);
-    var prev_k = 0u;
-    var prev_i = NONE;
+    // This lane's best k_total samples by (key, index), sorted; NONE past its valid ones.
+    var lk: array<u32, 16>;
+    var li: array<u32, 16>;
+    for (var s = 0u; s < MAX_K; s++) {
+        lk[s] = NONE;
+        li[s] = NONE;
+    }
+    let last = sel.k_total - 1u;
     var valid = 0u;
     var clear = 0u;
-    for (var r = 0u; r < sel.k_total; r++) {
-        var bk = NONE;
-        var bi = NONE;
-        for (var i = lid; i < sel.n; i += SEL_WG) {
-            let key = sl_keys[i];
-            if (key == NONE) { continue; }
-            if (r == 0u) {
-                valid = valid + 1u;
-                if (sl_costs[i * COST_STRIDE + 10u] < sel.p_block) { clear = clear + 1u; }
-            }
-            let above = r == 0u || before(prev_k, prev_i, key, i);
-            if (above && before(key, i, bk, bi)) {
-                bk = key;
-                bi = i;
+    for (var i = lid; i < sel.n; i += SEL_WG) {
+        let key = sl_keys[i];
+        if (key == NONE) { continue; }
+        valid = valid + 1u;
+        if (sl_costs[i * COST_STRIDE + 10u] < sel.p_block) { clear = clear + 1u; }
+        // Insertion: i is above every index held, so an equal key goes after them (strict <).
+        if (key < lk[last]) {
+            var ck = key;
+            var ci = i;
+            for (var s = 0u; s < sel.k_total; s++) {
+                if (ck < lk[s]) {
+                    let tk = lk[s];
+                    let ti = li[s];
+                    lk[s] = ck;
+                    li[s] = ci;
+                    ck = tk;
+                    ci = ti;
+                }
             }
         }
-        wk[lid] = bk;
-        wi[lid] = bi;
+    }
+    atomicAdd(&n_valid, valid);
+    atomicAdd(&n_clear, clear);
+    var head = 0u;
+    for (var r = 0u; r < sel.k_total; r++) {
+        let h = min(head, MAX_K - 1u);
+        let live = head < sel.k_total;
+        wk[lid] = select(NONE, lk[h], live);
+        wi[lid] = select(NONE, li[h], live);
         workgroupBarrier();
         for (var st = SEL_WG / 2u; st > 0u; st = st / 2u) {
             if (lid < st) {
@@ -85,13 +109,13 @@ fn plan_select(@builtin(local_invocation_index) lid: u32) {
             }
             workgroupBarrier();
         }
-        prev_k = wk[0];
-        prev_i = wi[0];
-        if (lid == 0u) { picked[r] = select(NONE, prev_i, prev_k != NONE); }
+        let bk = wk[0];
+        let bi = wi[0];
+        if (lid == 0u) { picked[r] = select(NONE, bi, bk != NONE); }
+        // (key, index) pairs are unique: exactly the lane holding the winner moves on.
+        if (live && bk != NONE && li[h] == bi) { head = head + 1u; }
         workgroupBarrier();
     }
-    atomicAdd(&n_valid, valid);
-    atomicAdd(&n_clear, clear);
     if (lid == 0u) { picked[sel.k_total] = 0u; }
     workgroupBarrier();
     if (lid == 0u) {

@@ -91,6 +91,7 @@ fn trajectory_row(all: &[f32], i: usize) -> Trajectory {
 fn params_layouts_match_wgsl() {
     check_layout::<SampleParams>(Family::PlanSample).unwrap();
     check_layout::<CostParams>(Family::PlanCost).unwrap();
+    check_layout::<CostParams>(Family::PlanCostI64).unwrap();
     check_layout::<ivmp::plan::cost::MapsParams>(Family::PlanMaps).unwrap();
     check_layout::<SelectParams>(Family::PlanSelect).unwrap();
 }
@@ -389,6 +390,81 @@ fn host_packed_and_gpu_packed_maps_give_the_same_costs() {
             how,
         )
         .unwrap();
+        ev.load(&maps.data, &traj, &ctx).unwrap();
+        runs.push(ev.run().unwrap());
+    }
+    let bits = |v: &[CostTerms]| -> Vec<u32> {
+        v.iter()
+            .flat_map(|t| t.to_array())
+            .map(f32::to_bits)
+            .collect()
+    };
+    assert_eq!(bits(&runs[0].0), bits(&runs[1].0));
+    assert_eq!(runs[0].1, runs[1].1);
+    let cpu = cost::evaluate_all(&traj, &ctx, &maps, &w, &c.cost, 2);
+    for (i, (g, r)) in runs[1].0.iter().zip(&cpu).enumerate() {
+        let (ga, ra) = (g.to_array(), r.to_array());
+        for j in 0..12 {
+            assert!(
+                close(ga[j], ra[j], COST_ATOL, COST_RTOL),
+                "sample {i} term {j}: gpu {} cpu {}",
+                ga[j],
+                ra[j]
+            );
+        }
+    }
+    assert_eq!(runs[1].1, select::select_cpu(&cpu, c.top_k + 1));
+}
+
+/// A device opened without optional features (no SHADER_INT64: the cost kernel's 32-bit
+/// loads, `plan_cost`) on the adapter of [`gpu`].
+fn gpu_without_int64() -> Gpu {
+    let instance =
+        wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
+    let adapters = pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all()));
+    let adapter = adapters
+        .into_iter()
+        .find(|a| a.get_info().name == gpu().info.name)
+        .expect("the adapter of gpu()");
+    let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+        label: Some("no int64"),
+        required_limits: adapter.limits(),
+        ..Default::default()
+    }))
+    .unwrap();
+    Gpu::from_wgpu(&adapter, &device, &queue).unwrap()
+}
+
+/// The cost kernel's two load paths (u64 where the adapter has SHADER_INT64, u32 otherwise)
+/// give the same cost bits and ranking, both within tolerance of the CPU reference.
+#[test]
+fn cost_kernels_with_and_without_int64_agree_bit_for_bit() {
+    let plain = gpu_without_int64();
+    assert!(!plain.has_int64());
+    if !gpu().has_int64() {
+        eprintln!("the adapter has no SHADER_INT64: only the u32 path exists here");
+    }
+    let w = CostWeights::default();
+    let c = cfg(2048);
+    let route = Route {
+        lanes_left: 1,
+        lanes_right: 1,
+        ..Route::arc(-0.012, 3.5, 11.0)
+    };
+    let e = ego(9.0);
+    let mut p = Planner::new(gpu(), &c, &w).unwrap();
+    let maps = random_maps(44);
+    p.plan(&e, &route, Maps::Host(&maps.data)).unwrap();
+    let traj = p.trajectories().unwrap().to_vec();
+    let rf = RouteFrame::new(&route, &e).unwrap();
+    let ctx = CostContext {
+        route: &rf,
+        a0: e.accel,
+    };
+    let mut runs = Vec::new();
+    for g in [gpu(), &plain] {
+        let mut ev =
+            CostEvaluator::new(g, 2048, &c.cost, &w, c.top_k, BuildOptions::default()).unwrap();
         ev.load(&maps.data, &traj, &ctx).unwrap();
         runs.push(ev.run().unwrap());
     }

@@ -114,9 +114,10 @@ fn device_type_rank(t: wgpu::DeviceType) -> u32 {
 }
 
 /// Features used when the adapter offers them; every one has a fallback path.
-const OPTIONAL_FEATURES: [wgpu::Features; 2] = [
+const OPTIONAL_FEATURES: [wgpu::Features; 3] = [
     wgpu::Features::TIMESTAMP_QUERY,
     wgpu::Features::SHADER_FLOAT32_ATOMIC,
+    wgpu::Features::SHADER_INT64,
 ];
 
 impl Gpu {
@@ -287,6 +288,13 @@ impl Gpu {
     pub fn has_f32_atomics(&self) -> bool {
         self.features
             .contains(wgpu::Features::SHADER_FLOAT32_ATOMIC)
+    }
+
+    /// Whether 64-bit integers are available in shaders (SHADER_INT64): the planner's cost
+    /// kernel then loads its inputs as u64 (`plan_cost_i64`), half the per-lane loops on
+    /// llvmpipe.
+    pub fn has_int64(&self) -> bool {
+        self.features.contains(wgpu::Features::SHADER_INT64)
     }
 
     /// The adapter, driver, limits and features in use (`ivmp info`).

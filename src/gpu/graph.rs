@@ -124,6 +124,8 @@ pub struct GraphBuilder {
     pub software: bool,
     /// The adapter has SHADER_FLOAT32_ATOMIC (f32 scatter-add available).
     pub f32_atomics: bool,
+    /// The adapter has SHADER_INT64 (64-bit loads in the planner's cost kernel).
+    pub int64: bool,
     /// FLOPs (2 per multiply-add) of the heavy nodes added so far, for `ivmp info` / benches.
     pub flops: u64,
 }
@@ -171,6 +173,7 @@ impl GraphBuilder {
         GraphBuilder {
             software: gpu.is_software(),
             f32_atomics: gpu.has_f32_atomics(),
+            int64: gpu.has_int64(),
             ..Self::default()
         }
     }

@@ -53,6 +53,8 @@ family_table! {
     PlanMaps => "plan_maps", ["map_pack.wgsl", "plan_maps.wgsl"];
     /// The planner's per-trajectory cost, 32-bit storage loads (every adapter).
     PlanCost => "plan_cost", ["map_pack.wgsl", "plan_cost.wgsl", "plan_cost_u32.wgsl"];
+    /// The same cost with 64-bit storage loads. Needs SHADER_INT64.
+    PlanCostI64 => "plan_cost_i64", ["map_pack.wgsl", "plan_cost.wgsl", "plan_cost_u64.wgsl"];
     /// Top-k selection over the cost keys.
     PlanSelect => "plan_select", ["plan_select.wgsl"];
     /// FMA and copy peaks; the copy also keeps the teacher's previous frame.
@@ -186,7 +188,8 @@ kernel_table! {
     PlanSample => PlanSample, "plan_sample", "SampleParams", Wg::Fixed([64, 1, 1]), ["ps_ctx", "ps_traj"];
     PlanMaps => PlanMaps, "plan_maps", "MapsParams", Wg::Fixed([64, 1, 1]), ["mp_raw", "mp_packed", "mp_bad"];
     PlanCost => PlanCost, "plan_cost", "CostParams", Wg::Fixed([64, 1, 1]), ["pc_packed", "pc_traj", "pc_route", "pc_costs", "pc_keys"];
-    PlanSelect => PlanSelect, "plan_select", "SelectParams", Wg::Fixed([256, 1, 1]), ["sl_keys", "sl_costs", "sl_traj", "sl_flags", "sl_out"];
+    PlanCostI64 => PlanCostI64, "plan_cost", "CostParams", Wg::Fixed([64, 1, 1]), ["pc_packed", "pc_traj", "pc_route", "pc_costs", "pc_keys"];
+    PlanSelect => PlanSelect, "plan_select", "SelectParams", Wg::Override("SEL_WG"), ["sl_keys", "sl_costs", "sl_traj", "sl_flags", "sl_out"];
     Fma => Roofline, "fma_peak", "RooflineParams", Wg::Fixed([64, 1, 1]), ["buf_a"];
     Copy => Roofline, "copy", "RooflineParams", Wg::Fixed([64, 1, 1]), ["buf_a", "buf_b"];
     Conv2d => Conv2d, "conv2d", "ConvParams", Wg::Override("WG"), ["x", "wt", "bias", "y", "res"];

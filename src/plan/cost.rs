@@ -740,7 +740,8 @@ pub fn add_prep(
 }
 
 /// Adds `plan_cost`: packed maps, traj `[N * 60]`, ctx -> costs `[N * 12]`, keys `[N]`. The
-/// route comes from the params uniform on software adapters, from ctx on GPUs (plan_cost.wgsl).
+/// route comes from the params uniform on software adapters, from ctx on GPUs (plan_cost.wgsl);
+/// the loads are 64-bit where the adapter has SHADER_INT64 (`plan_cost_i64`, the same values).
 #[allow(clippy::too_many_arguments)]
 pub fn add_cost(
     g: &mut GraphBuilder,
@@ -771,14 +772,19 @@ pub fn add_cost(
     }
     g.expect_shape(name, traj, &[n * STATE_FLOATS])?;
     g.expect_shape(name, costs, &[n * COST_STRIDE])?;
+    let kernel = if g.int64 {
+        Kernel::PlanCostI64
+    } else {
+        Kernel::PlanCost
+    };
     g.expect_shape(name, keys, &[n])?;
     g.node(
         NodeDesc::new(
             name,
-            Kernel::PlanCost,
+            kernel,
             p,
             vec![packed.packed, traj, ctx, costs, keys],
-            Kernel::PlanCost.flat_dispatch(n)?,
+            kernel.flat_dispatch(n)?,
         )
         .with_constants(&[
             ("FP_LONG", fp.n_long as f64),

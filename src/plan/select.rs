@@ -1,7 +1,8 @@
 //! Selection: keys `[N]` (order-preserving u32 of each total, `u32::MAX` for samples that may
 //! not win) -> the best sample and the top-k runners-up by (cost, index), ties to the lowest
-//! index, in one workgroup (`plan_select` in plan_select.wgsl), plus the counts the fallback
-//! policy needs; all gathered into one small output `[HEADER + (k + 2) * SLOT]`.
+//! index, in one workgroup (`plan_select` in plan_select.wgsl: one pass over the keys into
+//! per-lane sorted lists, then k + 1 merge rounds), plus the counts the fallback policy needs;
+//! all gathered into one small output `[HEADER + (k + 2) * SLOT]`.
 //! [`select_cpu`] is the CPU reference.
 
 use crate::error::{Error, Result};
@@ -93,11 +94,17 @@ pub fn add(
     g.expect_shape(name, costs, &[p.n as usize * COST_STRIDE])?;
     g.expect_shape(name, flags, &[p.n_flags as usize])?;
     g.expect_shape(name, out, &[HEADER + (p.k_total as usize + 1) * SLOT])?;
-    g.node(NodeDesc::new(
-        name,
-        Kernel::PlanSelect,
-        p,
-        vec![keys, costs, traj, flags, out],
-        [1, 1, 1],
-    ))
+    // One workgroup: 32 invocations on software adapters (it runs on one thread, and a barrier
+    // costs a switch per SIMD group of it), 256 on GPUs.
+    let wg = if g.software { 32.0 } else { 256.0 };
+    g.node(
+        NodeDesc::new(
+            name,
+            Kernel::PlanSelect,
+            p,
+            vec![keys, costs, traj, flags, out],
+            [1, 1, 1],
+        )
+        .with_constants(&[("SEL_WG", wg)]),
+    )
 }
