@@ -144,3 +144,57 @@ fn a_missed_readback_deadline_is_a_typed_timeout() {
         .unwrap_err();
     assert!(again.to_string().contains("recover()"), "{again}");
 }
+
+/// The engine's frame graph packs the planner's maps in the network's last softmax: no
+/// `plan.maps` node, `M.softmax` runs `softmax_maps`; and its plan equals, bit for bit, the
+/// plan of a standalone planner (its own packing node) on the same maps, route and ego state.
+#[test]
+fn the_fused_maps_path_plans_like_a_standalone_planner_on_the_same_maps() {
+    use ivmp::model::net::{FrameInput, Mode, NetOptions};
+    use ivmp::pipeline::{Pipeline, cost_weights};
+    use ivmp::plan::{Maps, Planner};
+    let opts = common::options(5);
+    let gpu = common::gpu();
+    let weights = opts.weights.clone().unwrap();
+    let cfg = ModelConfig::small();
+    let (w, h) = (cfg.image_w, cfg.image_h);
+    let net = NetOptions::new(Mode::Streaming, w, h);
+    let mut pipe = Pipeline::build(gpu, &weights, &opts.rig, &net, &opts.planner).unwrap();
+    let names: Vec<String> = pipe.net.graph.node_names().map(String::from).collect();
+    assert!(!names.iter().any(|n| n == "plan.maps"), "{names:?}");
+    assert!(names.iter().any(|n| n == "M.softmax"));
+    let mut standalone =
+        Planner::new(gpu, &opts.planner, &cost_weights(&weights).unwrap()).unwrap();
+    let route = Route {
+        lanes_left: 1,
+        lanes_right: 1,
+        ..Route::arc(0.01, 3.5, 9.0)
+    };
+    let mut rng = ivmp::util::Rng::new(9);
+    for k in 0..3 {
+        let imgs: Vec<Vec<u8>> = (0..6)
+            .map(|_| (0..w * h * 3).map(|_| rng.int(0, 255) as u8).collect())
+            .collect();
+        let frame = FrameInput {
+            images: std::array::from_fn(|c| imgs[c].as_slice()),
+            width: w,
+            height: h,
+            pose: ivmp::geometry::Se2 {
+                x: 4.0 * k as f32,
+                y: 0.0,
+                yaw: 0.0,
+            },
+            flow: None,
+        };
+        let ego = ivmp::plan::State {
+            speed: 8.0,
+            accel: 0.2,
+            ..Default::default()
+        };
+        let fused = pipe.step(&[frame], &ego, &route).unwrap();
+        let maps = pipe.net.maps().unwrap().to_vec();
+        let alone = standalone.plan(&ego, &route, Maps::Host(&maps)).unwrap();
+        assert_eq!(fused, alone, "frame {k}");
+        assert_eq!(fused.stats.non_finite_map_values, 0);
+    }
+}

@@ -299,6 +299,39 @@ fn cases(gpu: &Gpu, rng: &mut Rng) -> Result<Vec<Case>> {
         )?);
     }
     {
+        // The maps' softmax fused with the planner's packing (the engine's M.softmax).
+        let (n, h, w) = (11, 128, 128);
+        let cells = n * h * w;
+        v.push(simple_case(
+            gpu,
+            "softmax_maps",
+            format!("{n}x{h}x{w} x 4 pairs + packing"),
+            (cells * 4 * 8) as f64,
+            (cells * (32 + 32 + 4 * crate::ops::map_pack::WORDS)) as f64,
+            |g| {
+                let x = input_nhwc(g, "x", [n, h, w, 8])?;
+                let y = out_nhwc(g, "y", [n, h, w, 8])?;
+                let shape = crate::ops::map_pack::PackShape {
+                    n,
+                    rows: h,
+                    cols: w,
+                };
+                let pm = crate::ops::map_pack::PackedMaps::declare(g, "packed", "flags", shape)?;
+                g.output(pm.flags);
+                softmax::add_maps(
+                    g,
+                    "softmax_maps",
+                    x.t,
+                    y.t,
+                    SoftmaxParams::class_pairs(x, 4),
+                    &pm,
+                )?;
+                Ok(vec![(x.t, cells * 8)])
+            },
+            rng,
+        )?);
+    }
+    {
         let (sw, sh, dw, dh) = (1600, 900, 176, 64);
         v.push(simple_case(
             gpu,
