@@ -339,6 +339,42 @@ pub struct EpisodeResult {
     /// When the scenario's event was triggered (s after the history; negative: during it).
     #[serde(default)]
     pub event_seconds: Option<f32>,
+    /// Network policies: what the maps and the cost held at the episode's most critical
+    /// planning period (the one `--pictures` draws for the first episode).
+    #[serde(default)]
+    pub critical: Option<CriticalSummary>,
+}
+
+/// The most critical planning period of a network policy's episode in numbers: whether the
+/// predicted maps carried the agents that were there, and what the chosen plan's cost was made of.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct CriticalSummary {
+    /// Seconds after the history.
+    pub seconds: f32,
+    pub min_ttc: Option<f32>,
+    pub min_distance: Option<f32>,
+    /// Mean predicted vehicle probability at t0 over the cells labelled vehicle (None: no
+    /// vehicle on the grid).
+    pub seen_vehicle: Option<f32>,
+    /// The same for pedestrians.
+    pub seen_pedestrian: Option<f32>,
+    /// The chosen (driven) plan's weighted cost terms.
+    pub terms: crate::plan::cost::CostTerms,
+    /// The fallback's reason when the safe stop was driven.
+    pub fallback: Option<String>,
+}
+
+/// Mean t0 probability of class `c` over the cells whose label has bit `c` (`maps`
+/// `[11, cells, 8]`, `bits` the t0 labels `[cells]`).
+pub fn seen_probability(maps: &[f32], bits: &[u8], c: usize) -> Option<f32> {
+    let (mut sum, mut n) = (0f64, 0usize);
+    for (i, b) in bits.iter().enumerate() {
+        if b >> c & 1 == 1 {
+            sum += maps[i * 8 + 2 * c] as f64;
+            n += 1;
+        }
+    }
+    (n > 0).then(|| (sum / n as f64) as f32)
 }
 
 /// The seeded town family of episode `i` (seen families rotate; unseen is one family).
@@ -408,29 +444,44 @@ pub fn drive_world(
     let (mut min_ttc, mut min_distance) = (None, None);
     let (mut hard_brakes, mut fallbacks) = (0, 0);
     let grid = driver.grid;
+    let net = matches!(driver.policy, Policy::Net(_));
+    let mut summary: Option<CriticalSummary> = None;
     let reason = loop {
-        let labels = critical.as_ref().map(|_| world.labels(&grid).bits);
+        let labels = (net || critical.is_some()).then(|| world.labels(&grid).bits);
         let t = driver.tick(&mut world, false)?;
         t_sim += PLAN_DT;
         in_lane += t.in_route_lane;
         ticks += t.ticks;
         hard_brakes += t.hard_brakes;
         fallbacks += t.out.as_ref().is_some_and(|o| o.fallback.is_some()) as usize;
-        if let (Some(slot), Some(out), Some(labels)) = (critical.as_deref_mut(), &t.out, labels) {
-            let worse = slot.as_ref().is_none_or(|c: &CriticalMoment| {
+        if let (Some(out), Some(labels)) = (&t.out, labels) {
+            let worse = summary.as_ref().is_none_or(|c| {
                 more_critical((t.min_ttc, t.min_distance), (c.min_ttc, c.min_distance))
             });
-            if worse && let Some(f) = t.frames.first() {
-                *slot = Some(CriticalMoment {
+            if worse {
+                let cells = grid.rows * grid.cols;
+                let t0_bits = &labels[..cells];
+                summary = Some(CriticalSummary {
                     seconds: t_sim - PLAN_DT,
                     min_ttc: t.min_ttc,
                     min_distance: t.min_distance,
-                    grid,
-                    out: out.clone(),
-                    labels,
-                    route_ego: t.route_ego.clone(),
-                    front: (f.width, f.height, f.rgb.clone()),
+                    seen_vehicle: seen_probability(&out.maps, t0_bits, 2),
+                    seen_pedestrian: seen_probability(&out.maps, t0_bits, 3),
+                    terms: out.explanation,
+                    fallback: out.fallback.as_ref().map(|f| format!("{f:?}")),
                 });
+                if let (Some(slot), Some(f)) = (critical.as_deref_mut(), t.frames.first()) {
+                    *slot = Some(CriticalMoment {
+                        seconds: t_sim - PLAN_DT,
+                        min_ttc: t.min_ttc,
+                        min_distance: t.min_distance,
+                        grid,
+                        out: out.clone(),
+                        labels,
+                        route_ego: t.route_ego.clone(),
+                        front: (f.width, f.height, f.rgb.clone()),
+                    });
+                }
             }
         }
         min_ttc = min_opt(min_ttc, t.min_ttc);
@@ -471,6 +522,7 @@ pub fn drive_world(
             .as_ref()
             .and_then(|s| s.triggered_at)
             .map(|t| (t - t0) as f32),
+        critical: summary,
     })
 }
 
@@ -632,4 +684,27 @@ pub fn run_scenario(
     let mut r = DriveReport::from_results(variant, towns, results);
     r.scenario = kind.name().to_string();
     Ok(r)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn seen_probability_averages_the_class_channel_over_labelled_cells() {
+        // Three cells: vehicle (bit 2) on cells 0 and 2, a pedestrian (bit 3) nowhere.
+        let bits = [0b0100u8, 0b0001, 0b0101];
+        let mut maps = vec![0.0f32; 11 * 3 * 8];
+        for (i, p) in [0.2f32, 0.9, 0.6].into_iter().enumerate() {
+            maps[i * 8 + 4] = p;
+            maps[i * 8 + 5] = 1.0 - p;
+        }
+        let v = seen_probability(&maps, &bits, 2).unwrap();
+        assert!((v - 0.4).abs() < 1e-6, "{v}");
+        assert_eq!(seen_probability(&maps, &bits, 3), None);
+        // Drivable (bit 0) on cells 1 and 2 reads channel 0.
+        maps[8] = 0.5;
+        maps[16] = 1.0;
+        assert!((seen_probability(&maps, &bits, 0).unwrap() - 0.75).abs() < 1e-6);
+    }
 }

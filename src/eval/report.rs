@@ -419,6 +419,96 @@ pub fn scenario_table(reports: &[DriveReport]) -> String {
     md
 }
 
+fn median(mut v: Vec<f32>) -> Option<f32> {
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(f32::total_cmp);
+    Some(v[v.len() / 2])
+}
+
+/// The largest weighted term of a plan's cost (name, value).
+fn largest_term(t: &crate::plan::cost::CostTerms) -> (&'static str, f32) {
+    [
+        ("vehicle", t.vehicle),
+        ("pedestrian", t.pedestrian),
+        ("non-drivable", t.non_drivable),
+        ("route", t.route),
+        ("lane change", t.lane_change),
+        (
+            "comfort",
+            t.comfort_lon + t.comfort_lat + t.comfort_jerk + t.comfort_curvature,
+        ),
+    ]
+    .into_iter()
+    .fold(
+        ("-", f32::NEG_INFINITY),
+        |a, b| if b.1 > a.1 { b } else { a },
+    )
+}
+
+/// Per scenario and network variant, what the episodes' most critical planning periods held
+/// (`EpisodeResult::critical`): the median predicted probability on the cells where vehicles
+/// and pedestrians were, the median share of the obstacle terms in the chosen plan's cost, the
+/// term that was most often the largest, and how many of those moments drove the safe stop.
+/// Empty when no report carries critical moments.
+pub fn critical_table(reports: &[DriveReport]) -> String {
+    let mut md = String::new();
+    for k in crate::sim::ScenarioKind::ALL {
+        for r in reports.iter().filter(|r| r.scenario == k.name()) {
+            let cs: Vec<&drive::CriticalSummary> = r
+                .results
+                .iter()
+                .filter_map(|e| e.critical.as_ref())
+                .collect();
+            if cs.is_empty() {
+                continue;
+            }
+            let f = |v: Option<f32>| v.map_or("-".to_string(), |x| format!("{x:.3}"));
+            let seen_v = median(cs.iter().filter_map(|c| c.seen_vehicle).collect());
+            let seen_p = median(cs.iter().filter_map(|c| c.seen_pedestrian).collect());
+            let share = median(
+                cs.iter()
+                    .filter(|c| c.terms.total > 0.0)
+                    .map(|c| (c.terms.vehicle + c.terms.pedestrian) / c.terms.total)
+                    .collect(),
+            );
+            let mut counts: Vec<(&str, usize)> = Vec::new();
+            for c in &cs {
+                let name = largest_term(&c.terms).0;
+                match counts.iter_mut().find(|(n, _)| *n == name) {
+                    Some(e) => e.1 += 1,
+                    None => counts.push((name, 1)),
+                }
+            }
+            let top = counts
+                .iter()
+                .max_by_key(|(_, n)| *n)
+                .map_or("-".to_string(), |(n, c)| {
+                    format!("{n} ({c} of {})", cs.len())
+                });
+            let stops = cs.iter().filter(|c| c.fallback.is_some()).count();
+            md += &format!(
+                "| {} | {} | {} | {} | {} | {} | {} of {} |\n",
+                k.name(),
+                r.variant,
+                f(seen_v),
+                f(seen_p),
+                f(share),
+                top,
+                stops,
+                cs.len()
+            );
+        }
+    }
+    if md.is_empty() {
+        return md;
+    }
+    format!(
+        "| scenario | variant | p(vehicle) on vehicle cells | p(pedestrian) on pedestrian cells | obstacle share of the plan's cost | largest term | safe stop |\n|---|---|---|---|---|---|---|\n{md}"
+    )
+}
+
 fn scenario_section(reports: &[DriveReport], out: &Path) -> String {
     if reports.is_empty() {
         return String::new();
@@ -437,6 +527,12 @@ fn scenario_section(reports: &[DriveReport], out: &Path) -> String {
     );
     md += &scenario_table(reports);
     md += "\n";
+    let crit = critical_table(reports);
+    if !crit.is_empty() {
+        md += "At each network episode's most critical planning period (smallest time to collision): the median over the episodes of the predicted t0 probability on the cells where the ground truth has a vehicle / pedestrian, of the obstacle terms' share of the chosen plan's cost, the cost term most often the largest, and the periods that drove the safe stop.\n\n";
+        md += &crit;
+        md += "\n";
+    }
     for k in crate::sim::ScenarioKind::ALL {
         if reports.iter().any(|r| r.scenario == k.name()) {
             md += &format!("- `{}`: {}.\n", k.name(), k.description());
@@ -746,6 +842,49 @@ mod tests {
             "| cut-in | 0.25 (4 seeds), 0.5 s | - | 1.00 (4 seeds), 2.5 s |"
         );
         assert_eq!(lines.len(), 4);
+    }
+
+    #[test]
+    fn the_critical_table_summarises_what_the_maps_held() {
+        use crate::plan::cost::CostTerms;
+        let crit = |v: Option<f32>, veh: f32, route: f32, stop: bool| drive::CriticalSummary {
+            seen_vehicle: v,
+            terms: CostTerms {
+                total: veh + route,
+                vehicle: veh,
+                route,
+                ..Default::default()
+            },
+            fallback: stop.then(|| "AllBlocked".to_string()),
+            ..Default::default()
+        };
+        let mut d = drive("ivmp-s", "seen", 0.5, 3);
+        d.scenario = "cut-in".into();
+        let cs = [
+            crit(Some(0.1), 1.0, 3.0, false),
+            crit(Some(0.3), 3.0, 1.0, true),
+            crit(None, 0.0, 4.0, false),
+        ];
+        d.results = cs
+            .into_iter()
+            .map(|c| drive::EpisodeResult {
+                critical: Some(c),
+                ..Default::default()
+            })
+            .collect();
+        // A baseline without critical moments gives no row.
+        let mut cv = drive("constant-velocity", "seen", 0.0, 3);
+        cv.scenario = "cut-in".into();
+        let t = critical_table(&[d, cv]);
+        let lines: Vec<&str> = t.lines().collect();
+        assert_eq!(lines.len(), 3, "{t}");
+        // Medians: vehicle over the two episodes with vehicles (upper median 0.3), share over
+        // 0.25 / 0.75 / 0.0 -> 0.25; route is the largest term twice.
+        assert_eq!(
+            lines[2],
+            "| cut-in | ivmp-s | 0.300 | - | 0.250 | route (2 of 3) | 1 of 3 |"
+        );
+        assert!(critical_table(&[]).is_empty());
     }
 
     #[test]
