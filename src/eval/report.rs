@@ -419,12 +419,10 @@ pub fn scenario_table(reports: &[DriveReport]) -> String {
     md
 }
 
-fn median(mut v: Vec<f32>) -> Option<f32> {
-    if v.is_empty() {
-        return None;
-    }
-    v.sort_by(f32::total_cmp);
-    Some(v[v.len() / 2])
+/// `util::median` (as the scenario table's TTC median), None for no samples.
+fn median(v: Vec<f32>) -> Option<f32> {
+    let v: Vec<f64> = v.into_iter().map(f64::from).collect();
+    (!v.is_empty()).then(|| crate::util::median(&v) as f32)
 }
 
 /// The largest weighted term of a plan's cost (name, value).
@@ -878,11 +876,11 @@ mod tests {
         let t = critical_table(&[d, cv]);
         let lines: Vec<&str> = t.lines().collect();
         assert_eq!(lines.len(), 3, "{t}");
-        // Medians: vehicle over the two episodes with vehicles (upper median 0.3), share over
+        // Medians: vehicle over the two episodes with vehicles (0.1, 0.3 -> 0.2), share over
         // 0.25 / 0.75 / 0.0 -> 0.25; route is the largest term twice.
         assert_eq!(
             lines[2],
-            "| cut-in | ivmp-s | 0.300 | - | 0.250 | route (2 of 3) | 1 of 3 |"
+            "| cut-in | ivmp-s | 0.200 | - | 0.250 | route (2 of 3) | 1 of 3 |"
         );
         assert!(critical_table(&[]).is_empty());
     }
