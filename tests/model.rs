@@ -527,3 +527,40 @@ fn a_rig_for_larger_source_images_is_scaled_with_them() {
         "{e}"
     );
 }
+
+/// The teacher warm start is function-preserving: on the same images (the teacher also gets
+/// flow), its maps and logits are the student-graph weights' own, bit for bit on the CPU
+/// reference, however the (random) flow branch reacts to the flow.
+#[test]
+fn teacher_warm_started_from_a_student_computes_what_the_student_computes() {
+    let cfg = ModelConfig::small();
+    let rig = Rig::nuscenes_like(cfg.image_w as u32, cfg.image_h as u32);
+    let s = Weights::random(&cfg, Variant::StudentNd, 11);
+    let t = s.teacher_from_student(5).unwrap();
+    assert_eq!(t.variant, Variant::Teacher);
+    assert!(t.metadata.contains_key("warm_start"));
+    let seq = sequence(&cfg, PAST_FRAMES, 3);
+    let ego = [0.0, 0.0, 0.0, 0.0, 6.0, 0.1];
+    let want = cpu::forward(&s, &rig, &window(&seq, &cfg, PAST_FRAMES - 1, false), ego).unwrap();
+    let got = cpu::forward(&t, &rig, &window(&seq, &cfg, PAST_FRAMES - 1, true), ego).unwrap();
+    assert_close("warm teacher logits", &got.logits, &want.logits, 1e-6, 1e-6);
+    assert_close("warm teacher maps", &got.maps, &want.maps, 1e-6, 1e-6);
+    // A real teacher (random mix) does not: the check above can fail.
+    let other = Weights::random(&cfg, Variant::Teacher, 5);
+    let o = cpu::forward(
+        &other,
+        &rig,
+        &window(&seq, &cfg, PAST_FRAMES - 1, true),
+        ego,
+    )
+    .unwrap();
+    assert!(
+        o.maps
+            .iter()
+            .zip(&want.maps)
+            .any(|(a, b)| (a - b).abs() > 1e-3)
+    );
+    let il = Weights::random(&cfg, Variant::Il, 1);
+    let e = il.teacher_from_student(5).unwrap_err().to_string();
+    assert!(e.contains("ivmp-il"), "{e}");
+}

@@ -66,6 +66,65 @@ impl Weights {
         }
     }
 
+    /// A teacher that computes exactly what these student-graph weights compute (IVMP-S or
+    /// IVMP-S-ND): every shared tensor copied, the flow backbone seeded random, and the `flow.mix`
+    /// 1x1 set to pass the context through (`[I | 0]`, bias 0), so the flow features start with
+    /// no effect and training grows them in (a function-preserving warm start; the flow convs get
+    /// gradients once the mix's flow columns move off zero). `Error::Param` for any other
+    /// variant.
+    pub fn teacher_from_student(&self, seed: u64) -> Result<Weights> {
+        if self.variant.has_flow() || self.variant.has_il() {
+            return Err(Error::param(
+                "init",
+                format!(
+                    "a teacher warm start needs student-graph weights (ivmp-s, ivmp-s-nd), not {}",
+                    self.variant.name()
+                ),
+            ));
+        }
+        let mut t = Weights::random(&self.config, Variant::Teacher, seed);
+        for (name, (shape, data)) in &self.tensors {
+            match t.tensors.get_mut(name) {
+                Some(slot) if slot.0 == *shape => slot.1.clone_from(data),
+                _ => {
+                    return Err(Error::Tensor {
+                        tensor: name.clone(),
+                        reason: format!("{shape:?} has no same-shaped teacher tensor"),
+                    });
+                }
+            }
+        }
+        let arch = self.arch();
+        let (c, cin) = (arch.cfg.channels, arch.flow_out());
+        let missing = |n: &str| Error::Tensor {
+            tensor: n.into(),
+            reason: "not in the teacher schema".into(),
+        };
+        let (_, w) = t
+            .tensors
+            .get_mut("flow.mix.weight")
+            .ok_or_else(|| missing("flow.mix.weight"))?;
+        // OIHW [c, c + cin, 1, 1]: output o reads input channel o (the context comes first).
+        w.fill(0.0);
+        for o in 0..c {
+            w[o * (c + cin) + o] = 1.0;
+        }
+        t.tensors
+            .get_mut("flow.mix.bias")
+            .ok_or_else(|| missing("flow.mix.bias"))?
+            .1
+            .fill(0.0);
+        t.metadata = self.metadata.clone();
+        t.metadata.insert(
+            "warm_start".into(),
+            format!(
+                "teacher from {} weights: flow.mix = [I | 0], flow convs seed {seed}",
+                self.variant.name()
+            ),
+        );
+        Ok(t)
+    }
+
     /// The architecture of [`Weights::config`].
     pub fn arch(&self) -> Arch {
         Arch::new(&self.config)

@@ -40,7 +40,9 @@ struct Args {
     /// steps done); the run goes on exactly as if it had not stopped.
     #[arg(long, conflicts_with = "init")]
     resume: Option<PathBuf>,
-    /// Start from these weights (fresh optimizer, step 0) instead of the seeded random ones.
+    /// Start from these weights (fresh optimizer, step 0) instead of the seeded random ones. For
+    /// ivmp-t, student-graph weights (ivmp-s, ivmp-s-nd) are accepted too: the teacher then
+    /// starts as exactly that network, its flow branch seeded and mixed in with weight zero.
     #[arg(long)]
     init: Option<PathBuf>,
     /// Validation dataset (IoU and L2 every `val_every` steps).
@@ -155,7 +157,13 @@ fn main() -> Result<()> {
             (c.weights.clone(), c.step, Some(c))
         }
         (None, Some(p)) => {
-            let w = Weights::load(p)?;
+            let mut w = Weights::load(p)?;
+            if variant.has_flow() && !w.variant.has_flow() {
+                // A teacher on from student-graph weights: function-preserving warm start.
+                w = w
+                    .teacher_from_student(tc.seed)
+                    .with_context(|| format!("warm-starting the teacher from {}", p.display()))?;
+            }
             check_variant(&w, p)?;
             (w, 0, None)
         }
