@@ -22,7 +22,7 @@ struct ConvParams {
     pad_x: u32,
     tiles_w: u32,
     cblocks: u32,
-    pad0: u32,
+    tiles_h: u32,
 }
 
 override TC4: u32 = 4u;

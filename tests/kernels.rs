@@ -5,13 +5,13 @@ mod common;
 
 use common::{assert_close, gpu};
 use ivmp::gpu::{BuildOptions, DType, GraphBuilder, TensorId};
-use ivmp::ops::conv2d::{Conv2d, Tile};
+use ivmp::ops::conv2d::{Conv2d, SlideTile, Tile};
 use ivmp::ops::gemm::{self, GemmVariant};
 use ivmp::ops::preprocess::{self, Crop, PreprocessParams};
 use ivmp::ops::resample::Resample;
 use ivmp::ops::se::{self, SeWeights};
 use ivmp::ops::softmax::{self, SoftmaxParams};
-use ivmp::ops::{Act, HostTensor, View, warp};
+use ivmp::ops::{Act, HostTensor, View, upconv, warp};
 use ivmp::util::Rng;
 
 const SENTINEL: f32 = -777.0;
@@ -247,6 +247,180 @@ fn conv2d_vec4_input_path_matches_cpu_reference() {
         run_conv_case_aligned(seed + 100, 1, true);
         run_conv_case_aligned(seed + 200, 2, true);
         run_conv_case_aligned(seed + 300, 3, true);
+    }
+}
+
+/// The sliding-window 3x3 kernel (`conv2d_slide`) on every tile it takes (8 / 16 pixels x 1..4
+/// rows, 1 / 2 / 4 vec4 channels), dilation 1..4, any padding, groups 1 or 2, with and without
+/// the vec4 input / output paths, partial channel blocks, residual and activation. Each case
+/// compiles its own pipeline (seconds on llvmpipe): 16 cases.
+#[test]
+fn conv2d_slide_matches_cpu_reference() {
+    let gpu = gpu();
+    for seed in 700..716 {
+        let mut rng = Rng::new(seed);
+        let aligned = seed % 2 == 0;
+        let groups = [1, 1, 2][rng.int(0, 2)];
+        let (cin_g, cout_g) = if aligned {
+            (4 * rng.int(1, 6), 4 * rng.int(1, 6))
+        } else {
+            (rng.int(1, 21), rng.int(1, 21))
+        };
+        let (cin, cout) = (groups * cin_g, groups * cout_g);
+        let dil = rng.int(1, 4);
+        let pad_y = rng.int(0, dil + 1);
+        let conv = Conv2d::new(cin, cout, 3)
+            .dilation(dil)
+            .padding(pad_y, rng.int(0, dil + 1))
+            .groups(groups)
+            .act(random_act(&mut rng));
+        let n = rng.int(1, 2);
+        let ek = 2 * dil + 1;
+        let h = rng.int(ek.saturating_sub(2 * conv.pad_y).max(1), 23);
+        let w = rng.int(ek.saturating_sub(2 * conv.pad_x).max(1), 41);
+        let (oh, ow) = conv.out_hw(h, w).unwrap();
+        // Every (pixels, rows) pair twice, with channel blocks 1, 2, 4 in turn.
+        let i = (seed - 700) as usize;
+        let tile = SlideTile {
+            tp: [8, 16][(i / 4) % 2],
+            rows: 1 + i % 4,
+            tc4: [1, 2, 4][i % 3],
+            wg: [1, 8, 16][rng.int(0, 2)],
+        };
+        // Unaligned cases start the views at channel 1..3: the component paths.
+        let q = |rng: &mut Rng| {
+            if aligned {
+                4 * rng.int(0, 1)
+            } else {
+                rng.int(1, 3)
+            }
+        };
+        let (xpre, xpost, ypre, ypost) = (q(&mut rng), q(&mut rng), q(&mut rng), q(&mut rng));
+        let x = rand_host(&mut rng, n, h, w, cin);
+        let wts = rng.vec(conv.weight_shape().iter().product(), -0.5, 0.5);
+        let bias = rng.vec(cout, -0.5, 0.5);
+        let res = (rng.int(0, 1) == 1).then(|| rand_host(&mut rng, n, oh, ow, cout));
+        let rpre = if aligned { 4 } else { 1 };
+
+        let mut g = GraphBuilder::for_gpu(gpu);
+        let (xt, xv) = input_view(&mut g, "x", [n, h, w, cin], xpre, xpost);
+        let (yt, yv) = input_view(&mut g, "y", [n, oh, ow, cout], ypre, ypost);
+        let rt = res
+            .as_ref()
+            .map(|_| input_view(&mut g, "res", [n, oh, ow, cout], rpre, 0));
+        g.output(yt);
+        let (wp, bp) = conv.repack(&wts, &bias, tile.tile());
+        let wt = g.persistent("w", &[wp.len()], Some(&wp)).unwrap();
+        let bt = g.persistent("b", &[bp.len()], Some(&bp)).unwrap();
+        conv.add_slide_packed(&mut g, "conv", xv, wt, bt, yv, rt.map(|(_, v)| v), tile)
+            .unwrap();
+        let node = &g.nodes()[0];
+        assert_eq!(node.kernel, ivmp::gpu::Kernel::Conv2dSlide);
+        let xv4 = node.constants.iter().any(|(k, v)| *k == "XV4" && *v == 1.0);
+        assert_eq!(xv4, aligned, "seed {seed}: vec4 input path");
+        let mut graph = g.build(gpu, BuildOptions::default()).unwrap();
+        graph.write(xt, &embed(&x, xpre, xpost, 9.0)).unwrap();
+        graph
+            .write(yt, &vec![SENTINEL; n * oh * ow * (ypre + cout + ypost)])
+            .unwrap();
+        if let (Some((rt, _)), Some(r)) = (rt, &res) {
+            graph.write(rt, &embed(r, rpre, 0, 5.0)).unwrap();
+        }
+        graph.run().unwrap();
+        let got = graph.read(yt).unwrap();
+        let want = conv.cpu(&x, &wts, &bias, res.as_ref());
+        let ct = ypre + cout + ypost;
+        check_untouched(got, ct, ypre, cout);
+        let got_view: Vec<f32> = (0..n * oh * ow)
+            .flat_map(|p| got[p * ct + ypre..p * ct + ypre + cout].to_vec())
+            .collect();
+        assert_close(
+            &format!("slide seed {seed} {conv:?} {tile:?} n{n} {h}x{w}"),
+            &got_view,
+            &want.data,
+            1e-4,
+            1e-4,
+        );
+    }
+}
+
+/// The upsampling-fused 3x3 conv (`conv2d_up`) against the upsampling's and the conv's CPU
+/// references in turn: sizes that leave partial tiles (and 1-pixel inputs, all edge), vec4 and
+/// component paths, partial channel blocks, residual and activation.
+#[test]
+fn upsample_conv_matches_cpu_reference() {
+    let gpu = gpu();
+    for seed in 800..812 {
+        let mut rng = Rng::new(seed);
+        let aligned = seed % 2 == 0;
+        let (cin, cout) = if aligned {
+            (4 * rng.int(1, 5), 4 * rng.int(1, 5))
+        } else {
+            (rng.int(1, 19), rng.int(1, 19))
+        };
+        let conv = Conv2d::new(cin, cout, 3).act(random_act(&mut rng));
+        let (n, h, w) = (rng.int(1, 2), rng.int(1, 13), rng.int(1, 21));
+        let (oh, ow) = (2 * h, 2 * w);
+        // Unaligned cases start the views at channel 1..3: the component paths.
+        let q = |rng: &mut Rng| {
+            if aligned {
+                4 * rng.int(0, 1)
+            } else {
+                rng.int(1, 3)
+            }
+        };
+        let (xpre, xpost, ypre, ypost) = (q(&mut rng), q(&mut rng), q(&mut rng), q(&mut rng));
+        let x = rand_host(&mut rng, n, h, w, cin);
+        let wts = rng.vec(conv.weight_shape().iter().product(), -0.5, 0.5);
+        let bias = rng.vec(cout, -0.5, 0.5);
+        let res = (rng.int(0, 1) == 1).then(|| rand_host(&mut rng, n, oh, ow, cout));
+        let rpre = if aligned { 4 } else { 1 };
+
+        let mut g = GraphBuilder::for_gpu(gpu);
+        let (xt, xv) = input_view(&mut g, "x", [n, h, w, cin], xpre, xpost);
+        let (yt, yv) = input_view(&mut g, "y", [n, oh, ow, cout], ypre, ypost);
+        let rt = res
+            .as_ref()
+            .map(|_| input_view(&mut g, "res", [n, oh, ow, cout], rpre, 0));
+        g.output(yt);
+        upconv::add(
+            &conv,
+            &mut g,
+            "upconv",
+            xv,
+            &wts,
+            &bias,
+            yv,
+            rt.map(|(_, v)| v),
+        )
+        .unwrap();
+        let node = &g.nodes()[0];
+        assert_eq!(node.kernel, ivmp::gpu::Kernel::Conv2dUp);
+        let xv4 = node.constants.iter().any(|(k, v)| *k == "XV4" && *v == 1.0);
+        assert_eq!(xv4, aligned, "seed {seed}: vec4 input path");
+        let mut graph = g.build(gpu, BuildOptions::default()).unwrap();
+        graph.write(xt, &embed(&x, xpre, xpost, 9.0)).unwrap();
+        graph
+            .write(yt, &vec![SENTINEL; n * oh * ow * (ypre + cout + ypost)])
+            .unwrap();
+        if let (Some((rt, _)), Some(r)) = (rt, &res) {
+            graph.write(rt, &embed(r, rpre, 0, 5.0)).unwrap();
+        }
+        graph.run().unwrap();
+        let got = graph.read(yt).unwrap();
+        let want = upconv::cpu(&conv, &x, &wts, &bias, res.as_ref());
+        let ct = ypre + cout + ypost;
+        check_untouched(got, ct, ypre, cout);
+        let got_view: Vec<f32> = (0..n * oh * ow)
+            .flat_map(|p| got[p * ct + ypre..p * ct + ypre + cout].to_vec())
+            .collect();
+        assert_close(
+            &format!("upconv seed {seed} {conv:?} n{n} {h}x{w}"),
+            &got_view,
+            &want.data,
+            1e-4,
+            1e-4,
+        );
     }
 }
 

@@ -5,14 +5,14 @@ use serde::Serialize;
 
 use crate::error::Result;
 use crate::gpu::{BuildOptions, DType, Gpu, Graph, GraphBuilder};
-use crate::ops::conv2d::{Conv2d, Tile};
+use crate::ops::conv2d::{Conv2d, SlideTile, Tile};
 use crate::ops::flow::FlowEstimator;
 use crate::ops::gemm::{self, GemmVariant};
 use crate::ops::preprocess::{self, Crop, PreprocessParams};
 use crate::ops::resample::Resample;
 use crate::ops::se::{self, SeWeights};
 use crate::ops::softmax::{self, SoftmaxParams};
-use crate::ops::{Act, View, roofline, warp};
+use crate::ops::{Act, View, roofline, upconv, warp};
 use crate::util::{Rng, median};
 
 #[derive(Clone, Debug, Serialize)]
@@ -61,6 +61,14 @@ fn out_nhwc(g: &mut GraphBuilder, name: &str, s: [usize; 4]) -> Result<View> {
     View::of(g, t)
 }
 
+/// An explicit kernel and tile for a conv case (`None`: what `Conv2d::add` picks).
+enum CaseTile {
+    /// `conv2d` with this register tile.
+    Plain(Tile),
+    /// `conv2d_slide` with this tile.
+    Slide(SlideTile),
+}
+
 #[allow(clippy::too_many_arguments)]
 fn conv_case(
     gpu: &Gpu,
@@ -69,7 +77,7 @@ fn conv_case(
     n: usize,
     h: usize,
     w: usize,
-    tile: Option<Tile>,
+    tile: Option<CaseTile>,
     rng: &mut Rng,
 ) -> Result<Case> {
     let mut g = GraphBuilder::for_gpu(gpu);
@@ -82,11 +90,17 @@ fn conv_case(
         None => {
             conv.add(&mut g, name, x, &wt, &b, y, None)?;
         }
-        Some(t) => {
+        Some(CaseTile::Plain(t)) => {
             let (wp, bp) = conv.repack(&wt, &b, t);
             let wt = g.persistent("w", &[wp.len()], Some(&wp))?;
             let bt = g.persistent("b", &[bp.len()], Some(&bp))?;
             conv.add_packed(&mut g, name, x, wt, bt, y, None, t)?;
+        }
+        Some(CaseTile::Slide(t)) => {
+            let (wp, bp) = conv.repack(&wt, &b, t.tile());
+            let wt = g.persistent("w", &[wp.len()], Some(&wp))?;
+            let bt = g.persistent("b", &[bp.len()], Some(&bp))?;
+            conv.add_slide_packed(&mut g, name, x, wt, bt, y, None, t)?;
         }
     }
     let graph = g.build(gpu, BuildOptions::default())?;
@@ -180,7 +194,26 @@ fn cases(gpu: &Gpu, rng: &mut Rng) -> Result<Vec<Case>> {
             1,
             64,
             64,
-            Some(t),
+            Some(CaseTile::Plain(t)),
+            rng,
+        )?);
+    }
+    // The sliding-window kernel (the CPU adapters' default for dense 3x3 stride 1).
+    for (tp, rows) in [(16, 1), (16, 2), (16, 4)] {
+        let t = SlideTile {
+            tp,
+            rows,
+            tc4: 4,
+            wg: 16,
+        };
+        v.push(conv_case(
+            gpu,
+            &format!("conv3x3[slide {tp}px x {rows}]"),
+            c3,
+            1,
+            64,
+            64,
+            Some(CaseTile::Slide(t)),
             rng,
         )?);
     }
@@ -227,6 +260,48 @@ fn cases(gpu: &Gpu, rng: &mut Rng) -> Result<Vec<Case>> {
         None,
         rng,
     )?);
+    // The student's BEV head: the two fusion convs (5 x 32 -> 16 channels, dilation 1 and 2)
+    // and U's upsampling + 3x3 (16 -> 8 at 128x128), fused and as the two separate nodes.
+    for (name, dil) in [("bev_fusion_d1", 1), ("bev_fusion_d2", 2)] {
+        let c = Conv2d::new(160, 16, 3).dilation(dil).act(Act::Relu);
+        v.push(conv_case(gpu, name, c, 1, 64, 64, None, rng)?);
+    }
+    {
+        let (h, w, cin, cout) = (64, 64, 16, 8);
+        let c = Conv2d::new(cin, cout, 3).act(Act::Relu);
+        let wt = rng.vec(cout * cin * 9, -0.1, 0.1);
+        let b = rng.vec(cout, -0.1, 0.1);
+        let flops = 2.0 * c.macs(1, 2 * h, 2 * w) as f64;
+        let bytes = 4.0 * (h * w * cin + 4 * h * w * cout) as f64;
+        for fused in [true, false] {
+            let name = if fused {
+                "up2x_conv3x3"
+            } else {
+                "up2x_conv3x3[separate]"
+            };
+            v.push(simple_case(
+                gpu,
+                name,
+                format!("{h}x{w}x{cin} -> up 2x -> {}x{}x{cout} k3", 2 * h, 2 * w),
+                flops,
+                bytes,
+                |g| {
+                    let x = input_nhwc(g, "x", [1, h, w, cin])?;
+                    let y = out_nhwc(g, "y", [1, 2 * h, 2 * w, cout])?;
+                    if fused {
+                        upconv::add(&c, g, name, x, &wt, &b, y, None)?;
+                    } else {
+                        let up = g.transient("up", &[1, 2 * h, 2 * w, cin])?;
+                        let up = View::of(g, up)?;
+                        Resample::Up2x.add(g, "up", x, up)?;
+                        c.add(g, name, up, &wt, &b, y, None)?;
+                    }
+                    Ok(vec![(x.t, h * w * cin)])
+                },
+                rng,
+            )?);
+        }
+    }
     {
         let (n, h, w, c, hid) = (6, 16, 44, 64, 16);
         let w1 = rng.vec(hid * c, -0.1, 0.1);

@@ -56,8 +56,9 @@ family_table! {
     PlanSelect => "plan_select", ["plan_select.wgsl"];
     /// FMA and copy peaks; the copy also keeps the teacher's previous frame.
     Roofline => "roofline", ["roofline.wgsl"];
-    /// Dense and depthwise 2-D convolution with fused bias, activation and residual.
-    Conv2d => "conv2d", ["act.wgsl", "conv_common.wgsl", "conv2d.wgsl"];
+    /// Dense and depthwise 2-D convolution with fused bias, activation and residual; the
+    /// sliding-window 3x3 and the upsampling-fused 3x3 kernels.
+    Conv2d => "conv2d", ["act.wgsl", "conv_common.wgsl", "conv2d.wgsl", "conv2d_slide.wgsl", "conv2d_up.wgsl"];
     /// 1x1 convolution as a GEMM over pixels.
     Gemm => "gemm", ["act.wgsl", "conv_common.wgsl", "gemm.wgsl"];
     /// Squeeze-excitation and global mean pooling.
@@ -188,6 +189,8 @@ kernel_table! {
     Fma => Roofline, "fma_peak", "RooflineParams", Wg::Fixed([64, 1, 1]), ["buf_a"];
     Copy => Roofline, "copy", "RooflineParams", Wg::Fixed([64, 1, 1]), ["buf_a", "buf_b"];
     Conv2d => Conv2d, "conv2d", "ConvParams", Wg::Override("WG"), ["x", "wt", "bias", "y", "res"];
+    Conv2dSlide => Conv2d, "conv2d_slide", "ConvParams", Wg::Override("WG"), ["x", "wt", "bias", "y", "res"];
+    Conv2dUp => Conv2d, "conv2d_up", "ConvParams", Wg::Override("WG"), ["x", "wt", "bias", "y", "res"];
     Conv2dDepthwise => Conv2d, "conv2d_dw", "ConvParams", Wg::Override("WG"), ["x", "wt", "bias", "y", "res"];
     GemmReg => Gemm, "gemm_reg", "ConvParams", Wg::Override("WG"), ["x", "wt", "bias", "y", "res"];
     GemmWg => Gemm, "gemm_wg", "ConvParams", Wg::Fixed([16, 16, 1]), ["x", "wt", "bias", "y", "res"];

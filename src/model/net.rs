@@ -19,7 +19,7 @@ use crate::ops::se::{self, SeWeights};
 use crate::ops::softmax::{self, SoftmaxParams};
 use crate::ops::splat::{self, FeatLayout, SplatHandles, SplatMode};
 use crate::ops::warp::{self, WarpParams};
-use crate::ops::{Act, View};
+use crate::ops::{Act, View, upconv};
 
 /// How the network gets the five frames it fuses.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -304,22 +304,28 @@ impl Builder<'_> {
     ) -> Result<()> {
         let out = arch.cfg.output;
         let hid = arch.hidden;
-        let up = self.tensor(&format!("{node}.up"), [1, out.rows, out.cols, hid])?;
-        Resample::Up2x.add(self.g, &format!("{node}.up"), x, up)?;
         let t1 = self.tensor(
             &format!("{node}.conv1"),
             [1, out.rows, out.cols, S_CHANNELS],
         )?;
         let c1 = Conv2d::new(hid, S_CHANNELS, 3).act(Act::Relu);
-        self.conv(
-            &format!("{node}.conv1"),
-            &format!("{name}.conv1"),
-            c1,
-            false,
-            up,
-            t1,
-            None,
-        )?;
+        if self.g.software && upconv::applies(&c1) {
+            // CPU adapters: one node forms the upsampled rows in registers (ops::upconv).
+            let (w, b) = self.w.conv_b(&format!("{name}.conv1"))?;
+            upconv::add(&c1, self.g, &format!("{node}.conv1"), x, &w, &b, t1, None)?;
+        } else {
+            let up = self.tensor(&format!("{node}.up"), [1, out.rows, out.cols, hid])?;
+            Resample::Up2x.add(self.g, &format!("{node}.up"), x, up)?;
+            self.conv(
+                &format!("{node}.conv1"),
+                &format!("{name}.conv1"),
+                c1,
+                false,
+                up,
+                t1,
+                None,
+            )?;
+        }
         let c2 = Conv2d::new(S_CHANNELS, S_CHANNELS, 1);
         self.conv(
             &format!("{node}.conv2"),

@@ -50,8 +50,8 @@ gpu_params! {
         pub tiles_w: u32,
         /// Vec4 channel blocks of `TC4` per group (`cout_g4 / TC4`).
         pub cblocks: u32,
-        /// Padding, 0.
-        pub pad0: u32,
+        /// Row tiles per image (`conv2d_slide`); 0 for the other kernels.
+        pub tiles_h: u32,
     }
 }
 
@@ -64,6 +64,33 @@ pub struct Tile {
     pub tc4: usize,
     /// Invocations per workgroup (`WG`).
     pub wg: usize,
+}
+
+/// Register tile of the sliding-window kernel `conv2d_slide` (dense 3x3, stride 1, vec4
+/// input): `tp` output pixels of each of `rows` output rows x `tc4` vec4 output channels.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct SlideTile {
+    /// Output pixels per row (`TP`: 8 or 16).
+    pub tp: usize,
+    /// Output rows (`ROWS`: 1 ..= 4, `dil` apart); the rows share the loads of each tap's
+    /// weights.
+    pub rows: usize,
+    /// Vec4 output channels per invocation (`TC4`: 1, 2 or 4).
+    pub tc4: usize,
+    /// Invocations per workgroup (`WG`).
+    pub wg: usize,
+}
+
+impl SlideTile {
+    /// The plain tile with the same channel block, for [`Conv2d::repack`] (the weight layout is
+    /// the same as `conv2d`'s).
+    pub fn tile(self) -> Tile {
+        Tile {
+            tp: self.tp,
+            tc4: self.tc4,
+            wg: self.wg,
+        }
+    }
 }
 
 /// The hyper-parameters of one convolution layer.
@@ -234,6 +261,23 @@ impl Conv2d {
         }
     }
 
+    /// Whether `conv2d_slide` computes this layer: dense (not depthwise) 3x3, stride 1 (any
+    /// dilation, padding, groups and view alignment).
+    pub fn slides(&self) -> bool {
+        self.kh == 3 && self.kw == 3 && self.stride == 1 && !self.is_depthwise()
+    }
+
+    /// The sliding-window tile for this layer on CPU adapters (measured, benches/RESULTS.md).
+    pub fn slide_tile(&self) -> SlideTile {
+        let t = self.tile(usize::MAX, true);
+        SlideTile {
+            tp: 16,
+            rows: 4,
+            tc4: t.tc4,
+            wg: 16,
+        }
+    }
+
     /// Vec4 channel count per group after padding to a multiple of the tile.
     fn cout_g4(&self, tile: Tile) -> usize {
         let c = if self.is_depthwise() {
@@ -322,11 +366,113 @@ impl Conv2d {
             .out_hw(x.h, x.w)
             .map_err(|e| Error::node(name, e.to_string()))?;
         check_io(name, x, y, res, self.cin, self.cout, oh, ow)?;
+        if g.software && self.slides() {
+            let st = self.slide_tile();
+            let (wp, bp) = self.repack(w_oihw, bias, st.tile());
+            let wt = g.persistent(&format!("{name}.weight"), &[wp.len()], Some(&wp))?;
+            let bt = g.persistent(&format!("{name}.bias"), &[bp.len()], Some(&bp))?;
+            return self.add_slide_packed(g, name, x, wt, bt, y, res, st);
+        }
         let tile = self.tile(ow, g.software);
         let (wp, bp) = self.repack(w_oihw, bias, tile);
         let wt = g.persistent(&format!("{name}.weight"), &[wp.len()], Some(&wp))?;
         let bt = g.persistent(&format!("{name}.bias"), &[bp.len()], Some(&bp))?;
         self.add_packed(g, name, x, wt, bt, y, res, tile)
+    }
+
+    /// Adds the layer on the sliding-window kernel `conv2d_slide` with weights repacked for
+    /// `tile.tile()`; the layer must [`Conv2d::slides`].
+    #[allow(clippy::too_many_arguments)]
+    pub fn add_slide_packed(
+        &self,
+        g: &mut GraphBuilder,
+        name: &str,
+        x: View,
+        wt: TensorId,
+        bt: TensorId,
+        y: View,
+        res: Option<View>,
+        tile: SlideTile,
+    ) -> Result<NodeId> {
+        if !self.slides() {
+            return Err(Error::node(
+                name,
+                "conv2d_slide needs a dense 3x3 stride-1 conv",
+            ));
+        }
+        if !matches!(tile.tp, 8 | 16)
+            || !(1..=4).contains(&tile.rows)
+            || !matches!(tile.tc4, 1 | 2 | 4)
+        {
+            return Err(Error::node(
+                name,
+                format!("unsupported slide tile {tile:?}"),
+            ));
+        }
+        let (oh, ow) = self
+            .out_hw(x.h, x.w)
+            .map_err(|e| Error::node(name, e.to_string()))?;
+        check_io(name, x, y, res, self.cin, self.cout, oh, ow)?;
+        let c4 = self.cout_g4(tile.tile());
+        let d = self.dil;
+        // Groups of `tp * d` columns (`rows * d` rows), each split into d tiles of pixels d apart.
+        let tiles_w = ow.div_ceil(tile.tp * d) * d;
+        let tiles_h = oh.div_ceil(tile.rows * d) * d;
+        let cblocks = c4 / tile.tc4;
+        let r = res.unwrap_or(y);
+        let p = ConvParams {
+            n: x.n as u32,
+            ih: x.h as u32,
+            iw: x.w as u32,
+            in_cs: x.c_total as u32,
+            in_co: x.c_off as u32,
+            oh: oh as u32,
+            ow: ow as u32,
+            out_cs: y.c_total as u32,
+            out_co: y.c_off as u32,
+            res_cs: r.c_total as u32,
+            res_co: r.c_off as u32,
+            cin_g: self.cin_g() as u32,
+            cout_g: self.cout_g() as u32,
+            cout_g4: c4 as u32,
+            groups: self.groups as u32,
+            pad_y: self.pad_y as u32,
+            pad_x: self.pad_x as u32,
+            tiles_w: tiles_w as u32,
+            cblocks: cblocks as u32,
+            tiles_h: tiles_h as u32,
+        };
+        g.flops += 2 * self.macs(x.n, x.h, x.w);
+        let node = NodeDesc::new(
+            name,
+            Kernel::Conv2dSlide,
+            &p,
+            vec![x.t, wt, bt, y.t, r.t],
+            [
+                groups(x.n * tiles_h * tiles_w, tile.wg),
+                1,
+                (self.groups * cblocks) as u32,
+            ],
+        )
+        .with_constants(&[
+            ("TP", tile.tp as f64),
+            ("ROWS", tile.rows as f64),
+            ("TC4", tile.tc4 as f64),
+            ("KH", 3.0),
+            ("DIL", d as f64),
+            ("ACT", self.act.code()),
+            ("RES", if res.is_some() { 1.0 } else { 0.0 }),
+            ("WG", tile.wg as f64),
+            ("XV4", crate::ops::vec4_constant(&[x], self.cin_g())),
+            (
+                "YV4",
+                crate::ops::vec4_constant(
+                    &std::iter::once(y).chain(res).collect::<Vec<_>>(),
+                    self.cout_g(),
+                ),
+            ),
+        ]);
+        g.node(node)
     }
 
     /// Like [`Conv2d::add`] with weights already repacked for `tile`.
@@ -370,7 +516,7 @@ impl Conv2d {
             pad_x: self.pad_x as u32,
             tiles_w: tiles_w as u32,
             cblocks: cblocks as u32,
-            pad0: 0,
+            tiles_h: 0,
         };
         let zgroups = if dw { cblocks } else { self.groups * cblocks };
         g.flops += 2 * self.macs(x.n, x.h, x.w);

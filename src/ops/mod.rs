@@ -11,6 +11,7 @@ pub mod roofline;
 pub mod se;
 pub mod softmax;
 pub mod splat;
+pub mod upconv;
 pub mod warp;
 
 use crate::error::{Error, Result};

@@ -1,0 +1,146 @@
+//! Times the dense 3x3 convs of the student's BEV head (fusion d1 / d2, init, U's conv1) on
+//! `conv2d` (the default tile) against `conv2d_slide` tiles, and U's upsampling + conv1 as two
+//! nodes against `conv2d_up`; interleaved, median of 9 runs, and each graph's build time (its
+//! pipeline compile: run with MESA_SHADER_CACHE_DISABLE=true for cold compiles).
+//! `cargo run --release --example slide_sweep [SHAPE]`.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+use ivmp::gpu::*;
+use ivmp::ops::{
+    Act, View,
+    conv2d::{Conv2d, SlideTile},
+    resample::Resample,
+    upconv,
+};
+
+/// U's tail at 64x64 -> 128x128: upsampling then `conv` as two nodes, or fused.
+fn build_up(gpu: &Gpu, conv: Conv2d, h: usize, w: usize, fused: bool) -> anyhow::Result<Graph> {
+    let mut rng = ivmp::util::Rng::new(1);
+    let mut g = GraphBuilder::for_gpu(gpu);
+    let x = g.input("x", &[1, h, w, conv.cin], DType::F32)?;
+    let y = g.transient("y", &[1, 2 * h, 2 * w, conv.cout])?;
+    g.output(y);
+    let wts = rng.vec(conv.weight_shape().iter().product(), -0.1, 0.1);
+    let b = vec![0.0; conv.cout];
+    let (xv, yv) = (View::of(&g, x)?, View::of(&g, y)?);
+    if fused {
+        upconv::add(&conv, &mut g, "c", xv, &wts, &b, yv, None)?;
+    } else {
+        let up = g.transient("up", &[1, 2 * h, 2 * w, conv.cin])?;
+        let up = View::of(&g, up)?;
+        Resample::Up2x.add(&mut g, "up", xv, up)?;
+        conv.add(&mut g, "c", up, &wts, &b, yv, None)?;
+    }
+    let graph = g.build(gpu, BuildOptions::default())?;
+    graph.write(x, &rng.vec(h * w * conv.cin, -1.0, 1.0))?;
+    Ok(graph)
+}
+
+fn build(
+    gpu: &Gpu,
+    conv: Conv2d,
+    h: usize,
+    w: usize,
+    slide: Option<SlideTile>,
+) -> anyhow::Result<Graph> {
+    let mut rng = ivmp::util::Rng::new(1);
+    let mut g = GraphBuilder::for_gpu(gpu);
+    let x = g.input("x", &[1, h, w, conv.cin], DType::F32)?;
+    let (oh, ow) = conv.out_hw(h, w)?;
+    let y = g.transient("y", &[1, oh, ow, conv.cout])?;
+    g.output(y);
+    let wts = rng.vec(conv.weight_shape().iter().product(), -0.1, 0.1);
+    let b = vec![0.0; conv.cout];
+    let (xv, yv) = (View::of(&g, x)?, View::of(&g, y)?);
+    match slide {
+        None => {
+            let t = conv.tile(ow, true);
+            let (wp, bp) = conv.repack(&wts, &b, t);
+            let wt = g.persistent("w", &[wp.len()], Some(&wp))?;
+            let bt = g.persistent("b", &[bp.len()], Some(&bp))?;
+            conv.add_packed(&mut g, "c", xv, wt, bt, yv, None, t)?;
+        }
+        Some(t) => {
+            let (wp, bp) = conv.repack(&wts, &b, t.tile());
+            let wt = g.persistent("w", &[wp.len()], Some(&wp))?;
+            let bt = g.persistent("b", &[bp.len()], Some(&bp))?;
+            conv.add_slide_packed(&mut g, "c", xv, wt, bt, yv, None, t)?;
+        }
+    }
+    let graph = g.build(gpu, BuildOptions::default())?;
+    graph.write(x, &rng.vec(h * w * conv.cin, -1.0, 1.0))?;
+    Ok(graph)
+}
+
+fn main() -> anyhow::Result<()> {
+    ivmp::cli::ensure_lp_threads();
+    let gpu = Gpu::new(&Default::default())?;
+    let only = std::env::args().nth(1);
+    let shapes = [
+        ("fusion.d1", Conv2d::new(160, 16, 3).act(Act::Relu), 64, 64),
+        (
+            "fusion.d2",
+            Conv2d::new(160, 16, 3).dilation(2).act(Act::Relu),
+            64,
+            64,
+        ),
+        ("init.conv", Conv2d::new(32, 16, 3).act(Act::Relu), 64, 64),
+        ("u.conv1", Conv2d::new(16, 8, 3).act(Act::Relu), 128, 128),
+    ];
+    let mut sets: Vec<(String, Vec<(String, Graph)>)> = Vec::new();
+    let timed = |f: &mut dyn FnMut() -> anyhow::Result<Graph>| -> anyhow::Result<(Graph, f64)> {
+        let t = std::time::Instant::now();
+        let g = f()?;
+        Ok((g, t.elapsed().as_secs_f64()))
+    };
+    for (name, conv, h, w) in shapes {
+        if only.as_deref().is_some_and(|o| o != name) {
+            continue;
+        }
+        let tc4 = conv.tile(w, true).tc4;
+        let mut v = Vec::new();
+        let (g, s) = timed(&mut || build(&gpu, conv, h, w, None))?;
+        println!("{name:<10} {:<16} build {s:6.1} s", "conv2d");
+        v.push(("conv2d".to_string(), g));
+        for (tp, rows) in [(16, 2), (16, 4)] {
+            let t = SlideTile {
+                tp,
+                rows,
+                tc4,
+                wg: 16,
+            };
+            let label = format!("slide {tp}px x {rows}");
+            let (g, s) = timed(&mut || build(&gpu, conv, h, w, Some(t)))?;
+            println!("{name:<10} {label:<16} build {s:6.1} s");
+            v.push((label, g));
+        }
+        sets.push((name.to_string(), v));
+    }
+    if only.as_deref().is_none_or(|o| o == "u.up") {
+        let conv = Conv2d::new(16, 8, 3).act(Act::Relu);
+        let mut v = Vec::new();
+        for (label, fused) in [("up + conv", false), ("conv2d_up", true)] {
+            let (g, s) = timed(&mut || build_up(&gpu, conv, 64, 64, fused))?;
+            println!("{:<10} {label:<16} build {s:6.1} s", "u.up");
+            v.push((label.to_string(), g));
+        }
+        sets.push(("u.up".to_string(), v));
+    }
+    for (name, mut variants) in sets {
+        let mut times = vec![Vec::new(); variants.len()];
+        for (_, g) in variants.iter_mut() {
+            g.run_repeated(1)?;
+        }
+        for _ in 0..9 {
+            for (i, (_, g)) in variants.iter_mut().enumerate() {
+                times[i].push(g.run_repeated(2)?.as_secs_f64() * 1e3 / 2.0);
+            }
+        }
+        for (i, (v, _)) in variants.iter().enumerate() {
+            println!(
+                "{name:<10} {v:<16} {:8.2} ms",
+                ivmp::util::median(&times[i])
+            );
+        }
+    }
+    Ok(())
+}

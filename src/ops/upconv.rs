@@ -1,0 +1,137 @@
+//! Bilinear 2x upsampling fused into the 3x3 convolution after it: x `[n, h, w, cin]` (a
+//! view) -> `conv(up2x(x))` = y `[n, 2h, 2w, cout]` (a view), weight OIHW `[cout, cin, 3, 3]`,
+//! bias `[cout]`, stride 1, padding 1, one group, fused activation and residual
+//! (`conv2d_up` in conv2d_up.wgsl; the upsampling is [`Resample::Up2x`]'s).
+//!
+//! U's tail (`model::net`) runs an upsampling and then a 3x3 conv at the output resolution; on
+//! CPU adapters this kernel replaces the pair: the upsampled tensor is formed in registers and
+//! never stored (measured, benches/RESULTS.md).
+
+use crate::error::{Error, Result};
+use crate::gpu::{GraphBuilder, Kernel, NodeDesc, NodeId, groups};
+use crate::ops::conv2d::{Conv2d, ConvParams, Tile, check_io};
+use crate::ops::resample::Resample;
+use crate::ops::{HostTensor, View, vec4_constant};
+
+/// Output pixels per invocation along a row (the kernel's `TP`; conv2d_slide.wgsl's tile code).
+const TP: usize = 16;
+/// Output rows per invocation (fixed in the kernel).
+const ROWS: usize = 4;
+/// Invocations per workgroup (as `conv2d_slide`).
+const WG: usize = 16;
+
+/// Whether `conv2d_up` computes `conv(up2x(x))` for this layer: a dense 3x3 conv, stride 1,
+/// padding 1, dilation 1, one group.
+pub fn applies(c: &Conv2d) -> bool {
+    c.kh == 3
+        && c.kw == 3
+        && c.stride == 1
+        && c.dil == 1
+        && c.pad_y == 1
+        && c.pad_x == 1
+        && c.groups == 1
+}
+
+/// The register tile: 16 pixels x `tc4` vec4 output channels, as the conv's own CPU tile.
+fn tile(c: &Conv2d) -> Tile {
+    Tile {
+        tp: TP,
+        tc4: c.tile(usize::MAX, true).tc4,
+        wg: WG,
+    }
+}
+
+/// Adds `y = act(conv(up2x(x)) + b) [+ res]` as one node, weights as persistent tensors
+/// `{name}.weight` / `{name}.bias` (OIHW in, repacked as [`Conv2d::repack`]). `y` (and `res`)
+/// must be `[x.n, 2 x.h, 2 x.w, c.cout]`.
+#[allow(clippy::too_many_arguments)]
+pub fn add(
+    c: &Conv2d,
+    g: &mut GraphBuilder,
+    name: &str,
+    x: View,
+    w_oihw: &[f32],
+    bias: &[f32],
+    y: View,
+    res: Option<View>,
+) -> Result<NodeId> {
+    if !applies(c) {
+        return Err(Error::node(
+            name,
+            format!("upsample + conv needs a 3x3, stride-1, padding-1, one-group conv: {c:?}"),
+        ));
+    }
+    c.validate().map_err(|e| Error::node(name, e.to_string()))?;
+    if w_oihw.len() != c.cin * c.cout * 9 || bias.len() != c.cout {
+        return Err(Error::Shape {
+            tensor: format!("{name}.weight"),
+            expected: c.weight_shape().to_vec(),
+            found: vec![w_oihw.len()],
+        });
+    }
+    let (oh, ow) = Resample::Up2x.out_hw(x.h, x.w);
+    check_io(name, x, y, res, c.cin, c.cout, oh, ow)?;
+    let t = tile(c);
+    let (wp, bp) = c.repack(w_oihw, bias, t);
+    let c4 = wp.len() / 4 / (9 * c.cin);
+    let wt = g.persistent(&format!("{name}.weight"), &[wp.len()], Some(&wp))?;
+    let bt = g.persistent(&format!("{name}.bias"), &[bp.len()], Some(&bp))?;
+    let r = res.unwrap_or(y);
+    let (tiles_w, tiles_h) = (ow.div_ceil(TP), oh.div_ceil(ROWS));
+    let p = ConvParams {
+        n: x.n as u32,
+        ih: x.h as u32,
+        iw: x.w as u32,
+        in_cs: x.c_total as u32,
+        in_co: x.c_off as u32,
+        oh: oh as u32,
+        ow: ow as u32,
+        out_cs: y.c_total as u32,
+        out_co: y.c_off as u32,
+        res_cs: r.c_total as u32,
+        res_co: r.c_off as u32,
+        cin_g: c.cin as u32,
+        cout_g: c.cout as u32,
+        cout_g4: c4 as u32,
+        groups: 1,
+        pad_y: 1,
+        pad_x: 1,
+        tiles_w: tiles_w as u32,
+        cblocks: (c4 / t.tc4) as u32,
+        tiles_h: tiles_h as u32,
+    };
+    // The conv's multiply-adds at the output resolution (the upsampling counts none, as
+    // `Resample`).
+    g.flops += 2 * c.macs(x.n, oh, ow);
+    let node = NodeDesc::new(
+        name,
+        Kernel::Conv2dUp,
+        &p,
+        vec![x.t, wt, bt, y.t, r.t],
+        [groups(x.n * tiles_h * tiles_w, WG), 1, (c4 / t.tc4) as u32],
+    )
+    .with_constants(&[
+        ("TP", TP as f64),
+        ("TC4", t.tc4 as f64),
+        ("ACT", c.act.code()),
+        ("RES", if res.is_some() { 1.0 } else { 0.0 }),
+        ("WG", WG as f64),
+        ("XV4", vec4_constant(&[x], c.cin)),
+        (
+            "YV4",
+            vec4_constant(&std::iter::once(y).chain(res).collect::<Vec<_>>(), c.cout),
+        ),
+    ]);
+    g.node(node)
+}
+
+/// CPU reference: the upsampling's reference, then the conv's (f64 accumulation).
+pub fn cpu(
+    c: &Conv2d,
+    x: &HostTensor,
+    w_oihw: &[f32],
+    bias: &[f32],
+    res: Option<&HostTensor>,
+) -> HostTensor {
+    c.cpu(&Resample::Up2x.cpu(x), w_oihw, bias, res)
+}
