@@ -1,8 +1,9 @@
 //! Times the dense 3x3 convs of the student's BEV head (fusion d1 / d2, init, U's conv1) on
-//! `conv2d` (the default tile) against `conv2d_slide` tiles, and U's upsampling + conv1 as two
-//! nodes against `conv2d_up`; interleaved, median of 9 runs, and each graph's build time (its
+//! `conv2d` (the default tile) against `conv2d_slide` tiles, U's upsampling + conv1 as two
+//! nodes against `conv2d_up`, and the fusion conv against a Winograd F(2x2, 3x3) lower bound
+//! (its GEMM stage alone); interleaved, median of 9 runs, and each graph's build time (its
 //! pipeline compile: run with MESA_SHADER_CACHE_DISABLE=true for cold compiles).
-//! `cargo run --release --example slide_sweep [SHAPE]`.
+//! `cargo run --release --example slide_sweep [fusion.d1|fusion.d2|init.conv|u.conv1|u.up|winograd]`.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 use ivmp::gpu::*;
 use ivmp::ops::{
@@ -124,6 +125,37 @@ fn main() -> anyhow::Result<()> {
             v.push((label.to_string(), g));
         }
         sets.push(("u.up".to_string(), v));
+    }
+    if only.as_deref().is_none_or(|o| o == "winograd") {
+        // Winograd F(2x2, 3x3) on the fusion shape is 16 GEMMs of 1024 tiles x 160 -> 16 (one per
+        // transformed tap) plus the transforms: the GEMMs alone, as one 16384 x 160 @ 160 x 16
+        // GEMM, bound it from below, against the sliding-window conv.
+        let mut rng = ivmp::util::Rng::new(2);
+        let mut g = GraphBuilder::for_gpu(&gpu);
+        let x = g.input("x", &[1, 128, 128, 160], DType::F32)?;
+        let y = g.transient("y", &[1, 128, 128, 16])?;
+        g.output(y);
+        let (xv, yv) = (View::of(&g, x)?, View::of(&g, y)?);
+        Conv2d::new(160, 16, 1).add(
+            &mut g,
+            "gemm",
+            xv,
+            &rng.vec(160 * 16, -0.1, 0.1),
+            &[0.0; 16],
+            yv,
+            None,
+        )?;
+        let gemm = g.build(&gpu, BuildOptions::default())?;
+        gemm.write(x, &rng.vec(128 * 128 * 160, -1.0, 1.0))?;
+        let conv = Conv2d::new(160, 16, 3).act(Act::Relu);
+        let slide = build(&gpu, conv, 64, 64, Some(conv.slide_tile()))?;
+        sets.push((
+            "winograd".to_string(),
+            vec![
+                ("gemm stage only".to_string(), gemm),
+                ("slide 16px x 4".to_string(), slide),
+            ],
+        ));
     }
     for (name, mut variants) in sets {
         let mut times = vec![Vec::new(); variants.len()];

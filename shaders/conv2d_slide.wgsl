@@ -178,8 +178,9 @@ fn conv2d_slide(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(workgrou
     let iy0 = i32(oy0) - i32(p.pad_y);
     let d = i32(DIL);
     let kstep = p.cin_g * p.cout_g4;
-    // Blocks of 4 input channels; a last partial block reads zeros past cin_g (times the
-    // next rows' finite weights: exact zeros).
+    // Blocks of 4 input channels; a last partial block reads zeros past cin_g, times the
+    // weights that follow in the buffer (the next tap's; past the end at the group's last tap,
+    // where wgpu's bounds checks clamp or zero the read): finite, so the products are zeros.
     for (var ci4 = 0u; ci4 < (p.cin_g + 3u) / 4u; ci4++) {
         let c0 = cin_off + 4u * ci4;
         let nc = p.cin_g - 4u * ci4;

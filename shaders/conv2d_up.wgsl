@@ -116,6 +116,7 @@ fn conv2d_up(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(workgroup_i
     let i0 = i32(oy0 / 2u);
     let y0 = i32(oy0);
     let kstep = p.cin_g * p.cout_g4;
+    // A last partial channel block reads zeros past cin_g (as conv2d_slide).
     for (var ci4 = 0u; ci4 < (p.cin_g + 3u) / 4u; ci4++) {
         let c0 = p.in_co + 4u * ci4;
         let nc = p.cin_g - 4u * ci4;
@@ -147,9 +148,12 @@ fn conv2d_up(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(workgroup_i
                 let w = load_w4(wbase + 2u * kstep);
                 row_k2(&a0, &s0, w); row_k2(&a1, &s1, w); row_k2(&a2, &s2, w); row_k2(&a3, &s3, w);
             }
-            if (ky == 0u) { g3 = up_row(img, i0 + 2, m0, c0, nc); }
-            let next = up_mix(&g2, &g3, select(0.25, 0.75, ky == 1u), y0 + 3 + i32(ky));
-            s0 = s1; s1 = s2; s2 = s3; s3 = next;
+            // After the last tap row no window is read again: no row to form.
+            if (ky < 2u) {
+                if (ky == 0u) { g3 = up_row(img, i0 + 2, m0, c0, nc); }
+                let next = up_mix(&g2, &g3, select(0.25, 0.75, ky == 1u), y0 + 3 + i32(ky));
+                s0 = s1; s1 = s2; s2 = s3; s3 = next;
+            }
         }
     }
     let c_end = p.cout_g;

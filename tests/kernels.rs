@@ -344,6 +344,42 @@ fn conv2d_slide_matches_cpu_reference() {
     }
 }
 
+/// `Conv2d::add`'s kernel choice: on CPU adapters every dense 3x3 stride-1 conv (any dilation,
+/// padding, groups) takes `conv2d_slide` and nothing else does; on GPUs none does.
+#[test]
+fn conv2d_add_routes_dense_3x3_stride_1_to_the_sliding_window_on_cpu_adapters() {
+    use ivmp::gpu::Kernel;
+    let cases = [
+        (Conv2d::new(16, 8, 3), true),
+        (
+            Conv2d::new(6, 10, 3).dilation(2).padding(1, 0).groups(2),
+            true,
+        ),
+        (Conv2d::new(5, 7, 3).padding(0, 0), true),
+        (Conv2d::new(16, 8, 3).stride(2), false),
+        (Conv2d::new(16, 8, 5), false),
+        (Conv2d::new(8, 8, 3).groups(8), false),
+    ];
+    for software in [true, false] {
+        for (conv, slides) in cases {
+            let mut g = GraphBuilder::for_gpu(gpu());
+            g.software = software;
+            let (_, xv) = input_view(&mut g, "x", [1, 9, 11, conv.cin], 0, 0);
+            let (oh, ow) = conv.out_hw(9, 11).unwrap();
+            let (_, yv) = input_view(&mut g, "y", [1, oh, ow, conv.cout], 0, 0);
+            let w = vec![0.0; conv.weight_shape().iter().product()];
+            conv.add(&mut g, "conv", xv, &w, &vec![0.0; conv.cout], yv, None)
+                .unwrap();
+            let k = g.nodes()[0].kernel;
+            assert_eq!(
+                k == Kernel::Conv2dSlide,
+                software && slides,
+                "software {software}: {conv:?} on {k:?}"
+            );
+        }
+    }
+}
+
 /// The upsampling-fused 3x3 conv (`conv2d_up`) against the upsampling's and the conv's CPU
 /// references in turn: sizes that leave partial tiles (and 1-pixel inputs, all edge), vec4 and
 /// component paths, partial channel blocks, residual and activation.
