@@ -148,12 +148,12 @@ fn conv2d_up(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(workgroup_i
                 let w = load_w4(wbase + 2u * kstep);
                 row_k2(&a0, &s0, w); row_k2(&a1, &s1, w); row_k2(&a2, &s2, w); row_k2(&a3, &s3, w);
             }
-            // After the last tap row no window is read again: no row to form.
-            if (ky < 2u) {
-                if (ky == 0u) { g3 = up_row(img, i0 + 2, m0, c0, nc); }
-                let next = up_mix(&g2, &g3, select(0.25, 0.75, ky == 1u), y0 + 3 + i32(ky));
-                s0 = s1; s1 = s2; s2 = s3; s3 = next;
-            }
+            if (ky == 0u) { g3 = up_row(img, i0 + 2, m0, c0, nc); }
+            // At ky = 2 this forms a row that nothing reads (18 mixes): cheaper than a branch
+            // around the struct shifts, with which llvmpipe's LLVM (SROA) spent over 15 minutes
+            // compiling one pipeline.
+            let next = up_mix(&g2, &g3, select(0.25, 0.75, ky == 1u), y0 + 3 + i32(ky));
+            s0 = s1; s1 = s2; s2 = s3; s3 = next;
         }
     }
     let c_end = p.cout_g;
