@@ -36,6 +36,12 @@ impl LpThreads {
     }
 }
 
+/// `IVMP_LOG_PIPELINES=1`: print each compiled pipeline's label and creation time to stderr.
+fn log_pipelines() -> bool {
+    static ON: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *ON.get_or_init(|| std::env::var_os("IVMP_LOG_PIPELINES").is_some_and(|v| v != "0"))
+}
+
 #[derive(Clone, PartialEq, Eq, Hash)]
 struct PipelineKey {
     kernel: Kernel,
@@ -416,6 +422,7 @@ impl Gpu {
         let module = self.module(kernel.family())?;
         let layout = self.layout(kernel);
         let label = format!("{} {:?}", kernel.entry(), constants);
+        let t0 = std::time::Instant::now();
         let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
         let p = self
             .device
@@ -432,6 +439,14 @@ impl Gpu {
             });
         if let Some(e) = pollster::block_on(scope.pop()) {
             return Err(Error::gpu(format!("pipeline {label}"), e));
+        }
+        // Opt-in: on llvmpipe each specialisation is an LLVM compile of its own (seconds for
+        // the unrolled register-tile kernels), which is most of an engine's build time.
+        if log_pipelines() {
+            eprintln!(
+                "pipeline {:9.1} ms  {label}",
+                t0.elapsed().as_secs_f64() * 1e3
+            );
         }
         let p = Arc::new(p);
         self.pipelines
