@@ -851,6 +851,7 @@ impl Graph {
         bindings: &Bindings,
         max_wg: u32,
     ) -> Result<Vec<CompiledNode>> {
+        Self::precompile(gpu, descs);
         let scope = gpu.device.push_error_scope(wgpu::ErrorFilter::Validation);
         let mut nodes = Vec::with_capacity(descs.len());
         for (ni, n) in descs.iter().enumerate() {
@@ -860,6 +861,44 @@ impl Graph {
             return Err(Error::gpu("building bind groups", e));
         }
         Ok(nodes)
+    }
+
+    /// Compiles the nodes' distinct pipelines on up to 4 threads into `gpu`'s cache. On
+    /// llvmpipe pipeline creation is a synchronous compile of seconds per register-tile kernel
+    /// (`conv2d_slide`, `conv2d_up`: ~10 s each), most of an engine's build, and the device is
+    /// `Sync` with thread-local error scopes. Errors are dropped here: the failing pipeline is
+    /// not cached, so [`Self::compile_node`] compiles it again and reports it with its node.
+    fn precompile(gpu: &Gpu, descs: &[NodeDesc]) {
+        let mut todo: Vec<&NodeDesc> = Vec::new();
+        for n in descs {
+            if !todo
+                .iter()
+                .any(|t| t.kernel == n.kernel && t.constants == n.constants)
+            {
+                todo.push(n);
+            }
+        }
+        // The slowest compiles first, so that they do not end up alone on one thread.
+        todo.sort_by_key(|n| !matches!(n.kernel, Kernel::Conv2dSlide | Kernel::Conv2dUp));
+        let threads = std::thread::available_parallelism()
+            .map_or(1, |n| n.get())
+            .min(4)
+            .min(todo.len());
+        if threads < 2 {
+            return;
+        }
+        let next = std::sync::atomic::AtomicUsize::new(0);
+        std::thread::scope(|s| {
+            for _ in 0..threads {
+                s.spawn(|| {
+                    loop {
+                        let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                        let Some(n) = todo.get(i) else { break };
+                        let _ = gpu.pipeline(n.kernel, &n.constants);
+                    }
+                });
+            }
+        });
     }
 
     /// Node `ni`'s pipeline and bind group (binding 0 its params slot, 1..=n its tensors),
