@@ -87,6 +87,15 @@ fn main() -> anyhow::Result<()> {
         ("init.conv", Conv2d::new(32, 16, 3).act(Act::Relu), 64, 64),
         ("u.conv1", Conv2d::new(16, 8, 3).act(Act::Relu), 128, 128),
     ];
+    // `SLIDE_TILES=16x4,8x2`: the slide tiles (px x rows) to time; default 16x2 and 16x4.
+    let slide_tiles: Vec<(usize, usize)> = std::env::var("SLIDE_TILES")
+        .unwrap_or_else(|_| "16x2,16x4".into())
+        .split(',')
+        .map(|t| {
+            let (tp, rows) = t.split_once('x').expect("SLIDE_TILES: TPxROWS,...");
+            (tp.parse().unwrap(), rows.parse().unwrap())
+        })
+        .collect();
     let mut sets: Vec<(String, Vec<(String, Graph)>)> = Vec::new();
     let timed = |f: &mut dyn FnMut() -> anyhow::Result<Graph>| -> anyhow::Result<(Graph, f64)> {
         let t = std::time::Instant::now();
@@ -102,7 +111,7 @@ fn main() -> anyhow::Result<()> {
         let (g, s) = timed(&mut || build(&gpu, conv, h, w, None))?;
         println!("{name:<10} {:<16} build {s:6.1} s", "conv2d");
         v.push(("conv2d".to_string(), g));
-        for (tp, rows) in [(16, 2), (16, 4)] {
+        for &(tp, rows) in &slide_tiles {
             let t = SlideTile {
                 tp,
                 rows,

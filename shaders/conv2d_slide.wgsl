@@ -20,6 +20,11 @@
 
 override ROWS: u32 = 1u; // 1 ..= 4
 
+// The dilation is `p.dil`, not conv2d.wgsl's `DIL` constant: one pipeline for every dilation
+// (the student's d1 and d2 fusion convs), since each specialisation of this kernel costs
+// llvmpipe ~10 s to compile and the runtime multiplies in the index math cost nothing
+// measurable next to the FMAs.
+
 // One input row's window: TP + 2 vec4s (4 input channels of TP + 2 columns d apart).
 struct Win {
     v0: vec4<f32>, v1: vec4<f32>, v2: vec4<f32>, v3: vec4<f32>, v4: vec4<f32>, v5: vec4<f32>,
@@ -54,7 +59,7 @@ fn acc_px(a: mat4x4<f32>, v: vec4<f32>, w: W4) -> mat4x4<f32> {
 // divergent branches run both sides on llvmpipe. XV4: one vec4 load; else four component
 // loads (the same values, so both paths give the same bits).
 fn win_load(rowbase: u32, ok_row: bool, ix0: i32, j: u32, c0: u32, nc: u32) -> vec4<f32> {
-    let ix = ix0 + i32(j * DIL);
+    let ix = ix0 + i32(j * p.dil);
     let ok = ok_row && ix >= 0 && ix < i32(p.iw);
     let b = (rowbase + u32(clamp(ix, 0, i32(p.iw) - 1))) * p.in_cs + c0;
     if (XV4 != 0u) { return select(vec4<f32>(0.0), x[b >> 2u], ok); }
@@ -164,8 +169,8 @@ fn conv2d_slide(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(workgrou
     let ct = t % p.tiles_w;
     let rt = (t / p.tiles_w) % rows_t;
     let img = t / (p.tiles_w * rows_t);
-    let ox0 = (ct / DIL) * TP * DIL + ct % DIL;
-    let oy0 = (rt / DIL) * ROWS * DIL + rt % DIL;
+    let ox0 = (ct / p.dil) * TP * p.dil + ct % p.dil;
+    let oy0 = (rt / p.dil) * ROWS * p.dil + rt % p.dil;
     if (ox0 >= p.ow || oy0 >= p.oh) { return; }
     let g = wid.z / p.cblocks;
     let cb = wid.z % p.cblocks;
@@ -176,7 +181,7 @@ fn conv2d_slide(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(workgrou
     var a3 = Acc();
     let ix0 = i32(ox0) - i32(p.pad_x);
     let iy0 = i32(oy0) - i32(p.pad_y);
-    let d = i32(DIL);
+    let d = i32(p.dil);
     let kstep = p.cin_g * p.cout_g4;
     // Blocks of 4 input channels; a last partial block reads zeros past cin_g, times the
     // weights that follow in the buffer (the next tap's; past the end at the group's last tap,
@@ -227,10 +232,10 @@ fn conv2d_slide(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(workgrou
     let c_end = g * p.cout_g + p.cout_g;
     let bm = load_bias(g * p.cout_g4 + cb * TC4);
     // Pixels ox0 + k * d for k < nvalid lie inside the row.
-    let nvalid = min(TP, (p.ow - ox0 + DIL - 1u) / DIL);
+    let nvalid = min(TP, (p.ow - ox0 + p.dil - 1u) / p.dil);
     let pix0 = (img * p.oh + oy0) * p.ow + ox0;
-    store_row_tile(&a0, pix0, DIL, nvalid, cbase, c_end, bm);
-    if (ROWS > 1u && oy0 + DIL < p.oh) { store_row_tile(&a1, pix0 + DIL * p.ow, DIL, nvalid, cbase, c_end, bm); }
-    if (ROWS > 2u && oy0 + 2u * DIL < p.oh) { store_row_tile(&a2, pix0 + 2u * DIL * p.ow, DIL, nvalid, cbase, c_end, bm); }
-    if (ROWS > 3u && oy0 + 3u * DIL < p.oh) { store_row_tile(&a3, pix0 + 3u * DIL * p.ow, DIL, nvalid, cbase, c_end, bm); }
+    store_row_tile(&a0, pix0, p.dil, nvalid, cbase, c_end, bm);
+    if (ROWS > 1u && oy0 + p.dil < p.oh) { store_row_tile(&a1, pix0 + p.dil * p.ow, p.dil, nvalid, cbase, c_end, bm); }
+    if (ROWS > 2u && oy0 + 2u * p.dil < p.oh) { store_row_tile(&a2, pix0 + 2u * p.dil * p.ow, p.dil, nvalid, cbase, c_end, bm); }
+    if (ROWS > 3u && oy0 + 3u * p.dil < p.oh) { store_row_tile(&a3, pix0 + 3u * p.dil * p.ow, p.dil, nvalid, cbase, c_end, bm); }
 }

@@ -23,6 +23,7 @@ struct ConvParams {
     tiles_w: u32,
     cblocks: u32,
     tiles_h: u32,
+    dil: u32,
 }
 
 override TC4: u32 = 4u;

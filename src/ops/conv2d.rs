@@ -52,6 +52,10 @@ gpu_params! {
         pub cblocks: u32,
         /// Row tiles per image (`conv2d_slide`); 0 for the other kernels.
         pub tiles_h: u32,
+        /// Dilation (`conv2d_slide`, which reads it here rather than as the `DIL` constant so
+        /// that all dilations share one pipeline: each costs llvmpipe ~10 s to compile); 0 for
+        /// the other kernels.
+        pub dil: u32,
     }
 }
 
@@ -441,6 +445,7 @@ impl Conv2d {
             tiles_w: tiles_w as u32,
             cblocks: cblocks as u32,
             tiles_h: tiles_h as u32,
+            dil: d as u32,
         };
         g.flops += 2 * self.macs(x.n, x.h, x.w);
         let node = NodeDesc::new(
@@ -459,7 +464,6 @@ impl Conv2d {
             ("ROWS", tile.rows as f64),
             ("TC4", tile.tc4 as f64),
             ("KH", 3.0),
-            ("DIL", d as f64),
             ("ACT", self.act.code()),
             ("RES", if res.is_some() { 1.0 } else { 0.0 }),
             ("WG", tile.wg as f64),
@@ -517,6 +521,7 @@ impl Conv2d {
             tiles_w: tiles_w as u32,
             cblocks: cblocks as u32,
             tiles_h: 0,
+            dil: 0,
         };
         let zgroups = if dw { cblocks } else { self.groups * cblocks };
         g.flops += 2 * self.macs(x.n, x.h, x.w);

@@ -99,6 +99,7 @@ pub fn add(
         tiles_w: tiles_w as u32,
         cblocks: (c4 / t.tc4) as u32,
         tiles_h: tiles_h as u32,
+        dil: 0,
     };
     // The conv's multiply-adds at the output resolution (the upsampling counts none, as
     // `Resample`).
