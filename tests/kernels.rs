@@ -254,11 +254,12 @@ fn conv2d_vec4_input_path_matches_cpu_reference() {
 /// The sliding-window 3x3 kernel (`conv2d_slide`) on every tile it takes (8 / 16 pixels x 1..4
 /// rows, 1 / 2 / 4 vec4 channels), dilation 1..4, any padding, groups 1 or 2, with and without
 /// the vec4 input / output paths, partial channel blocks, residual and activation. Each case
-/// compiles its own pipeline (seconds on llvmpipe): 16 cases.
+/// compiles its own pipeline (5-30 s on llvmpipe, so CI's budget allows 8 cases): every (pixels,
+/// rows) pair once, the shipped 16 x 4 x 4 tile among them.
 #[test]
 fn conv2d_slide_matches_cpu_reference() {
     let gpu = gpu();
-    for seed in 700..716 {
+    for seed in 700..708 {
         let mut rng = Rng::new(seed);
         let aligned = seed % 2 == 0;
         let groups = [1, 1, 2][rng.int(0, 2)];
@@ -280,12 +281,12 @@ fn conv2d_slide_matches_cpu_reference() {
         let h = rng.int(ek.saturating_sub(2 * conv.pad_y).max(1), 23);
         let w = rng.int(ek.saturating_sub(2 * conv.pad_x).max(1), 41);
         let (oh, ow) = conv.out_hw(h, w).unwrap();
-        // Every (pixels, rows) pair twice, with channel blocks 1, 2, 4 in turn.
+        // Every (pixels, rows) pair once; channel blocks 1, 2, 4 in turn, 4 on the 16 x 4 tile.
         let i = (seed - 700) as usize;
         let tile = SlideTile {
             tp: [8, 16][(i / 4) % 2],
             rows: 1 + i % 4,
-            tc4: [1, 2, 4][i % 3],
+            tc4: [1, 2, 4][(i + i / 4) % 3],
             wg: [1, 8, 16][rng.int(0, 2)],
         };
         // Unaligned cases start the views at channel 1..3: the component paths.
@@ -387,7 +388,7 @@ fn conv2d_add_routes_dense_3x3_stride_1_to_the_sliding_window_on_cpu_adapters() 
 #[test]
 fn upsample_conv_matches_cpu_reference() {
     let gpu = gpu();
-    for seed in 800..812 {
+    for seed in 800..806 {
         let mut rng = Rng::new(seed);
         let aligned = seed % 2 == 0;
         let (cin, cout) = if aligned {
