@@ -11,10 +11,11 @@
 //   flow_products  per pixel: symmetric gradient g and residual r of the warped image t-1,
 //                  -> [n, h, w, 5] = (G = g g^T as xx, xy, yy; b = g r + G f), zero where p - f
 //                  leaves the image.
-//   flow_box_h     horizontal window sum of the 5 products (separable box, radius `radius`).
+//   flow_box_h     horizontal window sum of the 5 products (separable box, radius `radius`),
+//                  8 pixels of a row per invocation.
 //   flow_solve     vertical window sum, regularised 2x2 solve (sum G) f' = sum b, clamped
-//                  step f' - f, written in place.
-// Every kernel runs one invocation per pixel with (x, y, image) in gid.xyz: no integer division
+//                  step f' - f, written in place; 8 pixels of a column per invocation.
+// The other kernels run one invocation per pixel with (x, y, image) in gid.xyz: no integer division
 // (scalarised on llvmpipe), and every load is unconditional (clamped index, zero weight instead
 // of a branch) because masked loads in divergent branches are slow there.
 
@@ -181,22 +182,42 @@ fn flow_products(@builtin(global_invocation_id) gid: vec3<u32>) {
 @group(0) @binding(1) var<storage, read_write> fb_p: array<f32>;
 @group(0) @binding(2) var<storage, read_write> fb_s: array<f32>;
 
+// Window radius of the box sums (FlowParams::radius, as a constant so the tap loops unroll).
+override FLOW_R: u32 = 3u;
+// Outputs per invocation of the box sums: their 8 + 2r taps are loaded once, not 8 (2r + 1)
+// times. Each output still adds its own taps left to right (top to bottom), so the sums are
+// the one-output-per-invocation kernel's, bit for bit.
+const FLOW_PX: u32 = 8u;
+
 @compute @workgroup_size(8, 8)
 fn flow_box_h(@builtin(global_invocation_id) gid: vec3<u32>) {
-    if (gid.x >= fp.w || gid.y >= fp.h) { return; }
+    let x0 = gid.x * FLOW_PX;
+    if (x0 >= fp.w || gid.y >= fp.h) { return; }
     let row = (gid.z * fp.h + gid.y) * fp.w;
-    let r = i32(fp.radius);
-    var s0 = 0.0; var s1 = 0.0; var s2 = 0.0; var s3 = 0.0; var s4 = 0.0;
-    // Uniform trip count; taps outside the row are loaded clamped and weighted zero.
-    for (var k = -r; k <= r; k++) {
-        let xi = i32(gid.x) + k;
+    var s0: array<f32, FLOW_PX>; var s1: array<f32, FLOW_PX>; var s2: array<f32, FLOW_PX>;
+    var s3: array<f32, FLOW_PX>; var s4: array<f32, FLOW_PX>;
+    // Uniform trip counts; taps outside the row are loaded clamped and weighted zero.
+    for (var t = 0u; t < FLOW_PX + 2u * FLOW_R; t++) {
+        let xi = i32(x0 + t) - i32(FLOW_R);
         let wt = select(0.0, 1.0, xi >= 0 && xi < i32(fp.w));
         let b = (row + u32(clamp(xi, 0, i32(fp.w) - 1))) * 5u;
-        s0 += wt * fb_p[b]; s1 += wt * fb_p[b + 1u]; s2 += wt * fb_p[b + 2u];
-        s3 += wt * fb_p[b + 3u]; s4 += wt * fb_p[b + 4u];
+        let v0 = fb_p[b]; let v1 = fb_p[b + 1u]; let v2 = fb_p[b + 2u];
+        let v3 = fb_p[b + 3u]; let v4 = fb_p[b + 4u];
+        for (var p = 0u; p < FLOW_PX; p++) {
+            // Output x0 + p takes taps p ..= p + 2r (a branch uniform over the workgroup).
+            if (t >= p && t <= p + 2u * FLOW_R) {
+                s0[p] += wt * v0; s1[p] += wt * v1; s2[p] += wt * v2;
+                s3[p] += wt * v3; s4[p] += wt * v4;
+            }
+        }
     }
-    let o = (row + gid.x) * 5u;
-    fb_s[o] = s0; fb_s[o + 1u] = s1; fb_s[o + 2u] = s2; fb_s[o + 3u] = s3; fb_s[o + 4u] = s4;
+    for (var p = 0u; p < FLOW_PX; p++) {
+        if (x0 + p < fp.w) {
+            let o = (row + x0 + p) * 5u;
+            fb_s[o] = s0[p]; fb_s[o + 1u] = s1[p]; fb_s[o + 2u] = s2[p];
+            fb_s[o + 3u] = s3[p]; fb_s[o + 4u] = s4[p];
+        }
+    }
 }
 
 // ---- flow_solve: row sums, flow (view) ----
@@ -205,21 +226,39 @@ fn flow_box_h(@builtin(global_invocation_id) gid: vec3<u32>) {
 
 @compute @workgroup_size(8, 8)
 fn flow_solve(@builtin(global_invocation_id) gid: vec3<u32>) {
-    if (gid.x >= fp.w || gid.y >= fp.h) { return; }
-    let r = i32(fp.radius);
-    var s0 = 0.0; var s1 = 0.0; var s2 = 0.0; var s3 = 0.0; var s4 = 0.0;
-    for (var k = -r; k <= r; k++) {
-        let yi = i32(gid.y) + k;
+    let y0 = gid.y * FLOW_PX;
+    if (gid.x >= fp.w || y0 >= fp.h) { return; }
+    var s0: array<f32, FLOW_PX>; var s1: array<f32, FLOW_PX>; var s2: array<f32, FLOW_PX>;
+    var s3: array<f32, FLOW_PX>; var s4: array<f32, FLOW_PX>;
+    for (var t = 0u; t < FLOW_PX + 2u * FLOW_R; t++) {
+        let yi = i32(y0 + t) - i32(FLOW_R);
         let wt = select(0.0, 1.0, yi >= 0 && yi < i32(fp.h));
         let b = ((gid.z * fp.h + u32(clamp(yi, 0, i32(fp.h) - 1))) * fp.w + gid.x) * 5u;
-        s0 += wt * fs_s[b]; s1 += wt * fs_s[b + 1u]; s2 += wt * fs_s[b + 2u];
-        s3 += wt * fs_s[b + 3u]; s4 += wt * fs_s[b + 4u];
+        let v0 = fs_s[b]; let v1 = fs_s[b + 1u]; let v2 = fs_s[b + 2u];
+        let v3 = fs_s[b + 3u]; let v4 = fs_s[b + 4u];
+        for (var p = 0u; p < FLOW_PX; p++) {
+            if (t >= p && t <= p + 2u * FLOW_R) {
+                s0[p] += wt * v0; s1[p] += wt * v1; s2[p] += wt * v2;
+                s3[p] += wt * v3; s4[p] += wt * v4;
+            }
+        }
     }
+    for (var p = 0u; p < FLOW_PX; p++) {
+        if (y0 + p < fp.h) {
+            flow_solve_at(gid.x, y0 + p, gid.z, vec4<f32>(s0[p], s1[p], s2[p], s3[p]), s4[p]);
+        }
+    }
+}
+
+// The regularised 2x2 solve of pixel (x, y) of image z from its window sums (xx, xy, yy, bx | by).
+fn flow_solve_at(x: u32, y: u32, z: u32, s: vec4<f32>, s4: f32) {
+    let s0 = s.x; let s1 = s.y; let s2 = s.z; let s3 = s.w;
+    let r = i32(fp.radius);
     // Tikhonov term per window pixel pulling towards the current flow: flat windows keep it
     // instead of blowing up.
     let win = f32(2 * r + 1);
     let lam = fp.lambda * win * win;
-    let o = ((gid.z * fp.h + gid.y) * fp.w + gid.x) * fp.f_cs + fp.f_co;
+    let o = ((z * fp.h + y) * fp.w + x) * fp.f_cs + fp.f_co;
     let f = vec2<f32>(fs_f[o], fs_f[o + 1u]);
     let bx = s3 + lam * f.x;
     let by = s4 + lam * f.y;

@@ -322,6 +322,12 @@ fn rejects_bad_shapes_and_params() {
     assert!(est.add(&mut g, "of2", av, av, av).is_err());
     let bad = FlowEstimator { lambda: 0.0, ..est };
     assert!(bad.add(&mut g, "of3", av, av, ov).is_err());
+    let wide = FlowEstimator {
+        radius: ivmp::ops::flow::MAX_RADIUS + 1,
+        ..est
+    };
+    let e = wide.add(&mut g, "of5", av, av, ov).unwrap_err().to_string();
+    assert!(e.contains("radius"), "{e}");
     assert!(est.add(&mut g, "of4", av, av, ov).is_ok());
 }
 

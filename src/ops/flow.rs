@@ -82,11 +82,17 @@ impl Default for FlowEstimator {
     }
 }
 
+/// Largest window radius the box kernels take.
+pub const MAX_RADIUS: usize = 12;
+
 /// Smallest side of a pyramid level.
 pub const MIN_SIDE: usize = 6;
 
 /// Products per pixel (G = g g^T as xx, xy, yy; b = g r + G f as x, y).
 const NP: usize = 5;
+/// Pixels per invocation of `flow_box_h` (along a row) and `flow_solve` (down a column):
+/// `FLOW_PX` in flow.wgsl.
+const BOX_PX: usize = 8;
 
 impl FlowEstimator {
     fn validate(&self, name: &str) -> Result<()> {
@@ -95,6 +101,12 @@ impl FlowEstimator {
             return bad(format!(
                 "levels ({}) and iterations ({}) must be >= 1",
                 self.levels, self.iterations
+            ));
+        }
+        if self.radius > MAX_RADIUS {
+            return bad(format!(
+                "radius {} is above {MAX_RADIUS} (the box kernels unroll over the window)",
+                self.radius
             ));
         }
         if !(self.lambda.is_finite() && self.lambda > 0.0) {
@@ -234,6 +246,8 @@ impl FlowEstimator {
                 Kernel::FlowDown.dispatch([lw, lh, 2 * n])?,
             ))?);
         }
+        // The box kernels unroll their tap loops over this constant.
+        let radius = [("FLOW_R", self.radius as f64)];
         let mut coarse: Option<(View, usize, usize)> = None;
         for l in (0..sizes.len()).rev() {
             let (lh, lw) = sizes[l];
@@ -281,20 +295,30 @@ impl FlowEstimator {
                     vec![pyr[l].t, f.t, prod],
                     Kernel::FlowProducts.dispatch([lw, lh, n])?,
                 ))?);
-                ids.push(g.node(NodeDesc::new(
-                    format!("{name}.l{l}.it{i}.box_h"),
-                    Kernel::FlowBoxH,
-                    &base,
-                    vec![prod, sum],
-                    Kernel::FlowBoxH.dispatch([lw, lh, n])?,
-                ))?);
-                ids.push(g.node(NodeDesc::new(
-                    format!("{name}.l{l}.it{i}.solve"),
-                    Kernel::FlowSolve,
-                    &base,
-                    vec![sum, f.t],
-                    Kernel::FlowSolve.dispatch([lw, lh, n])?,
-                ))?);
+                ids.push(
+                    g.node(
+                        NodeDesc::new(
+                            format!("{name}.l{l}.it{i}.box_h"),
+                            Kernel::FlowBoxH,
+                            &base,
+                            vec![prod, sum],
+                            Kernel::FlowBoxH.dispatch([lw.div_ceil(BOX_PX), lh, n])?,
+                        )
+                        .with_constants(&radius),
+                    )?,
+                );
+                ids.push(
+                    g.node(
+                        NodeDesc::new(
+                            format!("{name}.l{l}.it{i}.solve"),
+                            Kernel::FlowSolve,
+                            &base,
+                            vec![sum, f.t],
+                            Kernel::FlowSolve.dispatch([lw, lh.div_ceil(BOX_PX), n])?,
+                        )
+                        .with_constants(&radius),
+                    )?,
+                );
             }
             coarse = Some((f, lh, lw));
         }
