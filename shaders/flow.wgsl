@@ -189,33 +189,42 @@ override FLOW_R: u32 = 3u;
 // the one-output-per-invocation kernel's, bit for bit.
 const FLOW_PX: u32 = 8u;
 
+// The window sums of one invocation's outputs: products xx, xy, yy, bx in `a`, by in `b`.
+struct BoxSums {
+    a: array<vec4<f32>, FLOW_PX>,
+    b: array<f32, FLOW_PX>,
+}
+
+// Adds tap t (weight wt: 1, or 0 off the image) to every output whose window holds it: output
+// p takes taps p ..= p + 2r (a branch uniform over the workgroup). The weight is exact, so the
+// vec4 product adds what the scalar one did.
+fn box_tap(s: ptr<function, BoxSums>, t: u32, wt: f32, v: vec4<f32>, v4: f32) {
+    for (var p = 0u; p < FLOW_PX; p++) {
+        if (t >= p && t <= p + 2u * FLOW_R) {
+            (*s).a[p] += wt * v;
+            (*s).b[p] += wt * v4;
+        }
+    }
+}
+
 @compute @workgroup_size(8, 8)
 fn flow_box_h(@builtin(global_invocation_id) gid: vec3<u32>) {
     let x0 = gid.x * FLOW_PX;
     if (x0 >= fp.w || gid.y >= fp.h) { return; }
     let row = (gid.z * fp.h + gid.y) * fp.w;
-    var s0: array<f32, FLOW_PX>; var s1: array<f32, FLOW_PX>; var s2: array<f32, FLOW_PX>;
-    var s3: array<f32, FLOW_PX>; var s4: array<f32, FLOW_PX>;
+    var s: BoxSums;
     // Uniform trip counts; taps outside the row are loaded clamped and weighted zero.
     for (var t = 0u; t < FLOW_PX + 2u * FLOW_R; t++) {
         let xi = i32(x0 + t) - i32(FLOW_R);
         let wt = select(0.0, 1.0, xi >= 0 && xi < i32(fp.w));
         let b = (row + u32(clamp(xi, 0, i32(fp.w) - 1))) * 5u;
-        let v0 = fb_p[b]; let v1 = fb_p[b + 1u]; let v2 = fb_p[b + 2u];
-        let v3 = fb_p[b + 3u]; let v4 = fb_p[b + 4u];
-        for (var p = 0u; p < FLOW_PX; p++) {
-            // Output x0 + p takes taps p ..= p + 2r (a branch uniform over the workgroup).
-            if (t >= p && t <= p + 2u * FLOW_R) {
-                s0[p] += wt * v0; s1[p] += wt * v1; s2[p] += wt * v2;
-                s3[p] += wt * v3; s4[p] += wt * v4;
-            }
-        }
+        box_tap(&s, t, wt, vec4<f32>(fb_p[b], fb_p[b + 1u], fb_p[b + 2u], fb_p[b + 3u]), fb_p[b + 4u]);
     }
     for (var p = 0u; p < FLOW_PX; p++) {
         if (x0 + p < fp.w) {
             let o = (row + x0 + p) * 5u;
-            fb_s[o] = s0[p]; fb_s[o + 1u] = s1[p]; fb_s[o + 2u] = s2[p];
-            fb_s[o + 3u] = s3[p]; fb_s[o + 4u] = s4[p];
+            fb_s[o] = s.a[p].x; fb_s[o + 1u] = s.a[p].y; fb_s[o + 2u] = s.a[p].z;
+            fb_s[o + 3u] = s.a[p].w; fb_s[o + 4u] = s.b[p];
         }
     }
 }
@@ -228,24 +237,16 @@ fn flow_box_h(@builtin(global_invocation_id) gid: vec3<u32>) {
 fn flow_solve(@builtin(global_invocation_id) gid: vec3<u32>) {
     let y0 = gid.y * FLOW_PX;
     if (gid.x >= fp.w || y0 >= fp.h) { return; }
-    var s0: array<f32, FLOW_PX>; var s1: array<f32, FLOW_PX>; var s2: array<f32, FLOW_PX>;
-    var s3: array<f32, FLOW_PX>; var s4: array<f32, FLOW_PX>;
+    var s: BoxSums;
     for (var t = 0u; t < FLOW_PX + 2u * FLOW_R; t++) {
         let yi = i32(y0 + t) - i32(FLOW_R);
         let wt = select(0.0, 1.0, yi >= 0 && yi < i32(fp.h));
         let b = ((gid.z * fp.h + u32(clamp(yi, 0, i32(fp.h) - 1))) * fp.w + gid.x) * 5u;
-        let v0 = fs_s[b]; let v1 = fs_s[b + 1u]; let v2 = fs_s[b + 2u];
-        let v3 = fs_s[b + 3u]; let v4 = fs_s[b + 4u];
-        for (var p = 0u; p < FLOW_PX; p++) {
-            if (t >= p && t <= p + 2u * FLOW_R) {
-                s0[p] += wt * v0; s1[p] += wt * v1; s2[p] += wt * v2;
-                s3[p] += wt * v3; s4[p] += wt * v4;
-            }
-        }
+        box_tap(&s, t, wt, vec4<f32>(fs_s[b], fs_s[b + 1u], fs_s[b + 2u], fs_s[b + 3u]), fs_s[b + 4u]);
     }
     for (var p = 0u; p < FLOW_PX; p++) {
         if (y0 + p < fp.h) {
-            flow_solve_at(gid.x, y0 + p, gid.z, vec4<f32>(s0[p], s1[p], s2[p], s3[p]), s4[p]);
+            flow_solve_at(gid.x, y0 + p, gid.z, s.a[p], s.b[p]);
         }
     }
 }
