@@ -564,3 +564,19 @@ fn teacher_warm_started_from_a_student_computes_what_the_student_computes() {
     let e = il.teacher_from_student(5).unwrap_err().to_string();
     assert!(e.contains("ivmp-il"), "{e}");
 }
+
+/// S and S-ND share one schema: either's weights start the other; a teacher's do not.
+#[test]
+fn student_weights_relabel_between_s_and_s_nd_only() {
+    let cfg = ModelConfig::small();
+    let nd = Weights::random(&cfg, Variant::StudentNd, 2);
+    let s = nd.clone().relabel(Variant::Student).unwrap();
+    assert_eq!(s.variant, Variant::Student);
+    assert_eq!(s.tensors, nd.tensors);
+    assert_eq!(s.metadata["relabelled_from"], "ivmp-s-nd");
+    let e = Weights::random(&cfg, Variant::Teacher, 2)
+        .relabel(Variant::Student)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("ivmp-t") && e.contains("ivmp-s"), "{e}");
+}

@@ -66,6 +66,26 @@ impl Weights {
         }
     }
 
+    /// The same tensors as another variant of the same graph (IVMP-S <-> IVMP-S-ND: one schema,
+    /// different training); `Error::Param` when the schemas differ.
+    pub fn relabel(mut self, variant: Variant) -> Result<Weights> {
+        let arch = self.arch();
+        if arch.schema(variant) != arch.schema(self.variant) {
+            return Err(Error::param(
+                "init",
+                format!(
+                    "{} weights do not fit {} (another schema)",
+                    self.variant.name(),
+                    variant.name()
+                ),
+            ));
+        }
+        self.metadata
+            .insert("relabelled_from".into(), self.variant.name().into());
+        self.variant = variant;
+        Ok(self)
+    }
+
     /// A teacher that computes exactly what these student-graph weights compute (IVMP-S or
     /// IVMP-S-ND): every shared tensor copied, the flow backbone seeded random, and the `flow.mix`
     /// 1x1 set to pass the context through (`[I | 0]`, bias 0), so the flow features start with

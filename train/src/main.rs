@@ -42,7 +42,8 @@ struct Args {
     resume: Option<PathBuf>,
     /// Start from these weights (fresh optimizer, step 0) instead of the seeded random ones. For
     /// ivmp-t, student-graph weights (ivmp-s, ivmp-s-nd) are accepted too: the teacher then
-    /// starts as exactly that network, its flow branch seeded and mixed in with weight zero.
+    /// starts as exactly that network, its flow branch seeded and mixed in with weight zero; ivmp-s
+    /// and ivmp-s-nd take each other's weights (one graph).
     #[arg(long)]
     init: Option<PathBuf>,
     /// Validation dataset (IoU and L2 every `val_every` steps).
@@ -163,6 +164,12 @@ fn main() -> Result<()> {
                 w = w
                     .teacher_from_student(tc.seed)
                     .with_context(|| format!("warm-starting the teacher from {}", p.display()))?;
+            } else if matches!(
+                (variant, w.variant),
+                (Variant::Student, Variant::StudentNd) | (Variant::StudentNd, Variant::Student)
+            ) {
+                // One graph: the student may go on from S-ND's weights and vice versa.
+                w = w.relabel(variant)?;
             }
             check_variant(&w, p)?;
             (w, 0, None)
