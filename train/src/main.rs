@@ -179,7 +179,13 @@ fn main() -> Result<()> {
     let mut meta = init.metadata.clone();
     if let (Some(p), None) = (&a.init, &a.resume) {
         // A run on from other weights: their run's results are not this run's.
-        for k in ["trained_steps", "val_mean_iou", "teacher", "teacher_flow"] {
+        for k in [
+            "trained_steps",
+            "val_mean_iou",
+            "teacher",
+            "teacher_flow",
+            "early_stop",
+        ] {
             meta.remove(k);
         }
         meta.insert("init".into(), p.display().to_string());
