@@ -254,10 +254,9 @@ fn flow_solve(@builtin(global_invocation_id) gid: vec3<u32>) {
 // The regularised 2x2 solve of pixel (x, y) of image z from its window sums (xx, xy, yy, bx | by).
 fn flow_solve_at(x: u32, y: u32, z: u32, s: vec4<f32>, s4: f32) {
     let s0 = s.x; let s1 = s.y; let s2 = s.z; let s3 = s.w;
-    let r = i32(fp.radius);
     // Tikhonov term per window pixel pulling towards the current flow: flat windows keep it
     // instead of blowing up.
-    let win = f32(2 * r + 1);
+    let win = f32(2u * FLOW_R + 1u);
     let lam = fp.lambda * win * win;
     let o = ((z * fp.h + y) * fp.w + x) * fp.f_cs + fp.f_co;
     let f = vec2<f32>(fs_f[o], fs_f[o + 1u]);
