@@ -63,7 +63,7 @@ fn main() -> Result<()> {
             })
             .collect::<Result<Vec<_>>>()?;
         let t_load = t.elapsed().as_secs_f64();
-        let (n, _) = train::step_chunks(&s, net, &mut optim, teacher.as_ref(), &batch)?;
+        let (n, _) = train::step_chunks(&s, net, &mut optim, teacher.as_ref(), &batch, s.tc.lr)?;
         net = n;
         let dt = t.elapsed().as_secs_f64();
         println!("step {step}: {dt:.3} s (load {t_load:.3} s)");

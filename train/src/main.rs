@@ -372,7 +372,14 @@ fn main() -> Result<()> {
             .iter()
             .map(|&i| load_chunk(i))
             .collect::<Result<Vec<_>>>()?;
-        let (n, parts) = train::step_chunks(&setup, net, &mut optim, teacher.as_ref(), &batch)?;
+        let (n, parts) = train::step_chunks(
+            &setup,
+            net,
+            &mut optim,
+            teacher.as_ref(),
+            &batch,
+            tc.lr_at(step),
+        )?;
         net = n;
         let dt = t0.elapsed().as_secs_f64();
         let mut vals = String::new();

@@ -61,6 +61,41 @@ pub struct TrainConfig {
     /// Chunks per step, each on its own thread; their gradients are averaged.
     #[serde(default = "one")]
     pub workers: usize,
+    /// How the learning rate moves over the run's `steps` (files without it: constant).
+    #[serde(default)]
+    pub lr_schedule: LrSchedule,
+    /// The learning rate the cosine schedule ends at (files without it: 0).
+    #[serde(default)]
+    pub lr_min: f64,
+}
+
+/// Learning-rate schedule over a run's `steps`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LrSchedule {
+    /// `lr` at every step (runs 1-12).
+    #[default]
+    Constant,
+    /// Half a cosine from `lr` at step 0 to `lr_min` after the last step (SGDR without
+    /// restarts): the late, small steps settle the weights that a constant rate keeps
+    /// shaking (validation IoU of the constant-rate runs swings by +-0.02 from one
+    /// validation to the next).
+    Cosine,
+}
+
+impl TrainConfig {
+    /// The learning rate of the update made at 0-based `step` (a pure function of the step,
+    /// so a resumed run continues the same schedule).
+    pub fn lr_at(&self, step: usize) -> f64 {
+        match self.lr_schedule {
+            LrSchedule::Constant => self.lr,
+            LrSchedule::Cosine => {
+                let t = (step as f64 / self.steps.max(1) as f64).min(1.0);
+                self.lr_min
+                    + 0.5 * (self.lr - self.lr_min) * (1.0 + (std::f64::consts::PI * t).cos())
+            }
+        }
+    }
 }
 
 fn one() -> usize {
@@ -89,6 +124,8 @@ impl Default for TrainConfig {
             precise_bn_windows: 0,
             chunk: 1,
             workers: 1,
+            lr_schedule: LrSchedule::Constant,
+            lr_min: 0.0,
         }
     }
 }
@@ -321,18 +358,20 @@ pub fn step(
     teacher: Option<&Teacher>,
     win: &Window,
 ) -> Result<(IvmpNet, Parts)> {
-    step_chunks(s, net, optim, teacher, &[Chunk::of(win)])
+    step_chunks(s, net, optim, teacher, &[Chunk::of(win)], s.tc.lr)
 }
 
 /// One step on several chunks: each chunk's forward and backward on its own thread (burn's
 /// CPU kernels use about one core each), the gradients averaged in chunk order, one AdamW
-/// update. The loss parts are averaged over the chunks.
+/// update at learning rate `lr` ([`TrainConfig::lr_at`] of the step). The loss parts are
+/// averaged over the chunks.
 pub fn step_chunks(
     s: &Setup,
     net: IvmpNet,
     optim: &mut AdamW,
     teacher: Option<&Teacher>,
     chunks: &[Chunk],
+    lr: f64,
 ) -> Result<(IvmpNet, Parts)> {
     let run = |ch: &Chunk| -> Result<(GradientsParams, Parts)> {
         let (total, parts) = loss_chunk(s, &net, teacher, ch)?;
@@ -362,7 +401,7 @@ pub fn step_chunks(
             *parts.entry(k).or_insert(0.0) += v / n;
         }
     }
-    let net = optim.step(s.tc.lr as f32, net, &grads);
+    let net = optim.step(lr as f32, net, &grads);
     Ok((net, parts))
 }
 
@@ -479,4 +518,36 @@ pub fn validate(s: &Setup, net: &IvmpNet, wins: &[Window]) -> Result<ValReport> 
         },
         w: host(&net.planner.vector()),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cosine_schedule_runs_from_lr_to_lr_min_and_old_configs_stay_constant() {
+        let mut tc = TrainConfig {
+            lr: 1e-3,
+            lr_min: 1e-5,
+            steps: 100,
+            ..TrainConfig::default()
+        };
+        assert_eq!(tc.lr_at(0), 1e-3);
+        assert_eq!(tc.lr_at(99), 1e-3, "constant is the default");
+        tc.lr_schedule = LrSchedule::Cosine;
+        assert!((tc.lr_at(0) - 1e-3).abs() < 1e-15);
+        assert!((tc.lr_at(50) - (1e-3 + 1e-5) / 2.0).abs() < 1e-12);
+        assert!((tc.lr_at(100) - 1e-5).abs() < 1e-15);
+        assert!((0..100).all(|i| tc.lr_at(i + 1) < tc.lr_at(i)));
+        // A config file written before the schedule existed reads as constant.
+        let mut v = serde_json::to_value(TrainConfig::default()).unwrap();
+        let o = v.as_object_mut().unwrap();
+        o.remove("lr_schedule");
+        o.remove("lr_min");
+        let old: TrainConfig = serde_json::from_value(v).unwrap();
+        assert_eq!(old.lr_schedule, LrSchedule::Constant);
+        let t: TrainConfig = serde_json::from_str(&serde_json::to_string(&tc).unwrap()).unwrap();
+        assert_eq!(t.lr_schedule, LrSchedule::Cosine);
+        assert_eq!(t.lr_at(37), tc.lr_at(37));
+    }
 }
