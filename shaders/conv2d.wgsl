@@ -17,6 +17,9 @@ override KW: u32 = 3u;
 override STRIDE: u32 = 1u;
 override DIL: u32 = 1u;
 
+// 1: `conv2d_up` applies a 1x1 8 -> 8 conv after the activation (store_post, conv2d_up.wgsl).
+override POST: u32 = 0u;
+
 const INVALID: u32 = 0xffffffffu;
 
 fn ldx(b: u32, ci: u32) -> f32 {
@@ -30,6 +33,7 @@ fn ldv(b: u32, ci4: u32) -> vec4<f32> {
 }
 
 fn store_px(pix: u32, cbase: u32, c_end: u32, bm: mat4x4<f32>, a: mat4x4<f32>) {
+    if (POST != 0u) { store_post(pix, a[0] + bm[0], a[1] + bm[1]); return; }
     // Constant column indices (TC4 guards fold away): no dynamic indexing of the tile.
     store4(pix, cbase, c_end, a[0] + bm[0]);
     if (TC4 > 1u && cbase + 4u < c_end) { store4(pix, cbase + 4u, c_end, a[1] + bm[1]); }

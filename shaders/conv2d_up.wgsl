@@ -17,6 +17,39 @@
 // padding). Horizontal then vertical, as `upsample2x`, so the upsampled values agree with it
 // up to the clamped edges' rounding.
 
+// POST = 1 (U's tail, `upconv::add_tail`): the 1x1 conv after this one, y = W2 t + b2 [+ res]
+// with t = act(conv(up2x(x)) + b), 8 channels each, applied to the tile in registers before the
+// store, so t is never written nor read back. W2 and b2 follow the conv's bias in the bias
+// buffer: vec4 2 + 2k + h holds W2[4h .. 4h + 4][k], vec4 18 + h holds b2[4h .. 4h + 4]. Loaded
+// once per invocation (the same address on every lane) into private memory.
+struct Post {
+    m00: mat4x4<f32>, m01: mat4x4<f32>, m10: mat4x4<f32>, m11: mat4x4<f32>, b: vec4<f32>, c: vec4<f32>,
+}
+
+var<private> post: Post;
+
+fn load_post() -> Post {
+    var q = Post();
+    // m{h}{j}: output half h, input half j; column i is input channel 4j + i.
+    for (var i = 0u; i < 4u; i++) {
+        q.m00[i] = bias[2u + 2u * i];
+        q.m10[i] = bias[3u + 2u * i];
+        q.m01[i] = bias[10u + 2u * i];
+        q.m11[i] = bias[11u + 2u * i];
+    }
+    q.b = bias[18u];
+    q.c = bias[19u];
+    return q;
+}
+
+// The fused tail of one pixel: v0, v1 = conv + bias (channels 0..3, 4..7) before activation.
+fn store_post(pix: u32, v0: vec4<f32>, v1: vec4<f32>) {
+    let t0 = activate4(v0, ACT);
+    let t1 = activate4(v1, ACT);
+    store4_lin(pix, 0u, 8u, post.m00 * t0 + post.m01 * t1 + post.b);
+    store4_lin(pix, 4u, 8u, post.m10 * t0 + post.m11 * t1 + post.c);
+}
+
 // Low-resolution column window entry k (column m0 - 1 + k, clamped) of row `iy` (clamped).
 fn up_load(rb: u32, m: i32, c0: u32, nc: u32) -> vec4<f32> {
     let b = (rb + u32(clamp(m, 0, i32(p.iw) - 1))) * p.in_cs + c0;
@@ -158,6 +191,7 @@ fn conv2d_up(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(workgroup_i
     }
     let c_end = p.cout_g;
     let bm = load_bias(cb * TC4);
+    if (POST != 0u) { post = load_post(); }
     let nvalid = min(16u, p.ow - ox0);
     let pix0 = (img * p.oh + oy0) * p.ow + ox0;
     store_row_tile(&a0, pix0, 1u, nvalid, cb * TC4 * 4u, c_end, bm);

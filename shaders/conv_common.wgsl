@@ -101,8 +101,13 @@ fn load_bias(i: u32) -> mat4x4<f32> {
 
 // act(v) [+ res] into channels c0..min(c0 + 4, c_end) of pixel (GEMM: row) `pix`.
 fn store4(pix: u32, c0: u32, c_end: u32, v_in: vec4<f32>) {
+    store4_lin(pix, c0, c_end, activate4(v_in, ACT));
+}
+
+// v [+ res] into channels c0..min(c0 + 4, c_end) of pixel `pix` (no activation).
+fn store4_lin(pix: u32, c0: u32, c_end: u32, v_in: vec4<f32>) {
     let cvalid = min(4u, c_end - c0);
-    var v = activate4(v_in, ACT);
+    var v = v_in;
     let rb = pix * p.res_cs + p.res_co + c0;
     let ob = pix * p.out_cs + p.out_co + c0;
     // Full vec4 (the common case, uniform across lanes): straight-line loads and stores.

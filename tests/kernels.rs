@@ -462,6 +462,93 @@ fn upsample_conv_matches_cpu_reference() {
     }
 }
 
+/// U's fused tail (`upconv::add_tail`: the upsampling-fused 3x3 conv to 8 channels, its
+/// activation, then a 1x1 8 -> 8 conv in registers) against the two convs' CPU references in
+/// turn: partial tiles, offset views (vec4 and component paths), with and without residual.
+#[test]
+fn fused_tail_matches_cpu_reference() {
+    let gpu = gpu();
+    let nc = upconv::TAIL_CHANNELS;
+    for seed in 820..824 {
+        let mut rng = Rng::new(seed);
+        let aligned = seed % 2 == 0;
+        let cin = if aligned {
+            4 * rng.int(1, 4)
+        } else {
+            rng.int(1, 17)
+        };
+        let conv = Conv2d::new(cin, nc, 3).act(random_act(&mut rng));
+        let post = Conv2d::new(nc, nc, 1);
+        assert!(upconv::applies_tail(&conv, &post));
+        assert!(!upconv::applies_tail(&conv, &post.act(Act::Relu)));
+        let (n, h, w) = (rng.int(1, 2), rng.int(1, 11), rng.int(1, 19));
+        let (oh, ow) = (2 * h, 2 * w);
+        let pre = |rng: &mut Rng| {
+            if aligned {
+                4 * rng.int(0, 1)
+            } else {
+                rng.int(1, 3)
+            }
+        };
+        let (xpre, xpost, ypre, ypost) =
+            (pre(&mut rng), pre(&mut rng), pre(&mut rng), pre(&mut rng));
+        let x = rand_host(&mut rng, n, h, w, cin);
+        let w1 = rng.vec(conv.weight_shape().iter().product(), -0.5, 0.5);
+        let b1 = rng.vec(nc, -0.5, 0.5);
+        let w2 = rng.vec(nc * nc, -0.5, 0.5);
+        let b2 = rng.vec(nc, -0.5, 0.5);
+        let res = (seed % 4 < 2).then(|| rand_host(&mut rng, n, oh, ow, nc));
+        let rpre = if aligned { 4 } else { 1 };
+
+        let mut g = GraphBuilder::for_gpu(gpu);
+        let (xt, xv) = input_view(&mut g, "x", [n, h, w, cin], xpre, xpost);
+        let (yt, yv) = input_view(&mut g, "y", [n, oh, ow, nc], ypre, ypost);
+        let rt = res
+            .as_ref()
+            .map(|_| input_view(&mut g, "res", [n, oh, ow, nc], rpre, 0));
+        g.output(yt);
+        upconv::add_tail(
+            &conv,
+            &post,
+            &mut g,
+            "tail",
+            xv,
+            (&w1, &b1),
+            (&w2, &b2),
+            yv,
+            rt.map(|(_, v)| v),
+        )
+        .unwrap();
+        assert_eq!(g.nodes().len(), 1, "one node");
+        let mut graph = g.build(gpu, BuildOptions::default()).unwrap();
+        graph.write(xt, &embed(&x, xpre, xpost, 9.0)).unwrap();
+        graph
+            .write(yt, &vec![SENTINEL; n * oh * ow * (ypre + nc + ypost)])
+            .unwrap();
+        if let (Some((rt, _)), Some(r)) = (rt, &res) {
+            graph.write(rt, &embed(r, rpre, 0, 5.0)).unwrap();
+        }
+        graph.run().unwrap();
+        let got = graph.read(yt).unwrap();
+        let want = upconv::cpu_tail(&conv, &post, &x, (&w1, &b1), (&w2, &b2), res.as_ref());
+        let ct = ypre + nc + ypost;
+        check_untouched(got, ct, ypre, nc);
+        let got_view: Vec<f32> = (0..n * oh * ow)
+            .flat_map(|p| got[p * ct + ypre..p * ct + ypre + nc].to_vec())
+            .collect();
+        assert_close(
+            &format!(
+                "tail seed {seed} {conv:?} n{n} {h}x{w} res {}",
+                res.is_some()
+            ),
+            &got_view,
+            &want.data,
+            1e-4,
+            1e-4,
+        );
+    }
+}
+
 #[test]
 fn gemm_variants_match_cpu_reference() {
     let gpu = gpu();

@@ -301,6 +301,41 @@ fn cases(gpu: &Gpu, rng: &mut Rng) -> Result<Vec<Case>> {
                 rng,
             )?);
         }
+        // U's whole tail in one node: the fused 3x3 plus the 1x1 8 -> 8 conv and residual.
+        let post = Conv2d::new(cout, cout, 1);
+        let w2 = rng.vec(cout * cout, -0.1, 0.1);
+        let b2 = rng.vec(cout, -0.1, 0.1);
+        let flops = flops + 2.0 * (4 * h * w * cout * cout) as f64;
+        let bytes = 4.0 * (h * w * cin + 8 * h * w * cout) as f64;
+        v.push(simple_case(
+            gpu,
+            "up2x_conv3x3_conv1x1",
+            format!(
+                "{h}x{w}x{cin} -> up 2x -> {}x{}x{cout} k3 -> k1 + res",
+                2 * h,
+                2 * w
+            ),
+            flops,
+            bytes,
+            |g| {
+                let x = input_nhwc(g, "x", [1, h, w, cin])?;
+                let r = input_nhwc(g, "res", [1, 2 * h, 2 * w, cout])?;
+                let y = out_nhwc(g, "y", [1, 2 * h, 2 * w, cout])?;
+                upconv::add_tail(
+                    &c,
+                    &post,
+                    g,
+                    "up2x_conv3x3_conv1x1",
+                    x,
+                    (&wt, &b),
+                    (&w2, &b2),
+                    y,
+                    Some(r),
+                )?;
+                Ok(vec![(x.t, h * w * cin), (r.t, 4 * h * w * cout)])
+            },
+            rng,
+        )?);
     }
     {
         let (n, h, w, c, hid) = (6, 16, 44, 64, 16);

@@ -261,26 +261,37 @@ impl Builder<'_> {
             None,
         )?;
         self.u_tail("bev.init", "bev.init", arch, h0, st[0], None)?;
+        // U's reduce is a 1x1 conv over [F_f | down(S_{t-1})]: its F_f part (and the bias) is
+        // the same at every step, so it runs once (`bev.u.base`) and each step adds the part
+        // of its own 8 channels to it (the residual input): 10 GEMMs over 40 channels become
+        // one over 32 and ten over 8.
+        let (w, b) = self.w.conv_b("bev.u.reduce")?;
+        let k = ff + S_CHANNELS;
+        let split = |from: usize, to: usize| -> Vec<f32> {
+            (0..hid)
+                .flat_map(|o| w[o * k + from..o * k + to].to_vec())
+                .collect()
+        };
+        let (w_f, w_s) = (split(0, ff), split(ff, k));
+        let base = self.tensor("bev.u.base", [1, grid.rows, grid.cols, hid])?;
+        Conv2d::new(ff, hid, 1).add(self.g, "bev.u.base", f_f, &w_f, &b, base, None)?;
+        let zero = vec![0f32; hid];
         for t in 1..FUTURE_MAPS {
             let (prev, cur) = (st[t - 1], st[t]);
-            Resample::Down2x.add(
-                self.g,
-                &format!("bev.step{t}.down"),
-                prev,
-                cat.slice(ff, S_CHANNELS)?,
-            )?;
+            let down = cat.slice(ff, S_CHANNELS)?;
+            Resample::Down2x.add(self.g, &format!("bev.step{t}.down"), prev, down)?;
             let r = self.tensor(
                 &format!("bev.step{t}.reduce"),
                 [1, grid.rows, grid.cols, hid],
             )?;
-            self.conv(
+            Conv2d::new(S_CHANNELS, hid, 1).add(
+                self.g,
                 &format!("bev.step{t}.reduce"),
-                "bev.u.reduce",
-                Conv2d::new(ff + S_CHANNELS, hid, 1),
-                false,
-                cat,
+                down,
+                &w_s,
+                &zero,
                 r,
-                None,
+                Some(base),
             )?;
             self.u_tail(&format!("bev.step{t}"), "bev.u", arch, r, cur, Some(prev))?;
         }
@@ -316,11 +327,30 @@ impl Builder<'_> {
     ) -> Result<()> {
         let out = arch.cfg.output;
         let hid = arch.hidden;
+        let c1 = Conv2d::new(hid, S_CHANNELS, 3).act(Act::Relu);
+        let c2 = Conv2d::new(S_CHANNELS, S_CHANNELS, 1);
+        if self.g.software && upconv::applies_tail(&c1, &c2) {
+            // CPU adapters: one node forms the upsampled rows in registers and applies conv2
+            // to the tile before the store (ops::upconv).
+            let (w, b) = self.w.conv_b(&format!("{name}.conv1"))?;
+            let (w2, b2) = self.w.conv_b(&format!("{name}.conv2"))?;
+            upconv::add_tail(
+                &c1,
+                &c2,
+                self.g,
+                &format!("{node}.tail"),
+                x,
+                (&w, &b),
+                (&w2, &b2),
+                y,
+                res,
+            )?;
+            return Ok(());
+        }
         let t1 = self.tensor(
             &format!("{node}.conv1"),
             [1, out.rows, out.cols, S_CHANNELS],
         )?;
-        let c1 = Conv2d::new(hid, S_CHANNELS, 3).act(Act::Relu);
         if self.g.software && upconv::applies(&c1) {
             // CPU adapters: one node forms the upsampled rows in registers (ops::upconv).
             let (w, b) = self.w.conv_b(&format!("{name}.conv1"))?;
@@ -338,7 +368,6 @@ impl Builder<'_> {
                 None,
             )?;
         }
-        let c2 = Conv2d::new(S_CHANNELS, S_CHANNELS, 1);
         self.conv(
             &format!("{node}.conv2"),
             &format!("{name}.conv2"),

@@ -5,13 +5,14 @@
 //!
 //! U's tail (`model::net`) runs an upsampling and then a 3x3 conv at the output resolution; on
 //! CPU adapters this kernel replaces the pair: the upsampled tensor is formed in registers and
-//! never stored (measured, benches/RESULTS.md).
+//! never stored (measured, benches/RESULTS.md). [`add_tail`] also applies the 1x1 8 -> 8 conv
+//! that ends the tail to the tile in registers (y `[n, 2h, 2w, 8]`, post weight `[8, 8, 1, 1]`).
 
 use crate::error::{Error, Result};
 use crate::gpu::{GraphBuilder, Kernel, NodeDesc, NodeId, groups};
 use crate::ops::conv2d::{Conv2d, ConvParams, Tile, check_io};
 use crate::ops::resample::Resample;
-use crate::ops::{HostTensor, View, vec4_constant};
+use crate::ops::{Act, HostTensor, View, vec4_constant};
 
 /// Output pixels per invocation along a row (the kernel's `TP`; conv2d_slide.wgsl's tile code).
 const TP: usize = 16;
@@ -55,6 +56,83 @@ pub fn add(
     y: View,
     res: Option<View>,
 ) -> Result<NodeId> {
+    add_impl(c, g, name, x, w_oihw, bias, None, y, res)
+}
+
+/// The output channels [`add_tail`] takes (the BEV maps' `S_CHANNELS`).
+pub const TAIL_CHANNELS: usize = 8;
+
+/// Whether [`add_tail`] fuses this pair: `c` as [`applies`] with [`TAIL_CHANNELS`] outputs,
+/// then a 1x1 conv [`TAIL_CHANNELS`] -> [`TAIL_CHANNELS`] without activation.
+pub fn applies_tail(c: &Conv2d, post: &Conv2d) -> bool {
+    applies(c)
+        && c.cout == TAIL_CHANNELS
+        && crate::ops::gemm::is_pointwise(post)
+        && post.cin == TAIL_CHANNELS
+        && post.cout == TAIL_CHANNELS
+        && post.act == Act::None
+}
+
+/// U's tail as one node: `y = W2 act(conv(up2x(x)) + b) + b2 [+ res]`, the 1x1 conv `post`
+/// (weight `[8, 8, 1, 1]`, bias `[8]`) applied in registers, so the conv's output is never
+/// stored. Shapes as [`add`] with `c.cout` = 8.
+#[allow(clippy::too_many_arguments)]
+pub fn add_tail(
+    c: &Conv2d,
+    post: &Conv2d,
+    g: &mut GraphBuilder,
+    name: &str,
+    x: View,
+    (w_oihw, bias): (&[f32], &[f32]),
+    (w2, b2): (&[f32], &[f32]),
+    y: View,
+    res: Option<View>,
+) -> Result<NodeId> {
+    if !applies_tail(c, post) {
+        return Err(Error::node(
+            name,
+            format!(
+                "fused tail needs a 3x3 conv to 8 channels and a 1x1 8 -> 8 conv without activation: {c:?}, {post:?}"
+            ),
+        ));
+    }
+    let n = TAIL_CHANNELS;
+    if w2.len() != n * n || b2.len() != n {
+        return Err(Error::Shape {
+            tensor: format!("{name}.post.weight"),
+            expected: post.weight_shape().to_vec(),
+            found: vec![w2.len()],
+        });
+    }
+    add_impl(c, g, name, x, w_oihw, bias, Some((w2, b2)), y, res)
+}
+
+/// The post conv's parameters after the conv's 2 bias vec4s (conv2d_up.wgsl's `load_post`):
+/// vec4 2 + 2k + h = W2[4h .. 4h + 4][k], then b2.
+fn pack_post(w2: &[f32], b2: &[f32]) -> Vec<f32> {
+    let n = TAIL_CHANNELS;
+    let mut v = Vec::with_capacity(n * n + n);
+    for k in 0..n {
+        for o in 0..n {
+            v.push(w2[o * n + k]);
+        }
+    }
+    v.extend_from_slice(b2);
+    v
+}
+
+#[allow(clippy::too_many_arguments)]
+fn add_impl(
+    c: &Conv2d,
+    g: &mut GraphBuilder,
+    name: &str,
+    x: View,
+    w_oihw: &[f32],
+    bias: &[f32],
+    post: Option<(&[f32], &[f32])>,
+    y: View,
+    res: Option<View>,
+) -> Result<NodeId> {
     if !applies(c) {
         return Err(Error::node(
             name,
@@ -72,7 +150,12 @@ pub fn add(
     let (oh, ow) = Resample::Up2x.out_hw(x.h, x.w);
     check_io(name, x, y, res, c.cin, c.cout, oh, ow)?;
     let t = tile(c);
-    let (wp, bp) = c.repack(w_oihw, bias, t);
+    let (wp, mut bp) = c.repack(w_oihw, bias, t);
+    if let Some((w2, b2)) = post {
+        // One channel block of two vec4s: the post parameters start at vec4 2.
+        debug_assert_eq!((bp.len(), t.tc4), (8, 2));
+        bp.extend(pack_post(w2, b2));
+    }
     let c4 = wp.len() / 4 / (9 * c.cin);
     let wt = g.persistent(&format!("{name}.weight"), &[wp.len()], Some(&wp))?;
     let bt = g.persistent(&format!("{name}.bias"), &[bp.len()], Some(&bp))?;
@@ -104,6 +187,9 @@ pub fn add(
     // The conv's multiply-adds at the output resolution (the upsampling counts none, as
     // `Resample`).
     g.flops += 2 * c.macs(x.n, oh, ow);
+    if post.is_some() {
+        g.flops += 2 * (x.n * oh * ow * TAIL_CHANNELS * TAIL_CHANNELS) as u64;
+    }
     let node = NodeDesc::new(
         name,
         Kernel::Conv2dUp,
@@ -117,6 +203,7 @@ pub fn add(
         ("ACT", c.act.code()),
         ("RES", if res.is_some() { 1.0 } else { 0.0 }),
         ("WG", WG as f64),
+        ("POST", if post.is_some() { 1.0 } else { 0.0 }),
         ("XV4", vec4_constant(&[x], c.cin)),
         (
             "YV4",
@@ -135,4 +222,18 @@ pub fn cpu(
     res: Option<&HostTensor>,
 ) -> HostTensor {
     c.cpu(&Resample::Up2x.cpu(x), w_oihw, bias, res)
+}
+
+/// CPU reference of [`add_tail`]: [`cpu`] without the residual, then the 1x1 conv's reference
+/// with it.
+#[allow(clippy::too_many_arguments)]
+pub fn cpu_tail(
+    c: &Conv2d,
+    post: &Conv2d,
+    x: &HostTensor,
+    (w_oihw, bias): (&[f32], &[f32]),
+    (w2, b2): (&[f32], &[f32]),
+    res: Option<&HostTensor>,
+) -> HostTensor {
+    post.cpu(&cpu(c, x, w_oihw, bias, None), w2, b2, res)
 }
