@@ -7,6 +7,12 @@
 // Params, bindings, accumulate and epilogue: conv_common.wgsl.
 
 override TM: u32 = 16u;
+// 1: the input is scaled per (image, channel) on load by SE's gate, which the squeeze kernel
+// wrote into the bias buffer from vec4 GOFF on ([n, cin]); every tile lies in one image (the op
+// checks h * w % TM == 0). x * s is the product SE's scale kernel stores, so the result is
+// the same as scale-then-GEMM, without the scaled tensor's write and read.
+override GATE: u32 = 0u;
+override GOFF: u32 = 0u;
 
 fn store_row(row: u32, c0: u32, v: vec4<f32>) {
     store4(row, c0, p.cout_g, v + bias[c0 / 4u]);
@@ -50,11 +56,12 @@ fn gemm_reg(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(workgroup_id
     let b14 = min(r0 + 14u, last) * p.in_cs + p.in_co;
     let b15 = min(r0 + 15u, last) * p.in_cs + p.in_co;
     if (XV4 != 0u) {
+        let gbase = GOFF + (r0 / (p.ih * p.iw)) * (p.cin_g / 4u);
         for (var k4 = 0u; k4 < p.cin_g / 4u; k4++) {
-            let v0 = x[(b0 >> 2u) + k4];
-            let v1 = x[(b1 >> 2u) + k4];
-            let v2 = x[(b2 >> 2u) + k4];
-            let v3 = x[(b3 >> 2u) + k4];
+            var v0 = x[(b0 >> 2u) + k4];
+            var v1 = x[(b1 >> 2u) + k4];
+            var v2 = x[(b2 >> 2u) + k4];
+            var v3 = x[(b3 >> 2u) + k4];
             var v4 = vec4<f32>(); var v5 = vec4<f32>(); var v6 = vec4<f32>(); var v7 = vec4<f32>();
             var v8 = vec4<f32>(); var v9 = vec4<f32>(); var v10 = vec4<f32>(); var v11 = vec4<f32>();
             var v12 = vec4<f32>(); var v13 = vec4<f32>(); var v14 = vec4<f32>(); var v15 = vec4<f32>();
@@ -62,6 +69,14 @@ fn gemm_reg(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(workgroup_id
             if (TM > 8u) {
                 v8 = x[(b8 >> 2u) + k4]; v9 = x[(b9 >> 2u) + k4]; v10 = x[(b10 >> 2u) + k4]; v11 = x[(b11 >> 2u) + k4];
                 v12 = x[(b12 >> 2u) + k4]; v13 = x[(b13 >> 2u) + k4]; v14 = x[(b14 >> 2u) + k4]; v15 = x[(b15 >> 2u) + k4];
+            }
+            if (GATE != 0u) {
+                let s = bias[gbase + k4];
+                v0 *= s; v1 *= s; v2 *= s; v3 *= s;
+                if (TM > 4u) { v4 *= s; v5 *= s; v6 *= s; v7 *= s; }
+                if (TM > 8u) {
+                    v8 *= s; v9 *= s; v10 *= s; v11 *= s; v12 *= s; v13 *= s; v14 *= s; v15 *= s;
+                }
             }
             // K in order (x, y, z, w): the scalar loop's summation order, identical bits.
             {

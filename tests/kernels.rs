@@ -469,7 +469,9 @@ fn upsample_conv_matches_cpu_reference() {
 fn fused_tail_matches_cpu_reference() {
     let gpu = gpu();
     let nc = upconv::TAIL_CHANNELS;
-    for seed in 820..824 {
+    // Two seeds (each case compiles a register-heavy pipeline): aligned views with a residual,
+    // unaligned without.
+    for seed in [820, 823] {
         let mut rng = Rng::new(seed);
         let aligned = seed % 2 == 0;
         let cin = if aligned {
@@ -634,6 +636,94 @@ fn squeeze_excitation_matches_cpu_reference() {
             .flat_map(|p| got[p * (c + 1) + 1..(p + 1) * (c + 1)].to_vec())
             .collect();
         assert_close(&format!("se seed {seed}"), &view, &want.data, 1e-5, 1e-4);
+    }
+}
+
+/// SE's gate fused into the register GEMM that follows it (`gemm::add_gated`: squeeze node,
+/// then the GEMM scaling x as it loads it) against SE's and the 1x1 conv's CPU references in
+/// turn; several images (each tile within one), TM 16 with a residual, TM 8 without. The ungated
+/// scale + GEMM pair on the same data gives the same bits (the same products and sums).
+#[test]
+fn se_gate_fused_into_gemm_matches_cpu_reference() {
+    let gpu = gpu();
+    for seed in 330..332 {
+        let mut rng = Rng::new(seed);
+        let tm = if seed % 2 == 0 { 16 } else { 8 };
+        let (n, h, w) = (rng.int(1, 3), 2 * rng.int(1, 4), 8 * rng.int(1, 3));
+        let (c, cout, hid) = (4 * rng.int(1, 12), rng.int(1, 40), rng.int(1, 12));
+        let x = rand_host(&mut rng, n, h, w, c);
+        let (w1, b1) = (rng.vec(hid * c, -0.5, 0.5), rng.vec(hid, -0.5, 0.5));
+        let (w2, b2) = (rng.vec(c * hid, -0.5, 0.5), rng.vec(c, -0.5, 0.5));
+        let sw = SeWeights {
+            w1: &w1,
+            b1: &b1,
+            w2: &w2,
+            b2: &b2,
+        };
+        let conv = Conv2d::new(c, cout, 1).act(random_act(&mut rng));
+        let (wc, bc) = (rng.vec(c * cout, -0.5, 0.5), rng.vec(cout, -0.5, 0.5));
+        let res = (seed % 2 == 0).then(|| rand_host(&mut rng, n, h, w, cout));
+        let variant = GemmVariant::Register { tm, tc4: 4 };
+        let run = |fused: bool| -> Vec<f32> {
+            let mut g = GraphBuilder::for_gpu(gpu);
+            let (xt, xv) = input_view(&mut g, "x", [n, h, w, c], 4, 0);
+            let (yt, yv) = input_view(&mut g, "y", [n, h, w, cout], 0, 0);
+            let rt = res
+                .as_ref()
+                .map(|_| input_view(&mut g, "res", [n, h, w, cout], 0, 0));
+            g.output(yt);
+            if fused {
+                assert!(gemm::gate_applies(&conv, xv, variant));
+                let sw = &sw;
+                gemm::add_gated(
+                    &conv,
+                    &mut g,
+                    "proj",
+                    xv,
+                    &wc,
+                    &bc,
+                    yv,
+                    rt.map(|(_, v)| v),
+                    variant,
+                    Box::new(move |g, s| se::add_squeeze(g, "se", xv, hid, sw, s).map(|_| ())),
+                )
+                .unwrap();
+                assert!(
+                    g.nodes()
+                        .iter()
+                        .all(|n| n.kernel != ivmp::gpu::Kernel::SeScale)
+                );
+            } else {
+                let d = g.transient("d", &[n, h, w, c]).unwrap();
+                let dv = View::of(&g, d).unwrap();
+                se::add(&mut g, "se", xv, hid, &sw, dv).unwrap();
+                gemm::add(
+                    &conv,
+                    &mut g,
+                    "proj",
+                    dv,
+                    &wc,
+                    &bc,
+                    yv,
+                    rt.map(|(_, v)| v),
+                    variant,
+                )
+                .unwrap();
+            }
+            let mut graph = g.build(gpu, BuildOptions::default()).unwrap();
+            graph.write(xt, &embed(&x, 4, 0, 3.0)).unwrap();
+            if let (Some((rt, _)), Some(r)) = (rt, &res) {
+                graph.write(rt, &r.data).unwrap();
+            }
+            graph.run().unwrap();
+            graph.read(yt).unwrap().to_vec()
+        };
+        let got = run(true);
+        let (scaled, _) = se::cpu(&x, hid, &sw);
+        let want = conv.cpu(&scaled, &wc, &bc, res.as_ref());
+        let what = format!("gated gemm seed {seed} tm {tm} n{n} {h}x{w} {c}->{cout}");
+        assert_close(&what, &got, &want.data, 1e-4, 1e-4);
+        assert_eq!(got, run(false), "{what}: fused and unfused bits");
     }
 }
 

@@ -128,6 +128,9 @@ pub struct GraphBuilder {
     pub int64: bool,
     /// FLOPs (2 per multiply-add) of the heavy nodes added so far, for `ivmp info` / benches.
     pub flops: u64,
+    /// The adapter's storage offset alignment in bytes (0: unknown, taken as 256), for ops
+    /// that place an alias inside a tensor of their own.
+    pub storage_align: u64,
 }
 
 fn add_tensor(
@@ -174,6 +177,7 @@ impl GraphBuilder {
             software: gpu.is_software(),
             f32_atomics: gpu.has_f32_atomics(),
             int64: gpu.has_int64(),
+            storage_align: (gpu.limits.min_storage_buffer_offset_alignment as u64).max(16),
             ..Self::default()
         }
     }

@@ -13,6 +13,7 @@ use crate::model::config::{CAMERAS, CLASSES, FUTURE_MAPS, PAST_FRAMES};
 use crate::model::temporal::Temporal;
 use crate::model::weights::Weights;
 use crate::ops::conv2d::Conv2d;
+use crate::ops::gemm::{self, GemmVariant};
 use crate::ops::map_pack::{PackShape, PackedMaps};
 use crate::ops::preprocess::{self, Crop, PreprocessParams};
 use crate::ops::resample::Resample;
@@ -142,10 +143,33 @@ impl Builder<'_> {
                 w2: &w2,
                 b2: &b2,
             };
-            se::add(self.g, &format!("{p}.se"), d, b.se_hidden, &sw, d)?;
             let out = self.tensor(&format!("bb.{i}.out"), [n, oh, ow, b.cout])?;
             let proj = Conv2d::new(b.mid(), b.cout, 1);
             let res = b.residual().then_some(input);
+            let variant = GemmVariant::for_adapter(b.cout, self.g.software);
+            if gemm::gate_applies(&proj, d, variant) {
+                // SE's gate applied as the project GEMM loads its input (no scale node).
+                let (wp, bp) = self.w.conv_bn(&format!("{p}.project"))?;
+                let (se_name, hidden) = (format!("{p}.se"), b.se_hidden);
+                gemm::add_gated(
+                    &proj,
+                    self.g,
+                    &format!("{p}.project"),
+                    d,
+                    &wp,
+                    &bp,
+                    out,
+                    res,
+                    variant,
+                    Box::new(move |g, s| {
+                        se::add_squeeze(g, &se_name, d, hidden, &sw, s).map(|_| ())
+                    }),
+                )?;
+                cur = out;
+                (h, w) = (oh, ow);
+                continue;
+            }
+            se::add(self.g, &format!("{p}.se"), d, b.se_hidden, &sw, d)?;
             self.conv(
                 &format!("{p}.project"),
                 &format!("{p}.project"),

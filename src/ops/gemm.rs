@@ -1,10 +1,11 @@
 //! 1x1 convolution as a GEMM over pixels: x `[n, h, w, cin]` (view) x W `[cin, cout]` + b ->
 //! y `[n, h, w, cout]` (view). Two kernels: a register-tiled one for CPU adapters and a
 //! workgroup-memory tiled one for GPUs; `Conv2d` layers with k = 1, stride 1, no padding and one
-//! group are routed here.
+//! group are routed here. [`add_gated`] also scales x per (image, channel) by an SE gate
+//! `[n, cin]` as it loads it (the backbone's project convs on CPU adapters).
 
 use crate::error::{Error, Result};
-use crate::gpu::{GraphBuilder, Kernel, NodeDesc, NodeId, groups};
+use crate::gpu::{GraphBuilder, Kernel, NodeDesc, NodeId, TensorId, groups};
 use crate::ops::conv2d::{Conv2d, ConvParams, Tile, check_io};
 use crate::ops::{View, vec4_constant};
 
@@ -59,6 +60,65 @@ pub fn add(
     res: Option<View>,
     variant: GemmVariant,
 ) -> Result<NodeId> {
+    add_impl(c, g, name, x, w_oihw, bias, y, res, variant, None)
+}
+
+/// Adds the squeeze node that writes SE's gate `[n, cin]` into the given tensor ([`add_gated`]).
+pub type Squeeze<'a> = Box<dyn FnOnce(&mut GraphBuilder, TensorId) -> Result<()> + 'a>;
+
+/// Whether [`add_gated`] can fuse an SE gate into this GEMM: the register kernel, vec4 input
+/// loads (`cin` and the view's stride and offset multiples of 4) and images of whole tiles.
+pub fn gate_applies(c: &Conv2d, x: View, variant: GemmVariant) -> bool {
+    match variant {
+        GemmVariant::Register { tm, .. } => {
+            is_pointwise(c) && vec4_constant(&[x], c.cin) == 1.0 && (x.h * x.w).is_multiple_of(tm)
+        }
+        GemmVariant::Workgroup => false,
+    }
+}
+
+/// `y = W (x * s) + b [+ res]` with SE's per-(image, channel) gate `s` applied as x is loaded:
+/// SE's scale node and its output tensor disappear. `squeeze` adds the node that writes `s`
+/// `[x.n, cin]` into the tensor it is given (a slice of this node's bias buffer), before this
+/// node. Requires [`gate_applies`].
+#[allow(clippy::too_many_arguments)]
+pub fn add_gated(
+    c: &Conv2d,
+    g: &mut GraphBuilder,
+    name: &str,
+    x: View,
+    w_oihw: &[f32],
+    bias: &[f32],
+    y: View,
+    res: Option<View>,
+    variant: GemmVariant,
+    squeeze: Squeeze<'_>,
+) -> Result<NodeId> {
+    if !gate_applies(c, x, variant) {
+        return Err(Error::node(
+            name,
+            format!(
+                "an SE gate fuses only into the register GEMM with vec4 input loads and images of whole tiles ({c:?}, {}x{}, {variant:?})",
+                x.h, x.w
+            ),
+        ));
+    }
+    add_impl(c, g, name, x, w_oihw, bias, y, res, variant, Some(squeeze))
+}
+
+#[allow(clippy::too_many_arguments)]
+fn add_impl(
+    c: &Conv2d,
+    g: &mut GraphBuilder,
+    name: &str,
+    x: View,
+    w_oihw: &[f32],
+    bias: &[f32],
+    y: View,
+    res: Option<View>,
+    variant: GemmVariant,
+    squeeze: Option<Squeeze<'_>>,
+) -> Result<NodeId> {
     if !is_pointwise(c) {
         return Err(Error::node(
             name,
@@ -81,7 +141,25 @@ pub fn add(
     let (wp, bp) = c.repack(w_oihw, bias, tile);
     let c4 = wp.len() / 4 / c.cin;
     let wt = g.persistent(&format!("{name}.weight"), &[wp.len()], Some(&wp))?;
-    let bt = g.persistent(&format!("{name}.bias"), &[bp.len()], Some(&bp))?;
+    let gated = squeeze.is_some();
+    // The gate starts at the first aligned element after the bias (an alias must be aligned).
+    let align = if g.storage_align == 0 {
+        256
+    } else {
+        g.storage_align
+    } as usize
+        / 4;
+    let goff = bp.len().div_ceil(align) * align;
+    let bt = if let Some(sq) = squeeze {
+        let mut data = bp.clone();
+        data.resize(goff + x.n * c.cin, 0.0);
+        let bt = g.persistent(&format!("{name}.bias"), &[data.len()], Some(&data))?;
+        let s = g.alias(&format!("{name}.gate"), bt, goff, &[x.n, c.cin])?;
+        sq(g, s)?;
+        bt
+    } else {
+        g.persistent(&format!("{name}.bias"), &[bp.len()], Some(&bp))?
+    };
     let r = res.unwrap_or(y);
     let m = x.n * x.h * x.w;
     let mut p = ConvParams {
@@ -110,14 +188,7 @@ pub fn add(
             p.tiles_w = tiles as u32;
             p.cblocks = (c4 / tc4) as u32;
             let wg = 16;
-            NodeDesc::new(
-                name,
-                Kernel::GemmReg,
-                &p,
-                vec![x.t, wt, bt, y.t, r.t],
-                [groups(tiles, wg), 1, (c4 / tc4) as u32],
-            )
-            .with_constants(&[
+            let mut k = vec![
                 ("TM", tm as f64),
                 ("TC4", tc4 as f64),
                 ("ACT", c.act.code()),
@@ -128,7 +199,19 @@ pub fn add(
                     "YV4",
                     vec4_constant(&std::iter::once(y).chain(res).collect::<Vec<_>>(), c.cout),
                 ),
-            ])
+            ];
+            if gated {
+                // Ungated nodes leave GATE and GOFF at their defaults: the same pipelines.
+                k.extend([("GATE", 1.0), ("GOFF", (goff / 4) as f64)]);
+            }
+            NodeDesc::new(
+                name,
+                Kernel::GemmReg,
+                &p,
+                vec![x.t, wt, bt, y.t, r.t],
+                [groups(tiles, wg), 1, (c4 / tc4) as u32],
+            )
+            .with_constants(&k)
         }
         GemmVariant::Workgroup => NodeDesc::new(
             name,

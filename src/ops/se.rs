@@ -56,6 +56,37 @@ pub fn add(
     w: &SeWeights,
     y: View,
 ) -> Result<TensorId> {
+    if (y.n, y.h, y.w, y.c) != (x.n, x.h, x.w, x.c) {
+        return Err(Error::node(name, "SE output view must match its input"));
+    }
+    let s = g.transient(&format!("{name}.s"), &[x.n, x.c])?;
+    let p = add_squeeze(g, name, x, hidden, w, s)?;
+    let p = SeParams {
+        out_cs: y.c_total as u32,
+        out_co: y.c_off as u32,
+        ..p
+    };
+    g.node(NodeDesc::new(
+        format!("{name}.scale"),
+        Kernel::SeScale,
+        &p,
+        vec![x.t, s, y.t],
+        Kernel::SeScale.dispatch([x.h * x.w, x.n, 1])?,
+    ))?;
+    Ok(s)
+}
+
+/// Adds the squeeze node alone: the gate `s = sigmoid(W2 silu(W1 mean(x) + b1) + b2)` into
+/// `s` (`[n, c]` elements, e.g. a fused consumer's slice: `gemm::add_gated`). Returns the
+/// node's params.
+pub fn add_squeeze(
+    g: &mut GraphBuilder,
+    name: &str,
+    x: View,
+    hidden: usize,
+    w: &SeWeights,
+    s: TensorId,
+) -> Result<SeParams> {
     let c = x.c;
     if c > MAX_CHANNELS || hidden > MAX_HIDDEN || hidden == 0 {
         return Err(Error::node(
@@ -77,9 +108,6 @@ pub fn add(
             });
         }
     }
-    if (y.n, y.h, y.w, y.c) != (x.n, x.h, x.w, x.c) {
-        return Err(Error::node(name, "SE output view must match its input"));
-    }
     if crate::gpu::groups(x.h * x.w, 64) > 65535 || x.n > 65535 {
         return Err(Error::node(
             name,
@@ -93,7 +121,6 @@ pub fn add(
     let b1 = g.persistent(&format!("{name}.fc1.bias"), &[hidden], Some(w.b1))?;
     let w2 = g.persistent(&format!("{name}.fc2.weight"), &[c * hidden], Some(w.w2))?;
     let b2 = g.persistent(&format!("{name}.fc2.bias"), &[c], Some(w.b2))?;
-    let s = g.transient(&format!("{name}.s"), &[x.n, c])?;
     let p = SeParams {
         n: x.n as u32,
         hw: (x.h * x.w) as u32,
@@ -101,8 +128,8 @@ pub fn add(
         hidden: hidden as u32,
         in_cs: x.c_total as u32,
         in_co: x.c_off as u32,
-        out_cs: y.c_total as u32,
-        out_co: y.c_off as u32,
+        out_cs: 0,
+        out_co: 0,
     };
     g.node(NodeDesc::new(
         format!("{name}.squeeze"),
@@ -111,14 +138,7 @@ pub fn add(
         vec![x.t, w1, b1, w2, b2, s],
         [x.n as u32, 1, 1],
     ))?;
-    g.node(NodeDesc::new(
-        format!("{name}.scale"),
-        Kernel::SeScale,
-        &p,
-        vec![x.t, s, y.t],
-        Kernel::SeScale.dispatch([x.h * x.w, x.n, 1])?,
-    ))?;
-    Ok(s)
+    Ok(p)
 }
 
 /// Adds a global mean pool: x `[n, h, w, c]` (view) -> y `[n, 1, 1, c]` (view).
