@@ -144,9 +144,48 @@ fn flow_products(@builtin(global_invocation_id) gid: vec3<u32>) {
     let sy = f32(y) - fy;
     // Image t-1 warped by the current flow, its central differences at the warped point.
     let a = gid.z;
-    let wv = flow_sample(a, sx, sy);
-    let gx0 = 0.5 * (flow_sample(a, sx + 1.0, sy) - flow_sample(a, sx - 1.0, sy));
-    let gy0 = 0.5 * (flow_sample(a, sx, sy + 1.0) - flow_sample(a, sx, sy - 1.0));
+    var wv: f32;
+    var gx0: f32;
+    var gy0: f32;
+    // The five samples at (sx, sy) and one pixel either side read 12 distinct pixels of a 4 x 4
+    // patch around (X0, Y0) where none of them is clamped: load those once (12 loads, not 20)
+    // and blend each sample with its own fractions, which are flow_sample's. Each sample's
+    // cell is checked against the patch (floor(sx + 1) can round to X0 + 2), so both paths give
+    // the same bits; the rest (borders, far flows) calls flow_sample.
+    let x0 = floor(sx);
+    let y0 = floor(sy);
+    let fast = x0 >= 1.0 && y0 >= 1.0 && x0 + 2.0 <= f32(fp.w - 1u) && y0 + 2.0 <= f32(fp.h - 1u)
+        && floor(sx + 1.0) == x0 + 1.0 && floor(sx - 1.0) == x0 - 1.0
+        && floor(sy + 1.0) == y0 + 1.0 && floor(sy - 1.0) == y0 - 1.0;
+    if (fast) {
+        let cx = u32(x0);
+        let cy = u32(y0);
+        let rm = (a * fp.h + cy - 1u) * fp.w + cx;
+        let r0 = rm + fp.w;
+        let r1 = r0 + fp.w;
+        let r2 = r1 + fp.w;
+        let p01 = fpr_i[rm]; let p02 = fpr_i[rm + 1u];
+        let p10 = fpr_i[r0 - 1u]; let p11 = fpr_i[r0]; let p12 = fpr_i[r0 + 1u]; let p13 = fpr_i[r0 + 2u];
+        let p20 = fpr_i[r1 - 1u]; let p21 = fpr_i[r1]; let p22 = fpr_i[r1 + 1u]; let p23 = fpr_i[r1 + 2u];
+        let p31 = fpr_i[r2]; let p32 = fpr_i[r2 + 1u];
+        let tx = sx - x0;
+        let ty = sy - y0;
+        let txp = (sx + 1.0) - (x0 + 1.0);
+        let txm = (sx - 1.0) - (x0 - 1.0);
+        let typ = (sy + 1.0) - (y0 + 1.0);
+        let tym = (sy - 1.0) - (y0 - 1.0);
+        wv = mix(mix(p11, p12, tx), mix(p21, p22, tx), ty);
+        let sxp = mix(mix(p12, p13, txp), mix(p22, p23, txp), ty);
+        let sxm = mix(mix(p10, p11, txm), mix(p20, p21, txm), ty);
+        let syp = mix(mix(p21, p22, tx), mix(p31, p32, tx), typ);
+        let sym = mix(mix(p01, p02, tx), mix(p11, p12, tx), tym);
+        gx0 = 0.5 * (sxp - sxm);
+        gy0 = 0.5 * (syp - sym);
+    } else {
+        wv = flow_sample(a, sx, sy);
+        gx0 = 0.5 * (flow_sample(a, sx + 1.0, sy) - flow_sample(a, sx - 1.0, sy));
+        gy0 = 0.5 * (flow_sample(a, sx, sy + 1.0) - flow_sample(a, sx, sy - 1.0));
+    }
     // Image t and its central differences (one-sided at the border through the clamp).
     let rb = (gid.z + fp.n) * fp.h;
     let row = (rb + y) * fp.w;
