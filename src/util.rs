@@ -1,5 +1,5 @@
-//! Small deterministic helpers: a seeded PRNG (SplitMix64) for tests, weights and sampling, and
-//! medians for benchmarks.
+//! Small deterministic helpers: a seeded PRNG (SplitMix64) for tests, weights and sampling,
+//! medians for benchmarks, and safetensors bytes with a canonical header.
 
 /// SplitMix64: tiny, fast, and the same sequence on every platform.
 #[derive(Clone, Debug)]
@@ -84,5 +84,86 @@ impl Fnv {
     /// Feeds the native-endian bytes of `v` into the hash; chainable.
     pub fn write_f32(&mut self, v: &[f32]) -> &mut Self {
         self.write(bytemuck::cast_slice(v))
+    }
+}
+
+/// The same safetensors file with its JSON header's keys in sorted order. The `safetensors`
+/// crate takes the metadata as a `HashMap` and writes it in hash order, which changes from run
+/// to run, so the same tensors and metadata gave different bytes; every file the project writes
+/// goes through this. The data section is unchanged (its offsets are relative to the header's
+/// end); the header is padded with spaces to a multiple of 8 bytes, as the format asks. Bytes
+/// that do not parse as a safetensors header are returned as they are.
+pub fn canonical_safetensors(bytes: Vec<u8>) -> Vec<u8> {
+    let Some(n) = bytes
+        .get(..8)
+        .map(|b| u64::from_le_bytes(b.try_into().unwrap_or([0; 8])) as usize)
+    else {
+        return bytes;
+    };
+    let Some(header) = bytes.get(8..8usize.saturating_add(n)) else {
+        return bytes;
+    };
+    // serde_json's map is ordered by key (no `preserve_order` feature here).
+    let Ok(v) = serde_json::from_slice::<serde_json::Value>(header) else {
+        return bytes;
+    };
+    let Ok(mut h) = serde_json::to_string(&v) else {
+        return bytes;
+    };
+    while h.len() % 8 != 0 {
+        h.push(' ');
+    }
+    let mut out = Vec::with_capacity(8 + h.len() + bytes.len() - 8 - n);
+    out.extend_from_slice(&(h.len() as u64).to_le_bytes());
+    out.extend_from_slice(h.as_bytes());
+    out.extend_from_slice(&bytes[8 + n..]);
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use safetensors::tensor::{Dtype, TensorView};
+    use std::collections::HashMap;
+
+    #[test]
+    fn canonical_safetensors_bytes_do_not_depend_on_hash_order() {
+        let a: Vec<f32> = (0..10).map(|i| i as f32 * 0.5).collect();
+        let b: Vec<f32> = vec![-1.0, 2.0, 3.5];
+        let write = || {
+            let md: HashMap<String, String> = (0..12)
+                .map(|i| (format!("key{i}"), format!("value {i}")))
+                .collect();
+            let views = [
+                (
+                    "zeta",
+                    TensorView::new(Dtype::F32, vec![2, 5], bytemuck::cast_slice(&a)).unwrap(),
+                ),
+                (
+                    "alpha",
+                    TensorView::new(Dtype::F32, vec![3], bytemuck::cast_slice(&b)).unwrap(),
+                ),
+            ];
+            canonical_safetensors(safetensors::serialize(views, Some(md)).unwrap())
+        };
+        let first = write();
+        // Fresh maps get fresh hash seeds: the raw bytes differ between some of these writes.
+        for _ in 0..8 {
+            assert_eq!(write(), first);
+        }
+        let n = u64::from_le_bytes(first[..8].try_into().unwrap()) as usize;
+        assert_eq!(n % 8, 0, "header padded to 8 bytes");
+        // Read back by the crate's reader: the same tensors and metadata.
+        let st = safetensors::SafeTensors::deserialize(&first).unwrap();
+        let got: &[f32] = bytemuck::cast_slice(st.tensor("zeta").unwrap().data());
+        assert_eq!(got, a.as_slice());
+        let got: &[f32] = bytemuck::cast_slice(st.tensor("alpha").unwrap().data());
+        assert_eq!(got, b.as_slice());
+        let (_, meta) = safetensors::SafeTensors::read_metadata(&first).unwrap();
+        let md = meta.metadata().clone().unwrap();
+        assert_eq!(md.len(), 12);
+        assert_eq!(md["key7"], "value 7");
+        // Not a safetensors file: returned unchanged.
+        assert_eq!(canonical_safetensors(vec![1, 2, 3]), vec![1, 2, 3]);
     }
 }

@@ -212,7 +212,8 @@ pub fn write_maps(path: &Path, maps: &[f32], grid: &crate::geometry::BevGrid) ->
     md.insert("format".to_string(), "ivmp-maps".to_string());
     md.insert("layout".to_string(), "[step, row, col, channel]; channel 2c = p(class c), 2c+1 = 1 - p; classes drivable, lane_divider, vehicle, pedestrian; step k at t0 + 0.5 k s".to_string());
     md.insert("grid".to_string(), serde_json::to_string(grid)?);
-    let data = safetensors::serialize([("maps", view)], Some(md))?;
+    let data =
+        crate::util::canonical_safetensors(safetensors::serialize([("maps", view)], Some(md))?);
     let tmp = path.with_extension("safetensors.tmp");
     std::fs::write(&tmp, data).with_context(|| format!("writing {}", tmp.display()))?;
     std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))?;

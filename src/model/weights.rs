@@ -329,7 +329,9 @@ impl Weights {
                     })
             })
             .collect::<Result<_>>()?;
-        safetensors::serialize(views, Some(md)).map_err(|e| Error::param("weights", e.to_string()))
+        safetensors::serialize(views, Some(md))
+            .map(crate::util::canonical_safetensors)
+            .map_err(|e| Error::param("weights", e.to_string()))
     }
 
     /// Writes atomically (temporary file, then rename): a failed save leaves no partial file.

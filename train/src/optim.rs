@@ -174,7 +174,10 @@ impl Checkpoint {
             .iter()
             .map(|(n, s, b)| Ok((n.clone(), TensorView::new(Dtype::F32, s.clone(), b)?)))
             .collect::<Result<_, safetensors::SafeTensorError>>()?;
-        Ok(safetensors::serialize(views, Some(md))?)
+        Ok(ivmp::util::canonical_safetensors(safetensors::serialize(
+            views,
+            Some(md),
+        )?))
     }
 
     pub fn from_bytes(bytes: &[u8], path: &Path) -> Result<Checkpoint> {
