@@ -25,7 +25,12 @@ fn main() -> anyhow::Result<()> {
         let x = g.input("x", &[1, 64, 64, 160], DType::F32)?;
         let y = g.transient("y", &[1, 64, 64, 64])?;
         g.output(y);
-        let t = Tile { tp, tc4, wg };
+        let t = Tile {
+            tp,
+            tc4,
+            wg,
+            rows: 1,
+        };
         let (wp, bp) = conv.repack(&rng.vec(64 * 160 * 9, -0.1, 0.1), &vec![0.0; 64], t);
         let wt = g.persistent("w", &[wp.len()], Some(&wp))?;
         let bt = g.persistent("b", &[bp.len()], Some(&bp))?;

@@ -205,12 +205,16 @@ fn conv2d(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(workgroup_id) 
     if (15u < nvalid) { store_px(pix0 + 15u, cbase, c_end, bm, a15); }
 }
 
-// Depthwise fast path (DIL = 1, KW = 3 or 5, STRIDE = 1 or 2, TP = 8): a sliding row window.
-// Each input vec4 of a kernel row is loaded once and used by every output pixel whose window
-// covers it, (TP - 1) * STRIDE + KW loads per kernel row instead of TP * KW. On llvmpipe every
-// per-lane load is a scalarised gather: loads, not FMAs, bound this kernel.
+// Depthwise fast path (DIL = 1, KW = 3 or 5, KH <= 5, STRIDE = 1 or 2, TP = 8): a sliding
+// row window. Each input vec4 of a kernel row is loaded once and used by every output pixel
+// whose window covers it, (TP - 1) * STRIDE + KW loads per kernel row instead of TP * KW. On
+// llvmpipe every per-lane load is a scalarised gather: loads, not FMAs, bound this kernel.
+// ROWS (1 ..= 4) output rows per invocation share the input rows their windows overlap in
+// ((ROWS - 1) * STRIDE + KH rows instead of ROWS * KH) and one load of the weights: for 2 rows
+// at stride 1, 49 loads per 16 outputs instead of 78. Each output still sums its kernel rows
+// in ascending order, each row as the 1-row tile does: the same bits for every ROWS.
 fn dw_fast() -> bool {
-    return DIL == 1u && (KW == 3u || KW == 5u) && STRIDE <= 2u && TP == 8u;
+    return DIL == 1u && (KW == 3u || KW == 5u) && KH <= 5u && STRIDE <= 2u && TP == 8u;
 }
 
 fn ldrow(rowbase: u32, ix: i32, cin_off: u32, nc: u32) -> vec4<f32> {
@@ -218,106 +222,179 @@ fn ldrow(rowbase: u32, ix: i32, cin_off: u32, nc: u32) -> vec4<f32> {
     return ldx4(select(INVALID, (rowbase + u32(max(ix, 0))) * p.in_cs + cin_off, inside), nc);
 }
 
-fn conv2d_dw_slide(img: u32, oy: u32, ox0: u32, c4: u32) {
+// One input row's window: 7 * STRIDE + KW vec4s (at most 19).
+struct DwWin {
+    v0: vec4<f32>, v1: vec4<f32>, v2: vec4<f32>, v3: vec4<f32>, v4: vec4<f32>, v5: vec4<f32>,
+    v6: vec4<f32>, v7: vec4<f32>, v8: vec4<f32>, v9: vec4<f32>, v10: vec4<f32>, v11: vec4<f32>,
+    v12: vec4<f32>, v13: vec4<f32>, v14: vec4<f32>, v15: vec4<f32>, v16: vec4<f32>, v17: vec4<f32>,
+    v18: vec4<f32>,
+}
+
+// The 8 output pixels of one row (4 channels each); named fields stay in registers.
+struct DwAcc {
+    a0: vec4<f32>, a1: vec4<f32>, a2: vec4<f32>, a3: vec4<f32>,
+    a4: vec4<f32>, a5: vec4<f32>, a6: vec4<f32>, a7: vec4<f32>,
+}
+
+// The KW weights of one kernel row.
+struct DwRow {
+    w0: vec4<f32>, w1: vec4<f32>, w2: vec4<f32>, w3: vec4<f32>, w4: vec4<f32>,
+}
+
+fn dw_load_row(ky: u32, c4: u32) -> DwRow {
+    var r = DwRow();
+    if (ky >= KH) { return r; }
+    let wb = ky * KW * p.cout_g4 + c4;
+    r.w0 = wt[wb]; r.w1 = wt[wb + p.cout_g4]; r.w2 = wt[wb + 2u * p.cout_g4];
+    if (KW == 5u) { r.w3 = wt[wb + 3u * p.cout_g4]; r.w4 = wt[wb + 4u * p.cout_g4]; }
+    return r;
+}
+
+// Kernel row `ky` of the weights loaded up front (a select chain: no indexed private array).
+fn dw_pick(ky: u32, r0: DwRow, r1: DwRow, r2: DwRow, r3: DwRow, r4: DwRow) -> DwRow {
+    var r = r0;
+    if (ky == 1u) { r = r1; }
+    if (ky == 2u) { r = r2; }
+    if (ky == 3u) { r = r3; }
+    if (ky == 4u) { r = r4; }
+    return r;
+}
+
+fn dw_load_win(rowbase: u32, ix0: i32, cin_off: u32, nc: u32) -> DwWin {
+    let nl = 7u * STRIDE + KW;
+    var s = DwWin();
+    s.v0 = ldrow(rowbase, ix0 + 0, cin_off, nc);
+    s.v1 = ldrow(rowbase, ix0 + 1, cin_off, nc);
+    s.v2 = ldrow(rowbase, ix0 + 2, cin_off, nc);
+    s.v3 = ldrow(rowbase, ix0 + 3, cin_off, nc);
+    s.v4 = ldrow(rowbase, ix0 + 4, cin_off, nc);
+    s.v5 = ldrow(rowbase, ix0 + 5, cin_off, nc);
+    s.v6 = ldrow(rowbase, ix0 + 6, cin_off, nc);
+    s.v7 = ldrow(rowbase, ix0 + 7, cin_off, nc);
+    s.v8 = ldrow(rowbase, ix0 + 8, cin_off, nc);
+    s.v9 = ldrow(rowbase, ix0 + 9, cin_off, nc);
+    if (nl > 10u) {
+        if (nl > 10u) { s.v10 = ldrow(rowbase, ix0 + 10, cin_off, nc); }
+        if (nl > 11u) { s.v11 = ldrow(rowbase, ix0 + 11, cin_off, nc); }
+        if (nl > 12u) { s.v12 = ldrow(rowbase, ix0 + 12, cin_off, nc); }
+        if (nl > 13u) { s.v13 = ldrow(rowbase, ix0 + 13, cin_off, nc); }
+        if (nl > 14u) { s.v14 = ldrow(rowbase, ix0 + 14, cin_off, nc); }
+        if (nl > 15u) { s.v15 = ldrow(rowbase, ix0 + 15, cin_off, nc); }
+        if (nl > 16u) { s.v16 = ldrow(rowbase, ix0 + 16, cin_off, nc); }
+        if (nl > 17u) { s.v17 = ldrow(rowbase, ix0 + 17, cin_off, nc); }
+        if (nl > 18u) { s.v18 = ldrow(rowbase, ix0 + 18, cin_off, nc); }
+    }
+    return s;
+}
+
+// One kernel row (weights w) of one input row's window into one output row's 8 pixels.
+fn dw_acc_row(acc: ptr<function, DwAcc>, s: ptr<function, DwWin>, w: DwRow) {
+    var a = *acc;
+    let v = *s;
+    let w0 = w.w0; let w1 = w.w1; let w2 = w.w2; let w3 = w.w3; let w4 = w.w4;
+    if (STRIDE == 1u) {
+        a.a0 = fma(v.v0, w0, fma(v.v1, w1, fma(v.v2, w2, a.a0)));
+        a.a1 = fma(v.v1, w0, fma(v.v2, w1, fma(v.v3, w2, a.a1)));
+        a.a2 = fma(v.v2, w0, fma(v.v3, w1, fma(v.v4, w2, a.a2)));
+        a.a3 = fma(v.v3, w0, fma(v.v4, w1, fma(v.v5, w2, a.a3)));
+        a.a4 = fma(v.v4, w0, fma(v.v5, w1, fma(v.v6, w2, a.a4)));
+        a.a5 = fma(v.v5, w0, fma(v.v6, w1, fma(v.v7, w2, a.a5)));
+        a.a6 = fma(v.v6, w0, fma(v.v7, w1, fma(v.v8, w2, a.a6)));
+        a.a7 = fma(v.v7, w0, fma(v.v8, w1, fma(v.v9, w2, a.a7)));
+        if (KW == 5u) {
+            a.a0 = fma(v.v3, w3, fma(v.v4, w4, a.a0));
+            a.a1 = fma(v.v4, w3, fma(v.v5, w4, a.a1));
+            a.a2 = fma(v.v5, w3, fma(v.v6, w4, a.a2));
+            a.a3 = fma(v.v6, w3, fma(v.v7, w4, a.a3));
+            a.a4 = fma(v.v7, w3, fma(v.v8, w4, a.a4));
+            a.a5 = fma(v.v8, w3, fma(v.v9, w4, a.a5));
+            a.a6 = fma(v.v9, w3, fma(v.v10, w4, a.a6));
+            a.a7 = fma(v.v10, w3, fma(v.v11, w4, a.a7));
+        }
+    }
+    if (STRIDE == 2u) {
+        a.a0 = fma(v.v0, w0, fma(v.v1, w1, fma(v.v2, w2, a.a0)));
+        a.a1 = fma(v.v2, w0, fma(v.v3, w1, fma(v.v4, w2, a.a1)));
+        a.a2 = fma(v.v4, w0, fma(v.v5, w1, fma(v.v6, w2, a.a2)));
+        a.a3 = fma(v.v6, w0, fma(v.v7, w1, fma(v.v8, w2, a.a3)));
+        a.a4 = fma(v.v8, w0, fma(v.v9, w1, fma(v.v10, w2, a.a4)));
+        a.a5 = fma(v.v10, w0, fma(v.v11, w1, fma(v.v12, w2, a.a5)));
+        a.a6 = fma(v.v12, w0, fma(v.v13, w1, fma(v.v14, w2, a.a6)));
+        a.a7 = fma(v.v14, w0, fma(v.v15, w1, fma(v.v16, w2, a.a7)));
+        if (KW == 5u) {
+            a.a0 = fma(v.v3, w3, fma(v.v4, w4, a.a0));
+            a.a1 = fma(v.v5, w3, fma(v.v6, w4, a.a1));
+            a.a2 = fma(v.v7, w3, fma(v.v8, w4, a.a2));
+            a.a3 = fma(v.v9, w3, fma(v.v10, w4, a.a3));
+            a.a4 = fma(v.v11, w3, fma(v.v12, w4, a.a4));
+            a.a5 = fma(v.v13, w3, fma(v.v14, w4, a.a5));
+            a.a6 = fma(v.v15, w3, fma(v.v16, w4, a.a6));
+            a.a7 = fma(v.v17, w3, fma(v.v18, w4, a.a7));
+        }
+    }
+    *acc = a;
+}
+
+fn dw_store_row(acc: ptr<function, DwAcc>, img: u32, oy: u32, ox0: u32, c0: u32, b: vec4<f32>) {
+    if (oy >= p.oh) { return; }
+    let a = *acc;
+    let pix0 = (img * p.oh + oy) * p.ow + ox0;
+    let nvalid = min(TP, p.ow - ox0);
+    if (0u < nvalid) { store4(pix0 + 0u, c0, p.groups, a.a0 + b); }
+    if (1u < nvalid) { store4(pix0 + 1u, c0, p.groups, a.a1 + b); }
+    if (2u < nvalid) { store4(pix0 + 2u, c0, p.groups, a.a2 + b); }
+    if (3u < nvalid) { store4(pix0 + 3u, c0, p.groups, a.a3 + b); }
+    if (4u < nvalid) { store4(pix0 + 4u, c0, p.groups, a.a4 + b); }
+    if (5u < nvalid) { store4(pix0 + 5u, c0, p.groups, a.a5 + b); }
+    if (6u < nvalid) { store4(pix0 + 6u, c0, p.groups, a.a6 + b); }
+    if (7u < nvalid) { store4(pix0 + 7u, c0, p.groups, a.a7 + b); }
+}
+
+fn conv2d_dw_slide(img: u32, oy0: u32, ox0: u32, c4: u32) {
     let c0 = c4 * 4u;
     let cin_off = p.in_co + c0;
     let nc = p.groups - c0;
-    let nl = 7u * STRIDE + KW;
-    var a0 = vec4<f32>(); var a1 = vec4<f32>(); var a2 = vec4<f32>(); var a3 = vec4<f32>(); var a4 = vec4<f32>(); var a5 = vec4<f32>(); var a6 = vec4<f32>(); var a7 = vec4<f32>();
-    let iy0 = i32(oy * STRIDE) - i32(p.pad_y);
+    let r0 = dw_load_row(0u, c4);
+    let r1 = dw_load_row(1u, c4);
+    let r2 = dw_load_row(2u, c4);
+    let r3 = dw_load_row(3u, c4);
+    let r4 = dw_load_row(4u, c4);
+    var acc0 = DwAcc(); var acc1 = DwAcc(); var acc2 = DwAcc(); var acc3 = DwAcc();
+    let iy0 = i32(oy0 * STRIDE) - i32(p.pad_y);
     let ix0 = i32(ox0 * STRIDE) - i32(p.pad_x);
-    for (var ky = 0u; ky < KH; ky++) {
-        let iy = iy0 + i32(ky);
+    // Input row j feeds output row r at kernel row j - r * STRIDE.
+    let nrows = (ROWS - 1u) * STRIDE + KH;
+    for (var j = 0u; j < nrows; j++) {
+        let iy = iy0 + i32(j);
         if (iy < 0 || iy >= i32(p.ih)) { continue; }
-        let rowbase = (img * p.ih + u32(iy)) * p.iw;
-        let wb = ky * KW * p.cout_g4 + c4;
-        let w0 = wt[wb]; let w1 = wt[wb + p.cout_g4]; let w2 = wt[wb + 2u * p.cout_g4];
-        var w3 = vec4<f32>(); var w4 = vec4<f32>();
-        if (KW == 5u) { w3 = wt[wb + 3u * p.cout_g4]; w4 = wt[wb + 4u * p.cout_g4]; }
-        let v0 = ldrow(rowbase, ix0 + 0, cin_off, nc);
-        let v1 = ldrow(rowbase, ix0 + 1, cin_off, nc);
-        let v2 = ldrow(rowbase, ix0 + 2, cin_off, nc);
-        let v3 = ldrow(rowbase, ix0 + 3, cin_off, nc);
-        let v4 = ldrow(rowbase, ix0 + 4, cin_off, nc);
-        let v5 = ldrow(rowbase, ix0 + 5, cin_off, nc);
-        let v6 = ldrow(rowbase, ix0 + 6, cin_off, nc);
-        let v7 = ldrow(rowbase, ix0 + 7, cin_off, nc);
-        let v8 = ldrow(rowbase, ix0 + 8, cin_off, nc);
-        let v9 = ldrow(rowbase, ix0 + 9, cin_off, nc);
-        var v10 = vec4<f32>(); var v11 = vec4<f32>(); var v12 = vec4<f32>(); var v13 = vec4<f32>(); var v14 = vec4<f32>(); var v15 = vec4<f32>(); var v16 = vec4<f32>(); var v17 = vec4<f32>(); var v18 = vec4<f32>();
-        if (nl > 10u) {
-            if (nl > 10u) { v10 = ldrow(rowbase, ix0 + 10, cin_off, nc); }
-            if (nl > 11u) { v11 = ldrow(rowbase, ix0 + 11, cin_off, nc); }
-            if (nl > 12u) { v12 = ldrow(rowbase, ix0 + 12, cin_off, nc); }
-            if (nl > 13u) { v13 = ldrow(rowbase, ix0 + 13, cin_off, nc); }
-            if (nl > 14u) { v14 = ldrow(rowbase, ix0 + 14, cin_off, nc); }
-            if (nl > 15u) { v15 = ldrow(rowbase, ix0 + 15, cin_off, nc); }
-            if (nl > 16u) { v16 = ldrow(rowbase, ix0 + 16, cin_off, nc); }
-            if (nl > 17u) { v17 = ldrow(rowbase, ix0 + 17, cin_off, nc); }
-            if (nl > 18u) { v18 = ldrow(rowbase, ix0 + 18, cin_off, nc); }
+        var s = dw_load_win((img * p.ih + u32(iy)) * p.iw, ix0, cin_off, nc);
+        if (j < KH) { dw_acc_row(&acc0, &s, dw_pick(j, r0, r1, r2, r3, r4)); }
+        if (ROWS > 1u && j >= STRIDE && j - STRIDE < KH) {
+            dw_acc_row(&acc1, &s, dw_pick(j - STRIDE, r0, r1, r2, r3, r4));
         }
-        if (STRIDE == 1u) {
-            a0 = fma(v0, w0, fma(v1, w1, fma(v2, w2, a0)));
-            a1 = fma(v1, w0, fma(v2, w1, fma(v3, w2, a1)));
-            a2 = fma(v2, w0, fma(v3, w1, fma(v4, w2, a2)));
-            a3 = fma(v3, w0, fma(v4, w1, fma(v5, w2, a3)));
-            a4 = fma(v4, w0, fma(v5, w1, fma(v6, w2, a4)));
-            a5 = fma(v5, w0, fma(v6, w1, fma(v7, w2, a5)));
-            a6 = fma(v6, w0, fma(v7, w1, fma(v8, w2, a6)));
-            a7 = fma(v7, w0, fma(v8, w1, fma(v9, w2, a7)));
-            if (KW == 5u) {
-                a0 = fma(v3, w3, fma(v4, w4, a0));
-                a1 = fma(v4, w3, fma(v5, w4, a1));
-                a2 = fma(v5, w3, fma(v6, w4, a2));
-                a3 = fma(v6, w3, fma(v7, w4, a3));
-                a4 = fma(v7, w3, fma(v8, w4, a4));
-                a5 = fma(v8, w3, fma(v9, w4, a5));
-                a6 = fma(v9, w3, fma(v10, w4, a6));
-                a7 = fma(v10, w3, fma(v11, w4, a7));
-            }
+        if (ROWS > 2u && j >= 2u * STRIDE && j - 2u * STRIDE < KH) {
+            dw_acc_row(&acc2, &s, dw_pick(j - 2u * STRIDE, r0, r1, r2, r3, r4));
         }
-        if (STRIDE == 2u) {
-            a0 = fma(v0, w0, fma(v1, w1, fma(v2, w2, a0)));
-            a1 = fma(v2, w0, fma(v3, w1, fma(v4, w2, a1)));
-            a2 = fma(v4, w0, fma(v5, w1, fma(v6, w2, a2)));
-            a3 = fma(v6, w0, fma(v7, w1, fma(v8, w2, a3)));
-            a4 = fma(v8, w0, fma(v9, w1, fma(v10, w2, a4)));
-            a5 = fma(v10, w0, fma(v11, w1, fma(v12, w2, a5)));
-            a6 = fma(v12, w0, fma(v13, w1, fma(v14, w2, a6)));
-            a7 = fma(v14, w0, fma(v15, w1, fma(v16, w2, a7)));
-            if (KW == 5u) {
-                a0 = fma(v3, w3, fma(v4, w4, a0));
-                a1 = fma(v5, w3, fma(v6, w4, a1));
-                a2 = fma(v7, w3, fma(v8, w4, a2));
-                a3 = fma(v9, w3, fma(v10, w4, a3));
-                a4 = fma(v11, w3, fma(v12, w4, a4));
-                a5 = fma(v13, w3, fma(v14, w4, a5));
-                a6 = fma(v15, w3, fma(v16, w4, a6));
-                a7 = fma(v17, w3, fma(v18, w4, a7));
-            }
+        if (ROWS > 3u && j >= 3u * STRIDE && j - 3u * STRIDE < KH) {
+            dw_acc_row(&acc3, &s, dw_pick(j - 3u * STRIDE, r0, r1, r2, r3, r4));
         }
     }
     let b = bias[c4];
-    let pix0 = (img * p.oh + oy) * p.ow + ox0;
-    let nvalid = min(TP, p.ow - ox0);
-    if (0u < nvalid) { store4(pix0 + 0u, c0, p.groups, a0 + b); }
-    if (1u < nvalid) { store4(pix0 + 1u, c0, p.groups, a1 + b); }
-    if (2u < nvalid) { store4(pix0 + 2u, c0, p.groups, a2 + b); }
-    if (3u < nvalid) { store4(pix0 + 3u, c0, p.groups, a3 + b); }
-    if (4u < nvalid) { store4(pix0 + 4u, c0, p.groups, a4 + b); }
-    if (5u < nvalid) { store4(pix0 + 5u, c0, p.groups, a5 + b); }
-    if (6u < nvalid) { store4(pix0 + 6u, c0, p.groups, a6 + b); }
-    if (7u < nvalid) { store4(pix0 + 7u, c0, p.groups, a7 + b); }
+    dw_store_row(&acc0, img, oy0, ox0, c0, b);
+    if (ROWS > 1u) { dw_store_row(&acc1, img, oy0 + 1u, ox0, c0, b); }
+    if (ROWS > 2u) { dw_store_row(&acc2, img, oy0 + 2u, ox0, c0, b); }
+    if (ROWS > 3u) { dw_store_row(&acc3, img, oy0 + 3u, ox0, c0, b); }
 }
 
 @compute @workgroup_size(WG)
 fn conv2d_dw(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
+    // Row tiles of ROWS rows (p.tiles_h per image; ROWS = 1 off the fast path).
     let t = gid.x;
-    if (t >= p.n * p.oh * p.tiles_w) { return; }
+    if (t >= p.n * p.tiles_h * p.tiles_w) { return; }
     let tile = t % p.tiles_w;
     let row = t / p.tiles_w;
-    let oy = row % p.oh;
-    let img = row / p.oh;
+    let oy = (row % p.tiles_h) * ROWS;
+    let img = row / p.tiles_h;
     let ox0 = tile * TP;
     if (dw_fast()) {
         conv2d_dw_slide(img, oy, ox0, wid.z);

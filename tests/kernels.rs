@@ -147,6 +147,13 @@ fn run_conv_case_aligned(seed: u64, path_pick: usize, aligned: bool) {
             tp: 8,
             tc4: 1,
             wg: [1, 8, 16][rng.int(0, 2)],
+            // Output rows per invocation: every count, heights that are and are not multiples
+            // (1 where a single channel made the layer dense).
+            rows: if conv.is_depthwise() {
+                rng.int(1, 4)
+            } else {
+                1
+            },
         }),
         1 if gemm::is_pointwise(&conv) => ConvPath::Gemm(GemmVariant::Workgroup),
         1 => {
@@ -160,6 +167,7 @@ fn run_conv_case_aligned(seed: u64, path_pick: usize, aligned: bool) {
                 tp,
                 tc4,
                 wg: [1, 8, 64][rng.int(0, 2)],
+                rows: 1,
             })
         }
         _ if gemm::is_pointwise(&conv) => ConvPath::Gemm(GemmVariant::Register {
@@ -238,6 +246,93 @@ fn depthwise_sliding_window_matches_cpu_reference() {
     for seed in 300..332 {
         run_conv_case(seed, 2);
     }
+}
+
+/// The depthwise sliding window with 2-4 output rows per invocation sums every output in the
+/// order the 1-row tile does: the same bits (held to the CPU reference above); rows > 1 off
+/// that path are refused with the node's name.
+#[test]
+fn depthwise_row_tiles_give_the_same_bits() {
+    let gpu = gpu();
+    let mut rng = Rng::new(340);
+    for (k, stride, h, w, c) in [
+        (3, 1, 13, 21, 12),
+        (3, 2, 17, 30, 8),
+        (5, 1, 9, 19, 4),
+        (5, 2, 11, 25, 16),
+    ] {
+        let conv = Conv2d::new(c, c, k)
+            .stride(stride)
+            .padding(k / 2, k / 2)
+            .groups(c)
+            .act(Act::Silu);
+        let (oh, ow) = conv.out_hw(h, w).unwrap();
+        let x = rand_host(&mut rng, 2, h, w, c);
+        let wts = rng.vec(conv.weight_shape().iter().product(), -0.5, 0.5);
+        let bias = rng.vec(c, -0.5, 0.5);
+        let run = |rows: usize| -> Vec<f32> {
+            let t = Tile {
+                tp: 8,
+                tc4: 1,
+                wg: 8,
+                rows,
+            };
+            let mut g = GraphBuilder::for_gpu(gpu);
+            let xt = g.input("x", &[2, h, w, c], DType::F32).unwrap();
+            let yt = g.input("y", &[2, oh, ow, c], DType::F32).unwrap();
+            g.output(yt);
+            let (xv, yv) = (View::of(&g, xt).unwrap(), View::of(&g, yt).unwrap());
+            let (wp, bp) = conv.repack(&wts, &bias, t);
+            let wt = g.persistent("w", &[wp.len()], Some(&wp)).unwrap();
+            let bt = g.persistent("b", &[bp.len()], Some(&bp)).unwrap();
+            conv.add_packed(&mut g, "dw", xv, wt, bt, yv, None, t)
+                .unwrap();
+            let mut graph = g.build(gpu, BuildOptions::default()).unwrap();
+            graph.write(xt, &x.data).unwrap();
+            graph.write(yt, &vec![SENTINEL; 2 * oh * ow * c]).unwrap();
+            graph.run().unwrap();
+            graph.read(yt).unwrap().to_vec()
+        };
+        let one = run(1);
+        assert!(
+            one.iter().all(|v| *v != SENTINEL),
+            "k{k} s{stride}: an output was not written"
+        );
+        for rows in 2..=4 {
+            let got = run(rows);
+            let same = one
+                .iter()
+                .zip(&got)
+                .all(|(a, b)| a.to_bits() == b.to_bits());
+            assert!(
+                same,
+                "k{k} s{stride} rows {rows}: not the 1-row tile's bits"
+            );
+        }
+    }
+    // Rows > 1 on a layer off the sliding window (dilation 2): a clear error naming the node.
+    let conv = Conv2d::new(8, 8, 3).dilation(2).padding(2, 2).groups(8);
+    let mut g = GraphBuilder::for_gpu(gpu);
+    let xt = g.input("x", &[1, 9, 9, 8], DType::F32).unwrap();
+    let yt = g.input("y", &[1, 9, 9, 8], DType::F32).unwrap();
+    let (xv, yv) = (View::of(&g, xt).unwrap(), View::of(&g, yt).unwrap());
+    let t = Tile {
+        tp: 8,
+        tc4: 1,
+        wg: 8,
+        rows: 2,
+    };
+    let (wp, bp) = conv.repack(&vec![0.1; 72], &[0.0; 8], t);
+    let wt = g.persistent("w", &[wp.len()], Some(&wp)).unwrap();
+    let bt = g.persistent("b", &[bp.len()], Some(&bp)).unwrap();
+    let err = conv
+        .add_packed(&mut g, "dw.dilated", xv, wt, bt, yv, None, t)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("dw.dilated") && err.contains("rows 2"),
+        "{err}"
+    );
 }
 
 #[test]

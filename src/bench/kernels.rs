@@ -186,7 +186,12 @@ fn cases(gpu: &Gpu, rng: &mut Rng) -> Result<Vec<Case>> {
     )?);
     // Per-variant tables: register tile sizes of the 3x3 conv and both GEMM kernels.
     for (tp, tc4) in [(4, 1), (8, 2), (16, 2), (8, 4), (16, 4)] {
-        let t = Tile { tp, tc4, wg: 16 };
+        let t = Tile {
+            tp,
+            tc4,
+            wg: 16,
+            rows: 1,
+        };
         v.push(conv_case(
             gpu,
             &format!("conv3x3[{}px x {}ch]", tp, 4 * tc4),

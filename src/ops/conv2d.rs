@@ -59,6 +59,9 @@ gpu_params! {
     }
 }
 
+/// Output rows per invocation of the depthwise sliding window on CPU adapters.
+pub const DW_ROWS: usize = 4;
+
 /// Register tile of one invocation: `tp` output pixels x `tc4` vec4 output channels.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Tile {
@@ -68,6 +71,9 @@ pub struct Tile {
     pub tc4: usize,
     /// Invocations per workgroup (`WG`).
     pub wg: usize,
+    /// Output rows per invocation (`ROWS`, 1 ..= 4): depthwise sliding-window path only
+    /// ([`Conv2d::dw_slides`]); 1 everywhere else.
+    pub rows: usize,
 }
 
 /// Register tile of the sliding-window kernel `conv2d_slide` (dense 3x3, stride 1, vec4
@@ -93,6 +99,7 @@ impl SlideTile {
             tp: self.tp,
             tc4: self.tc4,
             wg: self.wg,
+            rows: 1,
         }
     }
 }
@@ -255,14 +262,35 @@ impl Conv2d {
             } else {
                 4
             };
-            Tile { tp, tc4, wg: 16 }
+            // Depthwise on its sliding window: 4 output rows share their overlapping input rows
+            // and the weight loads (`ivmp bench kernels`, benches/RESULTS.md).
+            let rows = if self.dw_slides(tp) { DW_ROWS } else { 1 };
+            Tile {
+                tp,
+                tc4,
+                wg: 16,
+                rows,
+            }
         } else {
             Tile {
                 tp: 4,
                 tc4: tc4.min(2),
                 wg: 64,
+                rows: 1,
             }
         }
+    }
+
+    /// Whether the depthwise sliding-window path (`conv2d_dw_slide`) computes this layer with
+    /// `tp` pixels per row: depthwise, no dilation, KW 3 or 5, KH <= 5, stride <= 2, 8 pixels.
+    /// Only this path takes [`Tile::rows`] > 1.
+    pub fn dw_slides(&self, tp: usize) -> bool {
+        self.is_depthwise()
+            && self.dil == 1
+            && (self.kw == 3 || self.kw == 5)
+            && self.kh <= 5
+            && self.stride <= 2
+            && tp == 8
     }
 
     /// Whether `conv2d_slide` computes this layer: dense (not depthwise) 3x3, stride 1 (any
@@ -499,6 +527,18 @@ impl Conv2d {
         let tiles_w = ow.div_ceil(tile.tp);
         let cblocks = c4 / tile.tc4;
         let dw = self.is_depthwise();
+        if tile.rows != 1 && !(self.dw_slides(tile.tp) && tile.rows <= 4) {
+            return Err(Error::node(
+                name,
+                format!(
+                    "tile rows {} need the depthwise sliding window (depthwise, dilation 1, KW 3 \
+                     or 5, KH <= 5, stride <= 2, 8 pixels; rows 1 ..= 4), got {self:?} with {tile:?}",
+                    tile.rows
+                ),
+            ));
+        }
+        // Row tiles per image: the depthwise kernel walks ROWS rows per invocation.
+        let tiles_h = oh.div_ceil(tile.rows);
         let r = res.unwrap_or(y);
         let p = ConvParams {
             n: x.n as u32,
@@ -520,7 +560,7 @@ impl Conv2d {
             pad_x: self.pad_x as u32,
             tiles_w: tiles_w as u32,
             cblocks: cblocks as u32,
-            tiles_h: 0,
+            tiles_h: if dw { tiles_h as u32 } else { 0 },
             dil: 0,
         };
         let zgroups = if dw { cblocks } else { self.groups * cblocks };
@@ -530,12 +570,16 @@ impl Conv2d {
         } else {
             Kernel::Conv2d
         };
-        let node = NodeDesc::new(
+        let mut node = NodeDesc::new(
             name,
             kernel,
             &p,
             vec![x.t, wt, bt, y.t, r.t],
-            [groups(x.n * oh * tiles_w, tile.wg), 1, zgroups as u32],
+            [
+                groups(x.n * if dw { tiles_h } else { oh } * tiles_w, tile.wg),
+                1,
+                zgroups as u32,
+            ],
         )
         .with_constants(&[
             ("TP", tile.tp as f64),
@@ -562,6 +606,10 @@ impl Conv2d {
                 ),
             ),
         ]);
+        if dw {
+            // Only depthwise nodes carry it: the dense kernels' pipeline keys stay as they were.
+            node.constants.push(("ROWS", tile.rows as f64));
+        }
         g.node(node)
     }
 

@@ -137,7 +137,12 @@ fn add_impl(
         GemmVariant::Register { tc4, .. } => tc4,
         GemmVariant::Workgroup => 1,
     };
-    let tile = Tile { tp: 1, tc4, wg: 8 };
+    let tile = Tile {
+        tp: 1,
+        tc4,
+        wg: 8,
+        rows: 1,
+    };
     let (wp, bp) = c.repack(w_oihw, bias, tile);
     let c4 = wp.len() / 4 / c.cin;
     let wt = g.persistent(&format!("{name}.weight"), &[wp.len()], Some(&wp))?;

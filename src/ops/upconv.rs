@@ -39,6 +39,7 @@ fn tile(c: &Conv2d) -> Tile {
         tp: TP,
         tc4: c.tile(usize::MAX, true).tc4,
         wg: WG,
+        rows: 1,
     }
 }
 
