@@ -245,8 +245,8 @@ fn dw_load_row(ky: u32, c4: u32) -> DwRow {
     var r = DwRow();
     if (ky >= KH) { return r; }
     let wb = ky * KW * p.cout_g4 + c4;
-    r.w0 = wt[wb]; r.w1 = wt[wb + p.cout_g4]; r.w2 = wt[wb + 2u * p.cout_g4];
-    if (KW == 5u) { r.w3 = wt[wb + 3u * p.cout_g4]; r.w4 = wt[wb + 4u * p.cout_g4]; }
+    r.w0 = wtl(wb); r.w1 = wtl(wb + p.cout_g4); r.w2 = wtl(wb + 2u * p.cout_g4);
+    if (KW == 5u) { r.w3 = wtl(wb + 3u * p.cout_g4); r.w4 = wtl(wb + 4u * p.cout_g4); }
     return r;
 }
 
@@ -435,7 +435,7 @@ fn conv2d_dw(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(workgroup_i
                 b14 = tap(rowbase, ox0 + 14u, kx, cin_off);
                 b15 = tap(rowbase, ox0 + 15u, kx, cin_off);
             }
-            let w = wt[(ky * KW + kx) * p.cout_g4 + wid.z];
+            let w = wtl((ky * KW + kx) * p.cout_g4 + wid.z);
             a0[0] = fma(ldx4(b0, nc), w, a0[0]);
             a1[0] = fma(ldx4(b1, nc), w, a1[0]);
             a2[0] = fma(ldx4(b2, nc), w, a2[0]);

@@ -42,7 +42,10 @@ override YV4: u32 = 0u;
 // single channels for views that are not vec4-aligned.
 @group(0) @binding(0) var<uniform> p: ConvParams;
 @group(0) @binding(1) var<storage, read_write> x: array<vec4<f32>>;
-@group(0) @binding(2) var<storage, read_write> wt: array<vec4<f32>>;
+// The weights are a texture (`Kernel::texture_slots`): vec4 i is texel (i % 1024, i / 1024)
+// (`TEX_WIDTH`). llvmpipe fetches texels with one vector gather where a storage load loops
+// over the lanes: weights are most of a register tile's loads.
+@group(0) @binding(2) var wt: texture_2d<f32>;
 @group(0) @binding(3) var<storage, read_write> bias: array<vec4<f32>>;
 @group(0) @binding(4) var<storage, read_write> y: array<vec4<f32>>;
 @group(0) @binding(5) var<storage, read_write> res: array<vec4<f32>>;
@@ -75,13 +78,17 @@ fn acc16(a: mat4x4<f32>, xv: f32, w: mat4x4<f32>) -> mat4x4<f32> {
     return r;
 }
 
+fn wtl(i: u32) -> vec4<f32> {
+    return textureLoad(wt, vec2<u32>(i & 1023u, i >> 10u), 0);
+}
+
 fn load_w(i: u32) -> mat4x4<f32> {
     var w = mat4x4<f32>();
-    w[0] = wt[i];
-    if (TC4 > 1u) { w[1] = wt[i + 1u]; }
+    w[0] = wtl(i);
+    if (TC4 > 1u) { w[1] = wtl(i + 1u); }
     if (TC4 > 2u) {
-        w[2] = wt[i + 2u];
-        w[3] = wt[i + 3u];
+        w[2] = wtl(i + 2u);
+        w[3] = wtl(i + 3u);
     }
     return w;
 }

@@ -190,7 +190,7 @@ fn gemm_wg(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) 
             let c = li % 16u;
             var v = vec4<f32>(0.0);
             if (k0 + kk < p.cin_g && col40 + c < p.cout_g4) {
-                v = wt[(k0 + kk) * p.cout_g4 + col40 + c];
+                v = wtl((k0 + kk) * p.cout_g4 + col40 + c);
             }
             tile_b[li] = v;
         }

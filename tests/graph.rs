@@ -306,7 +306,7 @@ fn binding_check_catches_a_wrong_table() {
     use ivmp::gpu::params::check_binding_row;
     let src = Family::Resample.source();
     let row = |params: &str, names: &[&str]| {
-        check_binding_row(src, "resample", "upsample2x", params, names)
+        check_binding_row(src, "resample", "upsample2x", params, names, &[])
     };
     assert!(row("ResampleParams", &["rs_x", "rs_y"]).is_ok());
     // Swapped storage bindings, one too few, a wrong params struct: each refused.

@@ -248,6 +248,100 @@ fn depthwise_sliding_window_matches_cpu_reference() {
     }
 }
 
+/// Conv weights are read from a texture copy of their tensor (`Kernel::texture_slots`): a
+/// whole write and a partial write after the build (crossing texture rows) must both reach it.
+#[test]
+fn weights_written_after_build_reach_the_texture_copy() {
+    let gpu = gpu();
+    let mut rng = Rng::new(350);
+    let conv = Conv2d::new(64, 64, 3).padding(1, 1);
+    let (h, w) = (6, 9);
+    let x = rand_host(&mut rng, 1, h, w, 64);
+    let t = conv.tile(w, gpu.is_software());
+    let n_w: usize = conv.weight_shape().iter().product();
+    let (w0, w1, w2) = (
+        rng.vec(n_w, -0.5, 0.5),
+        rng.vec(n_w, -0.5, 0.5),
+        rng.vec(n_w, -0.5, 0.5),
+    );
+    let bias = rng.vec(64, -0.5, 0.5);
+    // A graph of the one conv on repacked weights `packed`: (graph, x, y, weights tensor).
+    let build = |packed: &[f32]| {
+        let mut g = GraphBuilder::for_gpu(gpu);
+        let xt = g.input("x", &[1, h, w, 64], DType::F32).unwrap();
+        let yt = g.input("y", &[1, h, w, 64], DType::F32).unwrap();
+        g.output(yt);
+        let (xv, yv) = (View::of(&g, xt).unwrap(), View::of(&g, yt).unwrap());
+        let (_, bp) = conv.repack(&w0, &bias, t);
+        let wt = g.persistent("w", &[packed.len()], Some(packed)).unwrap();
+        let bt = g.persistent("b", &[bp.len()], Some(&bp)).unwrap();
+        if conv.slides() && gpu.is_software() {
+            let st = conv.slide_tile();
+            conv.add_slide_packed(&mut g, "c", xv, wt, bt, yv, None, st)
+                .unwrap();
+        } else {
+            conv.add_packed(&mut g, "c", xv, wt, bt, yv, None, t)
+                .unwrap();
+        }
+        let graph = g.build(gpu, BuildOptions::default()).unwrap();
+        graph.write(xt, &x.data).unwrap();
+        (graph, yt, wt)
+    };
+    let (p0, p1, p2) = (
+        conv.repack(&w0, &bias, t).0,
+        conv.repack(&w1, &bias, t).0,
+        conv.repack(&w2, &bias, t).0,
+    );
+    // 9216 vec4s: nine texture rows of 1024.
+    assert!(p0.len() > 8 * 4096);
+    let (mut graph, yt, wt) = build(&p0);
+    let out = |graph: &mut ivmp::gpu::Graph| {
+        graph.run().unwrap();
+        graph.read(yt).unwrap().to_vec()
+    };
+    let got = out(&mut graph);
+    assert_close(
+        "initial",
+        &got,
+        &conv.cpu(&x, &w0, &bias, None).data,
+        1e-4,
+        1e-4,
+    );
+    graph.write(wt, &p1).unwrap();
+    let got = out(&mut graph);
+    assert_close(
+        "whole write",
+        &got,
+        &conv.cpu(&x, &w1, &bias, None).data,
+        1e-4,
+        1e-4,
+    );
+    // From the middle of texture row 3 to the end: w2's packed words, as bytes at an offset.
+    let from = 3 * 4096 + 1000;
+    graph
+        .write_bytes(wt, 4 * from as u64, bytemuck::cast_slice(&p2[from..]))
+        .unwrap();
+    let got = out(&mut graph);
+    let mut mixed = p1.clone();
+    mixed[from..].copy_from_slice(&p2[from..]);
+    let (mut fresh, yt2, _) = build(&mixed);
+    fresh.run().unwrap();
+    let want = fresh.read(yt2).unwrap().to_vec();
+    assert!(
+        got.iter()
+            .zip(&want)
+            .all(|(a, b)| a.to_bits() == b.to_bits()),
+        "a partial weights write did not reach the texture"
+    );
+    // The partial write changed the output (so the comparison can fail).
+    let w1_out = conv.cpu(&x, &w1, &bias, None);
+    assert!(
+        got.iter()
+            .zip(&w1_out.data)
+            .any(|(a, b)| (a - b).abs() > 1e-3)
+    );
+}
+
 /// The depthwise sliding window with 2-4 output rows per invocation sums every output in the
 /// order the 1-row tile does: the same bits (held to the CPU reference above); rows > 1 off
 /// that path are refused with the node's name.

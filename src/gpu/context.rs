@@ -214,7 +214,7 @@ impl Gpu {
         let limits = device.limits();
         let need = crate::gpu::Kernel::ALL
             .iter()
-            .map(|k| k.storage_bindings() as u32)
+            .map(|k| (k.storage_bindings() - k.texture_slots().len()) as u32)
             .max()
             .unwrap_or(0);
         if limits.max_storage_buffers_per_shader_stage < need {
@@ -352,7 +352,8 @@ impl Gpu {
         Ok(module)
     }
 
-    /// Bind group layout of a kernel: binding 0 = uniform params, 1..=n read-write storage.
+    /// Bind group layout of a kernel: binding 0 = uniform params, 1..=n read-write storage, or a
+    /// sampled float texture at the kernel's [`Kernel::texture_slots`].
     /// All storage is read-write because aliased tensors share arena buffers and wgpu forbids a
     /// buffer bound read-only and read-write in one dispatch.
     pub fn layout(&self, kernel: Kernel) -> Arc<(wgpu::BindGroupLayout, wgpu::PipelineLayout)> {
@@ -371,14 +372,23 @@ impl Gpu {
             count: None,
         }];
         for i in 0..kernel.storage_bindings() {
-            entries.push(wgpu::BindGroupLayoutEntry {
-                binding: 1 + i as u32,
-                visibility: wgpu::ShaderStages::COMPUTE,
-                ty: wgpu::BindingType::Buffer {
+            let ty = if kernel.texture_slots().contains(&i) {
+                wgpu::BindingType::Texture {
+                    sample_type: wgpu::TextureSampleType::Float { filterable: false },
+                    view_dimension: wgpu::TextureViewDimension::D2,
+                    multisampled: false,
+                }
+            } else {
+                wgpu::BindingType::Buffer {
                     ty: wgpu::BufferBindingType::Storage { read_only: false },
                     has_dynamic_offset: false,
                     min_binding_size: None,
-                },
+                }
+            };
+            entries.push(wgpu::BindGroupLayoutEntry {
+                binding: 1 + i as u32,
+                visibility: wgpu::ShaderStages::COMPUTE,
+                ty,
                 count: None,
             });
         }

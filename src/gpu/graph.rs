@@ -455,6 +455,46 @@ pub fn find_live_overlap(
     None
 }
 
+/// A persistent tensor's copy as a texture, for the kernels that bind it at a texture slot
+/// ([`Kernel::texture_slots`]): rgba32float, `TEX_WIDTH` texels per row, zero-padded. The
+/// host copy lets a partial write re-upload whole rows.
+struct Mirror {
+    texture: wgpu::Texture,
+    view: wgpu::TextureView,
+    host: std::sync::Mutex<Vec<u8>>,
+}
+
+impl Mirror {
+    const ROW_BYTES: usize = crate::gpu::kernels::TEX_WIDTH * 16;
+
+    /// Uploads rows `first..last` of the host copy.
+    fn upload_rows(&self, queue: &wgpu::Queue, host: &[u8], first: usize, last: usize) {
+        queue.write_texture(
+            wgpu::TexelCopyTextureInfo {
+                texture: &self.texture,
+                mip_level: 0,
+                origin: wgpu::Origin3d {
+                    x: 0,
+                    y: first as u32,
+                    z: 0,
+                },
+                aspect: wgpu::TextureAspect::All,
+            },
+            &host[first * Self::ROW_BYTES..last * Self::ROW_BYTES],
+            wgpu::TexelCopyBufferLayout {
+                offset: 0,
+                bytes_per_row: Some(Self::ROW_BYTES as u32),
+                rows_per_image: Some((last - first) as u32),
+            },
+            wgpu::Extent3d {
+                width: crate::gpu::kernels::TEX_WIDTH as u32,
+                height: (last - first) as u32,
+                depth_or_array_layers: 1,
+            },
+        );
+    }
+}
+
 struct CompiledNode {
     name: String,
     kernel: Kernel,
@@ -506,6 +546,7 @@ pub struct Graph {
     intervals: Vec<Option<Interval>>,
     arenas: Vec<wgpu::Buffer>,
     persistent: Vec<wgpu::Buffer>,
+    mirrors: HashMap<usize, Mirror>,
     params: wgpu::Buffer,
     nodes: Vec<CompiledNode>,
     outputs: Vec<(TensorId, u64)>,
@@ -526,6 +567,7 @@ struct Bindings<'a> {
     placements: &'a [Placement],
     arenas: &'a [wgpu::Buffer],
     persistent: &'a [wgpu::Buffer],
+    mirrors: &'a HashMap<usize, Mirror>,
 }
 
 impl Bindings<'_> {
@@ -572,6 +614,7 @@ impl Graph {
         let arenas = Self::pool_buffers(device, "arena", &arena_sizes, align);
         let persistent = Self::pool_buffers(device, "persistent", &pers_sizes, align);
         Self::upload_init(gpu, &b.init, &placements, &persistent);
+        let mirrors = Self::texture_mirrors(gpu, &b)?;
         let (params, slots) = Self::upload_params(gpu, &b.nodes);
 
         let bindings = Bindings {
@@ -580,6 +623,7 @@ impl Graph {
             placements: &placements,
             arenas: &arenas,
             persistent: &persistent,
+            mirrors: &mirrors,
         };
         let nodes = Self::compile_nodes(gpu, &b.nodes, &bindings, max_wg)?;
 
@@ -600,6 +644,7 @@ impl Graph {
             intervals,
             arenas,
             persistent,
+            mirrors,
             params,
             nodes,
             outputs,
@@ -824,6 +869,80 @@ impl Graph {
         }
     }
 
+    /// Texture copies of the tensors that nodes bind at texture slots: each must be a
+    /// persistent tensor of its own (not an alias), initialised from its data (or zeros).
+    fn texture_mirrors(gpu: &Gpu, b: &GraphBuilder) -> Result<HashMap<usize, Mirror>> {
+        let mut mirrors = HashMap::new();
+        for n in &b.nodes {
+            for &k in n.kernel.texture_slots() {
+                let Some(&t) = n.tensors.get(k) else { continue };
+                if mirrors.contains_key(&t.0) {
+                    continue;
+                }
+                let info = &b.tensors[t.0];
+                if info.kind != TensorKind::Persistent || info.alias.is_some() {
+                    return Err(Error::node(
+                        &n.name,
+                        format!(
+                            "binding `{}` is a texture and needs a persistent tensor of its own; \
+                             `{}` is {:?}{}",
+                            n.kernel.bindings()[k],
+                            info.name,
+                            info.kind,
+                            if info.alias.is_some() {
+                                " (an alias)"
+                            } else {
+                                ""
+                            }
+                        ),
+                    ));
+                }
+                let texels = (info.len().div_ceil(4)).max(1);
+                let rows = texels.div_ceil(crate::gpu::kernels::TEX_WIDTH);
+                let max = gpu.limits.max_texture_dimension_2d as usize;
+                if rows > max {
+                    return Err(Error::Tensor {
+                        tensor: info.name.clone(),
+                        reason: format!(
+                            "{texels} texels need {rows} texture rows, more than the adapter's {max}"
+                        ),
+                    });
+                }
+                let mut host = vec![0u8; rows * Mirror::ROW_BYTES];
+                if let Some(d) = b.init.get(&t.0) {
+                    host[..d.len()].copy_from_slice(d);
+                }
+                let texture = gpu.device.create_texture(&wgpu::TextureDescriptor {
+                    label: Some(&info.name),
+                    size: wgpu::Extent3d {
+                        width: crate::gpu::kernels::TEX_WIDTH as u32,
+                        height: rows as u32,
+                        depth_or_array_layers: 1,
+                    },
+                    mip_level_count: 1,
+                    sample_count: 1,
+                    dimension: wgpu::TextureDimension::D2,
+                    format: wgpu::TextureFormat::Rgba32Float,
+                    usage: wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST,
+                    view_formats: &[],
+                });
+                let view = texture.create_view(&wgpu::TextureViewDescriptor {
+                    label: Some(&info.name),
+                    ..Default::default()
+                });
+                let m = Mirror {
+                    texture,
+                    view,
+                    host: std::sync::Mutex::new(Vec::new()),
+                };
+                m.upload_rows(&gpu.queue, &host, 0, rows);
+                *m.host.lock().unwrap_or_else(|p| p.into_inner()) = host;
+                mirrors.insert(t.0, m);
+            }
+        }
+        Ok(mirrors)
+    }
+
     /// One uniform buffer holds every node's params at aligned slots: the buffer, written,
     /// and each node's slot offset.
     fn upload_params(gpu: &Gpu, nodes: &[NodeDesc]) -> (wgpu::Buffer, Vec<u64>) {
@@ -936,6 +1055,16 @@ impl Graph {
             }),
         }];
         for (k, &t) in n.tensors.iter().enumerate() {
+            if n.kernel.texture_slots().contains(&k) {
+                let m = bindings.mirrors.get(&t.0).ok_or_else(|| {
+                    Error::node(&n.name, "texture binding without its texture copy")
+                })?;
+                entries.push(wgpu::BindGroupEntry {
+                    binding: 1 + k as u32,
+                    resource: wgpu::BindingResource::TextureView(&m.view),
+                });
+                continue;
+            }
             let p = &bindings.placements[t.0];
             entries.push(wgpu::BindGroupEntry {
                 binding: 1 + k as u32,
@@ -1075,6 +1204,13 @@ impl Graph {
         let p = self.placements[t.0];
         self.queue
             .write_buffer(self.buffer(t), p.offset + offset, data);
+        if let Some(m) = self.mirrors.get(&t.0).filter(|_| !data.is_empty()) {
+            let mut host = m.host.lock().unwrap_or_else(|p| p.into_inner());
+            let (a, e) = (offset as usize, offset as usize + data.len());
+            host[a..e].copy_from_slice(data);
+            let rows = (a / Mirror::ROW_BYTES, e.div_ceil(Mirror::ROW_BYTES));
+            m.upload_rows(&self.queue, &host, rows.0, rows.1.max(rows.0 + 1));
+        }
         Ok(())
     }
 

@@ -150,7 +150,24 @@ macro_rules! kernel_table {
     };
 }
 
+/// Texels per row of a weights texture ([`Kernel::texture_slots`]): element (vec4) `i` is
+/// texel `(i % TEX_WIDTH, i / TEX_WIDTH)`; the shaders use the same constant.
+pub const TEX_WIDTH: usize = 1024;
+
 impl Kernel {
+    /// Indices into [`Kernel::bindings`] that are bound as read-only `texture_2d<f32>`
+    /// (rgba32float, [`TEX_WIDTH`] texels per row) instead of storage buffers: the conv and
+    /// GEMM weights. Why: llvmpipe serves a storage load one lane at a time (a bounds-checked
+    /// loop over the SIMD lanes per component) but a texel fetch as one vector gather, 3.3x
+    /// faster per lane (`examples/load_paths.rs`, benches/RESULTS.md). The graph keeps the
+    /// tensor's buffer too and mirrors every write into the texture.
+    pub fn texture_slots(self) -> &'static [usize] {
+        match self.family() {
+            Family::Conv2d | Family::Gemm => &[1],
+            _ => &[],
+        }
+    }
+
     /// Workgroups covering `extent` invocations (x, y, z) of a kernel with a fixed workgroup
     /// size; a kernel sized by an override constant is dispatched by its op.
     pub fn dispatch(self, extent: [usize; 3]) -> crate::Result<[u32; 3]> {

@@ -85,6 +85,7 @@ pub fn check_bindings(kernel: crate::gpu::Kernel) -> Result<(), String> {
         kernel.entry(),
         kernel.params_struct(),
         kernel.bindings(),
+        kernel.texture_slots(),
     )
     .and_then(|()| {
         check_workgroup_row(
@@ -153,6 +154,7 @@ pub fn check_binding_row(
     entry: &str,
     params: &str,
     names: &[&str],
+    textures: &[usize],
 ) -> Result<(), String> {
     use wgpu::naga;
     let module = naga::front::wgsl::parse_str(source)
@@ -184,7 +186,22 @@ pub fn check_binding_row(
                 "no global `{name}` at @binding({b}) in {family}.wgsl"
             ));
         };
-        if !matches!(g.space, naga::AddressSpace::Storage { .. }) {
+        if textures.contains(&i) {
+            let sampled_f32 = matches!(
+                module.types[g.ty].inner,
+                naga::TypeInner::Image {
+                    dim: naga::ImageDimension::D2,
+                    arrayed: false,
+                    class: naga::ImageClass::Sampled {
+                        kind: naga::ScalarKind::Float,
+                        multi: false
+                    },
+                }
+            );
+            if !sampled_f32 {
+                return Err(format!("`{name}` is not a texture_2d<f32>"));
+            }
+        } else if !matches!(g.space, naga::AddressSpace::Storage { .. }) {
             return Err(format!("`{name}` is not a storage buffer"));
         }
     }
