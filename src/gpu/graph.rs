@@ -467,11 +467,17 @@ struct Mirror {
 impl Mirror {
     const ROW_BYTES: usize = crate::gpu::kernels::TEX_WIDTH * 16;
 
-    /// Uploads rows `first..last` of the host copy.
-    fn upload_rows(&self, queue: &wgpu::Queue, host: &[u8], first: usize, last: usize) {
+    /// Uploads rows `first..last` of `host` (the whole texture's bytes) into `texture`.
+    fn upload_rows(
+        texture: &wgpu::Texture,
+        queue: &wgpu::Queue,
+        host: &[u8],
+        first: usize,
+        last: usize,
+    ) {
         queue.write_texture(
             wgpu::TexelCopyTextureInfo {
-                texture: &self.texture,
+                texture,
                 mip_level: 0,
                 origin: wgpu::Origin3d {
                     x: 0,
@@ -930,13 +936,12 @@ impl Graph {
                     label: Some(&info.name),
                     ..Default::default()
                 });
+                Mirror::upload_rows(&texture, &gpu.queue, &host, 0, rows);
                 let m = Mirror {
                     texture,
                     view,
-                    host: std::sync::Mutex::new(Vec::new()),
+                    host: std::sync::Mutex::new(host),
                 };
-                m.upload_rows(&gpu.queue, &host, 0, rows);
-                *m.host.lock().unwrap_or_else(|p| p.into_inner()) = host;
                 mirrors.insert(t.0, m);
             }
         }
@@ -1209,7 +1214,13 @@ impl Graph {
             let (a, e) = (offset as usize, offset as usize + data.len());
             host[a..e].copy_from_slice(data);
             let rows = (a / Mirror::ROW_BYTES, e.div_ceil(Mirror::ROW_BYTES));
-            m.upload_rows(&self.queue, &host, rows.0, rows.1.max(rows.0 + 1));
+            Mirror::upload_rows(
+                &m.texture,
+                &self.queue,
+                &host,
+                rows.0,
+                rows.1.max(rows.0 + 1),
+            );
         }
         Ok(())
     }
