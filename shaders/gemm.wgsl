@@ -13,6 +13,16 @@ override TM: u32 = 16u;
 // the same as scale-then-GEMM, without the scaled tensor's write and read.
 override GATE: u32 = 0u;
 override GOFF: u32 = 0u;
+// 1: the vec4 input loads come from `xt`, the graph's texture copy of x's binding (vec4 i at
+// texel (i % 1024, i / 1024), `Kernel::staged_slots`): a texel fetch is one gather on
+// llvmpipe where a storage load loops over the lanes. The same floats, the same sums.
+override XTEX: u32 = 0u;
+@group(0) @binding(6) var xt: texture_2d<f32>;
+
+fn xv(i: u32) -> vec4<f32> {
+    if (XTEX != 0u) { return textureLoad(xt, vec2<u32>(i & 1023u, i >> 10u), 0); }
+    return x[i];
+}
 
 fn store_row(row: u32, c0: u32, v: vec4<f32>) {
     store4(row, c0, p.cout_g, v + bias[c0 / 4u]);
@@ -58,17 +68,17 @@ fn gemm_reg(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(workgroup_id
     if (XV4 != 0u) {
         let gbase = GOFF + (r0 / (p.ih * p.iw)) * (p.cin_g / 4u);
         for (var k4 = 0u; k4 < p.cin_g / 4u; k4++) {
-            var v0 = x[(b0 >> 2u) + k4];
-            var v1 = x[(b1 >> 2u) + k4];
-            var v2 = x[(b2 >> 2u) + k4];
-            var v3 = x[(b3 >> 2u) + k4];
+            var v0 = xv((b0 >> 2u) + k4);
+            var v1 = xv((b1 >> 2u) + k4);
+            var v2 = xv((b2 >> 2u) + k4);
+            var v3 = xv((b3 >> 2u) + k4);
             var v4 = vec4<f32>(); var v5 = vec4<f32>(); var v6 = vec4<f32>(); var v7 = vec4<f32>();
             var v8 = vec4<f32>(); var v9 = vec4<f32>(); var v10 = vec4<f32>(); var v11 = vec4<f32>();
             var v12 = vec4<f32>(); var v13 = vec4<f32>(); var v14 = vec4<f32>(); var v15 = vec4<f32>();
-            if (TM > 4u) { v4 = x[(b4 >> 2u) + k4]; v5 = x[(b5 >> 2u) + k4]; v6 = x[(b6 >> 2u) + k4]; v7 = x[(b7 >> 2u) + k4]; }
+            if (TM > 4u) { v4 = xv((b4 >> 2u) + k4); v5 = xv((b5 >> 2u) + k4); v6 = xv((b6 >> 2u) + k4); v7 = xv((b7 >> 2u) + k4); }
             if (TM > 8u) {
-                v8 = x[(b8 >> 2u) + k4]; v9 = x[(b9 >> 2u) + k4]; v10 = x[(b10 >> 2u) + k4]; v11 = x[(b11 >> 2u) + k4];
-                v12 = x[(b12 >> 2u) + k4]; v13 = x[(b13 >> 2u) + k4]; v14 = x[(b14 >> 2u) + k4]; v15 = x[(b15 >> 2u) + k4];
+                v8 = xv((b8 >> 2u) + k4); v9 = xv((b9 >> 2u) + k4); v10 = xv((b10 >> 2u) + k4); v11 = xv((b11 >> 2u) + k4);
+                v12 = xv((b12 >> 2u) + k4); v13 = xv((b13 >> 2u) + k4); v14 = xv((b14 >> 2u) + k4); v15 = xv((b15 >> 2u) + k4);
             }
             if (GATE != 0u) {
                 let s = bias[gbase + k4];

@@ -193,7 +193,9 @@ fn run_conv_case_aligned(seed: u64, path_pick: usize, aligned: bool) {
         }
     }
     if aligned && g.nodes()[0].kernel != ivmp::gpu::Kernel::GemmWg {
-        for c in ["XV4", "YV4"] {
+        // The register GEMM's aligned input comes from the staged texture copy.
+        let texture = (g.nodes()[0].kernel == ivmp::gpu::Kernel::GemmReg).then_some("XTEX");
+        for c in ["XV4", "YV4"].into_iter().chain(texture) {
             let v = g.nodes()[0].constants.iter().find(|(k, _)| *k == c);
             assert_eq!(
                 v.map(|c| c.1),
@@ -782,6 +784,72 @@ fn gemm_variants_match_cpu_reference() {
             );
         }
     }
+}
+
+/// Register GEMMs read their input rows from one staging texture that the graph refills
+/// before each of them (`Kernel::staged_slots`): a chain of three, one fed by the previous
+/// node's output and of another size, is right in a plain and a profiled build, twice in a
+/// row, and the profiled build gives the same bits.
+#[test]
+fn gemm_chain_shares_the_staged_input_texture() {
+    let gpu = gpu();
+    let mut rng = Rng::new(230);
+    let (n, h, w) = (2, 13, 47);
+    let (c0, c1, c2) = (36, 20, 44);
+    let a = Conv2d::new(c0, c1, 1).act(Act::Relu);
+    let b = Conv2d::new(c1, c2, 1);
+    let c = Conv2d::new(c0, c2, 1).act(Act::Relu);
+    let x = rand_host(&mut rng, n, h, w, c0);
+    let x2 = rand_host(&mut rng, n, h, w, c0);
+    let wa = rng.vec(c0 * c1, -0.5, 0.5);
+    let ba = rng.vec(c1, -0.5, 0.5);
+    let wb = rng.vec(c1 * c2, -0.5, 0.5);
+    let bb = rng.vec(c2, -0.5, 0.5);
+    let wc = rng.vec(c0 * c2, -0.5, 0.5);
+    let bc = rng.vec(c2, -0.5, 0.5);
+    let ya = a.cpu(&x, &wa, &ba, None);
+    let want_b = b.cpu(&ya, &wb, &bb, None);
+    let want_c = c.cpu(&x2, &wc, &bc, None);
+    let variant = GemmVariant::Register { tm: 16, tc4: 4 };
+    let mut bits = Vec::new();
+    for profile in [false, true] {
+        let mut g = GraphBuilder::for_gpu(gpu);
+        let (xt, xv) = input_view(&mut g, "x", [n, h, w, c0], 0, 0);
+        let (x2t, x2v) = input_view(&mut g, "x2", [n, h, w, c0], 0, 0);
+        let y1 = g.transient("y1", &[n, h, w, c1]).unwrap();
+        let y2 = g.transient("y2", &[n, h, w, c2]).unwrap();
+        let y3 = g.transient("y3", &[n, h, w, c2]).unwrap();
+        g.output(y2);
+        g.output(y3);
+        let v = |g: &GraphBuilder, t| View::of(g, t).unwrap();
+        let (v1, v2, v3) = (v(&g, y1), v(&g, y2), v(&g, y3));
+        gemm::add(&a, &mut g, "a", xv, &wa, &ba, v1, None, variant).unwrap();
+        gemm::add(&b, &mut g, "b", v1, &wb, &bb, v2, None, variant).unwrap();
+        gemm::add(&c, &mut g, "c", x2v, &wc, &bc, v3, None, variant).unwrap();
+        for node in g.nodes() {
+            assert!(
+                node.constants.contains(&("XTEX", 1.0)),
+                "{} does not read a staged texture",
+                node.name
+            );
+        }
+        let mut graph = g.build(gpu, BuildOptions { profile }).unwrap();
+        for round in 0..2 {
+            graph.write(xt, &x.data).unwrap();
+            graph.write(x2t, &x2.data).unwrap();
+            graph.run().unwrap();
+            let what = format!("profile {profile} round {round}");
+            let got_b = graph.read(y2).unwrap().to_vec();
+            let got_c = graph.read(y3).unwrap().to_vec();
+            assert_close(&format!("{what} b"), &got_b, &want_b.data, 1e-4, 1e-4);
+            assert_close(&format!("{what} c"), &got_c, &want_c.data, 1e-4, 1e-4);
+            bits.push((got_b, got_c));
+        }
+    }
+    assert!(
+        bits.windows(2).all(|p| p[0] == p[1]),
+        "outputs differ between builds or runs"
+    );
 }
 
 #[test]

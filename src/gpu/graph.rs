@@ -131,6 +131,9 @@ pub struct GraphBuilder {
     /// The adapter's storage offset alignment in bytes (0: unknown, taken as 256), for ops
     /// that place an alias inside a tensor of their own.
     pub storage_align: u64,
+    /// The adapter's largest 2-D texture side (0: unknown, taken as WebGPU's default 8192),
+    /// for ops that bind a tensor as a texture of `TEX_WIDTH`-texel rows.
+    pub max_texture_dim: u32,
 }
 
 fn add_tensor(
@@ -178,6 +181,7 @@ impl GraphBuilder {
             f32_atomics: gpu.has_f32_atomics(),
             int64: gpu.has_int64(),
             storage_align: (gpu.limits.min_storage_buffer_offset_alignment as u64).max(16),
+            max_texture_dim: gpu.limits.max_texture_dimension_2d,
             ..Self::default()
         }
     }
@@ -272,6 +276,23 @@ impl GraphBuilder {
     /// The declaration of tensor `t` (panics for an id of another graph).
     pub fn info(&self, t: TensorId) -> &TensorInfo {
         &self.tensors[t.0]
+    }
+
+    /// Texture rows of `TEX_WIDTH` texels that tensor `t` takes when bound at a texture slot.
+    pub fn texture_rows(&self, t: TensorId) -> usize {
+        self.tensors[t.0]
+            .len()
+            .div_ceil(4)
+            .div_ceil(crate::gpu::kernels::TEX_WIDTH)
+            .max(1)
+    }
+
+    /// The tallest texture the adapter takes, in rows ([`GraphBuilder::max_texture_dim`]).
+    pub fn max_texture_rows(&self) -> usize {
+        match self.max_texture_dim {
+            0 => 8192,
+            d => d as usize,
+        }
     }
 
     /// The tensor named `name`, if declared.
@@ -501,6 +522,56 @@ impl Mirror {
     }
 }
 
+/// The copy of one node's staged input ([`Kernel::staged_slots`]) into the graph's staging
+/// texture, encoded just before the node's dispatch: `texels` vec4s from `offset` in `buffer`
+/// as rows of `TEX_WIDTH` texels (full rows, then the remainder in one partial row).
+struct StageCopy {
+    buffer: wgpu::Buffer,
+    offset: u64,
+    texels: u64,
+    texture: wgpu::Texture,
+}
+
+impl StageCopy {
+    fn encode(&self, encoder: &mut wgpu::CommandEncoder) {
+        let w = crate::gpu::kernels::TEX_WIDTH as u64;
+        let (full, rem) = (self.texels / w, self.texels % w);
+        let copy = |encoder: &mut wgpu::CommandEncoder, row: u64, width: u64, height: u64| {
+            encoder.copy_buffer_to_texture(
+                wgpu::TexelCopyBufferInfo {
+                    buffer: &self.buffer,
+                    layout: wgpu::TexelCopyBufferLayout {
+                        offset: self.offset + row * Mirror::ROW_BYTES as u64,
+                        bytes_per_row: Some(Mirror::ROW_BYTES as u32),
+                        rows_per_image: Some(height as u32),
+                    },
+                },
+                wgpu::TexelCopyTextureInfo {
+                    texture: &self.texture,
+                    mip_level: 0,
+                    origin: wgpu::Origin3d {
+                        x: 0,
+                        y: row as u32,
+                        z: 0,
+                    },
+                    aspect: wgpu::TextureAspect::All,
+                },
+                wgpu::Extent3d {
+                    width: width as u32,
+                    height: height as u32,
+                    depth_or_array_layers: 1,
+                },
+            );
+        };
+        if full > 0 {
+            copy(encoder, 0, w, full);
+        }
+        if rem > 0 {
+            copy(encoder, full, rem, 1);
+        }
+    }
+}
+
 struct CompiledNode {
     name: String,
     kernel: Kernel,
@@ -509,6 +580,7 @@ struct CompiledNode {
     workgroups: [u32; 3],
     params_offset: u64,
     params_len: usize,
+    stage: Option<StageCopy>,
 }
 
 /// Time of one node in the last profiled frame.
@@ -574,6 +646,7 @@ struct Bindings<'a> {
     arenas: &'a [wgpu::Buffer],
     persistent: &'a [wgpu::Buffer],
     mirrors: &'a HashMap<usize, Mirror>,
+    staged: Option<&'a (wgpu::Texture, wgpu::TextureView)>,
 }
 
 impl Bindings<'_> {
@@ -621,6 +694,7 @@ impl Graph {
         let persistent = Self::pool_buffers(device, "persistent", &pers_sizes, align);
         Self::upload_init(gpu, &b.init, &placements, &persistent);
         let mirrors = Self::texture_mirrors(gpu, &b)?;
+        let staged = Self::staging_texture(gpu, &b, &placements, &mirrors)?;
         let (params, slots) = Self::upload_params(gpu, &b.nodes);
 
         let bindings = Bindings {
@@ -630,6 +704,7 @@ impl Graph {
             arenas: &arenas,
             persistent: &persistent,
             mirrors: &mirrors,
+            staged: staged.as_ref(),
         };
         let nodes = Self::compile_nodes(gpu, &b.nodes, &bindings, max_wg)?;
 
@@ -882,7 +957,7 @@ impl Graph {
         for n in &b.nodes {
             for &k in n.kernel.texture_slots() {
                 let Some(&t) = n.tensors.get(k) else { continue };
-                if mirrors.contains_key(&t.0) {
+                if mirrors.contains_key(&t.0) || n.kernel.staged_slots().contains(&k) {
                     continue;
                 }
                 let info = &b.tensors[t.0];
@@ -918,24 +993,7 @@ impl Graph {
                 if let Some(d) = b.init.get(&t.0) {
                     host[..d.len()].copy_from_slice(d);
                 }
-                let texture = gpu.device.create_texture(&wgpu::TextureDescriptor {
-                    label: Some(&info.name),
-                    size: wgpu::Extent3d {
-                        width: crate::gpu::kernels::TEX_WIDTH as u32,
-                        height: rows as u32,
-                        depth_or_array_layers: 1,
-                    },
-                    mip_level_count: 1,
-                    sample_count: 1,
-                    dimension: wgpu::TextureDimension::D2,
-                    format: wgpu::TextureFormat::Rgba32Float,
-                    usage: wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST,
-                    view_formats: &[],
-                });
-                let view = texture.create_view(&wgpu::TextureViewDescriptor {
-                    label: Some(&info.name),
-                    ..Default::default()
-                });
+                let (texture, view) = Self::tensor_texture(gpu, &info.name, rows);
                 Mirror::upload_rows(&texture, &gpu.queue, &host, 0, rows);
                 let m = Mirror {
                     texture,
@@ -946,6 +1004,74 @@ impl Graph {
             }
         }
         Ok(mirrors)
+    }
+
+    /// Texels a staged slot's copy takes: the placement's whole vec4s.
+    fn staged_texels(p: &Placement) -> u64 {
+        align_up(p.size, 16) / 16
+    }
+
+    /// The one staging texture that every staged slot ([`Kernel::staged_slots`]) without a
+    /// weights texture binds, as tall as the largest staged tensor needs; `None` if no node
+    /// stages. Nodes run in order and each copies its input just before it runs, so one
+    /// texture serves all of them.
+    fn staging_texture(
+        gpu: &Gpu,
+        b: &GraphBuilder,
+        placements: &[Placement],
+        mirrors: &HashMap<usize, Mirror>,
+    ) -> Result<Option<(wgpu::Texture, wgpu::TextureView)>> {
+        let mut rows = 0usize;
+        let max = gpu.limits.max_texture_dimension_2d as usize;
+        for n in &b.nodes {
+            for &k in n.kernel.staged_slots() {
+                let Some(&t) = n.tensors.get(k) else { continue };
+                if mirrors.contains_key(&t.0) {
+                    continue;
+                }
+                let texels = Self::staged_texels(&placements[t.0]) as usize;
+                let r = texels.div_ceil(crate::gpu::kernels::TEX_WIDTH).max(1);
+                if r > max {
+                    return Err(Error::node(
+                        &n.name,
+                        format!(
+                            "its staged input `{}` needs {r} texture rows, more than the \
+                             adapter's {max}",
+                            b.tensors[t.0].name
+                        ),
+                    ));
+                }
+                rows = rows.max(r);
+            }
+        }
+        if rows == 0 {
+            return Ok(None);
+        }
+        Ok(Some(Self::tensor_texture(gpu, "staged inputs", rows)))
+    }
+
+    /// An rgba32float texture of `rows` rows of `TEX_WIDTH` texels that kernels sample and
+    /// copies fill, and its view.
+    fn tensor_texture(gpu: &Gpu, label: &str, rows: usize) -> (wgpu::Texture, wgpu::TextureView) {
+        let texture = gpu.device.create_texture(&wgpu::TextureDescriptor {
+            label: Some(label),
+            size: wgpu::Extent3d {
+                width: crate::gpu::kernels::TEX_WIDTH as u32,
+                height: rows as u32,
+                depth_or_array_layers: 1,
+            },
+            mip_level_count: 1,
+            sample_count: 1,
+            dimension: wgpu::TextureDimension::D2,
+            format: wgpu::TextureFormat::Rgba32Float,
+            usage: wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST,
+            view_formats: &[],
+        });
+        let view = texture.create_view(&wgpu::TextureViewDescriptor {
+            label: Some(label),
+            ..Default::default()
+        });
+        (texture, view)
     }
 
     /// One uniform buffer holds every node's params at aligned slots: the buffer, written,
@@ -1059,14 +1185,31 @@ impl Graph {
                 size: NonZeroU64::new(align_up((n.params.len() as u64).max(16), 16)),
             }),
         }];
+        let mut stage = None;
         for (k, &t) in n.tensors.iter().enumerate() {
             if n.kernel.texture_slots().contains(&k) {
-                let m = bindings.mirrors.get(&t.0).ok_or_else(|| {
-                    Error::node(&n.name, "texture binding without its texture copy")
-                })?;
+                let view = match (bindings.mirrors.get(&t.0), bindings.staged) {
+                    (Some(m), _) => &m.view,
+                    (None, Some((texture, view))) if n.kernel.staged_slots().contains(&k) => {
+                        let p = &bindings.placements[t.0];
+                        stage = Some(StageCopy {
+                            buffer: bindings.buffer_of(p).clone(),
+                            offset: p.offset,
+                            texels: Self::staged_texels(p),
+                            texture: texture.clone(),
+                        });
+                        view
+                    }
+                    _ => {
+                        return Err(Error::node(
+                            &n.name,
+                            "texture binding without its texture copy",
+                        ));
+                    }
+                };
                 entries.push(wgpu::BindGroupEntry {
                     binding: 1 + k as u32,
-                    resource: wgpu::BindingResource::TextureView(&m.view),
+                    resource: wgpu::BindingResource::TextureView(view),
                 });
                 continue;
             }
@@ -1095,6 +1238,7 @@ impl Graph {
             workgroups: n.workgroups,
             params_offset: bindings.slots[ni],
             params_len: n.params.len(),
+            stage,
         })
     }
 
@@ -1247,9 +1391,26 @@ impl Graph {
         match &self.profiler {
             Some(prof) if repeats == 1 => {
                 for (i, n) in self.nodes.iter().enumerate() {
-                    let tw = (i < prof.nodes).then(|| wgpu::ComputePassTimestampWrites {
+                    let profiled = i < prof.nodes;
+                    let mut begin = profiled.then_some(2 * i as u32);
+                    if let Some(s) = &n.stage {
+                        // The copy is part of the node's time: an empty pass writes the
+                        // node's first timestamp before it.
+                        if let Some(b) = begin.take() {
+                            drop(encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                                label: Some(&n.name),
+                                timestamp_writes: Some(wgpu::ComputePassTimestampWrites {
+                                    query_set: &prof.queries,
+                                    beginning_of_pass_write_index: Some(b),
+                                    end_of_pass_write_index: None,
+                                }),
+                            }));
+                        }
+                        s.encode(encoder);
+                    }
+                    let tw = profiled.then(|| wgpu::ComputePassTimestampWrites {
                         query_set: &prof.queries,
-                        beginning_of_pass_write_index: Some(2 * i as u32),
+                        beginning_of_pass_write_index: begin,
                         end_of_pass_write_index: Some(2 * i as u32 + 1),
                     });
                     let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
@@ -1263,12 +1424,24 @@ impl Graph {
                 }
             }
             _ => {
-                let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                    label: Some("frame"),
-                    timestamp_writes: None,
-                });
+                // One pass, split only where a node's staged input is copied (a copy cannot
+                // be recorded inside a compute pass).
+                let begin = |encoder: &mut wgpu::CommandEncoder| {
+                    encoder
+                        .begin_compute_pass(&wgpu::ComputePassDescriptor {
+                            label: Some("frame"),
+                            timestamp_writes: None,
+                        })
+                        .forget_lifetime()
+                };
+                let mut pass = begin(encoder);
                 for _ in 0..repeats {
                     for n in &self.nodes {
+                        if let Some(s) = &n.stage {
+                            drop(pass);
+                            s.encode(encoder);
+                            pass = begin(encoder);
+                        }
                         pass.set_pipeline(&n.pipeline);
                         pass.set_bind_group(0, &n.bind_group, &[]);
                         let [x, y, z] = n.workgroups;

@@ -160,10 +160,25 @@ impl Kernel {
     /// GEMM weights. Why: llvmpipe serves a storage load one lane at a time (a bounds-checked
     /// loop over the SIMD lanes per component) but a texel fetch as one vector gather, 3.3x
     /// faster per lane (`examples/load_paths.rs`, benches/RESULTS.md). The graph keeps the
-    /// tensor's buffer too and mirrors every write into the texture.
+    /// tensor's buffer too and mirrors every write into the texture. The GEMM's slot 5 is a
+    /// staged texture ([`Kernel::staged_slots`]).
     pub fn texture_slots(self) -> &'static [usize] {
         match self.family() {
-            Family::Conv2d | Family::Gemm => &[1],
+            Family::Conv2d => &[1],
+            Family::Gemm => &[1, 5],
+            _ => &[],
+        }
+    }
+
+    /// The texture slots whose texture is a copy of a tensor that kernels write (activations):
+    /// the graph copies the tensor's bytes from its buffer into one shared staging texture on
+    /// the GPU just before the node runs, every frame. Why: the GEMM's input rows are half its
+    /// loads, and a texel fetch is 2-3x cheaper than a storage load on llvmpipe
+    /// (benches/RESULTS.md). A node that does not read the slot binds a tensor that has a
+    /// weights texture already (its own weights): nothing is copied for it.
+    pub fn staged_slots(self) -> &'static [usize] {
+        match self.family() {
+            Family::Gemm => &[5],
             _ => &[],
         }
     }
@@ -214,8 +229,8 @@ kernel_table! {
     Conv2dSlide => Conv2d, "conv2d_slide", "ConvParams", Wg::Override("WG"), ["x", "wt", "bias", "y", "res"];
     Conv2dUp => Conv2d, "conv2d_up", "ConvParams", Wg::Override("WG"), ["x", "wt", "bias", "y", "res"];
     Conv2dDepthwise => Conv2d, "conv2d_dw", "ConvParams", Wg::Override("WG"), ["x", "wt", "bias", "y", "res"];
-    GemmReg => Gemm, "gemm_reg", "ConvParams", Wg::Override("WG"), ["x", "wt", "bias", "y", "res"];
-    GemmWg => Gemm, "gemm_wg", "ConvParams", Wg::Fixed([16, 16, 1]), ["x", "wt", "bias", "y", "res"];
+    GemmReg => Gemm, "gemm_reg", "ConvParams", Wg::Override("WG"), ["x", "wt", "bias", "y", "res", "xt"];
+    GemmWg => Gemm, "gemm_wg", "ConvParams", Wg::Fixed([16, 16, 1]), ["x", "wt", "bias", "y", "res", "xt"];
     SeSqueeze => Se, "se_squeeze", "SeParams", Wg::Fixed([64, 1, 1]), ["se_x", "se_w1", "se_b1", "se_w2", "se_b2", "se_s"];
     SeScale => Se, "se_scale", "SeParams", Wg::Fixed([64, 1, 1]), ["se_x", "se_w1", "se_b1"];
     SePool => Se, "se_pool", "SeParams", Wg::Fixed([64, 1, 1]), ["se_x", "se_w1"];

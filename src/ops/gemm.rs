@@ -193,13 +193,20 @@ fn add_impl(
             p.tiles_w = tiles as u32;
             p.cblocks = (c4 / tc4) as u32;
             let wg = 16;
+            let xv4 = vec4_constant(&[x], c.cin);
+            // The input rows from the graph's staging texture where the loads are whole vec4s
+            // and the tensor fits the adapter's texture height; the weights' texture marks
+            // the slot unused otherwise.
+            let xtex = xv4 == 1.0 && g.texture_rows(x.t) <= g.max_texture_rows();
+            let xt = if xtex { x.t } else { wt };
             let mut k = vec![
                 ("TM", tm as f64),
                 ("TC4", tc4 as f64),
                 ("ACT", c.act.code()),
                 ("RES", resc),
                 ("WG", wg as f64),
-                ("XV4", vec4_constant(&[x], c.cin)),
+                ("XV4", xv4),
+                ("XTEX", if xtex { 1.0 } else { 0.0 }),
                 (
                     "YV4",
                     vec4_constant(&std::iter::once(y).chain(res).collect::<Vec<_>>(), c.cout),
@@ -213,7 +220,7 @@ fn add_impl(
                 name,
                 Kernel::GemmReg,
                 &p,
-                vec![x.t, wt, bt, y.t, r.t],
+                vec![x.t, wt, bt, y.t, r.t, xt],
                 [groups(tiles, wg), 1, (c4 / tc4) as u32],
             )
             .with_constants(&k)
@@ -222,7 +229,7 @@ fn add_impl(
             name,
             Kernel::GemmWg,
             &p,
-            vec![x.t, wt, bt, y.t, r.t],
+            vec![x.t, wt, bt, y.t, r.t, wt],
             [groups(m, 64), groups(c4, 16), 1],
         )
         .with_constants(&[("ACT", c.act.code()), ("RES", resc)]),
