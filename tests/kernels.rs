@@ -789,7 +789,8 @@ fn gemm_variants_match_cpu_reference() {
 /// Register GEMMs read their input rows from one staging texture that the graph refills
 /// before each of them (`Kernel::staged_slots`): a chain of three, one fed by the previous
 /// node's output and of another size, is right in a plain and a profiled build, twice in a
-/// row, and the profiled build gives the same bits.
+/// row, and the profiled build gives the same bits; so does a build whose texture limit is too
+/// small for the inputs, where the GEMMs fall back to storage loads (`XTEX` 0).
 #[test]
 fn gemm_chain_shares_the_staged_input_texture() {
     let gpu = gpu();
@@ -812,8 +813,11 @@ fn gemm_chain_shares_the_staged_input_texture() {
     let want_c = c.cpu(&x2, &wc, &bc, None);
     let variant = GemmVariant::Register { tm: 16, tc4: 4 };
     let mut bits = Vec::new();
-    for profile in [false, true] {
+    for (profile, small_textures) in [(false, false), (true, false), (false, true)] {
         let mut g = GraphBuilder::for_gpu(gpu);
+        if small_textures {
+            g.max_texture_dim = 1;
+        }
         let (xt, xv) = input_view(&mut g, "x", [n, h, w, c0], 0, 0);
         let (x2t, x2v) = input_view(&mut g, "x2", [n, h, w, c0], 0, 0);
         let y1 = g.transient("y1", &[n, h, w, c1]).unwrap();
@@ -826,10 +830,11 @@ fn gemm_chain_shares_the_staged_input_texture() {
         gemm::add(&a, &mut g, "a", xv, &wa, &ba, v1, None, variant).unwrap();
         gemm::add(&b, &mut g, "b", v1, &wb, &bb, v2, None, variant).unwrap();
         gemm::add(&c, &mut g, "c", x2v, &wc, &bc, v3, None, variant).unwrap();
+        let xtex = if small_textures { 0.0 } else { 1.0 };
         for node in g.nodes() {
             assert!(
-                node.constants.contains(&("XTEX", 1.0)),
-                "{} does not read a staged texture",
+                node.constants.contains(&("XTEX", xtex)),
+                "{}: XTEX is not {xtex}",
                 node.name
             );
         }
@@ -838,7 +843,7 @@ fn gemm_chain_shares_the_staged_input_texture() {
             graph.write(xt, &x.data).unwrap();
             graph.write(x2t, &x2.data).unwrap();
             graph.run().unwrap();
-            let what = format!("profile {profile} round {round}");
+            let what = format!("profile {profile} small textures {small_textures} round {round}");
             let got_b = graph.read(y2).unwrap().to_vec();
             let got_c = graph.read(y3).unwrap().to_vec();
             assert_close(&format!("{what} b"), &got_b, &want_b.data, 1e-4, 1e-4);
