@@ -14,8 +14,9 @@ override TM: u32 = 16u;
 override GATE: u32 = 0u;
 override GOFF: u32 = 0u;
 // 1: the vec4 input loads come from `xt`, the graph's texture copy of x's binding (vec4 i at
-// texel (i % 1024, i / 1024), `Kernel::staged_slots`): a texel fetch is one gather on
-// llvmpipe where a storage load loops over the lanes. The same floats, the same sums.
+// texel (i % 1024, i / 1024), `Kernel::staged_slots`): on hosts where llvmpipe's storage
+// loads are its slow per-lane loop, a texel fetch is about 3x cheaper (on others they cost the
+// same; benches/RESULTS.md). The same floats, the same sums.
 override XTEX: u32 = 0u;
 @group(0) @binding(6) var xt: texture_2d<f32>;
 

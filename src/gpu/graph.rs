@@ -136,6 +136,11 @@ pub struct GraphBuilder {
     pub max_texture_dim: u32,
 }
 
+/// Rows of `TEX_WIDTH` texels that `texels` vec4s fill (at least one).
+fn texture_rows(texels: usize) -> usize {
+    texels.div_ceil(crate::gpu::kernels::TEX_WIDTH).max(1)
+}
+
 fn add_tensor(
     b: &mut GraphBuilder,
     name: &str,
@@ -280,11 +285,7 @@ impl GraphBuilder {
 
     /// Texture rows of `TEX_WIDTH` texels that tensor `t` takes when bound at a texture slot.
     pub fn texture_rows(&self, t: TensorId) -> usize {
-        self.tensors[t.0]
-            .len()
-            .div_ceil(4)
-            .div_ceil(crate::gpu::kernels::TEX_WIDTH)
-            .max(1)
+        texture_rows(self.tensors[t.0].len().div_ceil(4))
     }
 
     /// The tallest texture the adapter takes, in rows ([`GraphBuilder::max_texture_dim`]).
@@ -978,8 +979,8 @@ impl Graph {
                         ),
                     ));
                 }
-                let texels = (info.len().div_ceil(4)).max(1);
-                let rows = texels.div_ceil(crate::gpu::kernels::TEX_WIDTH);
+                let texels = info.len().div_ceil(4);
+                let rows = texture_rows(texels);
                 let max = gpu.limits.max_texture_dimension_2d as usize;
                 if rows > max {
                     return Err(Error::Tensor {
@@ -1029,8 +1030,7 @@ impl Graph {
                 if mirrors.contains_key(&t.0) {
                     continue;
                 }
-                let texels = Self::staged_texels(&placements[t.0]) as usize;
-                let r = texels.div_ceil(crate::gpu::kernels::TEX_WIDTH).max(1);
+                let r = texture_rows(Self::staged_texels(&placements[t.0]) as usize);
                 if r > max {
                     return Err(Error::node(
                         &n.name,
