@@ -157,9 +157,10 @@ pub const TEX_WIDTH: usize = 1024;
 impl Kernel {
     /// Indices into [`Kernel::bindings`] that are bound as read-only `texture_2d<f32>`
     /// (rgba32float, [`TEX_WIDTH`] texels per row) instead of storage buffers: the conv and
-    /// GEMM weights. Why: llvmpipe serves a storage load one lane at a time (a bounds-checked
-    /// loop over the SIMD lanes per component) but a texel fetch as one vector gather, 3.3x
-    /// faster per lane (`examples/load_paths.rs`, benches/RESULTS.md). The graph keeps the
+    /// GEMM weights. Why: on some hosts llvmpipe serves a storage load one lane at a time (a
+    /// bounds-checked loop over the SIMD lanes per component) but a texel fetch as one vector
+    /// gather, 3.3x faster per lane; on others (AVX-512) both cost the same
+    /// (`examples/load_paths.rs`, benches/RESULTS.md). The graph keeps the
     /// tensor's buffer too and mirrors every write into the texture. The GEMM's slot 5 is a
     /// staged texture ([`Kernel::staged_slots`]).
     pub fn texture_slots(self) -> &'static [usize] {
@@ -173,8 +174,8 @@ impl Kernel {
     /// The texture slots whose texture is a copy of a tensor that kernels write (activations):
     /// the graph copies the tensor's bytes from its buffer into one shared staging texture on
     /// the GPU just before the node runs, every frame. Why: the GEMM's input rows are half its
-    /// loads, and a texel fetch is 2-3x cheaper than a storage load on llvmpipe
-    /// (benches/RESULTS.md). A node that does not read the slot binds a tensor that has a
+    /// loads, and where texel fetches are the cheaper path (above) the GEMMs ran 1.7-2x
+    /// faster; elsewhere the copy costs nothing measurable (benches/RESULTS.md). A node that does not read the slot binds a tensor that has a
     /// weights texture already (its own weights): nothing is copied for it.
     pub fn staged_slots(self) -> &'static [usize] {
         match self.family() {
