@@ -4,6 +4,9 @@
 //! kernels instead of the matrix-product ones (the trainer before issue 15 was burn convs,
 //! K = 1, W = 1).
 //! `cargo run --release -p ivmp-train --example profile -- DATA_DIR [variant] [K] [W] [steps]`
+//! With `IVMP_PEER_SOCKET=PATH` and `IVMP_PEER_RANK=0|1` two such processes (started at the
+//! same time, one per rank) train as one with their gradients exchanged (`ivmp_train::peer`,
+//! the trainer's `--peer-socket`): W chunks each, 2 W per step; per-window times count both.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -53,17 +56,34 @@ fn main() -> Result<()> {
         depth: true,
     };
     let full: Vec<_> = data.chunks(k).into_iter().filter(|c| c.2 == k).collect();
+    let mut peer = match (
+        std::env::var_os("IVMP_PEER_SOCKET"),
+        std::env::var("IVMP_PEER_RANK"),
+    ) {
+        (Some(p), Ok(r)) => Some(ivmp_train::peer::Peer::connect(p.as_ref(), r.parse()?)?),
+        _ => None,
+    };
+    let (procs, rank) = peer.as_ref().map_or((1, 0), |p| (2, p.rank));
     let mut times = Vec::new();
     for step in 0..=steps {
         let t = Instant::now();
         let batch = (0..w)
             .map(|i| {
-                let (sq, j, n) = full[(step * w + i) % full.len()];
+                let (sq, j, n) = full[((step * procs + rank) * w + i) % full.len()];
                 data.chunk(sq, j, n, load)
             })
             .collect::<Result<Vec<_>>>()?;
         let t_load = t.elapsed().as_secs_f64();
-        let (n, _) = train::step_chunks(&s, net, &mut optim, teacher.as_ref(), &batch, s.tc.lr)?;
+        let (n, _) = train::step_chunks(
+            &s,
+            net,
+            &mut optim,
+            teacher.as_ref(),
+            &batch,
+            s.tc.lr,
+            peer.as_mut(),
+        )?
+        .context("the peer closed the connection")?;
         net = n;
         let dt = t.elapsed().as_secs_f64();
         println!("step {step}: {dt:.3} s (load {t_load:.3} s)");
@@ -74,15 +94,15 @@ fn main() -> Result<()> {
     times.sort_by(f64::total_cmp);
     let med = times[times.len() / 2];
     println!(
-        "{} K={k} W={w} convs={}: median {med:.3} s/step, {:.3} s/window, {:.0} windows/hour",
+        "{} K={k} W={w} P={procs} convs={}: median {med:.3} s/step, {:.3} s/window, {:.0} windows/hour",
         variant.name(),
         if ivmp_train::model::matmul_convs() {
             "matmul"
         } else {
             "burn"
         },
-        med / (k * w) as f64,
-        3600.0 * (k * w) as f64 / med
+        med / (k * w * procs) as f64,
+        3600.0 * (k * w * procs) as f64 / med
     );
     Ok(())
 }

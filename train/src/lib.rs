@@ -8,5 +8,6 @@ pub mod lift;
 pub mod loss;
 pub mod model;
 pub mod optim;
+pub mod peer;
 pub mod train;
 pub mod util;

@@ -16,6 +16,7 @@ use ivmp::model::weights::Weights;
 use ivmp_train::data::{Load, TrainData};
 use ivmp_train::model::IvmpNet;
 use ivmp_train::optim::Checkpoint;
+use ivmp_train::peer::Peer;
 use ivmp_train::train::{self, Setup, Teacher, TrainConfig};
 use ivmp_train::util;
 
@@ -65,6 +66,15 @@ struct Args {
     /// engine's, precomputed by `ivmp dataset flow`) or exact (the world's, an upper bound).
     #[arg(long, default_value = "estimator")]
     flow: String,
+    /// Data parallelism over two processes (both cores, where burn-autodiff's lock keeps
+    /// threads from it): the Unix socket path both are given. Each computes half of a step's
+    /// `workers` chunks and the two average their gradients; start the same command twice,
+    /// with `--rank 0` (the leader: writes the log, checkpoints and weights) and `--rank 1`.
+    #[arg(long, requires = "rank")]
+    peer_socket: Option<PathBuf>,
+    /// This process's rank with `--peer-socket`: 0 (leader) or 1 (follower).
+    #[arg(long, requires = "peer_socket")]
+    rank: Option<usize>,
 }
 
 fn main() -> Result<()> {
@@ -129,7 +139,12 @@ fn main() -> Result<()> {
         .log_dir
         .clone()
         .unwrap_or_else(|| a.out.parent().unwrap_or(Path::new(".")).to_path_buf());
-    std::fs::create_dir_all(&log_dir).with_context(|| format!("creating {}", log_dir.display()))?;
+    // Only the leader of a two-process run writes (`--rank 1` computes and exchanges).
+    let leader = a.rank.is_none_or(|r| r == 0);
+    if leader {
+        std::fs::create_dir_all(&log_dir)
+            .with_context(|| format!("creating {}", log_dir.display()))?;
+    }
     let stem = a
         .out
         .file_stem()
@@ -229,20 +244,39 @@ fn main() -> Result<()> {
     // a seeded sequence of epochs, so a step index is the whole data position.
     let chunks = data.chunks(tc.chunk);
     let workers = tc.workers.max(1);
+    let mut peer = match (&a.peer_socket, a.rank) {
+        (Some(p), Some(r)) => {
+            if !workers.is_multiple_of(2) {
+                bail!(
+                    "--peer-socket splits a step's chunks over two processes: `workers` in {} must be even (it is {workers})",
+                    a.config.display()
+                );
+            }
+            Some(Peer::connect(p, r)?)
+        }
+        _ => None,
+    };
+    // This process's share of a step's chunks.
+    let (share, share_at) = match &peer {
+        Some(p) => (workers / 2, p.rank * workers / 2),
+        None => (workers, 0),
+    };
     let load_chunk = |i: usize| {
         let (s, j, n) = chunks[i];
         data.chunk(s, j, n, load)
     };
+    // Precise BN: a fixed, seeded set of training chunks (the leader exports, so only it).
+    let bn_windows = if leader { tc.precise_bn_windows } else { 0 };
     let bn_chunks = util::order(
         chunks.len(),
         tc.seed ^ 0xb4,
-        tc.precise_bn_windows.div_ceil(tc.chunk.max(1)),
+        bn_windows.div_ceil(tc.chunk.max(1)),
     )
     .into_iter()
     .map(load_chunk)
-    .collect::<Result<Vec<_>>>()?; // precise BN: a fixed, seeded set of training chunks
+    .collect::<Result<Vec<_>>>()?;
     let order = util::order(chunks.len(), tc.seed, tc.steps.max(start + 1) * workers);
-    let val_wins = match &val {
+    let val_wins = match val.as_ref().filter(|_| leader) {
         Some(v) => (0..v.items.len().min(tc.val_samples))
             .map(|i| {
                 v.load(
@@ -256,6 +290,9 @@ fn main() -> Result<()> {
             .collect::<Result<Vec<_>>>()?,
         None => Vec::new(),
     };
+    if start >= tc.steps && !leader {
+        return Ok(());
+    }
     if start >= tc.steps {
         // Nothing left to train: evaluate the given weights (e.g. `--resume W --steps 0`).
         if val_wins.is_empty() {
@@ -274,6 +311,21 @@ fn main() -> Result<()> {
         let r = train::validate(&setup, &net, &val_wins)?;
         println!("{}", serde_json::to_string(&r)?);
         return Ok(());
+    }
+    if !leader {
+        return follow(
+            &setup,
+            net,
+            optim,
+            teacher.as_ref(),
+            &order,
+            start,
+            &tc,
+            share,
+            share_at,
+            &load_chunk,
+            peer.as_mut(),
+        );
     }
     let new_csv = start == 0 || !csv_path.exists();
     if !new_csv {
@@ -368,7 +420,8 @@ fn main() -> Result<()> {
     };
     for step in start..tc.steps {
         let t0 = Instant::now();
-        let batch = order[step * workers..(step + 1) * workers]
+        let at = step * workers + share_at;
+        let batch = order[at..at + share]
             .iter()
             .map(|&i| load_chunk(i))
             .collect::<Result<Vec<_>>>()?;
@@ -379,7 +432,9 @@ fn main() -> Result<()> {
             teacher.as_ref(),
             &batch,
             tc.lr_at(step),
-        )?;
+            peer.as_mut(),
+        )?
+        .context("the follower closed the connection")?;
         net = n;
         let dt = t0.elapsed().as_secs_f64();
         let mut vals = String::new();
@@ -488,5 +543,49 @@ fn main() -> Result<()> {
         csv_path.display(),
         png_path.display()
     );
+    Ok(())
+}
+
+/// The follower's loop (`--rank 1`): its share of every step, the gradients exchanged with
+/// the leader, nothing written. Ends when the leader closes the connection (its last step,
+/// or an early stop).
+#[allow(clippy::too_many_arguments)]
+fn follow(
+    setup: &Setup,
+    mut net: IvmpNet,
+    mut optim: ivmp_train::optim::AdamW,
+    teacher: Option<&Teacher>,
+    order: &[usize],
+    start: usize,
+    tc: &TrainConfig,
+    share: usize,
+    share_at: usize,
+    load_chunk: &dyn Fn(usize) -> Result<ivmp_train::data::Chunk>,
+    mut peer: Option<&mut Peer>,
+) -> Result<()> {
+    let workers = tc.workers.max(1);
+    for step in start..tc.steps {
+        let at = step * workers + share_at;
+        let batch = order[at..at + share]
+            .iter()
+            .map(|&i| load_chunk(i))
+            .collect::<Result<Vec<_>>>()?;
+        match train::step_chunks(
+            setup,
+            net,
+            &mut optim,
+            teacher,
+            &batch,
+            tc.lr_at(step),
+            peer.as_deref_mut(),
+        )? {
+            Some((n, _)) => net = n,
+            None => {
+                eprintln!("follower: the leader ended the run after step {step}");
+                return Ok(());
+            }
+        }
+    }
+    eprintln!("follower: {} steps done", tc.steps);
     Ok(())
 }

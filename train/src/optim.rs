@@ -20,6 +20,7 @@ use ivmp::model::weights::Weights;
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 
 use crate::model::{IvmpNet, values};
+use crate::peer::Peer;
 
 /// AdamW with bias correction, PyTorch's defaults (beta1 0.9, beta2 0.999, eps 1e-8).
 #[derive(Clone, Debug, PartialEq)]
@@ -48,6 +49,24 @@ impl AdamW {
 
     /// One update of every parameter with a gradient, the mean of `grads` (summed in order).
     pub fn step(&mut self, lr: f32, net: IvmpNet, grads: &[GradientsParams]) -> IvmpNet {
+        self.step_shared(lr, net, grads, None)
+            .ok()
+            .flatten()
+            .expect("a step without a peer does not fail")
+    }
+
+    /// [`AdamW::step`] with the gradients of a peer process added (`peer`: each parameter's
+    /// local sum is exchanged, the leader-first sum divided by both sides' chunk count), so
+    /// both processes make the same update. `Ok(None)`: the peer closed the connection.
+    pub fn step_shared(
+        &mut self,
+        lr: f32,
+        net: IvmpNet,
+        grads: &[GradientsParams],
+        peer: Option<&mut Peer>,
+    ) -> Result<Option<IvmpNet>> {
+        let n = grads.len() * if peer.is_some() { 2 } else { 1 };
+        let saved = peer.is_some().then(|| (self.t, self.state.clone()));
         self.t += 1;
         let t = self.t as i32;
         let bc1 = 1.0 - self.beta1.powi(t);
@@ -59,8 +78,21 @@ impl AdamW {
             bc1,
             bc2,
             k: 0,
+            peer,
+            n,
+            err: None,
+            closed: false,
         };
-        net.map(&mut m)
+        let net = net.map(&mut m);
+        let (err, closed) = (m.err.take(), m.closed);
+        if let (true, Some(s)) = (err.is_some() || closed, saved) {
+            // The step did not complete: leave the optimizer as it was.
+            (self.t, self.state) = s;
+        }
+        if let Some(e) = err {
+            return Err(e);
+        }
+        Ok((!closed).then_some(net))
     }
 }
 
@@ -71,6 +103,11 @@ struct Mapper<'a> {
     bc1: f32,
     bc2: f32,
     k: usize,
+    peer: Option<&'a mut Peer>,
+    /// Chunks behind the summed gradient (both sides').
+    n: usize,
+    err: Option<anyhow::Error>,
+    closed: bool,
 }
 
 impl ModuleMapper for Mapper<'_> {
@@ -90,11 +127,40 @@ impl ModuleMapper for Mapper<'_> {
                 }
             }
         }
+        if self.err.is_some() || self.closed {
+            return param;
+        }
+        if let Some(peer) = self.peer.as_deref_mut() {
+            let theirs = match peer.exchange(g.as_deref()) {
+                Ok(Some(t)) => t,
+                Ok(None) if k == 0 => {
+                    self.closed = true;
+                    return param;
+                }
+                Ok(None) => {
+                    self.err = Some(anyhow::anyhow!(
+                        "the peer closed the connection in the middle of a step (parameter {k})"
+                    ));
+                    return param;
+                }
+                Err(e) => {
+                    self.err = Some(e);
+                    return param;
+                }
+            };
+            match peer.combine(g, theirs) {
+                Ok(c) => g = c,
+                Err(e) => {
+                    self.err = Some(e);
+                    return param;
+                }
+            }
+        }
         let Some(mut g) = g else {
             return param;
         };
-        if self.grads.len() > 1 {
-            let n = self.grads.len() as f32;
+        if self.n > 1 {
+            let n = self.n as f32;
             g.iter_mut().for_each(|v| *v /= n);
         }
         let (b1, b2, eps, wd) = (

@@ -6,7 +6,7 @@
 use std::collections::BTreeMap;
 use std::sync::Arc;
 
-use anyhow::{Context, Result};
+use anyhow::{Context, Result, bail};
 use burn::module::Module;
 use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor};
@@ -23,6 +23,7 @@ use crate::lift::LiftIndex;
 use crate::loss::{self, Lambdas, PlanSet};
 use crate::model::{self, ChunkOutput, IvmpNet};
 use crate::optim::AdamW;
+use crate::peer::Peer;
 
 /// Hyper-parameters (committed as `weights/train.json`).
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -358,13 +359,17 @@ pub fn step(
     teacher: Option<&Teacher>,
     win: &Window,
 ) -> Result<(IvmpNet, Parts)> {
-    step_chunks(s, net, optim, teacher, &[Chunk::of(win)], s.tc.lr)
+    step_chunks(s, net, optim, teacher, &[Chunk::of(win)], s.tc.lr, None)?
+        .context("a step without a peer always completes")
 }
 
 /// One step on several chunks: each chunk's forward and backward on its own thread (burn's
 /// CPU kernels use about one core each), the gradients averaged in chunk order, one AdamW
 /// update at learning rate `lr` ([`TrainConfig::lr_at`] of the step). The loss parts are
-/// averaged over the chunks.
+/// averaged over the chunks. With a `peer` these chunks are this process's share of a step
+/// whose other share the peer process computes ([`Peer`]): gradients and loss parts are
+/// exchanged and both sides make the same update. `Ok(None)`: the peer (the leader) closed
+/// the connection, the run is over; without a peer the result is always `Some`.
 pub fn step_chunks(
     s: &Setup,
     net: IvmpNet,
@@ -372,7 +377,8 @@ pub fn step_chunks(
     teacher: Option<&Teacher>,
     chunks: &[Chunk],
     lr: f64,
-) -> Result<(IvmpNet, Parts)> {
+    mut peer: Option<&mut Peer>,
+) -> Result<Option<(IvmpNet, Parts)>> {
     let run = |ch: &Chunk| -> Result<(GradientsParams, Parts)> {
         let (total, parts) = loss_chunk(s, &net, teacher, ch)?;
         let grads = total.backward();
@@ -393,7 +399,7 @@ pub fn step_chunks(
     };
     let mut grads = Vec::with_capacity(results.len());
     let mut parts = Parts::new();
-    let n = results.len() as f32;
+    let n = (results.len() * if peer.is_some() { 2 } else { 1 }) as f32;
     for r in results {
         let (g, p) = r?;
         grads.push(g);
@@ -401,8 +407,28 @@ pub fn step_chunks(
             *parts.entry(k).or_insert(0.0) += v / n;
         }
     }
-    let net = optim.step(lr as f32, net, &grads);
-    Ok((net, parts))
+    let Some(net) = optim.step_shared(lr as f32, net, &grads, peer.as_deref_mut())? else {
+        return Ok(None);
+    };
+    if let Some(peer) = peer {
+        // Both sides log the same loss parts: the leader-first sum of the two shares.
+        let mine: Vec<f32> = parts.values().copied().collect();
+        let theirs = peer
+            .exchange(Some(&mine))?
+            .context("the peer closed the connection in the middle of a step")?;
+        let sum = peer
+            .combine(Some(mine), theirs)?
+            .context("the peer sent no loss parts")?;
+        if sum.len() != parts.len() {
+            bail!(
+                "the peer logged {} loss parts, this side {}",
+                sum.len(),
+                parts.len()
+            );
+        }
+        parts.values_mut().zip(sum).for_each(|(p, v)| *p = v);
+    }
+    Ok(Some((net, parts)))
 }
 
 /// Precise BatchNorm statistics: replaces every BN's running mean and variance by the

@@ -270,6 +270,61 @@ fn run_train(args: &[&str]) {
     );
 }
 
+/// `weights/train.json` with `edits`, one validation window and no timed checkpoint, written
+/// into `base`.
+fn test_config(base: &Path, edits: &[(&str, serde_json::Value)]) -> std::path::PathBuf {
+    let mut tc: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("../weights/train.json"),
+        )
+        .unwrap(),
+    )
+    .unwrap();
+    tc["val_samples"] = 1.into();
+    tc["checkpoint_minutes"] = 1000.0.into();
+    for (k, v) in edits {
+        tc[*k] = v.clone();
+    }
+    let cfg = base.join("train.json");
+    std::fs::write(&cfg, tc.to_string()).unwrap();
+    cfg
+}
+
+/// The losses logged in `d/s.csv`, one line per step without the seconds column (which
+/// differs from run to run).
+fn losses(d: &Path) -> Vec<String> {
+    std::fs::read_to_string(d.join("s.csv"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            [&f[..1], &f[2..]].concat().join(",")
+        })
+        .collect()
+}
+
+/// Runs `a` and `b` (`s.*` in each) ended with the same checkpoint (weights and AdamW
+/// moments), final weights and logged losses, bit for bit.
+fn assert_same_run(a: &Path, b: &Path, what: &str) {
+    let (ta, tb) = (
+        tensors(&a.join("s.ckpt.safetensors")),
+        tensors(&b.join("s.ckpt.safetensors")),
+    );
+    assert!(ta.iter().any(|(n, _)| n.starts_with("adamw.m.")));
+    assert!(ta.iter().any(|(n, _)| n.starts_with("adamw.v.")));
+    assert_eq!(ta.len(), tb.len());
+    for (x, y) in ta.iter().zip(&tb) {
+        assert_eq!(x.0, y.0);
+        assert!(x.1 == y.1, "checkpoint tensor {} differs {what}", x.0);
+    }
+    assert_eq!(
+        tensors(&a.join("s.safetensors")),
+        tensors(&b.join("s.safetensors")),
+        "final weights differ {what}"
+    );
+    assert_eq!(losses(a), losses(b), "logged losses differ {what}");
+}
+
 /// The tensors of a checkpoint (weights + AdamW moments), read with the safetensors crate.
 fn tensors(p: &Path) -> Vec<(String, Vec<u8>)> {
     let b = std::fs::read(p).unwrap();
@@ -290,21 +345,15 @@ fn resume_continues_a_run_bit_for_bit() {
     let base = std::env::temp_dir().join(format!("ivmp_resume_{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&base);
     std::fs::create_dir_all(&base).unwrap();
-    let cfg = base.join("train.json");
-    let mut tc: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(
-            Path::new(env!("CARGO_MANIFEST_DIR")).join("../weights/train.json"),
-        )
-        .unwrap(),
-    )
-    .unwrap();
-    tc["steps"] = 4.into();
-    tc["chunk"] = 2.into();
-    tc["val_every"] = 2.into();
-    tc["val_samples"] = 1.into();
-    tc["precise_bn_windows"] = 2.into();
-    tc["checkpoint_minutes"] = 1000.0.into();
-    std::fs::write(&cfg, tc.to_string()).unwrap();
+    let cfg = test_config(
+        &base,
+        &[
+            ("steps", 4.into()),
+            ("chunk", 2.into()),
+            ("val_every", 2.into()),
+            ("precise_bn_windows", 2.into()),
+        ],
+    );
     let fx = fixture_dir();
     let (fx, cfg) = (fx.to_str().unwrap(), cfg.to_str().unwrap());
     let (a, b) = (base.join("a"), base.join("b"));
@@ -315,33 +364,65 @@ fn resume_continues_a_run_bit_for_bit() {
     let ck = b.join("s.ckpt.safetensors");
     let ck = ck.to_str().unwrap();
     run_train(&[&common[..], &["--out", &out(&b), "--resume", ck]].concat());
-    let (ta, tb) = (
-        tensors(&a.join("s.ckpt.safetensors")),
-        tensors(&b.join("s.ckpt.safetensors")),
-    );
-    assert!(ta.iter().any(|(n, _)| n.starts_with("adamw.m.")));
-    assert_eq!(ta.len(), tb.len());
-    for (x, y) in ta.iter().zip(&tb) {
-        assert_eq!(x.0, y.0);
-        assert!(x.1 == y.1, "checkpoint tensor {} differs after resume", x.0);
-    }
-    assert_eq!(
-        tensors(&a.join("s.safetensors")),
-        tensors(&b.join("s.safetensors"))
-    );
-    // The log has each step once, with the same losses (the seconds column differs).
-    let losses = |d: &Path| -> Vec<String> {
-        std::fs::read_to_string(d.join("s.csv"))
-            .unwrap()
-            .lines()
-            .map(|l| {
-                let f: Vec<&str> = l.split(',').collect();
-                [&f[..1], &f[2..]].concat().join(",")
-            })
-            .collect()
-    };
-    assert_eq!(losses(&a), losses(&b));
+    assert_same_run(&a, &b, "after resume");
+    // The log has each step once.
     assert_eq!(losses(&a).len(), 5);
+    let _ = std::fs::remove_dir_all(&base);
+}
+
+/// Data parallelism over two processes (`--peer-socket`, `--rank`): a run with `workers` 2
+/// whose two chunks per step are computed by two processes that exchange their gradients
+/// gives the bits of the same run in one process (two threads), in the weights, the
+/// checkpoint (AdamW state included) and the logged losses; the follower writes nothing.
+#[test]
+fn two_processes_train_as_one() {
+    let base = std::env::temp_dir().join(format!("ivmp_peer_{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&base);
+    std::fs::create_dir_all(&base).unwrap();
+    let cfg = test_config(
+        &base,
+        &[
+            ("steps", 3.into()),
+            ("chunk", 1.into()),
+            ("workers", 2.into()),
+            ("val_every", 3.into()),
+            ("precise_bn_windows", 1.into()),
+        ],
+    );
+    let fx = fixture_dir();
+    let (fx, cfg) = (fx.to_str().unwrap(), cfg.to_str().unwrap());
+    let (a, b, f) = (base.join("a"), base.join("b"), base.join("f"));
+    let out = |d: &Path| d.join("s.safetensors").to_str().unwrap().to_string();
+    let common = ["ivmp-s-nd", "--data", fx, "--val", fx, "--config", cfg];
+    run_train(&[&common[..], &["--out", &out(&a)]].concat());
+    let sock = base.join("peer.sock");
+    let sock = sock.to_str().unwrap();
+    let follower = std::process::Command::new(env!("CARGO_BIN_EXE_ivmp-train"))
+        .args(
+            [
+                &common[..],
+                &["--out", &out(&f), "--peer-socket", sock, "--rank", "1"],
+            ]
+            .concat(),
+        )
+        .spawn()
+        .expect("the follower starts");
+    run_train(
+        &[
+            &common[..],
+            &["--out", &out(&b), "--peer-socket", sock, "--rank", "0"],
+        ]
+        .concat(),
+    );
+    let o = follower.wait_with_output().expect("the follower ends");
+    assert!(o.status.success(), "follower failed");
+    assert_same_run(&a, &b, "between one and two processes");
+    assert_eq!(losses(&a).len(), 4);
+    assert!(!f.exists(), "the follower wrote {}", f.display());
+    assert!(
+        !Path::new(sock).exists(),
+        "the leader left its socket behind"
+    );
     let _ = std::fs::remove_dir_all(&base);
 }
 
