@@ -65,6 +65,7 @@ fn main() -> Result<()> {
     };
     let (procs, rank) = peer.as_ref().map_or((1, 0), |p| (2, p.rank));
     let mut times = Vec::new();
+    let mut phase_sums: Vec<(&str, f64)> = Vec::new();
     for step in 0..=steps {
         let t = Instant::now();
         let batch = (0..w)
@@ -87,9 +88,21 @@ fn main() -> Result<()> {
         net = n;
         let dt = t.elapsed().as_secs_f64();
         println!("step {step}: {dt:.3} s (load {t_load:.3} s)");
+        let phases = ivmp_train::util::take_phases();
         if step > 0 {
             times.push(dt);
+            for (name, t) in phases {
+                match phase_sums.iter_mut().find(|(n, _)| *n == name) {
+                    Some((_, sum)) => *sum += t,
+                    None => phase_sums.push((name, t)),
+                }
+            }
         }
+    }
+    // Seconds per window of each phase, summed over the timed steps (threads' phases add up).
+    let windows = (steps * k * w) as f64;
+    for (name, t) in &phase_sums {
+        println!("  {name}: {:.3} s/window", t / windows);
     }
     times.sort_by(f64::total_cmp);
     let med = times[times.len() / 2];

@@ -555,8 +555,12 @@ impl IvmpNet {
         input: &Input,
         plan: &LiftPlan,
     ) -> Result<ChunkOutput> {
-        let (depth, ctx) = self.features(arch, input.images.clone(), input.flow.clone())?;
-        let fbs = plan.apply_windows(depth.clone(), ctx);
+        let (depth, ctx) = crate::util::phase("forward: backbone", || {
+            self.features(arch, input.images.clone(), input.flow.clone())
+        })?;
+        let fbs = crate::util::phase("forward: lift, splat, warps", || {
+            plan.apply_windows(depth.clone(), ctx)
+        });
         let k = fbs.len();
         let wins = fbs
             .into_iter()
@@ -567,7 +571,7 @@ impl IvmpNet {
                 } else {
                     input.ego.clone().narrow(0, i, 1)
                 };
-                self.bev(arch, fb, ego)
+                crate::util::phase("forward: BEV part", || self.bev(arch, fb, ego))
             })
             .collect();
         Ok(ChunkOutput { depth, wins })

@@ -24,6 +24,7 @@ use crate::loss::{self, Lambdas, PlanSet};
 use crate::model::{self, ChunkOutput, IvmpNet};
 use crate::optim::AdamW;
 use crate::peer::Peer;
+use crate::util;
 
 /// Hyper-parameters (committed as `weights/train.json`).
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -243,8 +244,9 @@ pub fn loss_chunk(
     let l = &s.tc.lambdas;
     let k = ch.len();
     let kf = k as f32;
-    let input = ch.input(&s.cfg, dev)?;
-    let plan = s.lift.plan_chunk(&ch.poses, k, dev);
+    let (input, plan) = util::phase("inputs and lift plan", || {
+        Ok::<_, anyhow::Error>((ch.input(&s.cfg, dev)?, s.lift.plan_chunk(&ch.poses, k, dev)))
+    })?;
     let out: ChunkOutput = net.forward_chunk(&s.arch, &input, &plan)?;
     let mut parts = Parts::new();
     let mean = |v: Vec<Tensor<1>>| -> Tensor<1> {
@@ -253,22 +255,26 @@ pub fn loss_chunk(
             .expect("a window")
             .div_scalar(kf)
     };
-    let lm = mean(
-        ch.wins
-            .iter()
-            .zip(&out.wins)
-            .map(|(w, o)| {
-                loss::map_ce(o.logits.clone(), w.label_tensor(dev), s.tc.class_pos_weight)
-            })
-            .collect(),
-    );
+    let lm = util::phase("losses: maps", || {
+        mean(
+            ch.wins
+                .iter()
+                .zip(&out.wins)
+                .map(|(w, o)| {
+                    loss::map_ce(o.logits.clone(), w.label_tensor(dev), s.tc.class_pos_weight)
+                })
+                .collect(),
+        )
+    });
     parts.insert("L_M", scalar(&lm));
     let mut total = lm.mul_scalar(l.m);
     if l.depth > 0.0 {
         let (onehot, n) = ch
             .depth_target(&s.cfg, dev)
             .context("depth supervision is on (lambdas.depth > 0) but the window has no depth")?;
-        let ld = loss::depth_ce(out.depth.clone(), onehot, n);
+        let ld = util::phase("losses: depth", || {
+            loss::depth_ce(out.depth.clone(), onehot, n)
+        });
         parts.insert("L_depth", scalar(&ld));
         total = total + ld.mul_scalar(l.depth);
     }
@@ -302,9 +308,13 @@ pub fn loss_chunk(
     };
     let (mut lp, mut ldp, mut ldm, mut ldf) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for (i, (win, o)) in ch.wins.iter().zip(&out.wins).enumerate() {
-        let ps = s.plan_set(win, dev)?;
-        let costs = ps.costs(model::maps(o.logits.clone()), &net.planner);
-        lp.push(ps.max_margin(costs.clone(), ps.human_row()));
+        let ps = util::phase("losses: plan samples", || s.plan_set(win, dev))?;
+        let costs = util::phase("losses: plan costs", || {
+            ps.costs(model::maps(o.logits.clone()), &net.planner)
+        });
+        lp.push(util::phase("losses: plan margin", || {
+            ps.max_margin(costs.clone(), ps.human_row())
+        }));
         if let Some((t, tout)) = &tout {
             let to = &tout.wins[i];
             let tprobs = to_dev(loss::class_probs(to.logits.clone()), dev);
@@ -380,9 +390,12 @@ pub fn step_chunks(
     mut peer: Option<&mut Peer>,
 ) -> Result<Option<(IvmpNet, Parts)>> {
     let run = |ch: &Chunk| -> Result<(GradientsParams, Parts)> {
-        let (total, parts) = loss_chunk(s, &net, teacher, ch)?;
-        let grads = total.backward();
-        Ok((GradientsParams::from_grads(grads, &net), parts))
+        let (total, parts) =
+            util::phase("forward and losses", || loss_chunk(s, &net, teacher, ch))?;
+        let grads = util::phase("backward", || {
+            GradientsParams::from_grads(total.backward(), &net)
+        });
+        Ok((grads, parts))
     };
     let results: Vec<Result<(GradientsParams, Parts)>> = if chunks.len() == 1 {
         vec![run(&chunks[0])]
@@ -407,7 +420,10 @@ pub fn step_chunks(
             *parts.entry(k).or_insert(0.0) += v / n;
         }
     }
-    let Some(net) = optim.step_shared(lr as f32, net, &grads, peer.as_deref_mut())? else {
+    let Some(net) = util::phase("AdamW (and the peer exchange)", || {
+        optim.step_shared(lr as f32, net, &grads, peer.as_deref_mut())
+    })?
+    else {
         return Ok(None);
     };
     if let Some(peer) = peer {

@@ -77,3 +77,30 @@ pub fn loss_png(csv: &Path, png: &Path) -> Result<()> {
     std::fs::rename(&tmp, png).with_context(|| format!("writing {}", png.display()))?;
     Ok(())
 }
+
+/// Wall time per phase of training steps (forward parts, losses, backward, update), summed
+/// over calls, for the profile example: [`phase`] adds, [`take_phases`] reads and resets.
+static PHASES: std::sync::Mutex<Vec<(&'static str, f64)>> = std::sync::Mutex::new(Vec::new());
+
+/// Runs `f` and adds its wall time to phase `name`. burn's Flex backend computes eagerly, so a
+/// forward part's time is its own (a backward pass is one phase).
+pub fn phase<T>(name: &'static str, f: impl FnOnce() -> T) -> T {
+    let t = std::time::Instant::now();
+    let r = f();
+    let dt = t.elapsed().as_secs_f64();
+    if let Ok(mut p) = PHASES.lock() {
+        match p.iter_mut().find(|(n, _)| *n == name) {
+            Some((_, s)) => *s += dt,
+            None => p.push((name, dt)),
+        }
+    }
+    r
+}
+
+/// The phase times summed since the last call, in first-seen order; resets them.
+pub fn take_phases() -> Vec<(&'static str, f64)> {
+    PHASES
+        .lock()
+        .map(|mut p| std::mem::take(&mut *p))
+        .unwrap_or_default()
+}
