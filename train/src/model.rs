@@ -16,7 +16,7 @@ use burn::tensor::module::{avg_pool2d, interpolate};
 use burn::tensor::ops::{AvgPoolOptions, InterpolateMode, InterpolateOptions};
 use burn::tensor::{Device, Tensor, TensorData};
 use ivmp::model::arch::{Arch, MbBlock, PLAN_STEPS, S_CHANNELS, STATE};
-use ivmp::model::config::{CLASSES, FUTURE_MAPS};
+use ivmp::model::config::{CAMERAS, CLASSES, FUTURE_MAPS};
 use ivmp::model::weights::Weights;
 
 use crate::lift::LiftPlan;
@@ -558,6 +558,19 @@ impl IvmpNet {
         let (depth, ctx) = crate::util::phase("forward: backbone", || {
             self.features(arch, input.images.clone(), input.flow.clone())
         })?;
+        Ok(self.lift_and_bev(arch, input, plan, depth, ctx))
+    }
+
+    /// The chunk's windows from the frames' features (`depth`, `ctx`: [`IvmpNet::features`]):
+    /// lift, splat and warps, then each window's BEV part.
+    pub fn lift_and_bev(
+        &self,
+        arch: &Arch,
+        input: &Input,
+        plan: &LiftPlan,
+        depth: Tensor<4>,
+        ctx: Tensor<4>,
+    ) -> ChunkOutput {
         let fbs = crate::util::phase("forward: lift, splat, warps", || {
             plan.apply_windows(depth.clone(), ctx)
         });
@@ -574,7 +587,33 @@ impl IvmpNet {
                 crate::util::phase("forward: BEV part", || self.bev(arch, fb, ego))
             })
             .collect();
-        Ok(ChunkOutput { depth, wins })
+        ChunkOutput { depth, wins }
+    }
+
+    /// [`IvmpNet::forward_chunk`] with the backbone run on one frame's six images at a time:
+    /// in training mode its BatchNorms then normalise by one frame's statistics, as a
+    /// streaming engine that normalised by the frame it computes would (`examples/bn_modes`).
+    pub fn forward_chunk_framewise(
+        &self,
+        arch: &Arch,
+        input: &Input,
+        plan: &LiftPlan,
+    ) -> Result<ChunkOutput> {
+        let frames = input.images.dims()[0] / CAMERAS;
+        let mut depths = Vec::with_capacity(frames);
+        let mut ctxs = Vec::with_capacity(frames);
+        for f in 0..frames {
+            let img = input.images.clone().narrow(0, f * CAMERAS, CAMERAS);
+            let flow = input
+                .flow
+                .clone()
+                .map(|x| x.narrow(0, f * CAMERAS, CAMERAS));
+            let (d, c) = self.features(arch, img, flow)?;
+            depths.push(d);
+            ctxs.push(c);
+        }
+        let (depth, ctx) = (Tensor::cat(depths, 0), Tensor::cat(ctxs, 0));
+        Ok(self.lift_and_bev(arch, input, plan, depth, ctx))
     }
 
     /// The BEV part of one window: F_b `[1, 5C, X', Y']` (+ ego `[1, 6]` for IL) -> logits
