@@ -261,9 +261,18 @@ fn main() -> Result<()> {
         Some(p) => (workers / 2, p.rank * workers / 2),
         None => (workers, 0),
     };
+    let order = util::order(chunks.len(), tc.seed, tc.steps.max(start + 1) * workers);
     let load_chunk = |i: usize| {
         let (s, j, n) = chunks[i];
         data.chunk(s, j, n, load)
+    };
+    // This process's chunks of step `step` (all of them without a peer).
+    let batch_of = |step: usize| -> Result<Vec<ivmp_train::data::Chunk>> {
+        let at = step * workers + share_at;
+        order[at..at + share]
+            .iter()
+            .map(|&i| load_chunk(i))
+            .collect()
     };
     // Precise BN: a fixed, seeded set of training chunks (the leader exports, so only it).
     let bn_windows = if leader { tc.precise_bn_windows } else { 0 };
@@ -275,7 +284,6 @@ fn main() -> Result<()> {
     .into_iter()
     .map(load_chunk)
     .collect::<Result<Vec<_>>>()?;
-    let order = util::order(chunks.len(), tc.seed, tc.steps.max(start + 1) * workers);
     let val_wins = match val.as_ref().filter(|_| leader) {
         Some(v) => (0..v.items.len().min(tc.val_samples))
             .map(|i| {
@@ -318,12 +326,9 @@ fn main() -> Result<()> {
             net,
             optim,
             teacher.as_ref(),
-            &order,
             start,
             &tc,
-            share,
-            share_at,
-            &load_chunk,
+            &batch_of,
             peer.as_mut(),
         );
     }
@@ -420,11 +425,7 @@ fn main() -> Result<()> {
     };
     for step in start..tc.steps {
         let t0 = Instant::now();
-        let at = step * workers + share_at;
-        let batch = order[at..at + share]
-            .iter()
-            .map(|&i| load_chunk(i))
-            .collect::<Result<Vec<_>>>()?;
+        let batch = batch_of(step)?;
         let (n, parts) = train::step_chunks(
             &setup,
             net,
@@ -546,30 +547,22 @@ fn main() -> Result<()> {
     Ok(())
 }
 
-/// The follower's loop (`--rank 1`): its share of every step, the gradients exchanged with
-/// the leader, nothing written. Ends when the leader closes the connection (its last step,
-/// or an early stop).
+/// The follower's loop (`--rank 1`): its share of every step (`batch_of`), the gradients
+/// exchanged with the leader, nothing written. Ends when the leader closes the connection
+/// (its last step, or an early stop).
 #[allow(clippy::too_many_arguments)]
 fn follow(
     setup: &Setup,
     mut net: IvmpNet,
     mut optim: ivmp_train::optim::AdamW,
     teacher: Option<&Teacher>,
-    order: &[usize],
     start: usize,
     tc: &TrainConfig,
-    share: usize,
-    share_at: usize,
-    load_chunk: &dyn Fn(usize) -> Result<ivmp_train::data::Chunk>,
+    batch_of: &dyn Fn(usize) -> Result<Vec<ivmp_train::data::Chunk>>,
     mut peer: Option<&mut Peer>,
 ) -> Result<()> {
-    let workers = tc.workers.max(1);
     for step in start..tc.steps {
-        let at = step * workers + share_at;
-        let batch = order[at..at + share]
-            .iter()
-            .map(|&i| load_chunk(i))
-            .collect::<Result<Vec<_>>>()?;
+        let batch = batch_of(step)?;
         match train::step_chunks(
             setup,
             net,
