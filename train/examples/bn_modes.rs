@@ -2,7 +2,7 @@
 //! training mode (batch statistics): a large gap means the running statistics lag. Ends with
 //! the IoU per class at t0 (p > 0.5) over the windows in each mode, and in a third: batch
 //! statistics with the backbone's taken per frame (six images), as a streaming engine that
-//! normalised by the frame it computes would see them.
+//! normalised by the frame it computes would see them; that mode also at lower thresholds.
 //! `cargo run --release -p ivmp-train --example bn_modes -- WEIGHTS DATA_DIR [windows]`
 
 use std::path::PathBuf;
@@ -27,6 +27,9 @@ fn main() -> Result<()> {
     let trn = IvmpNet::from_weights(&w, &s.dev)?.no_grad();
     // Per mode and class: (intersection, union) cell counts at t0.
     let mut iou = [[(0f64, 0f64); ivmp::model::config::CLASSES]; 5];
+    // The per-frame mode at lower thresholds: is a class found at all, or only not confident?
+    const THRESHOLDS: [f32; 3] = [0.3, 0.2, 0.1];
+    let mut low = [[(0f64, 0f64); ivmp::model::config::CLASSES]; THRESHOLDS.len()];
     for i in 0..n {
         let win = data.window(i * data.items.len() / n, w.variant.has_flow())?;
         let mut row = Vec::new();
@@ -63,13 +66,21 @@ fn main() -> Result<()> {
             let out = c.wins.remove(0);
             let probs = loss::class_probs(out.logits.clone()).narrow(0, 0, 1);
             let labels = win.label_tensor(dev).narrow(0, 0, 1);
-            for (c, acc) in iou[m].iter_mut().enumerate() {
-                let pc = probs.clone().narrow(1, c, 1).greater_elem(0.5).float();
+            let count = |acc: &mut (f64, f64), c: usize, th: f32| {
+                let pc = probs.clone().narrow(1, c, 1).greater_elem(th).float();
                 let lc = labels.clone().narrow(1, c, 1);
-                let inter = (pc.clone() * lc.clone()).sum().into_scalar::<f32>() as f64;
-                let union = (pc + lc).clamp_max(1.0).sum().into_scalar::<f32>() as f64;
-                acc.0 += inter;
-                acc.1 += union;
+                acc.0 += (pc.clone() * lc.clone()).sum().into_scalar::<f32>() as f64;
+                acc.1 += (pc + lc).clamp_max(1.0).sum().into_scalar::<f32>() as f64;
+            };
+            for (c, acc) in iou[m].iter_mut().enumerate() {
+                count(acc, c, 0.5);
+            }
+            if m == 2 {
+                for (t, th) in THRESHOLDS.iter().enumerate() {
+                    for (c, acc) in low[t].iter_mut().enumerate() {
+                        count(acc, c, *th);
+                    }
+                }
             }
             let lm = loss::map_ce(out.logits.clone(), win.label_tensor(dev), [1.0; 4]);
             let p = loss::class_probs(out.logits).narrow(1, 0, 1);
@@ -84,6 +95,12 @@ fn main() -> Result<()> {
             row[0], row[1]
         );
     }
+    let table = |v: &[(f64, f64)]| -> String {
+        v.iter()
+            .map(|(i, u)| format!("{:.3}", if *u > 0.0 { i / u } else { 0.0 }))
+            .collect::<Vec<_>>()
+            .join(" / ")
+    };
     for (m, name) in [
         "inference (running statistics)",
         "batch statistics (the window's 30 images in the backbone)",
@@ -94,13 +111,15 @@ fn main() -> Result<()> {
     .iter()
     .enumerate()
     {
-        let v: Vec<String> = iou[m]
-            .iter()
-            .map(|(i, u)| format!("{:.3}", if *u > 0.0 { i / u } else { 0.0 }))
-            .collect();
         println!(
             "IoU at t0 d/l/v/p over {n} windows, {name}: {}",
-            v.join(" / ")
+            table(&iou[m])
+        );
+    }
+    for (t, th) in THRESHOLDS.iter().enumerate() {
+        println!(
+            "IoU at t0 d/l/v/p at p > {th}, backbone per frame: {}",
+            table(&low[t])
         );
     }
     Ok(())
