@@ -283,6 +283,7 @@ fn params_structs_match_naga_layouts() {
     check_layout::<ConvParams>(Family::Conv2d).unwrap();
     check_layout::<ConvParams>(Family::Gemm).unwrap();
     check_layout::<SeParams>(Family::Se).unwrap();
+    check_layout::<ivmp::ops::norm::NormParams>(Family::Norm).unwrap();
     check_layout::<ResampleParams>(Family::Resample).unwrap();
     check_layout::<SoftmaxParams>(Family::Softmax).unwrap();
     check_layout::<PreprocessParams>(Family::Preprocess).unwrap();

@@ -8,6 +8,7 @@ use ivmp::gpu::{BuildOptions, DType, GraphBuilder, TensorId};
 use ivmp::ops::conv2d::{Conv2d, SlideTile, Tile};
 use ivmp::ops::gemm::{self, GemmVariant};
 use ivmp::ops::map_pack::{self, PackShape, PackedMaps};
+use ivmp::ops::norm;
 use ivmp::ops::preprocess::{self, Crop, PreprocessParams};
 use ivmp::ops::resample::Resample;
 use ivmp::ops::se::{self, SeWeights};
@@ -898,6 +899,99 @@ fn squeeze_excitation_matches_cpu_reference() {
             .flat_map(|p| got[p * (c + 1) + 1..(p + 1) * (c + 1)].to_vec())
             .collect();
         assert_close(&format!("se seed {seed}"), &view, &want.data, 1e-5, 1e-4);
+    }
+}
+
+/// BatchNorm by the view's own statistics (`ops::norm`) against its CPU reference: views with
+/// channel offsets on both sides, every activation, with and without a residual; the
+/// statistics are the batch's (Act::None without a residual: every channel comes out with mean
+/// beta and standard deviation |gamma|); two runs give the same bits.
+#[test]
+fn frame_norm_matches_cpu_reference() {
+    let gpu = gpu();
+    for seed in 700..712 {
+        let mut rng = Rng::new(seed);
+        let (n, h, w, c) = (
+            rng.int(1, 6),
+            rng.int(1, 12),
+            rng.int(1, 17),
+            rng.int(1, 70),
+        );
+        let act = if seed == 700 {
+            Act::None
+        } else {
+            random_act(&mut rng)
+        };
+        let with_res = seed != 700 && rng.int(0, 1) == 1;
+        let mut x = rand_host(&mut rng, n, h, w, c);
+        // An offset and a scale per channel, as a conv's output has before its BN.
+        for (i, v) in x.data.iter_mut().enumerate() {
+            let ch = i % c;
+            *v = *v * (0.1 + ch as f32 * 0.37 % 3.0) + (ch as f32 * 0.91 % 5.0) - 2.0;
+        }
+        let gamma = rng.vec(c, -2.0, 2.0);
+        let beta = rng.vec(c, -1.0, 1.0);
+        let r = rand_host(&mut rng, n, h, w, c);
+        let mut g = GraphBuilder::for_gpu(gpu);
+        let (xt, xv) = input_view(&mut g, "x", [n, h, w, c], 2, 1);
+        let (yt, yv) = input_view(&mut g, "y", [n, h, w, c], 1, 2);
+        let (rt, rv) = input_view(&mut g, "r", [n, h, w, c], 0, 3);
+        g.output(yt);
+        norm::add(
+            &mut g,
+            "bn",
+            xv,
+            &gamma,
+            &beta,
+            act,
+            yv,
+            with_res.then_some(rv),
+        )
+        .unwrap();
+        let mut graph = g.build(gpu, BuildOptions::default()).unwrap();
+        graph.write(xt, &embed(&x, 2, 1, 3.0)).unwrap();
+        graph.write(rt, &embed(&r, 0, 3, 5.0)).unwrap();
+        graph
+            .write(yt, &vec![SENTINEL; n * h * w * (c + 3)])
+            .unwrap();
+        let mut bits = Vec::new();
+        for _ in 0..2 {
+            graph.run().unwrap();
+            bits.push(graph.read(yt).unwrap().to_vec());
+        }
+        assert!(bits[0] == bits[1], "seed {seed}: two runs differ");
+        let got = &bits[0];
+        check_untouched(got, c + 3, 1, c);
+        let view: Vec<f32> = (0..n * h * w)
+            .flat_map(|p| got[p * (c + 3) + 1..p * (c + 3) + 1 + c].to_vec())
+            .collect();
+        let want = norm::cpu(
+            &x.data,
+            c,
+            &gamma,
+            &beta,
+            act,
+            with_res.then_some(&r.data[..]),
+        );
+        let what = format!("frame norm seed {seed} {n}x{h}x{w}x{c} {act:?} res {with_res}");
+        assert_close(&what, &view, &want, 1e-4, 1e-4);
+        if act == Act::None && !with_res && n * h * w > 1 {
+            let m = (n * h * w) as f64;
+            for ch in 0..c {
+                let col: Vec<f64> = (0..n * h * w).map(|p| view[p * c + ch] as f64).collect();
+                let mean = col.iter().sum::<f64>() / m;
+                let sd = (col.iter().map(|v| (v - mean) * (v - mean)).sum::<f64>() / m).sqrt();
+                assert!(
+                    (mean - beta[ch] as f64).abs() < 1e-4,
+                    "{what}: channel {ch} mean {mean}"
+                );
+                assert!(
+                    (sd - gamma[ch].abs() as f64).abs() < 1e-3 * (1.0 + gamma[ch].abs() as f64),
+                    "{what}: channel {ch} sd {sd} vs |gamma| {}",
+                    gamma[ch].abs()
+                );
+            }
+        }
     }
 }
 

@@ -375,6 +375,27 @@ fn cases(gpu: &Gpu, rng: &mut Rng) -> Result<Vec<Case>> {
             rng,
         )?);
     }
+    {
+        // BatchNorm by a frame's own statistics at the backbone's widest activation (the
+        // stem's output: six 32x88 images, 16 channels): reads x three times, writes y once.
+        let (n, h, w, c) = (6, 32, 88, 16);
+        let gamma = rng.vec(c, 0.5, 1.5);
+        let beta = rng.vec(c, -0.1, 0.1);
+        v.push(simple_case(
+            gpu,
+            "frame_norm",
+            format!("{n}x{h}x{w}x{c}, statistics + apply (SiLU)"),
+            (n * h * w * c * 8) as f64,
+            (16 * n * h * w * c) as f64,
+            |g| {
+                let x = input_nhwc(g, "x", [n, h, w, c])?;
+                let y = out_nhwc(g, "y", [n, h, w, c])?;
+                crate::ops::norm::add(g, "bn", x, &gamma, &beta, Act::Silu, y, None)?;
+                Ok(vec![(x.t, n * h * w * c)])
+            },
+            rng,
+        )?);
+    }
     for (name, mode, h, w, c) in [
         ("upsample2x", Resample::Up2x, 64, 64, 32),
         ("downsample2x", Resample::Down2x, 128, 128, 8),

@@ -66,6 +66,8 @@ family_table! {
     Gemm => "gemm", ["act.wgsl", "conv_common.wgsl", "gemm.wgsl"];
     /// Squeeze-excitation and global mean pooling.
     Se => "se", ["act.wgsl", "se.wgsl"];
+    /// BatchNorm by the normalised tensor's own statistics (a frame's).
+    Norm => "norm", ["act.wgsl", "norm.wgsl"];
     /// Bilinear 2x upsampling and 2x2 mean downsampling.
     Resample => "resample", ["lerp.wgsl", "resample.wgsl"];
     /// Softmax over one strided axis (depth bins, class pairs); the maps' class pairs fused
@@ -235,6 +237,8 @@ kernel_table! {
     SeSqueeze => Se, "se_squeeze", "SeParams", Wg::Fixed([64, 1, 1]), ["se_x", "se_w1", "se_b1", "se_w2", "se_b2", "se_s"];
     SeScale => Se, "se_scale", "SeParams", Wg::Fixed([64, 1, 1]), ["se_x", "se_w1", "se_b1"];
     SePool => Se, "se_pool", "SeParams", Wg::Fixed([64, 1, 1]), ["se_x", "se_w1"];
+    NormStats => Norm, "norm_stats", "NormParams", Wg::Fixed([64, 1, 1]), ["nm_x", "nm_gb", "nm_stats"];
+    NormApply => Norm, "norm_apply", "NormParams", Wg::Fixed([64, 1, 1]), ["nm_x", "nm_gb", "nm_stats", "nm_y", "nm_res"];
     Upsample2x => Resample, "upsample2x", "ResampleParams", Wg::Fixed([8, 8, 1]), ["rs_x", "rs_y"];
     Downsample2x => Resample, "downsample2x", "ResampleParams", Wg::Fixed([8, 8, 1]), ["rs_x", "rs_y"];
     Softmax => Softmax, "softmax", "SoftmaxParams", Wg::Fixed([64, 1, 1]), ["sm_x", "sm_y"];

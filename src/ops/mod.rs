@@ -6,6 +6,7 @@ pub mod conv2d;
 pub mod flow;
 pub mod gemm;
 pub mod map_pack;
+pub mod norm;
 pub mod preprocess;
 pub mod resample;
 pub mod roofline;

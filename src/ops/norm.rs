@@ -1,0 +1,160 @@
+//! BatchNorm by the statistics of the tensor it normalises: x `[n, h, w, c]` (view, e.g. one
+//! frame's six images after a backbone conv) -> per channel mean and biased variance over its
+//! n h w pixels -> y = act(gamma (x - mean) / sqrt(var + eps) + beta) [+ res] (view). What
+//! training computes for a batch, so a streaming engine normalises each frame as the network
+//! was trained (docs/training.md, "BatchNorm at deployment"); BN with running statistics stays
+//! folded into its conv (`Weights::conv_bn`).
+
+use crate::error::{Error, Result};
+use crate::gpu::{GraphBuilder, Kernel, NodeDesc, NodeId};
+use crate::gpu_params;
+use crate::ops::{Act, View};
+
+gpu_params! {
+    /// Mirrors `NormParams` in norm.wgsl.
+    pub struct NormParams {
+        /// Pixels (rows) of the view: n h w.
+        pub m: u32,
+        /// Channels.
+        pub c: u32,
+        /// Channel stride of the input view.
+        pub in_cs: u32,
+        /// First channel of the input view.
+        pub in_co: u32,
+        /// Channel stride of the output view.
+        pub out_cs: u32,
+        /// First channel of the output view.
+        pub out_co: u32,
+        /// Channel stride of the residual view.
+        pub res_cs: u32,
+        /// First channel of the residual view.
+        pub res_co: u32,
+        /// BatchNorm's epsilon.
+        pub eps: f32,
+        /// Padding (the uniform struct is a multiple of 16 bytes).
+        pub pad0: u32,
+        /// Padding.
+        pub pad1: u32,
+        /// Padding.
+        pub pad2: u32,
+    }
+}
+
+/// BatchNorm's epsilon in PyTorch and burn.
+pub const EPS: f32 = 1e-5;
+
+/// Adds the statistics and apply nodes (`{name}.stats`, `{name}.apply`); `gamma`, `beta` `[c]`
+/// (BN's weight and bias) become the persistent `{name}.gb`, the statistics the transient
+/// `{name}.stats` `[2, c]`. `y` may be `x` (in place).
+#[allow(clippy::too_many_arguments)]
+pub fn add(
+    g: &mut GraphBuilder,
+    name: &str,
+    x: View,
+    gamma: &[f32],
+    beta: &[f32],
+    act: Act,
+    y: View,
+    res: Option<View>,
+) -> Result<NodeId> {
+    let c = x.c;
+    for (t, v) in [("weight", gamma), ("bias", beta)] {
+        if v.len() != c {
+            return Err(Error::Shape {
+                tensor: format!("{name}.bn.{t}"),
+                expected: vec![c],
+                found: vec![v.len()],
+            });
+        }
+    }
+    for (what, v) in std::iter::once(("output", y)).chain(res.map(|r| ("residual", r))) {
+        if (v.n, v.h, v.w, v.c) != (x.n, x.h, x.w, x.c) {
+            return Err(Error::node(
+                name,
+                format!(
+                    "{what} view {}x{}x{}x{} differs from the input's {}x{}x{}x{}",
+                    v.n, v.h, v.w, v.c, x.n, x.h, x.w, x.c
+                ),
+            ));
+        }
+    }
+    let m = x.n * x.h * x.w;
+    if m == 0 || c == 0 {
+        return Err(Error::node(name, "normalising an empty view"));
+    }
+    let gb = g.persistent(
+        &format!("{name}.gb"),
+        &[2 * c],
+        Some(&[gamma, beta].concat()),
+    )?;
+    let stats = g.transient(&format!("{name}.stats"), &[2, c])?;
+    let r = res.unwrap_or(y);
+    let p = NormParams {
+        m: m as u32,
+        c: c as u32,
+        in_cs: x.c_total as u32,
+        in_co: x.c_off as u32,
+        out_cs: y.c_total as u32,
+        out_co: y.c_off as u32,
+        res_cs: r.c_total as u32,
+        res_co: r.c_off as u32,
+        eps: EPS,
+        ..Default::default()
+    };
+    g.node(NodeDesc::new(
+        format!("{name}.stats"),
+        Kernel::NormStats,
+        &p,
+        vec![x.t, gb, stats],
+        Kernel::NormStats.dispatch([c, 1, 1])?,
+    ))?;
+    g.node(
+        NodeDesc::new(
+            format!("{name}.apply"),
+            Kernel::NormApply,
+            &p,
+            vec![x.t, gb, stats, y.t, r.t],
+            Kernel::NormApply.flat_dispatch(m * c)?,
+        )
+        .with_constants(&[
+            ("ACT", act.code()),
+            ("RES", if res.is_some() { 1.0 } else { 0.0 }),
+        ]),
+    )
+}
+
+/// CPU reference on dense `[m, c]` rows: the kernels' formula and summation order (f32).
+pub fn cpu(
+    x: &[f32],
+    c: usize,
+    gamma: &[f32],
+    beta: &[f32],
+    act: Act,
+    res: Option<&[f32]>,
+) -> Vec<f32> {
+    let m = x.len() / c;
+    let mut y = vec![0.0; x.len()];
+    for ch in 0..c {
+        let mut s = 0.0f32;
+        for r in 0..m {
+            s += x[r * c + ch];
+        }
+        let mean = s / m as f32;
+        let mut v = 0.0f32;
+        for r in 0..m {
+            let d = x[r * c + ch] - mean;
+            v = d.mul_add(d, v);
+        }
+        let var = v / m as f32;
+        let scale = gamma[ch] / (var + EPS).sqrt();
+        for r in 0..m {
+            let i = r * c + ch;
+            let mut o = act.apply((x[i] - mean).mul_add(scale, beta[ch]));
+            if let Some(res) = res {
+                o += res[i];
+            }
+            y[i] = o;
+        }
+    }
+    y
+}
