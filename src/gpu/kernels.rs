@@ -237,7 +237,8 @@ kernel_table! {
     SeSqueeze => Se, "se_squeeze", "SeParams", Wg::Fixed([64, 1, 1]), ["se_x", "se_w1", "se_b1", "se_w2", "se_b2", "se_s"];
     SeScale => Se, "se_scale", "SeParams", Wg::Fixed([64, 1, 1]), ["se_x", "se_w1", "se_b1"];
     SePool => Se, "se_pool", "SeParams", Wg::Fixed([64, 1, 1]), ["se_x", "se_w1"];
-    NormStats => Norm, "norm_stats", "NormParams", Wg::Fixed([64, 1, 1]), ["nm_x", "nm_gb", "nm_stats"];
+    NormPartial => Norm, "norm_partial", "NormParams", Wg::Fixed([64, 1, 1]), ["nm_x", "nm_gb", "nm_stats"];
+    NormFinal => Norm, "norm_final", "NormParams", Wg::Fixed([64, 1, 1]), ["nm_x", "nm_gb", "nm_stats"];
     NormApply => Norm, "norm_apply", "NormParams", Wg::Fixed([64, 1, 1]), ["nm_x", "nm_gb", "nm_stats", "nm_y", "nm_res"];
     Upsample2x => Resample, "upsample2x", "ResampleParams", Wg::Fixed([8, 8, 1]), ["rs_x", "rs_y"];
     Downsample2x => Resample, "downsample2x", "ResampleParams", Wg::Fixed([8, 8, 1]), ["rs_x", "rs_y"];

@@ -31,21 +31,26 @@ gpu_params! {
         pub res_co: u32,
         /// BatchNorm's epsilon.
         pub eps: f32,
+        /// Row blocks of the statistics (`ceil(m / BLOCK)`).
+        pub blocks: u32,
         /// Padding (the uniform struct is a multiple of 16 bytes).
         pub pad0: u32,
         /// Padding.
         pub pad1: u32,
-        /// Padding.
-        pub pad2: u32,
     }
 }
 
 /// BatchNorm's epsilon in PyTorch and burn.
 pub const EPS: f32 = 1e-5;
 
-/// Adds the statistics and apply nodes (`{name}.stats`, `{name}.apply`); `gamma`, `beta` `[c]`
-/// (BN's weight and bias) become the persistent `{name}.gb`, the statistics the transient
-/// `{name}.stats` `[2, c]`. `y` may be `x` (in place).
+/// Rows per block of the statistics (`NORM_BLOCK` in norm.wgsl): blocks are reduced in
+/// parallel, then combined in order.
+pub const BLOCK: usize = 256;
+
+/// Adds the statistics and apply nodes (`{name}.partial`, `{name}.final`, `{name}.apply`);
+/// `gamma`, `beta` `[c]` (BN's weight and bias) become the persistent `{name}.gb`, the block
+/// partials and the per-channel scale and shift the transient `{name}.stats`. `y` may be `x`
+/// (in place).
 #[allow(clippy::too_many_arguments)]
 pub fn add(
     g: &mut GraphBuilder,
@@ -87,7 +92,8 @@ pub fn add(
         &[2 * c],
         Some(&[gamma, beta].concat()),
     )?;
-    let stats = g.transient(&format!("{name}.stats"), &[2, c])?;
+    let blocks = m.div_ceil(BLOCK);
+    let stats = g.transient(&format!("{name}.stats"), &[2 * blocks * c + 2 * c])?;
     let r = res.unwrap_or(y);
     let p = NormParams {
         m: m as u32,
@@ -99,14 +105,22 @@ pub fn add(
         res_cs: r.c_total as u32,
         res_co: r.c_off as u32,
         eps: EPS,
+        blocks: blocks as u32,
         ..Default::default()
     };
     g.node(NodeDesc::new(
-        format!("{name}.stats"),
-        Kernel::NormStats,
+        format!("{name}.partial"),
+        Kernel::NormPartial,
         &p,
         vec![x.t, gb, stats],
-        Kernel::NormStats.dispatch([c, 1, 1])?,
+        Kernel::NormPartial.flat_dispatch(blocks * c)?,
+    ))?;
+    g.node(NodeDesc::new(
+        format!("{name}.final"),
+        Kernel::NormFinal,
+        &p,
+        vec![x.t, gb, stats],
+        Kernel::NormFinal.dispatch([c, 1, 1])?,
     ))?;
     g.node(
         NodeDesc::new(
@@ -123,7 +137,7 @@ pub fn add(
     )
 }
 
-/// CPU reference on dense `[m, c]` rows: the kernels' formula and summation order (f32).
+/// CPU reference on dense `[m, c]` rows: the kernels' blocks, formulas and orders (f32).
 pub fn cpu(
     x: &[f32],
     c: usize,
@@ -135,21 +149,40 @@ pub fn cpu(
     let m = x.len() / c;
     let mut y = vec![0.0; x.len()];
     for ch in 0..c {
-        let mut s = 0.0f32;
-        for r in 0..m {
-            s += x[r * c + ch];
+        // (rows, mean, M2) per block, combined in block order.
+        let mut acc: Option<(f32, f32, f32)> = None;
+        for r0 in (0..m).step_by(BLOCK) {
+            let rows = r0..(r0 + BLOCK).min(m);
+            let nb = rows.len() as f32;
+            let mut s = 0.0f32;
+            for r in rows.clone() {
+                s += x[r * c + ch];
+            }
+            let bmean = s / nb;
+            let mut bm2 = 0.0f32;
+            for r in rows {
+                let d = x[r * c + ch] - bmean;
+                bm2 = d.mul_add(d, bm2);
+            }
+            acc = Some(match acc {
+                None => (nb, bmean, bm2),
+                Some((n, mean, m2)) => {
+                    let d = bmean - mean;
+                    let nt = n + nb;
+                    (
+                        nt,
+                        d.mul_add(nb / nt, mean),
+                        m2 + bm2 + d * d * (n * nb / nt),
+                    )
+                }
+            });
         }
-        let mean = s / m as f32;
-        let mut v = 0.0f32;
-        for r in 0..m {
-            let d = x[r * c + ch] - mean;
-            v = d.mul_add(d, v);
-        }
-        let var = v / m as f32;
-        let scale = gamma[ch] / (var + EPS).sqrt();
+        let (n, mean, m2) = acc.unwrap_or((1.0, 0.0, 0.0));
+        let scale = gamma[ch] / (m2 / n + EPS).sqrt();
+        let shift = (-mean).mul_add(scale, beta[ch]);
         for r in 0..m {
             let i = r * c + ch;
-            let mut o = act.apply((x[i] - mean).mul_add(scale, beta[ch]));
+            let mut o = act.apply(x[i].mul_add(scale, shift));
             if let Some(res) = res {
                 o += res[i];
             }
