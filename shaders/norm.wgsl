@@ -28,15 +28,30 @@ const NORM_BLOCK: u32 = 256u;
 
 override ACT: u32 = 0u;
 override RES: u32 = 0u;
+// 1 when the channel count and every view's stride and offset are multiples of 4: one
+// invocation per 4 channels, vec4 loads and stores (`ops::vec4_constant`).
+override V4: u32 = 0u;
 
 @group(0) @binding(0) var<uniform> np: NormParams;
-@group(0) @binding(1) var<storage, read_write> nm_x: array<f32>;
+// Activations bound as vec4s (scalar access through `ld`/`st`): on llvmpipe one vec4 access
+// costs about what one f32 access does.
+@group(0) @binding(1) var<storage, read_write> nm_x: array<vec4<f32>>;
 // gamma [c] then beta [c].
 @group(0) @binding(2) var<storage, read_write> nm_gb: array<f32>;
 // Partials: [blocks][c] (mean, M2) pairs; then scale [c] and shift [c] after them.
-@group(0) @binding(3) var<storage, read_write> nm_stats: array<f32>;
-@group(0) @binding(4) var<storage, read_write> nm_y: array<f32>;
-@group(0) @binding(5) var<storage, read_write> nm_res: array<f32>;
+@group(0) @binding(3) var<storage, read_write> nm_stats: array<vec4<f32>>;
+@group(0) @binding(4) var<storage, read_write> nm_y: array<vec4<f32>>;
+@group(0) @binding(5) var<storage, read_write> nm_res: array<vec4<f32>>;
+
+fn ld_x(i: u32) -> f32 { return nm_x[i >> 2u][i & 3u]; }
+fn ld_s(i: u32) -> f32 { return nm_stats[i >> 2u][i & 3u]; }
+fn st_s(i: u32, v: f32) { nm_stats[i >> 2u][i & 3u] = v; }
+
+// Channels per invocation of `norm_partial` and `norm_apply`.
+fn lanes() -> u32 {
+    if (V4 != 0u) { return 4u; }
+    return 1u;
+}
 
 fn block_rows(b: u32) -> u32 {
     return min(NORM_BLOCK, np.m - b * NORM_BLOCK);
@@ -44,23 +59,34 @@ fn block_rows(b: u32) -> u32 {
 
 @compute @workgroup_size(64)
 fn norm_partial(@builtin(global_invocation_id) gid: vec3<u32>) {
-    // Invocation = (channel, block), channels fastest.
+    // Invocation = (channel group, block), groups fastest; a group is `lanes()` channels.
     let i = gid.x + gid.y * 65535u * 64u;
-    if (i >= np.c * np.blocks) { return; }
-    let ch = i % np.c;
-    let b = i / np.c;
+    let groups = np.c / lanes();
+    if (i >= groups * np.blocks) { return; }
+    let c0 = (i % groups) * lanes();
+    let b = i / groups;
     let r0 = b * NORM_BLOCK;
     let n = block_rows(b);
-    var s = 0.0;
-    for (var r = r0; r < r0 + n; r++) { s += nm_x[r * np.in_cs + np.in_co + ch]; }
+    var s = vec4<f32>(0.0);
+    for (var r = r0; r < r0 + n; r++) { s += ld4(r, c0); }
     let mean = s / f32(n);
-    var m2 = 0.0;
+    var m2 = vec4<f32>(0.0);
     for (var r = r0; r < r0 + n; r++) {
-        let d = nm_x[r * np.in_cs + np.in_co + ch] - mean;
+        let d = ld4(r, c0) - mean;
         m2 = fma(d, d, m2);
     }
-    nm_stats[2u * i] = mean;
-    nm_stats[2u * i + 1u] = m2;
+    for (var k = 0u; k < lanes(); k++) {
+        let j = b * np.c + c0 + k;
+        st_s(2u * j, mean[k]);
+        st_s(2u * j + 1u, m2[k]);
+    }
+}
+
+// Channels c0.. of row r: a vec4 load (V4) or one channel in .x.
+fn ld4(r: u32, c0: u32) -> vec4<f32> {
+    let i = r * np.in_cs + np.in_co + c0;
+    if (V4 != 0u) { return nm_x[i >> 2u]; }
+    return vec4<f32>(ld_x(i), 0.0, 0.0, 0.0);
 }
 
 @compute @workgroup_size(64)
@@ -68,32 +94,43 @@ fn norm_final(@builtin(global_invocation_id) gid: vec3<u32>) {
     let ch = gid.x;
     if (ch >= np.c) { return; }
     var n = f32(block_rows(0u));
-    var mean = nm_stats[2u * ch];
-    var m2 = nm_stats[2u * ch + 1u];
+    var mean = ld_s(2u * ch);
+    var m2 = ld_s(2u * ch + 1u);
     for (var b = 1u; b < np.blocks; b++) {
         let nb = f32(block_rows(b));
         let i = b * np.c + ch;
-        let d = nm_stats[2u * i] - mean;
+        let d = ld_s(2u * i) - mean;
         let nt = n + nb;
         mean = fma(d, nb / nt, mean);
-        m2 = m2 + nm_stats[2u * i + 1u] + d * d * (n * nb / nt);
+        m2 = m2 + ld_s(2u * i + 1u) + d * d * (n * nb / nt);
         n = nt;
     }
     let scale = nm_gb[ch] / sqrt(m2 / n + np.eps);
     let at = 2u * np.blocks * np.c;
-    nm_stats[at + ch] = scale;
-    nm_stats[at + np.c + ch] = fma(-mean, scale, nm_gb[np.c + ch]);
+    st_s(at + ch, scale);
+    st_s(at + np.c + ch, fma(-mean, scale, nm_gb[np.c + ch]));
 }
 
 @compute @workgroup_size(64)
 fn norm_apply(@builtin(global_invocation_id) gid: vec3<u32>) {
-    // One invocation per element, channels fastest (`Kernel::flat_dispatch`).
+    // One invocation per row and channel group, groups fastest (`Kernel::flat_dispatch`).
     let i = gid.x + gid.y * 65535u * 64u;
-    if (i >= np.m * np.c) { return; }
-    let ch = i % np.c;
-    let r = i / np.c;
+    let groups = np.c / lanes();
+    if (i >= np.m * groups) { return; }
+    let c0 = (i % groups) * lanes();
+    let r = i / groups;
     let at = 2u * np.blocks * np.c;
-    var v = activate1(fma(nm_x[r * np.in_cs + np.in_co + ch], nm_stats[at + ch], nm_stats[at + np.c + ch]), ACT);
-    if (RES != 0u) { v += nm_res[r * np.res_cs + np.res_co + ch]; }
-    nm_y[r * np.out_cs + np.out_co + ch] = v;
+    let xi = r * np.in_cs + np.in_co + c0;
+    let yi = r * np.out_cs + np.out_co + c0;
+    let ri = r * np.res_cs + np.res_co + c0;
+    if (V4 != 0u) {
+        // `at` and c are multiples of 4 here: scale and shift are whole vec4s.
+        var v = activate4(fma(nm_x[xi >> 2u], nm_stats[(at + c0) >> 2u], nm_stats[(at + np.c + c0) >> 2u]), ACT);
+        if (RES != 0u) { v += nm_res[ri >> 2u]; }
+        nm_y[yi >> 2u] = v;
+        return;
+    }
+    var v = activate1(fma(ld_x(xi), ld_s(at + c0), ld_s(at + np.c + c0)), ACT);
+    if (RES != 0u) { v += nm_res[ri >> 2u][ri & 3u]; }
+    nm_y[yi >> 2u][yi & 3u] = v;
 }

@@ -911,12 +911,22 @@ fn frame_norm_matches_cpu_reference() {
     let gpu = gpu();
     for seed in 700..712 {
         let mut rng = Rng::new(seed);
-        let (n, h, w, c) = (
+        let (n, h, w, mut c) = (
             rng.int(1, 6),
             rng.int(1, 12),
             rng.int(1, 17),
             rng.int(1, 70),
         );
+        // Even seeds: vec4-aligned views and channels (the kernels' V4 path), odd ones not.
+        let v4 = seed % 2 == 0;
+        if v4 {
+            c = c.next_multiple_of(4);
+        }
+        let (xp, yp, rp) = if v4 {
+            ((4, 4), (0, 4), (8, 0))
+        } else {
+            ((2, 1), (1, 2), (0, 3))
+        };
         let act = if seed == 700 {
             Act::None
         } else {
@@ -933,9 +943,9 @@ fn frame_norm_matches_cpu_reference() {
         let beta = rng.vec(c, -1.0, 1.0);
         let r = rand_host(&mut rng, n, h, w, c);
         let mut g = GraphBuilder::for_gpu(gpu);
-        let (xt, xv) = input_view(&mut g, "x", [n, h, w, c], 2, 1);
-        let (yt, yv) = input_view(&mut g, "y", [n, h, w, c], 1, 2);
-        let (rt, rv) = input_view(&mut g, "r", [n, h, w, c], 0, 3);
+        let (xt, xv) = input_view(&mut g, "x", [n, h, w, c], xp.0, xp.1);
+        let (yt, yv) = input_view(&mut g, "y", [n, h, w, c], yp.0, yp.1);
+        let (rt, rv) = input_view(&mut g, "r", [n, h, w, c], rp.0, rp.1);
         g.output(yt);
         norm::add(
             &mut g,
@@ -948,12 +958,19 @@ fn frame_norm_matches_cpu_reference() {
             with_res.then_some(rv),
         )
         .unwrap();
+        let want_v4 = if v4 { 1.0 } else { 0.0 };
+        assert!(
+            g.nodes()
+                .iter()
+                .all(|nd| nd.kernel == ivmp::gpu::Kernel::NormFinal
+                    || nd.constants.contains(&("V4", want_v4))),
+            "seed {seed}: V4 is not {want_v4}"
+        );
         let mut graph = g.build(gpu, BuildOptions::default()).unwrap();
-        graph.write(xt, &embed(&x, 2, 1, 3.0)).unwrap();
-        graph.write(rt, &embed(&r, 0, 3, 5.0)).unwrap();
-        graph
-            .write(yt, &vec![SENTINEL; n * h * w * (c + 3)])
-            .unwrap();
+        graph.write(xt, &embed(&x, xp.0, xp.1, 3.0)).unwrap();
+        graph.write(rt, &embed(&r, rp.0, rp.1, 5.0)).unwrap();
+        let yct = c + yp.0 + yp.1;
+        graph.write(yt, &vec![SENTINEL; n * h * w * yct]).unwrap();
         let mut bits = Vec::new();
         for _ in 0..2 {
             graph.run().unwrap();
@@ -961,9 +978,9 @@ fn frame_norm_matches_cpu_reference() {
         }
         assert!(bits[0] == bits[1], "seed {seed}: two runs differ");
         let got = &bits[0];
-        check_untouched(got, c + 3, 1, c);
+        check_untouched(got, yct, yp.0, c);
         let view: Vec<f32> = (0..n * h * w)
-            .flat_map(|p| got[p * (c + 3) + 1..p * (c + 3) + 1 + c].to_vec())
+            .flat_map(|p| got[p * yct + yp.0..p * yct + yp.0 + c].to_vec())
             .collect();
         let want = norm::cpu(
             &x.data,
@@ -976,19 +993,30 @@ fn frame_norm_matches_cpu_reference() {
         let what = format!("frame norm seed {seed} {n}x{h}x{w}x{c} {act:?} res {with_res}");
         assert_close(&what, &view, &want, 1e-4, 1e-4);
         if act == Act::None && !with_res && n * h * w > 1 {
+            // Batch statistics in f64: every channel comes out with mean beta and standard
+            // deviation |gamma| sqrt(var / (var + eps)).
             let m = (n * h * w) as f64;
-            for ch in 0..c {
-                let col: Vec<f64> = (0..n * h * w).map(|p| view[p * c + ch] as f64).collect();
+            let stat = |col: &[f64]| {
                 let mean = col.iter().sum::<f64>() / m;
-                let sd = (col.iter().map(|v| (v - mean) * (v - mean)).sum::<f64>() / m).sqrt();
+                let var = col.iter().map(|v| (v - mean) * (v - mean)).sum::<f64>() / m;
+                (mean, var)
+            };
+            for ch in 0..c {
+                let xc: Vec<f64> = (0..n * h * w).map(|p| x.data[p * c + ch] as f64).collect();
+                let yc: Vec<f64> = (0..n * h * w).map(|p| view[p * c + ch] as f64).collect();
+                let (_, xvar) = stat(&xc);
+                let (mean, var) = stat(&yc);
+                let g = gamma[ch].abs() as f64;
+                let sd_want = g * (xvar / (xvar + norm::EPS as f64)).sqrt();
                 assert!(
-                    (mean - beta[ch] as f64).abs() < 1e-4,
-                    "{what}: channel {ch} mean {mean}"
+                    (mean - beta[ch] as f64).abs() < 1e-4 * (1.0 + g),
+                    "{what}: channel {ch} mean {mean} vs beta {}",
+                    beta[ch]
                 );
                 assert!(
-                    (sd - gamma[ch].abs() as f64).abs() < 1e-3 * (1.0 + gamma[ch].abs() as f64),
-                    "{what}: channel {ch} sd {sd} vs |gamma| {}",
-                    gamma[ch].abs()
+                    (var.sqrt() - sd_want).abs() < 1e-4 * (1.0 + g),
+                    "{what}: channel {ch} sd {} vs {sd_want}",
+                    var.sqrt()
                 );
             }
         }

@@ -8,7 +8,7 @@
 use crate::error::{Error, Result};
 use crate::gpu::{GraphBuilder, Kernel, NodeDesc, NodeId};
 use crate::gpu_params;
-use crate::ops::{Act, View};
+use crate::ops::{Act, View, vec4_constant};
 
 gpu_params! {
     /// Mirrors `NormParams` in norm.wgsl.
@@ -93,7 +93,11 @@ pub fn add(
         Some(&[gamma, beta].concat()),
     )?;
     let blocks = m.div_ceil(BLOCK);
-    let stats = g.transient(&format!("{name}.stats"), &[2 * blocks * c + 2 * c])?;
+    // Read as vec4s: a whole number of them.
+    let stats = g.transient(
+        &format!("{name}.stats"),
+        &[(2 * blocks * c + 2 * c).next_multiple_of(4)],
+    )?;
     let r = res.unwrap_or(y);
     let p = NormParams {
         m: m as u32,
@@ -108,13 +112,19 @@ pub fn add(
         blocks: blocks as u32,
         ..Default::default()
     };
-    g.node(NodeDesc::new(
-        format!("{name}.partial"),
-        Kernel::NormPartial,
-        &p,
-        vec![x.t, gb, stats],
-        Kernel::NormPartial.flat_dispatch(blocks * c)?,
-    ))?;
+    let views: Vec<View> = [x, y].into_iter().chain(res).collect();
+    let v4 = vec4_constant(&views, c);
+    let lanes = if v4 == 1.0 { 4 } else { 1 };
+    g.node(
+        NodeDesc::new(
+            format!("{name}.partial"),
+            Kernel::NormPartial,
+            &p,
+            vec![x.t, gb, stats],
+            Kernel::NormPartial.flat_dispatch(blocks * c / lanes)?,
+        )
+        .with_constants(&[("V4", v4)]),
+    )?;
     g.node(NodeDesc::new(
         format!("{name}.final"),
         Kernel::NormFinal,
@@ -128,11 +138,12 @@ pub fn add(
             Kernel::NormApply,
             &p,
             vec![x.t, gb, stats, y.t, r.t],
-            Kernel::NormApply.flat_dispatch(m * c)?,
+            Kernel::NormApply.flat_dispatch(m * c / lanes)?,
         )
         .with_constants(&[
             ("ACT", act.code()),
             ("RES", if res.is_some() { 1.0 } else { 0.0 }),
+            ("V4", v4),
         ]),
     )
 }
