@@ -57,7 +57,9 @@ impl AdamW {
 
     /// [`AdamW::step`] with the gradients of a peer process added (`peer`: each parameter's
     /// local sum is exchanged, the leader-first sum divided by both sides' chunk count), so
-    /// both processes make the same update. `Ok(None)`: the peer closed the connection.
+    /// both processes make the same update. `Ok(None)`: the peer closed the connection before
+    /// the step began (nothing is updated). After an `Err` the optimizer is mid-step: the run
+    /// ends (the last checkpoint holds the state to resume from).
     pub fn step_shared(
         &mut self,
         lr: f32,
@@ -66,7 +68,6 @@ impl AdamW {
         peer: Option<&mut Peer>,
     ) -> Result<Option<IvmpNet>> {
         let n = grads.len() * if peer.is_some() { 2 } else { 1 };
-        let saved = peer.is_some().then(|| (self.t, self.state.clone()));
         self.t += 1;
         let t = self.t as i32;
         let bc1 = 1.0 - self.beta1.powi(t);
@@ -85,9 +86,9 @@ impl AdamW {
         };
         let net = net.map(&mut m);
         let (err, closed) = (m.err.take(), m.closed);
-        if let (true, Some(s)) = (err.is_some() || closed, saved) {
-            // The step did not complete: leave the optimizer as it was.
-            (self.t, self.state) = s;
+        if closed {
+            // Closed at the first parameter: no moment was touched, only the update count.
+            self.t -= 1;
         }
         if let Some(e) = err {
             return Err(e);
