@@ -1,12 +1,14 @@
 // norm.wgsl: BatchNorm by the statistics of the tensor it normalises (one frame's six images),
 // as training normalises, instead of by running statistics folded into the conv before it.
 // Three entry points, in order:
-// `norm_partial`: per channel and block of NORM_BLOCK rows (pixels), the block's mean and sum of
+// The rows (pixels) are `groups` runs of `m` rows (frames of six images each, in full mode five
+// of them), each normalised by its own statistics.
+// `norm_partial`: per group, channel and block of NORM_BLOCK rows, the block's mean and sum of
 //   squared deviations (two passes over the block);
-// `norm_final`: per channel, the blocks combined in block order (Chan et al.'s pairwise
-//   update) into the mean and the biased variance over all rows, written as the per-channel
-//   scale gamma / sqrt(var + eps) and shift beta - mean * scale;
-// `norm_apply`: y = act(x * scale + shift) [+ res], any views.
+// `norm_final`: per group and channel, the group's blocks combined in block order (Chan et
+//   al.'s pairwise update) into the mean and the biased variance over its rows, written as
+//   the scale gamma / sqrt(var + eps) and shift beta - mean * scale;
+// `norm_apply`: y = act(x * scale + shift) [+ res] with the row's group's scale and shift.
 // Fixed orders throughout: the same bits on every run (`ops::norm::cpu` follows them).
 
 struct NormParams {
@@ -20,8 +22,8 @@ struct NormParams {
     res_co: u32,
     eps: f32,
     blocks: u32,
+    groups: u32,
     pad0: u32,
-    pad1: u32,
 }
 
 const NORM_BLOCK: u32 = 256u;
@@ -38,7 +40,7 @@ override V4: u32 = 0u;
 @group(0) @binding(1) var<storage, read_write> nm_x: array<vec4<f32>>;
 // gamma [c] then beta [c].
 @group(0) @binding(2) var<storage, read_write> nm_gb: array<f32>;
-// Partials: [blocks][c] (mean, M2) pairs; then scale [c] and shift [c] after them.
+// Partials: [groups][blocks][c] (mean, M2) pairs; then scale [groups][c] and shift [groups][c].
 @group(0) @binding(3) var<storage, read_write> nm_stats: array<vec4<f32>>;
 @group(0) @binding(4) var<storage, read_write> nm_y: array<vec4<f32>>;
 @group(0) @binding(5) var<storage, read_write> nm_res: array<vec4<f32>>;
@@ -59,13 +61,15 @@ fn block_rows(b: u32) -> u32 {
 
 @compute @workgroup_size(64)
 fn norm_partial(@builtin(global_invocation_id) gid: vec3<u32>) {
-    // Invocation = (channel group, block), groups fastest; a group is `lanes()` channels.
+    // Invocation = (channel lane group, block of a row group), lane groups fastest; a lane
+    // group is `lanes()` channels; `gb` counts blocks over all row groups.
     let i = gid.x + gid.y * 65535u * 64u;
-    let groups = np.c / lanes();
-    if (i >= groups * np.blocks) { return; }
-    let c0 = (i % groups) * lanes();
-    let b = i / groups;
-    let r0 = b * NORM_BLOCK;
+    let lg = np.c / lanes();
+    if (i >= lg * np.blocks * np.groups) { return; }
+    let c0 = (i % lg) * lanes();
+    let gb = i / lg;
+    let b = gb % np.blocks;
+    let r0 = (gb / np.blocks) * np.m + b * NORM_BLOCK;
     let n = block_rows(b);
     var s = vec4<f32>(0.0);
     for (var r = r0; r < r0 + n; r++) { s += ld4(r, c0); }
@@ -76,7 +80,7 @@ fn norm_partial(@builtin(global_invocation_id) gid: vec3<u32>) {
         m2 = fma(d, d, m2);
     }
     for (var k = 0u; k < lanes(); k++) {
-        let j = b * np.c + c0 + k;
+        let j = gb * np.c + c0 + k;
         st_s(2u * j, mean[k]);
         st_s(2u * j + 1u, m2[k]);
     }
@@ -91,14 +95,17 @@ fn ld4(r: u32, c0: u32) -> vec4<f32> {
 
 @compute @workgroup_size(64)
 fn norm_final(@builtin(global_invocation_id) gid: vec3<u32>) {
-    let ch = gid.x;
-    if (ch >= np.c) { return; }
+    // Invocation = (channel, row group), channels fastest.
+    if (gid.x >= np.c * np.groups) { return; }
+    let ch = gid.x % np.c;
+    let g = gid.x / np.c;
+    let first = g * np.blocks * np.c + ch;
     var n = f32(block_rows(0u));
-    var mean = ld_s(2u * ch);
-    var m2 = ld_s(2u * ch + 1u);
+    var mean = ld_s(2u * first);
+    var m2 = ld_s(2u * first + 1u);
     for (var b = 1u; b < np.blocks; b++) {
         let nb = f32(block_rows(b));
-        let i = b * np.c + ch;
+        let i = first + b * np.c;
         let d = ld_s(2u * i) - mean;
         let nt = n + nb;
         mean = fma(d, nb / nt, mean);
@@ -106,31 +113,33 @@ fn norm_final(@builtin(global_invocation_id) gid: vec3<u32>) {
         n = nt;
     }
     let scale = nm_gb[ch] / sqrt(m2 / n + np.eps);
-    let at = 2u * np.blocks * np.c;
+    let at = 2u * np.groups * np.blocks * np.c + g * np.c;
     st_s(at + ch, scale);
-    st_s(at + np.c + ch, fma(-mean, scale, nm_gb[np.c + ch]));
+    st_s(at + np.groups * np.c + ch, fma(-mean, scale, nm_gb[np.c + ch]));
 }
 
 @compute @workgroup_size(64)
 fn norm_apply(@builtin(global_invocation_id) gid: vec3<u32>) {
     // One invocation per row and channel group, groups fastest (`Kernel::flat_dispatch`).
     let i = gid.x + gid.y * 65535u * 64u;
-    let groups = np.c / lanes();
-    if (i >= np.m * groups) { return; }
-    let c0 = (i % groups) * lanes();
-    let r = i / groups;
-    let at = 2u * np.blocks * np.c;
+    let lg = np.c / lanes();
+    if (i >= np.m * np.groups * lg) { return; }
+    let c0 = (i % lg) * lanes();
+    let r = i / lg;
+    // This row group's scale at `at`, its shift at `at + sh`.
+    let at = 2u * np.groups * np.blocks * np.c + (r / np.m) * np.c;
+    let sh = np.groups * np.c;
     let xi = r * np.in_cs + np.in_co + c0;
     let yi = r * np.out_cs + np.out_co + c0;
     let ri = r * np.res_cs + np.res_co + c0;
     if (V4 != 0u) {
-        // `at` and c are multiples of 4 here: scale and shift are whole vec4s.
-        var v = activate4(fma(nm_x[xi >> 2u], nm_stats[(at + c0) >> 2u], nm_stats[(at + np.c + c0) >> 2u]), ACT);
+        // `at`, `sh` and c are multiples of 4 here: scale and shift are whole vec4s.
+        var v = activate4(fma(nm_x[xi >> 2u], nm_stats[(at + c0) >> 2u], nm_stats[(at + sh + c0) >> 2u]), ACT);
         if (RES != 0u) { v += nm_res[ri >> 2u]; }
         nm_y[yi >> 2u] = v;
         return;
     }
-    var v = activate1(fma(ld_x(xi), ld_s(at + c0), ld_s(at + np.c + c0)), ACT);
+    var v = activate1(fma(ld_x(xi), ld_s(at + c0), ld_s(at + sh + c0)), ACT);
     if (RES != 0u) { v += nm_res[ri >> 2u][ri & 3u]; }
     nm_y[yi >> 2u][yi & 3u] = v;
 }

@@ -903,16 +903,18 @@ fn squeeze_excitation_matches_cpu_reference() {
 }
 
 /// BatchNorm by the view's own statistics (`ops::norm`) against its CPU reference: views with
-/// channel offsets on both sides, every activation, with and without a residual; the
-/// statistics are the batch's (Act::None without a residual: every channel comes out with mean
-/// beta and standard deviation |gamma|); two runs give the same bits.
+/// channel offsets on both sides, every activation, with and without a residual, one to three
+/// groups of images; the statistics are each group's (Act::None without a residual: every
+/// channel of every group comes out with mean beta and standard deviation |gamma|); two runs
+/// give the same bits.
 #[test]
 fn frame_norm_matches_cpu_reference() {
     let gpu = gpu();
     for seed in 700..712 {
         let mut rng = Rng::new(seed);
+        let groups = rng.int(1, 3);
         let (n, h, w, mut c) = (
-            rng.int(1, 6),
+            groups * rng.int(1, 3),
             rng.int(1, 12),
             rng.int(1, 17),
             rng.int(1, 70),
@@ -951,6 +953,7 @@ fn frame_norm_matches_cpu_reference() {
             &mut g,
             "bn",
             xv,
+            groups,
             &gamma,
             &beta,
             act,
@@ -985,37 +988,42 @@ fn frame_norm_matches_cpu_reference() {
         let want = norm::cpu(
             &x.data,
             c,
+            groups,
             &gamma,
             &beta,
             act,
             with_res.then_some(&r.data[..]),
         );
-        let what = format!("frame norm seed {seed} {n}x{h}x{w}x{c} {act:?} res {with_res}");
+        let what = format!(
+            "frame norm seed {seed} {n}x{h}x{w}x{c} in {groups} groups {act:?} res {with_res}"
+        );
         assert_close(&what, &view, &want, 1e-4, 1e-4);
-        if act == Act::None && !with_res && n * h * w > 1 {
-            // Batch statistics in f64: every channel comes out with mean beta and standard
-            // deviation |gamma| sqrt(var / (var + eps)).
-            let m = (n * h * w) as f64;
+        let per = n / groups * h * w;
+        if act == Act::None && !with_res && per > 1 {
+            // Each group's statistics in f64: every channel comes out with mean beta and
+            // standard deviation |gamma| sqrt(var / (var + eps)).
+            let m = per as f64;
             let stat = |col: &[f64]| {
                 let mean = col.iter().sum::<f64>() / m;
                 let var = col.iter().map(|v| (v - mean) * (v - mean)).sum::<f64>() / m;
                 (mean, var)
             };
-            for ch in 0..c {
-                let xc: Vec<f64> = (0..n * h * w).map(|p| x.data[p * c + ch] as f64).collect();
-                let yc: Vec<f64> = (0..n * h * w).map(|p| view[p * c + ch] as f64).collect();
+            for (gi, ch) in (0..groups).flat_map(|gi| (0..c).map(move |ch| (gi, ch))) {
+                let rows = gi * per..(gi + 1) * per;
+                let xc: Vec<f64> = rows.clone().map(|p| x.data[p * c + ch] as f64).collect();
+                let yc: Vec<f64> = rows.map(|p| view[p * c + ch] as f64).collect();
                 let (_, xvar) = stat(&xc);
                 let (mean, var) = stat(&yc);
                 let g = gamma[ch].abs() as f64;
                 let sd_want = g * (xvar / (xvar + norm::EPS as f64)).sqrt();
                 assert!(
                     (mean - beta[ch] as f64).abs() < 1e-4 * (1.0 + g),
-                    "{what}: channel {ch} mean {mean} vs beta {}",
+                    "{what}: group {gi} channel {ch} mean {mean} vs beta {}",
                     beta[ch]
                 );
                 assert!(
                     (var.sqrt() - sd_want).abs() < 1e-4 * (1.0 + g),
-                    "{what}: channel {ch} sd {} vs {sd_want}",
+                    "{what}: group {gi} channel {ch} sd {} vs {sd_want}",
                     var.sqrt()
                 );
             }

@@ -12,7 +12,7 @@ use ivmp::model::arch::Variant;
 use ivmp::model::config::{CAMERAS, ModelConfig, PAST_FRAMES};
 use ivmp::model::cpu;
 use ivmp::model::net::{FrameInput, Mode, Net, NetOptions};
-use ivmp::model::weights::Weights;
+use ivmp::model::weights::{BackboneNorm, Weights};
 use ivmp::util::Rng;
 
 struct Seq {
@@ -68,10 +68,13 @@ fn window<'a>(
     std::array::from_fn(|k| frame(s, cfg, (t + k).saturating_sub(PAST_FRAMES - 1), flow))
 }
 
-fn gpu_vs_cpu(variant: Variant) {
+fn gpu_vs_cpu(variant: Variant, norm: BackboneNorm) {
     let cfg = ModelConfig::small();
     let rig = Rig::nuscenes_like(cfg.image_w as u32, cfg.image_h as u32);
-    let w = Weights::random(&cfg, variant, 42);
+    let w = Weights {
+        backbone_norm: norm,
+        ..Weights::random(&cfg, variant, 42)
+    };
     let seq = sequence(&cfg, PAST_FRAMES, 7);
     let frames = window(&seq, &cfg, PAST_FRAMES - 1, variant.has_flow());
     let ego = [0.0, 0.0, 0.0, 0.01, 8.0, 0.3];
@@ -100,19 +103,87 @@ fn gpu_vs_cpu(variant: Variant) {
     }
 }
 
+/// Both backbone normalisations: BN folded with running statistics (schema 1) and by each
+/// frame's statistics (the full-mode graph normalises its 30 images as five groups).
 #[test]
 fn student_gpu_forward_matches_cpu_reference() {
-    gpu_vs_cpu(Variant::Student);
+    gpu_vs_cpu(Variant::Student, BackboneNorm::Frame);
+    gpu_vs_cpu(Variant::Student, BackboneNorm::Running);
 }
 
 #[test]
 fn teacher_gpu_forward_matches_cpu_reference() {
-    gpu_vs_cpu(Variant::Teacher);
+    gpu_vs_cpu(Variant::Teacher, BackboneNorm::Frame);
 }
 
 #[test]
 fn il_gpu_forward_matches_cpu_reference() {
-    gpu_vs_cpu(Variant::Il);
+    gpu_vs_cpu(Variant::Il, BackboneNorm::Running);
+}
+
+/// `backbone_norm` in the metadata: written and read back, absent = running (schema 1), a
+/// value outside the two is refused naming it; the two modes compute different maps.
+#[test]
+fn backbone_norm_is_in_the_file_and_changes_the_network() {
+    let cfg = ModelConfig::small();
+    let w = Weights::random(&cfg, Variant::Student, 3);
+    assert_eq!(w.backbone_norm, BackboneNorm::Frame);
+    let src = std::path::Path::new("<test>");
+    let back = Weights::from_bytes(&w.to_bytes().unwrap(), src).unwrap();
+    assert_eq!(back.backbone_norm, BackboneNorm::Frame);
+    assert_eq!(back.tensors, w.tensors);
+    // Independently of our writer: the safetensors header's metadata holds the key.
+    let bytes = w.to_bytes().unwrap();
+    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n]).unwrap();
+    assert_eq!(header["__metadata__"]["backbone_norm"], "frame");
+    let mut old = w.clone();
+    old.metadata
+        .insert("backbone_norm".into(), "running".into());
+    old.backbone_norm = BackboneNorm::Running;
+    let read = Weights::from_bytes(&old.to_bytes().unwrap(), src).unwrap();
+    assert_eq!(read.backbone_norm, BackboneNorm::Running);
+    // A schema-1 file: no key at all.
+    let strip = |bytes: &[u8], value: Option<&str>| -> Vec<u8> {
+        let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+        let mut h: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n]).unwrap();
+        let md = h["__metadata__"].as_object_mut().unwrap();
+        match value {
+            Some(v) => md.insert("backbone_norm".into(), v.into()),
+            None => md.remove("backbone_norm"),
+        };
+        let mut hb = serde_json::to_vec(&h).unwrap();
+        while !hb.len().is_multiple_of(8) {
+            hb.push(b' ');
+        }
+        let mut out = (hb.len() as u64).to_le_bytes().to_vec();
+        out.extend_from_slice(&hb);
+        out.extend_from_slice(&bytes[8 + n..]);
+        out
+    };
+    let v1 = Weights::from_bytes(&strip(&bytes, None), src).unwrap();
+    assert_eq!(v1.backbone_norm, BackboneNorm::Running);
+    let bad = Weights::from_bytes(&strip(&bytes, Some("batch")), src).unwrap_err();
+    assert!(bad.to_string().contains("batch"), "{bad}");
+    // The two modes normalise differently: different maps from the same tensors.
+    let rig = Rig::nuscenes_like(cfg.image_w as u32, cfg.image_h as u32);
+    let seq = sequence(&cfg, PAST_FRAMES, 7);
+    let frames = window(&seq, &cfg, PAST_FRAMES - 1, false);
+    let run = |w: &Weights| {
+        let mut net = Net::build(gpu(), w, &rig, &NetOptions::native(w, Mode::Full)).unwrap();
+        net.run(&frames, [0.0; 6]).unwrap();
+        net.logits().unwrap().to_vec()
+    };
+    let (a, b) = (run(&w), run(&read));
+    let diff = a
+        .iter()
+        .zip(&b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0f32, f32::max);
+    assert!(
+        diff > 1e-2,
+        "frame and running normalisation give the same logits ({diff})"
+    );
 }
 
 #[test]

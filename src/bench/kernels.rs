@@ -390,7 +390,7 @@ fn cases(gpu: &Gpu, rng: &mut Rng) -> Result<Vec<Case>> {
             |g| {
                 let x = input_nhwc(g, "x", [n, h, w, c])?;
                 let y = out_nhwc(g, "y", [n, h, w, c])?;
-                crate::ops::norm::add(g, "bn", x, &gamma, &beta, Act::Silu, y, None)?;
+                crate::ops::norm::add(g, "bn", x, 1, &gamma, &beta, Act::Silu, y, None)?;
                 Ok(vec![(x.t, n * h * w * c)])
             },
             rng,

@@ -342,10 +342,16 @@ pub fn schema_markdown() -> String {
          is stale (regenerate with `cargo run --release -- weights-doc > weights/SCHEMA.md`).\n\n\
          Files are safetensors, every tensor f32, PyTorch names and layouts: convolution weights\n\
          OIHW, linear weights [out, in], BatchNorm as `bn.weight`, `bn.bias`, `bn.running_mean`,\n\
-         `bn.running_var` (eps 1e-5, folded into the conv at load). The metadata holds `config`\n\
-         (the model config as JSON) and `variant` (`ivmp-s`, `ivmp-t`, `ivmp-s-nd`, `ivmp-il`),\n\
-         plus training provenance (data seeds, steps). Loading reports every missing, unexpected,\n\
-         mis-shaped, non-f32 or non-finite tensor in one error.\n\n\
+         `bn.running_var` (eps 1e-5). The metadata holds `config` (the model config as JSON),\n\
+         `variant` (`ivmp-s`, `ivmp-t`, `ivmp-s-nd`, `ivmp-il`), `backbone_norm` and training\n\
+         provenance (data seeds, steps). Loading reports every missing, unexpected, mis-shaped,\n\
+         non-f32 or non-finite tensor in one error.\n\n\
+         `backbone_norm` (schema 2) says how the image backbone's BatchNorms (`backbone.stem`,\n\
+         `backbone.blocks.*.{expand,dw,project}`, the teacher's `flow.conv*`) normalise:\n\
+         `frame`: by each frame's own statistics over its six images, per channel, as training\n\
+         normalises a batch (their running statistics are not read); `running`: by the running\n\
+         statistics, folded into the conv at load. Files without the key are schema 1 and read\n\
+         as `running`. The BEV part's BatchNorms always use their running statistics (folded).\n\n\
          The feature tensor per camera is `[depth logits (D) | context (C)]`; the teacher appends\n\
          `[flow features | mixed context]`. M channel 2c is class c (drivable, lane divider,\n\
          vehicle, pedestrian), 2c + 1 is not class c.\n",

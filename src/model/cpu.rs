@@ -8,8 +8,9 @@ use crate::geometry::rig::Rig;
 use crate::model::arch::{Arch, PLAN_STEPS, S_CHANNELS, STATE, Variant};
 use crate::model::config::{CAMERAS, CLASSES, FUTURE_MAPS, PAST_FRAMES};
 use crate::model::net::FrameInput;
-use crate::model::weights::Weights;
+use crate::model::weights::{ConvNorm, Weights};
 use crate::ops::conv2d::Conv2d;
+use crate::ops::norm;
 use crate::ops::preprocess::{self, PreprocessParams};
 use crate::ops::resample::Resample;
 use crate::ops::se::{self, SeWeights};
@@ -39,14 +40,27 @@ fn conv(
     w: &Weights,
     name: &str,
     spec: Conv2d,
-    bn: bool,
+    norm: ConvNorm,
     x: &HostTensor,
     res: Option<&HostTensor>,
 ) -> Result<HostTensor> {
-    let (wt, b) = if bn {
-        w.conv_bn(name)?
-    } else {
-        w.conv_b(name)?
+    let (wt, b) = match norm {
+        ConvNorm::Bias => w.conv_b(name)?,
+        ConvNorm::Folded => w.conv_bn(name)?,
+        ConvNorm::Frame => {
+            let [wt, b, gamma, beta] = w.conv_then_bn(name)?;
+            let raw = spec.act(Act::None).cpu(x, &wt, &b, None);
+            let data = norm::cpu(
+                &raw.data,
+                raw.c,
+                raw.n / CAMERAS,
+                &gamma,
+                &beta,
+                spec.act,
+                res.map(|r| &r.data[..]),
+            );
+            return Ok(HostTensor::from_vec(raw.n, raw.h, raw.w, raw.c, data));
+        }
     };
     Ok(spec.cpu(x, &wt, &b, res))
 }
@@ -81,8 +95,9 @@ fn features(
     x: &HostTensor,
     flow: Option<&HostTensor>,
 ) -> Result<HostTensor> {
+    let bn = w.backbone_conv_norm();
     let stem = Conv2d::new(3, arch.stem, 3).stride(2).act(Act::Silu);
-    let mut cur = conv(w, "backbone.stem", stem, true, x, None)?;
+    let mut cur = conv(w, "backbone.stem", stem, bn, x, None)?;
     for (i, b) in arch.blocks.iter().enumerate() {
         let p = format!("backbone.blocks.{i}");
         let input = cur.clone();
@@ -91,7 +106,7 @@ fn features(
                 w,
                 &format!("{p}.expand"),
                 Conv2d::new(b.cin, b.mid(), 1).act(Act::Silu),
-                true,
+                bn,
                 &input,
                 None,
             )?
@@ -102,7 +117,7 @@ fn features(
             .stride(b.stride)
             .groups(b.mid())
             .act(Act::Silu);
-        let d = conv(w, &format!("{p}.dw"), dw, true, &e, None)?;
+        let d = conv(w, &format!("{p}.dw"), dw, bn, &e, None)?;
         let (w1, b1) = w.conv_b(&format!("{p}.se.fc1"))?;
         let (w2, b2) = w.conv_b(&format!("{p}.se.fc2"))?;
         let (d, _) = se::cpu(
@@ -120,7 +135,7 @@ fn features(
             w,
             &format!("{p}.project"),
             Conv2d::new(b.mid(), b.cout, 1),
-            true,
+            bn,
             &d,
             res,
         )?;
@@ -129,7 +144,7 @@ fn features(
         w,
         "backbone.head",
         Conv2d::new(arch.last_channels(), arch.head_out(), 1),
-        false,
+        ConvNorm::Bias,
         &cur,
         None,
     )?;
@@ -145,7 +160,7 @@ fn features(
                 w,
                 &name,
                 Conv2d::new(cin, co, 3).stride(2).act(Act::Silu),
-                true,
+                bn,
                 &f,
                 None,
             )?;
@@ -154,7 +169,14 @@ fn features(
         set_channels(&mut feat, arch.head_out(), &f);
         let c = arch.cfg.channels;
         let src = feat.channels(arch.cfg.depth_bins, c + cin);
-        let mixed = conv(w, "flow.mix", Conv2d::new(c + cin, c, 1), false, &src, None)?;
+        let mixed = conv(
+            w,
+            "flow.mix",
+            Conv2d::new(c + cin, c, 1),
+            ConvNorm::Bias,
+            &src,
+            None,
+        )?;
         set_channels(&mut feat, arch.ctx_offset(Variant::Teacher), &mixed);
     }
     let v = View {
@@ -228,7 +250,7 @@ pub fn forward(
         w,
         "bev.fusion.d1",
         Conv2d::new(arch.fb(), arch.fusion, 3).act(Act::Relu),
-        true,
+        ConvNorm::Folded,
         &fb,
         None,
     )?;
@@ -238,7 +260,7 @@ pub fn forward(
         Conv2d::new(arch.fb(), arch.fusion, 3)
             .dilation(2)
             .act(Act::Relu),
-        true,
+        ConvNorm::Folded,
         &fb,
         None,
     )?;
@@ -251,7 +273,7 @@ pub fn forward(
             w,
             &format!("{name}.conv1"),
             Conv2d::new(hid, S_CHANNELS, 3).act(Act::Relu),
-            false,
+            ConvNorm::Bias,
             &up,
             None,
         )?;
@@ -259,7 +281,7 @@ pub fn forward(
             w,
             &format!("{name}.conv2"),
             Conv2d::new(S_CHANNELS, S_CHANNELS, 1),
-            false,
+            ConvNorm::Bias,
             &t1,
             res,
         )
@@ -268,7 +290,7 @@ pub fn forward(
         w,
         "bev.init.conv",
         Conv2d::new(ff, hid, 3).act(Act::Relu),
-        true,
+        ConvNorm::Folded,
         &cat.channels(0, ff),
         None,
     )?;
@@ -280,7 +302,7 @@ pub fn forward(
             w,
             "bev.u.reduce",
             Conv2d::new(ff + S_CHANNELS, hid, 1),
-            false,
+            ConvNorm::Bias,
             &cat,
             None,
         )?;
@@ -312,7 +334,7 @@ pub fn forward(
                 w,
                 &format!("il.conv{i}"),
                 Conv2d::new(cin, arch.il_conv, 3).stride(2).act(Act::Relu),
-                false,
+                ConvNorm::Bias,
                 &cur,
                 None,
             )?;
@@ -326,7 +348,7 @@ pub fn forward(
             w,
             "il.fc1",
             Conv2d::new(arch.il_in(), arch.il_hidden, 1).act(Act::Relu),
-            false,
+            ConvNorm::Bias,
             &x,
             None,
         )?;
@@ -334,7 +356,7 @@ pub fn forward(
             w,
             "il.fc2",
             Conv2d::new(arch.il_hidden, PLAN_STEPS * STATE, 1),
-            false,
+            ConvNorm::Bias,
             &h,
             None,
         )?;

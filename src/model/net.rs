@@ -11,10 +11,11 @@ use crate::gpu::{BuildOptions, DType, Gpu, Graph, GraphBuilder, NodeId, TensorId
 use crate::model::arch::{Arch, PLAN_STEPS, S_CHANNELS, STATE, Variant};
 use crate::model::config::{CAMERAS, CLASSES, FUTURE_MAPS, PAST_FRAMES};
 use crate::model::temporal::Temporal;
-use crate::model::weights::Weights;
+use crate::model::weights::{ConvNorm, Weights};
 use crate::ops::conv2d::Conv2d;
 use crate::ops::gemm::{self, GemmVariant};
 use crate::ops::map_pack::{PackShape, PackedMaps};
+use crate::ops::norm;
 use crate::ops::preprocess::{self, Crop, PreprocessParams};
 use crate::ops::resample::Resample;
 use crate::ops::se::{self, SeWeights};
@@ -81,34 +82,61 @@ impl Builder<'_> {
         View::of(self.g, t)
     }
 
-    /// Conv + folded BN (`bn`) or conv with bias, named `name` in the schema; node `node`.
+    /// Conv named `name` in the schema (node `node`) finished as `norm` says; a frame norm
+    /// normalises each six images of `y` by their statistics (`{node}.bn`).
     #[allow(clippy::too_many_arguments)]
     fn conv(
         &mut self,
         node: &str,
         name: &str,
         spec: Conv2d,
-        bn: bool,
+        norm: ConvNorm,
         x: View,
         y: View,
         res: Option<View>,
     ) -> Result<()> {
-        let (w, b) = if bn {
-            self.w.conv_bn(name)?
-        } else {
-            self.w.conv_b(name)?
+        let (w, b) = match norm {
+            ConvNorm::Bias => self.w.conv_b(name)?,
+            ConvNorm::Folded => self.w.conv_bn(name)?,
+            ConvNorm::Frame => {
+                let [w, b, gamma, beta] = self.w.conv_then_bn(name)?;
+                spec.act(Act::None).add(self.g, node, x, &w, &b, y, None)?;
+                return self.frame_norm(node, y, &gamma, &beta, spec.act, res);
+            }
         };
         spec.add(self.g, node, x, &w, &b, y, res)?;
+        Ok(())
+    }
+
+    /// `y = act(BN_frame(y)) [+ res]` in place, each frame's six images by their statistics.
+    fn frame_norm(
+        &mut self,
+        node: &str,
+        y: View,
+        gamma: &[f32],
+        beta: &[f32],
+        act: Act,
+        res: Option<View>,
+    ) -> Result<()> {
+        if !y.n.is_multiple_of(CAMERAS) {
+            return Err(Error::node(
+                node,
+                format!("{} images are not whole frames of {CAMERAS}", y.n),
+            ));
+        }
+        let name = format!("{node}.bn");
+        norm::add(self.g, &name, y, y.n / CAMERAS, gamma, beta, act, y, res)?;
         Ok(())
     }
 
     /// The image backbone on `x` `[n, H, W, 3]`; the head writes channels [0, D + C) of `feat`.
     fn backbone(&mut self, arch: &Arch, x: View, feat: View) -> Result<()> {
         let n = x.n;
+        let bn = self.w.backbone_conv_norm();
         let stem = Conv2d::new(3, arch.stem, 3).stride(2).act(Act::Silu);
         let (mut h, mut w) = stem.out_hw(x.h, x.w)?;
         let mut cur = self.tensor("bb.stem", [n, h, w, arch.stem])?;
-        self.conv("backbone.stem", "backbone.stem", stem, true, x, cur, None)?;
+        self.conv("backbone.stem", "backbone.stem", stem, bn, x, cur, None)?;
         for (i, b) in arch.blocks.iter().enumerate() {
             let p = format!("backbone.blocks.{i}");
             let input = cur;
@@ -119,7 +147,7 @@ impl Builder<'_> {
                     &format!("{p}.expand"),
                     &format!("{p}.expand"),
                     spec,
-                    true,
+                    bn,
                     input,
                     e,
                     None,
@@ -134,7 +162,7 @@ impl Builder<'_> {
                 .act(Act::Silu);
             let (oh, ow) = dw.out_hw(h, w)?;
             let d = self.tensor(&format!("bb.{i}.dw"), [n, oh, ow, b.mid()])?;
-            self.conv(&format!("{p}.dw"), &format!("{p}.dw"), dw, true, e, d, None)?;
+            self.conv(&format!("{p}.dw"), &format!("{p}.dw"), dw, bn, e, d, None)?;
             let (w1, b1) = self.w.conv_b(&format!("{p}.se.fc1"))?;
             let (w2, b2) = self.w.conv_b(&format!("{p}.se.fc2"))?;
             let sw = SeWeights {
@@ -149,22 +177,32 @@ impl Builder<'_> {
             let variant = GemmVariant::for_adapter(b.cout, self.g.software);
             if gemm::gate_applies(&proj, d, variant) {
                 // SE's gate applied as the project GEMM loads its input (no scale node).
-                let (wp, bp) = self.w.conv_bn(&format!("{p}.project"))?;
+                let name = format!("{p}.project");
+                let (wp, bp, affine) = if bn == ConvNorm::Frame {
+                    let [w, b, gamma, beta] = self.w.conv_then_bn(&name)?;
+                    (w, b, Some((gamma, beta)))
+                } else {
+                    let (w, b) = self.w.conv_bn(&name)?;
+                    (w, b, None)
+                };
                 let (se_name, hidden) = (format!("{p}.se"), b.se_hidden);
                 gemm::add_gated(
                     &proj,
                     self.g,
-                    &format!("{p}.project"),
+                    &name,
                     d,
                     &wp,
                     &bp,
                     out,
-                    res,
+                    if affine.is_some() { None } else { res },
                     variant,
                     Box::new(move |g, s| {
                         se::add_squeeze(g, &se_name, d, hidden, &sw, s).map(|_| ())
                     }),
                 )?;
+                if let Some((gamma, beta)) = affine {
+                    self.frame_norm(&name, out, &gamma, &beta, Act::None, res)?;
+                }
                 cur = out;
                 (h, w) = (oh, ow);
                 continue;
@@ -174,7 +212,7 @@ impl Builder<'_> {
                 &format!("{p}.project"),
                 &format!("{p}.project"),
                 proj,
-                true,
+                bn,
                 d,
                 out,
                 res,
@@ -187,7 +225,7 @@ impl Builder<'_> {
             "backbone.head",
             "backbone.head",
             head,
-            false,
+            ConvNorm::Bias,
             cur,
             feat.slice(0, arch.head_out())?,
             None,
@@ -198,6 +236,7 @@ impl Builder<'_> {
     /// Teacher: flow backbone on `flow` `[n, H, W, 2]` into feat's flow channels, then `mix`.
     fn flow_branch(&mut self, arch: &Arch, flow: View, feat: View) -> Result<()> {
         let n = flow.n;
+        let bn = self.w.backbone_conv_norm();
         let (mut h, mut w) = (flow.h, flow.w);
         let mut cur = flow;
         let last = arch.flow.len() - 1;
@@ -211,7 +250,7 @@ impl Builder<'_> {
                 self.tensor(&format!("flow.{i}"), [n, h, w, co])?
             };
             let name = format!("flow.conv{}", i + 1);
-            self.conv(&name, &name, spec, true, cur, out, None)?;
+            self.conv(&name, &name, spec, bn, cur, out, None)?;
             cur = out;
             cin = co;
         }
@@ -219,7 +258,7 @@ impl Builder<'_> {
         let mix = Conv2d::new(c + cin, c, 1);
         let src = feat.slice(arch.cfg.depth_bins, c + cin)?;
         let dst = feat.slice(arch.ctx_offset(Variant::Teacher), c)?;
-        self.conv("flow.mix", "flow.mix", mix, false, src, dst, None)
+        self.conv("flow.mix", "flow.mix", mix, ConvNorm::Bias, src, dst, None)
     }
 
     /// F_b -> F_f -> S_t0 .. S_t10 (batch slices of `s`) -> M (and, with `pack`, the planner's
@@ -242,7 +281,7 @@ impl Builder<'_> {
             "bev.fusion.d1",
             "bev.fusion.d1",
             d1,
-            true,
+            ConvNorm::Folded,
             fb,
             cat.slice(0, arch.fusion)?,
             None,
@@ -251,7 +290,7 @@ impl Builder<'_> {
             "bev.fusion.d2",
             "bev.fusion.d2",
             d2,
-            true,
+            ConvNorm::Folded,
             fb,
             cat.slice(arch.fusion, arch.fusion)?,
             None,
@@ -279,7 +318,7 @@ impl Builder<'_> {
             "bev.init.conv",
             "bev.init.conv",
             Conv2d::new(ff, hid, 3).act(Act::Relu),
-            true,
+            ConvNorm::Folded,
             f_f,
             h0,
             None,
@@ -386,7 +425,7 @@ impl Builder<'_> {
                 &format!("{node}.conv1"),
                 &format!("{name}.conv1"),
                 c1,
-                false,
+                ConvNorm::Bias,
                 up,
                 t1,
                 None,
@@ -396,7 +435,7 @@ impl Builder<'_> {
             &format!("{node}.conv2"),
             &format!("{name}.conv2"),
             c2,
-            false,
+            ConvNorm::Bias,
             t1,
             y,
             res,
@@ -416,7 +455,7 @@ impl Builder<'_> {
             (h, w) = spec.out_hw(h, w)?;
             let y = self.tensor(&format!("il.{i}"), [FUTURE_MAPS, h, w, c])?;
             let name = format!("il.conv{i}");
-            self.conv(&name, &name, spec, false, cur, y, None)?;
+            self.conv(&name, &name, spec, ConvNorm::Bias, cur, y, None)?;
             cur = y;
             cin = c;
         }
@@ -431,14 +470,14 @@ impl Builder<'_> {
         let hid = self.tensor("il.hidden", [1, 1, 1, arch.il_hidden])?;
         let fc1 = Conv2d::new(arch.il_in(), arch.il_hidden, 1).act(Act::Relu);
         let inv = View::of(self.g, il_in)?;
-        self.conv("il.fc1", "il.fc1", fc1, false, inv, hid, None)?;
+        self.conv("il.fc1", "il.fc1", fc1, ConvNorm::Bias, inv, hid, None)?;
         let traj = self.tensor("il.traj", [1, 1, 1, PLAN_STEPS * STATE])?;
         self.g.output(traj.t);
         self.conv(
             "il.fc2",
             "il.fc2",
             Conv2d::new(arch.il_hidden, PLAN_STEPS * STATE, 1),
-            false,
+            ConvNorm::Bias,
             hid,
             traj,
             None,

@@ -1,8 +1,10 @@
 //! Weights files: safetensors with PyTorch names and layouts (conv OIHW; BN weight, bias,
 //! running_mean, running_var), the config JSON and variant name in the metadata. Loading checks
 //! the file against the architecture's schema and reports every missing, unexpected,
-//! mis-shaped, non-f32 or non-finite tensor in one error. BN is folded into the preceding conv
-//! here (w' = w * g / sqrt(var + eps), b' = beta - mean * g / sqrt(var + eps)).
+//! mis-shaped, non-f32 or non-finite tensor in one error. The metadata's `backbone_norm` says
+//! how the backbone's BatchNorms normalise ([`BackboneNorm`]; files without it are schema 1,
+//! running statistics). BN on running statistics is folded into the preceding conv here
+//! (w' = w * g / sqrt(var + eps), b' = beta - mean * g / sqrt(var + eps)).
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
@@ -18,6 +20,51 @@ use crate::util::Rng;
 pub const EMBEDDED_STUDENT: Option<&[u8]> =
     Some(include_bytes!("../../weights/ivmp-s.safetensors"));
 
+/// How the image backbone's BatchNorms (stem, MBConv expand / dw / project, the teacher's flow
+/// convs) normalise at inference; the BEV part always uses its running statistics.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BackboneNorm {
+    /// Running statistics, folded into the convs (schema 1: files without `backbone_norm`).
+    Running,
+    /// Each frame's own statistics over its six images, as training normalises a batch
+    /// (schema 2, metadata `backbone_norm` = `frame`); the running statistics are not read.
+    Frame,
+}
+
+impl BackboneNorm {
+    /// The metadata value.
+    pub fn name(self) -> &'static str {
+        match self {
+            BackboneNorm::Running => "running",
+            BackboneNorm::Frame => "frame",
+        }
+    }
+
+    /// Parses a metadata value.
+    pub fn parse(s: &str) -> Result<BackboneNorm> {
+        match s {
+            "running" => Ok(BackboneNorm::Running),
+            "frame" => Ok(BackboneNorm::Frame),
+            _ => Err(Error::param(
+                "backbone_norm",
+                format!("{s:?} is neither \"running\" nor \"frame\""),
+            )),
+        }
+    }
+}
+
+/// How one conv's output is finished (the graphs and the CPU reference share this).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ConvNorm {
+    /// The conv's own bias (`{name}.weight`, `{name}.bias`).
+    Bias,
+    /// BN on running statistics folded into the conv ([`Weights::conv_bn`]).
+    Folded,
+    /// The conv without bias, then BN by each frame's statistics ([`Weights::conv_then_bn`],
+    /// `ops::norm`).
+    Frame,
+}
+
 /// One network's parameters, keyed by schema name.
 #[derive(Clone, Debug)]
 pub struct Weights {
@@ -25,6 +72,8 @@ pub struct Weights {
     pub config: ModelConfig,
     /// Which network the file holds (metadata `variant`).
     pub variant: Variant,
+    /// How the backbone's BatchNorms normalise (metadata `backbone_norm`).
+    pub backbone_norm: BackboneNorm,
     /// Every tensor by schema name: (PyTorch shape, f32 data), unfolded (BN kept separate).
     pub tensors: BTreeMap<String, (Vec<usize>, Vec<f32>)>,
     /// Everything else the file's metadata said (training seeds, data, steps).
@@ -33,7 +82,7 @@ pub struct Weights {
 
 impl Weights {
     /// Seeded random weights for tests and benchmarks (NOT trained): He-scaled convs, BN
-    /// statistics near identity.
+    /// statistics near identity, the backbone normalised per frame.
     pub fn random(cfg: &ModelConfig, variant: Variant, seed: u64) -> Weights {
         let arch = Arch::new(cfg);
         let mut rng = Rng::new(seed);
@@ -61,6 +110,7 @@ impl Weights {
         Weights {
             config: cfg.clone(),
             variant,
+            backbone_norm: BackboneNorm::Frame,
             tensors,
             metadata,
         }
@@ -145,6 +195,14 @@ impl Weights {
         Ok(t)
     }
 
+    /// How the backbone's conv + BN layers are computed ([`Weights::backbone_norm`]).
+    pub fn backbone_conv_norm(&self) -> ConvNorm {
+        match self.backbone_norm {
+            BackboneNorm::Running => ConvNorm::Folded,
+            BackboneNorm::Frame => ConvNorm::Frame,
+        }
+    }
+
     /// The architecture of [`Weights::config`].
     pub fn arch(&self) -> Arch {
         Arch::new(&self.config)
@@ -213,6 +271,10 @@ impl Weights {
                     "metadata has no `variant`; name the config and variant to read it as".into(),
                 ));
             }
+        };
+        let backbone_norm = match md.get("backbone_norm") {
+            Some(v) => BackboneNorm::parse(v).map_err(|e| file_err(e.to_string()))?,
+            None => BackboneNorm::Running,
         };
         if let Some((c, v)) = assumed
             && (c.name != config.name || v != variant)
@@ -299,6 +361,7 @@ impl Weights {
         Ok(Weights {
             config,
             variant,
+            backbone_norm,
             tensors,
             metadata: md,
         })
@@ -313,6 +376,7 @@ impl Weights {
                 .map_err(|e| Error::param("config", e.to_string()))?,
         );
         md.insert("variant".into(), self.variant.name().into());
+        md.insert("backbone_norm".into(), self.backbone_norm.name().into());
         let bytes: Vec<(String, Vec<usize>, Vec<u8>)> = self
             .tensors
             .iter()
@@ -378,6 +442,14 @@ impl Weights {
             bf[c] = b[c] - m[c] * s;
         }
         Ok((wf, bf))
+    }
+
+    /// A conv followed by BN, unfolded: (conv weight, zero bias, BN weight gamma, BN bias beta).
+    pub fn conv_then_bn(&self, name: &str) -> Result<[Vec<f32>; 4]> {
+        let w = self.get(&format!("{name}.conv.weight"))?.to_vec();
+        let g = self.get(&format!("{name}.bn.weight"))?.to_vec();
+        let b = self.get(&format!("{name}.bn.bias"))?.to_vec();
+        Ok([w, vec![0.0; g.len()], g, b])
     }
 
     /// A conv (or linear layer) with its own bias: (weight, bias).

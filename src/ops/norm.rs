@@ -1,6 +1,7 @@
 //! BatchNorm by the statistics of the tensor it normalises: x `[n, h, w, c]` (view, e.g. one
-//! frame's six images after a backbone conv) -> per channel mean and biased variance over its
-//! n h w pixels -> y = act(gamma (x - mean) / sqrt(var + eps) + beta) [+ res] (view). What
+//! frame's six images after a backbone conv, or five frames' 30 as `groups` = 5) -> per group
+//! of n / groups images and channel the mean and biased variance over its pixels ->
+//! y = act(gamma (x - mean) / sqrt(var + eps) + beta) [+ res] (view). What
 //! training computes for a batch, so a streaming engine normalises each frame as the network
 //! was trained (docs/training.md, "BatchNorm at deployment"); BN with running statistics stays
 //! folded into its conv (`Weights::conv_bn`).
@@ -13,7 +14,7 @@ use crate::ops::{Act, View, vec4_constant};
 gpu_params! {
     /// Mirrors `NormParams` in norm.wgsl.
     pub struct NormParams {
-        /// Pixels (rows) of the view: n h w.
+        /// Pixels (rows) of one group: n h w / groups.
         pub m: u32,
         /// Channels.
         pub c: u32,
@@ -31,12 +32,12 @@ gpu_params! {
         pub res_co: u32,
         /// BatchNorm's epsilon.
         pub eps: f32,
-        /// Row blocks of the statistics (`ceil(m / BLOCK)`).
+        /// Row blocks of one group's statistics (`ceil(m / BLOCK)`).
         pub blocks: u32,
+        /// Groups of rows normalised separately (frames).
+        pub groups: u32,
         /// Padding (the uniform struct is a multiple of 16 bytes).
         pub pad0: u32,
-        /// Padding.
-        pub pad1: u32,
     }
 }
 
@@ -48,14 +49,16 @@ pub const EPS: f32 = 1e-5;
 pub const BLOCK: usize = 256;
 
 /// Adds the statistics and apply nodes (`{name}.partial`, `{name}.final`, `{name}.apply`);
-/// `gamma`, `beta` `[c]` (BN's weight and bias) become the persistent `{name}.gb`, the block
-/// partials and the per-channel scale and shift the transient `{name}.stats`. `y` may be `x`
-/// (in place).
+/// the images of `x` are `groups` runs of `x.n / groups`, each normalised by its own
+/// statistics. `gamma`, `beta` `[c]` (BN's weight and bias) become the persistent `{name}.gb`,
+/// the block partials and the per-group, per-channel scale and shift the transient
+/// `{name}.stats`. `y` may be `x` (in place).
 #[allow(clippy::too_many_arguments)]
 pub fn add(
     g: &mut GraphBuilder,
     name: &str,
     x: View,
+    groups: usize,
     gamma: &[f32],
     beta: &[f32],
     act: Act,
@@ -83,7 +86,13 @@ pub fn add(
             ));
         }
     }
-    let m = x.n * x.h * x.w;
+    if groups == 0 || !x.n.is_multiple_of(groups) {
+        return Err(Error::node(
+            name,
+            format!("{} images do not split into {groups} groups", x.n),
+        ));
+    }
+    let m = x.n / groups * x.h * x.w;
     if m == 0 || c == 0 {
         return Err(Error::node(name, "normalising an empty view"));
     }
@@ -96,7 +105,7 @@ pub fn add(
     // Read as vec4s: a whole number of them.
     let stats = g.transient(
         &format!("{name}.stats"),
-        &[(2 * blocks * c + 2 * c).next_multiple_of(4)],
+        &[(2 * groups * (blocks * c + c)).next_multiple_of(4)],
     )?;
     let r = res.unwrap_or(y);
     let p = NormParams {
@@ -110,6 +119,7 @@ pub fn add(
         res_co: r.c_off as u32,
         eps: EPS,
         blocks: blocks as u32,
+        groups: groups as u32,
         ..Default::default()
     };
     let views: Vec<View> = [x, y].into_iter().chain(res).collect();
@@ -121,7 +131,7 @@ pub fn add(
             Kernel::NormPartial,
             &p,
             vec![x.t, gb, stats],
-            Kernel::NormPartial.flat_dispatch(blocks * c / lanes)?,
+            Kernel::NormPartial.flat_dispatch(groups * blocks * c / lanes)?,
         )
         .with_constants(&[("V4", v4)]),
     )?;
@@ -130,7 +140,7 @@ pub fn add(
         Kernel::NormFinal,
         &p,
         vec![x.t, gb, stats],
-        Kernel::NormFinal.dispatch([c, 1, 1])?,
+        Kernel::NormFinal.dispatch([groups * c, 1, 1])?,
     ))?;
     g.node(
         NodeDesc::new(
@@ -138,7 +148,7 @@ pub fn add(
             Kernel::NormApply,
             &p,
             vec![x.t, gb, stats, y.t, r.t],
-            Kernel::NormApply.flat_dispatch(m * c / lanes)?,
+            Kernel::NormApply.flat_dispatch(groups * m * c / lanes)?,
         )
         .with_constants(&[
             ("ACT", act.code()),
@@ -148,8 +158,42 @@ pub fn add(
     )
 }
 
-/// CPU reference on dense `[m, c]` rows: the kernels' blocks, formulas and orders (f32).
+/// CPU reference on dense `[groups * m, c]` rows, each run of m rows normalised by its own
+/// statistics: the kernels' blocks, formulas and orders (f32).
 pub fn cpu(
+    x: &[f32],
+    c: usize,
+    groups: usize,
+    gamma: &[f32],
+    beta: &[f32],
+    act: Act,
+    res: Option<&[f32]>,
+) -> Vec<f32> {
+    let rows = x.len() / c;
+    let m = rows / groups;
+    assert_eq!(
+        m * groups,
+        rows,
+        "{rows} rows do not split into {groups} groups"
+    );
+    let mut y = vec![0.0; x.len()];
+    for g in 0..groups {
+        let span = g * m * c..(g + 1) * m * c;
+        let out = cpu_group(
+            &x[span.clone()],
+            c,
+            gamma,
+            beta,
+            act,
+            res.map(|r| &r[span.clone()]),
+        );
+        y[span].copy_from_slice(&out);
+    }
+    y
+}
+
+/// One group of [`cpu`].
+fn cpu_group(
     x: &[f32],
     c: usize,
     gamma: &[f32],

@@ -191,6 +191,12 @@ fn main() -> Result<()> {
         }
         (None, None) => (Weights::random(&cfg, variant, tc.seed), 0, None),
     };
+    // The config says how the backbone normalises (weights trained on running statistics
+    // go on normalised per frame when it says `frame`).
+    let init = Weights {
+        backbone_norm: tc.backbone_norm.runtime(),
+        ..init
+    };
     let mut meta = init.metadata.clone();
     if let (Some(p), None) = (&a.init, &a.resume) {
         // A run on from other weights: their run's results are not this run's.

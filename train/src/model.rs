@@ -17,7 +17,7 @@ use burn::tensor::ops::{AvgPoolOptions, InterpolateMode, InterpolateOptions};
 use burn::tensor::{Device, Tensor, TensorData};
 use ivmp::model::arch::{Arch, MbBlock, PLAN_STEPS, S_CHANNELS, STATE};
 use ivmp::model::config::{CAMERAS, CLASSES, FUTURE_MAPS};
-use ivmp::model::weights::Weights;
+use ivmp::model::weights::{BackboneNorm, Weights};
 
 use crate::lift::LiftPlan;
 
@@ -156,10 +156,29 @@ fn put_conv_b(out: &mut Sink, name: &str, c: &Conv2d) {
 pub struct ConvBn {
     pub conv: Conv2d,
     pub bn: BatchNorm,
+    /// Normalise by each frame's statistics in training and inference alike (a backbone BN
+    /// of a `backbone_norm = frame` net; [`frame_bn`]); otherwise burn's BatchNorm.
+    #[module(skip)]
+    pub frame: bool,
+}
+
+/// BatchNorm by each frame's own statistics: `[6F, C, H, W]`, every run of six images
+/// normalised by its mean and biased variance per channel, then gamma and beta (what
+/// `ops::norm` computes in the engine). The running statistics are neither read nor updated.
+pub fn frame_bn(y: Tensor<4>, bn: &BatchNorm) -> Tensor<4> {
+    let [n, c, h, w] = y.dims();
+    let g = y.reshape([n / CAMERAS, CAMERAS, c, h * w]);
+    let mean = g.clone().mean_dims(&[1, 3]);
+    let d = g - mean;
+    let var = d.clone().powi_scalar(2).mean_dims(&[1, 3]);
+    let x = d / (var + bn.epsilon).sqrt();
+    let gamma = bn.gamma.val().reshape([1, 1, c, 1]);
+    let beta = bn.beta.val().reshape([1, 1, c, 1]);
+    (x * gamma + beta).reshape([n, c, h, w])
 }
 
 impl ConvBn {
-    fn load(w: &Weights, name: &str, s: Spec, dev: &Device) -> Result<ConvBn> {
+    fn load(w: &Weights, name: &str, s: Spec, frame: bool, dev: &Device) -> Result<ConvBn> {
         let conv = s.conv(w, &format!("{name}.conv.weight"), None, dev)?;
         let mut bn = BatchNormConfig::new(s.cout)
             .with_epsilon(ivmp::model::arch::BN_EPS as f64)
@@ -170,7 +189,7 @@ impl ConvBn {
         bn.running_mean =
             RunningState::new(tensor::<1>(w, &format!("{name}.bn.running_mean"), dev)?);
         bn.running_var = RunningState::new(tensor::<1>(w, &format!("{name}.bn.running_var"), dev)?);
-        Ok(ConvBn { conv, bn })
+        Ok(ConvBn { conv, bn, frame })
     }
     fn export(&self, out: &mut Sink, name: &str) {
         put(out, &format!("{name}.conv.weight"), &self.conv.weight.val());
@@ -189,7 +208,12 @@ impl ConvBn {
         );
     }
     fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        self.bn.forward(conv(&self.conv, x))
+        let y = conv(&self.conv, x);
+        if self.frame {
+            frame_bn(y, &self.bn)
+        } else {
+            self.bn.forward(y)
+        }
     }
 }
 
@@ -206,6 +230,7 @@ pub struct MbConv {
 
 impl MbConv {
     fn load(w: &Weights, p: &str, b: &MbBlock, dev: &Device) -> Result<MbConv> {
+        let frame = w.backbone_norm == BackboneNorm::Frame;
         let m = b.mid();
         Ok(MbConv {
             expand: if b.expand != 1 {
@@ -213,6 +238,7 @@ impl MbConv {
                     w,
                     &format!("{p}.expand"),
                     spec(b.cin, m, 1),
+                    frame,
                     dev,
                 )?)
             } else {
@@ -222,11 +248,12 @@ impl MbConv {
                 w,
                 &format!("{p}.dw"),
                 spec(m, m, b.k).stride(b.stride).groups(m),
+                frame,
                 dev,
             )?,
             se_fc1: conv_b(w, &format!("{p}.se.fc1"), spec(m, b.se_hidden, 1), dev)?,
             se_fc2: conv_b(w, &format!("{p}.se.fc2"), spec(b.se_hidden, m, 1), dev)?,
-            project: ConvBn::load(w, &format!("{p}.project"), spec(m, b.cout, 1), dev)?,
+            project: ConvBn::load(w, &format!("{p}.project"), spec(m, b.cout, 1), frame, dev)?,
         })
     }
     fn export(&self, out: &mut Sink, p: &str) {
@@ -389,6 +416,7 @@ impl IvmpNet {
             .context("weights do not match the schema")?;
         let arch = w.arch();
         let c = arch.cfg.channels;
+        let frame = w.backbone_norm == BackboneNorm::Frame;
         let blocks = arch
             .blocks
             .iter()
@@ -403,6 +431,7 @@ impl IvmpNet {
                     w,
                     &format!("flow.conv{}", i + 1),
                     spec(cin, co, 3).stride(2),
+                    frame,
                     dev,
                 )?);
                 cin = co;
@@ -423,7 +452,13 @@ impl IvmpNet {
             None
         };
         Ok(IvmpNet {
-            stem: ConvBn::load(w, "backbone.stem", spec(3, arch.stem, 3).stride(2), dev)?,
+            stem: ConvBn::load(
+                w,
+                "backbone.stem",
+                spec(3, arch.stem, 3).stride(2),
+                frame,
+                dev,
+            )?,
             blocks,
             head: conv_b(
                 w,
@@ -433,14 +468,21 @@ impl IvmpNet {
             )?,
             flow,
             flow_mix,
-            fusion_d1: ConvBn::load(w, "bev.fusion.d1", spec(arch.fb(), arch.fusion, 3), dev)?,
+            fusion_d1: ConvBn::load(
+                w,
+                "bev.fusion.d1",
+                spec(arch.fb(), arch.fusion, 3),
+                false,
+                dev,
+            )?,
             fusion_d2: ConvBn::load(
                 w,
                 "bev.fusion.d2",
                 spec(arch.fb(), arch.fusion, 3).dil(2),
+                false,
                 dev,
             )?,
-            init_conv: ConvBn::load(w, "bev.init.conv", spec(ff, hid, 3), dev)?,
+            init_conv: ConvBn::load(w, "bev.init.conv", spec(ff, hid, 3), false, dev)?,
             init_conv1: conv_b(w, "bev.init.conv1", spec(hid, S_CHANNELS, 3), dev)?,
             init_conv2: conv_b(w, "bev.init.conv2", spec(S_CHANNELS, S_CHANNELS, 1), dev)?,
             u_reduce: conv_b(w, "bev.u.reduce", spec(ff + S_CHANNELS, hid, 1), dev)?,
@@ -492,6 +534,11 @@ impl IvmpNet {
         let w = Weights {
             config: like.config.clone(),
             variant: like.variant,
+            backbone_norm: if self.stem.frame {
+                BackboneNorm::Frame
+            } else {
+                BackboneNorm::Running
+            },
             tensors: t,
             metadata: like.metadata.clone(),
         };

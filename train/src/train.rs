@@ -69,6 +69,31 @@ pub struct TrainConfig {
     /// The learning rate the cosine schedule ends at (files without it: 0).
     #[serde(default)]
     pub lr_min: f64,
+    /// How the backbone's BatchNorms normalise, in training and in the exported weights
+    /// (files without it: running statistics, runs 1-14).
+    #[serde(default)]
+    pub backbone_norm: NormMode,
+}
+
+/// [`ivmp::model::weights::BackboneNorm`] as the training config spells it.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum NormMode {
+    /// Batch statistics of the chunk in training, running statistics at inference.
+    #[default]
+    Running,
+    /// Each frame's statistics (six images) in training and at inference.
+    Frame,
+}
+
+impl NormMode {
+    /// The runtime's name for this mode.
+    pub fn runtime(self) -> ivmp::model::weights::BackboneNorm {
+        match self {
+            NormMode::Running => ivmp::model::weights::BackboneNorm::Running,
+            NormMode::Frame => ivmp::model::weights::BackboneNorm::Frame,
+        }
+    }
 }
 
 /// Learning-rate schedule over a run's `steps`.
@@ -128,6 +153,7 @@ impl Default for TrainConfig {
             workers: 1,
             lr_schedule: LrSchedule::Constant,
             lr_min: 0.0,
+            backbone_norm: NormMode::Frame,
         }
     }
 }

@@ -12,7 +12,7 @@ use ivmp::gpu::{Gpu, GpuOptions};
 use ivmp::model::arch::Variant;
 use ivmp::model::config::ModelConfig;
 use ivmp::model::net::{Mode, Net, NetOptions};
-use ivmp::model::weights::Weights;
+use ivmp::model::weights::{BackboneNorm, Weights};
 use ivmp::plan::{Maps, Planner, PlannerConfig, State};
 use ivmp_train::data::TrainData;
 use ivmp_train::loss;
@@ -77,11 +77,29 @@ fn weights(variant: Variant, data: &TrainData, cfg: &ModelConfig) -> (Weights, &
     (net.valid_weights(&w0).unwrap(), "random + 2 steps")
 }
 
+/// Both backbone normalisations, whichever the weights carry and the other.
 fn parity(variant: Variant) {
     let cfg = ModelConfig::small();
     let data = fixture();
-    let rig = data.ds.rig.clone();
     let (w, kind) = weights(variant, &data, &cfg);
+    for norm in [BackboneNorm::Frame, BackboneNorm::Running] {
+        let w = Weights {
+            backbone_norm: norm,
+            ..w.clone()
+        };
+        parity_of(
+            variant,
+            &cfg,
+            &data,
+            &w,
+            &format!("{kind}, {}", norm.name()),
+        );
+    }
+}
+
+fn parity_of(variant: Variant, cfg: &ModelConfig, data: &TrainData, w: &Weights, kind: &str) {
+    let (cfg, w) = (cfg.clone(), w.clone());
+    let rig = data.ds.rig.clone();
     let win = data.window(2, variant.has_flow()).unwrap();
     let frames = win.frames();
 
