@@ -143,6 +143,11 @@ fn backbone_norm_is_in_the_file_and_changes_the_network() {
     old.backbone_norm = BackboneNorm::Running;
     let read = Weights::from_bytes(&old.to_bytes().unwrap(), src).unwrap();
     assert_eq!(read.backbone_norm, BackboneNorm::Running);
+    assert_ne!(
+        read.hash(),
+        w.hash(),
+        "the hash must tell the two modes apart"
+    );
     // A schema-1 file: no key at all.
     let strip = |bytes: &[u8], value: Option<&str>| -> Vec<u8> {
         let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
@@ -505,7 +510,11 @@ fn a_pytorch_state_dict_file_loads_and_gives_the_shipped_maps() {
     let e = Weights::from_bytes(&bytes, src).unwrap_err().to_string();
     assert!(e.contains("config") && e.contains("--variant"), "{e}");
     let cfg = ModelConfig::small();
-    let w = Weights::from_bytes_as(&bytes, src, Some((&cfg, Variant::Student))).unwrap();
+    let mut w = Weights::from_bytes_as(&bytes, src, Some((&cfg, Variant::Student))).unwrap();
+    // Without metadata the backbone reads as schema 1 (running statistics); the shipped file
+    // says how its backbone normalises, and the host that converted it would say the same.
+    assert_eq!(w.backbone_norm, BackboneNorm::Running);
+    w.backbone_norm = shipped.backbone_norm;
     // Naming another variant than a file's metadata says is refused.
     let meta = shipped.to_bytes().unwrap();
     let e = Weights::from_bytes_as(&meta, src, Some((&cfg, Variant::Teacher)))

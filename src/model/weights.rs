@@ -469,12 +469,17 @@ impl Weights {
             .collect()
     }
 
-    /// FNV-1a hash of the tensors in name order: each name's bytes, then its f32 data (shapes
-    /// and metadata are not hashed); shown by `ivmp info`.
+    /// FNV-1a hash of what the network computes: the tensors in name order (each name's
+    /// bytes, then its f32 data), then `backbone_norm=frame` for a per-frame backbone (a
+    /// schema-1 file keeps the hash it had); shapes and other metadata are not hashed; shown
+    /// by `ivmp info`.
     pub fn hash(&self) -> u64 {
         let mut h = crate::util::Fnv::default();
         for (n, (_, d)) in &self.tensors {
             h.write(n.as_bytes()).write_f32(d);
+        }
+        if self.backbone_norm == BackboneNorm::Frame {
+            h.write(b"backbone_norm=frame");
         }
         h.0
     }
