@@ -362,7 +362,11 @@ fn cmd_info(adapter: &Option<String>, InfoArgs { json }: InfoArgs) -> Result<()>
     s.lp_num_threads.set_by_ivmp = LP_SET.load(std::sync::atomic::Ordering::SeqCst);
     let models = model::model_summary()?;
     let embedded = crate::engine::embedded_weights().ok().map(|w| {
-        serde_json::json!({ "variant": w.variant.name(), "hash": format!("{:016x}", w.hash()) })
+        serde_json::json!({
+            "variant": w.variant.name(),
+            "hash": format!("{:016x}", w.hash()),
+            "backbone_norm": w.backbone_norm.name(),
+        })
     });
     if json {
         println!(
@@ -395,7 +399,10 @@ fn cmd_info(adapter: &Option<String>, InfoArgs { json }: InfoArgs) -> Result<()>
         );
         model::print_model_summary(&models);
         match &embedded {
-            Some(e) => println!("embedded weights: {} (hash {})", e["variant"], e["hash"]),
+            Some(e) => println!(
+                "embedded weights: {} (hash {}, backbone_norm {})",
+                e["variant"], e["hash"], e["backbone_norm"]
+            ),
             None => println!("embedded weights: none (not trained yet)"),
         }
     }

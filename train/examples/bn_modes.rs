@@ -3,6 +3,8 @@
 //! the IoU per class at t0 (p > 0.5) over the windows in each mode, and in a third: batch
 //! statistics with the backbone's taken per frame (six images), as a streaming engine that
 //! normalised by the frame it computes would see them; that mode also at lower thresholds.
+//! The file is read as `backbone_norm = running` whatever it says, so that the modes are
+//! burn's (a `frame` file's deployed maps are the third mode's).
 //! `cargo run --release -p ivmp-train --example bn_modes -- WEIGHTS DATA_DIR [windows]`
 
 use std::path::PathBuf;
@@ -17,7 +19,10 @@ use ivmp_train::train::{Setup, TrainConfig};
 
 fn main() -> Result<()> {
     let mut args = std::env::args().skip(1);
-    let w = Weights::load(&PathBuf::from(args.next().context("WEIGHTS")?))?;
+    let w = Weights {
+        backbone_norm: ivmp::model::weights::BackboneNorm::Running,
+        ..Weights::load(&PathBuf::from(args.next().context("WEIGHTS")?))?
+    };
     let data = TrainData::open(&PathBuf::from(args.next().context("DATA_DIR")?))?;
     let n: usize = args.next().map_or(Ok(4), |s| s.parse())?;
     let s = Setup::new(&w.config, w.variant, &data.ds.rig, TrainConfig::default())?;
