@@ -44,25 +44,21 @@ fn conv(
     x: &HostTensor,
     res: Option<&HostTensor>,
 ) -> Result<HostTensor> {
-    let (wt, b) = match norm {
-        ConvNorm::Bias => w.conv_b(name)?,
-        ConvNorm::Folded => w.conv_bn(name)?,
-        ConvNorm::Frame => {
-            let [wt, b, gamma, beta] = w.conv_then_bn(name)?;
-            let raw = spec.act(Act::None).cpu(x, &wt, &b, None);
-            let data = norm::cpu(
-                &raw.data,
-                raw.c,
-                raw.n / CAMERAS,
-                &gamma,
-                &beta,
-                spec.act,
-                res.map(|r| &r.data[..]),
-            );
-            return Ok(HostTensor::from_vec(raw.n, raw.h, raw.w, raw.c, data));
-        }
+    let cw = w.conv_for(name, norm)?;
+    let Some((gamma, beta)) = cw.frame_bn else {
+        return Ok(spec.cpu(x, &cw.w, &cw.b, res));
     };
-    Ok(spec.cpu(x, &wt, &b, res))
+    let raw = spec.act(Act::None).cpu(x, &cw.w, &cw.b, None);
+    let data = norm::cpu(
+        &raw.data,
+        raw.c,
+        raw.n / CAMERAS,
+        &gamma,
+        &beta,
+        spec.act,
+        res.map(|r| &r.data[..]),
+    );
+    Ok(HostTensor::from_vec(raw.n, raw.h, raw.w, raw.c, data))
 }
 
 fn batch(ts: &[HostTensor]) -> HostTensor {

@@ -95,17 +95,18 @@ impl Builder<'_> {
         y: View,
         res: Option<View>,
     ) -> Result<()> {
-        let (w, b) = match norm {
-            ConvNorm::Bias => self.w.conv_b(name)?,
-            ConvNorm::Folded => self.w.conv_bn(name)?,
-            ConvNorm::Frame => {
-                let [w, b, gamma, beta] = self.w.conv_then_bn(name)?;
-                spec.act(Act::None).add(self.g, node, x, &w, &b, y, None)?;
-                return self.frame_norm(node, y, &gamma, &beta, spec.act, res);
+        let cw = self.w.conv_for(name, norm)?;
+        match cw.frame_bn {
+            None => {
+                spec.add(self.g, node, x, &cw.w, &cw.b, y, res)?;
+                Ok(())
             }
-        };
-        spec.add(self.g, node, x, &w, &b, y, res)?;
-        Ok(())
+            Some((gamma, beta)) => {
+                spec.act(Act::None)
+                    .add(self.g, node, x, &cw.w, &cw.b, y, None)?;
+                self.frame_norm(node, y, &gamma, &beta, spec.act, res)
+            }
+        }
     }
 
     /// `y = act(BN_frame(y)) [+ res]` in place, each frame's six images by their statistics.
@@ -178,30 +179,24 @@ impl Builder<'_> {
             if gemm::gate_applies(&proj, d, variant) {
                 // SE's gate applied as the project GEMM loads its input (no scale node).
                 let name = format!("{p}.project");
-                let (wp, bp, affine) = if bn == ConvNorm::Frame {
-                    let [w, b, gamma, beta] = self.w.conv_then_bn(&name)?;
-                    (w, b, Some((gamma, beta)))
-                } else {
-                    let (w, b) = self.w.conv_bn(&name)?;
-                    (w, b, None)
-                };
+                let cw = self.w.conv_for(&name, bn)?;
                 let (se_name, hidden) = (format!("{p}.se"), b.se_hidden);
                 gemm::add_gated(
                     &proj,
                     self.g,
                     &name,
                     d,
-                    &wp,
-                    &bp,
+                    &cw.w,
+                    &cw.b,
                     out,
-                    if affine.is_some() { None } else { res },
+                    if cw.frame_bn.is_some() { None } else { res },
                     variant,
                     Box::new(move |g, s| {
                         se::add_squeeze(g, &se_name, d, hidden, &sw, s).map(|_| ())
                     }),
                 )?;
-                if let Some((gamma, beta)) = affine {
-                    self.frame_norm(&name, out, &gamma, &beta, Act::None, res)?;
+                if let Some((gamma, beta)) = &cw.frame_bn {
+                    self.frame_norm(&name, out, gamma, beta, Act::None, res)?;
                 }
                 cur = out;
                 (h, w) = (oh, ow);

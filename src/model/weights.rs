@@ -60,9 +60,19 @@ pub enum ConvNorm {
     Bias,
     /// BN on running statistics folded into the conv ([`Weights::conv_bn`]).
     Folded,
-    /// The conv without bias, then BN by each frame's statistics ([`Weights::conv_then_bn`],
-    /// `ops::norm`).
+    /// The conv without bias, then BN by each frame's statistics (`ops::norm`).
     Frame,
+}
+
+/// A conv's weights as [`Weights::conv_for`] gives them.
+pub struct ConvWeights {
+    /// OIHW weight (BN folded in for [`ConvNorm::Folded`]).
+    pub w: Vec<f32>,
+    /// Bias `[O]` (zero for [`ConvNorm::Frame`]).
+    pub b: Vec<f32>,
+    /// [`ConvNorm::Frame`]: BN's gamma and beta, applied after the conv by the frame's
+    /// statistics (with the activation and any residual).
+    pub frame_bn: Option<(Vec<f32>, Vec<f32>)>,
 }
 
 /// One network's parameters, keyed by schema name.
@@ -444,12 +454,25 @@ impl Weights {
         Ok((wf, bf))
     }
 
-    /// A conv followed by BN, unfolded: (conv weight, zero bias, BN weight gamma, BN bias beta).
-    pub fn conv_then_bn(&self, name: &str) -> Result<[Vec<f32>; 4]> {
-        let w = self.get(&format!("{name}.conv.weight"))?.to_vec();
-        let g = self.get(&format!("{name}.bn.weight"))?.to_vec();
-        let b = self.get(&format!("{name}.bn.bias"))?.to_vec();
-        Ok([w, vec![0.0; g.len()], g, b])
+    /// The weights of conv `name` finished as `norm` says ([`ConvWeights`]).
+    pub fn conv_for(&self, name: &str, norm: ConvNorm) -> Result<ConvWeights> {
+        let (w, b, frame_bn) = match norm {
+            ConvNorm::Bias => {
+                let (w, b) = self.conv_b(name)?;
+                (w, b, None)
+            }
+            ConvNorm::Folded => {
+                let (w, b) = self.conv_bn(name)?;
+                (w, b, None)
+            }
+            ConvNorm::Frame => {
+                let w = self.get(&format!("{name}.conv.weight"))?.to_vec();
+                let g = self.get(&format!("{name}.bn.weight"))?.to_vec();
+                let beta = self.get(&format!("{name}.bn.bias"))?.to_vec();
+                (w, vec![0.0; g.len()], Some((g, beta)))
+            }
+        };
+        Ok(ConvWeights { w, b, frame_bn })
     }
 
     /// A conv (or linear layer) with its own bias: (weight, bias).
