@@ -36,8 +36,25 @@ fn pack_in(x: f32) -> f32 {
     return select(x, 0.0, (bitcast<u32>(x) & 0x7fffffffu) > 0x7f800000u);
 }
 
+// The positive weights the producer's map loss gave drivable, vehicle and pedestrian
+// (`ops::map_pack::Calibration`): p / (p + w (1 - p)) undoes the odds scaling, so the planner
+// scores probabilities; w = 1 reads p as it is (the select keeps that exact).
+override POS_W_DRIVABLE: f32 = 1.0;
+override POS_W_VEHICLE: f32 = 1.0;
+override POS_W_PEDESTRIAN: f32 = 1.0;
+
+fn calib(p: f32, w: f32) -> f32 {
+    return select(p / (p + w * (1.0 - p)), p, w == 1.0);
+}
+
+// 1 - p_drivable as the planner reads it.
+fn read_nd(p_drivable: f32) -> f32 {
+    return 1.0 - calib(p_drivable, POS_W_DRIVABLE);
+}
+
 fn pack_vp(veh: f32, ped: f32) -> u32 {
-    return pack2x16unorm(vec2<f32>(pack_in(veh), pack_in(ped)));
+    return pack2x16unorm(vec2<f32>(
+        pack_in(calib(veh, POS_W_VEHICLE)), pack_in(calib(ped, POS_W_PEDESTRIAN))));
 }
 
 fn pack_nd(nd: f32, nd_right: f32) -> u32 {

@@ -42,14 +42,14 @@ fn plan_maps(@builtin(global_invocation_id) gid: vec3<u32>) {
             var nd_r = 0.0;
             let right = c0 + PACK_RUN;
             if (right % MAP_COLS != 0u) {
-                nd_r = 1.0 - mp_raw[2u * right].x;
+                nd_r = read_nd(mp_raw[2u * right].x);
             }
             for (var k = PACK_RUN; k > 0u; k--) {
                 let cell = c0 + k - 1u;
                 let a = mp_raw[2u * cell];
                 let b = mp_raw[2u * cell + 1u];
                 bad = bad + bad4(a) + bad4(b);
-                let nd = 1.0 - a.x;
+                let nd = read_nd(a.x);
                 mp_store(cell, pack_vp(b.x, b.z), pack_nd(nd, nd_r));
                 nd_r = nd;
             }

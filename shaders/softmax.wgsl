@@ -111,7 +111,7 @@ fn softmax_maps(@builtin(global_invocation_id) gid: vec3<u32>) {
             let right = c0 + PACK_RUN;
             if (right % MAP_COLS != 0u) {
                 let q = xo + right * st;
-                nd_r = 1.0 - pair2(sm_x[q].x, sm_x[q].y).x;
+                nd_r = read_nd(pair2(sm_x[q].x, sm_x[q].y).x);
             }
             for (var k = PACK_RUN; k > 0u; k--) {
                 let cell = c0 + k - 1u;
@@ -122,7 +122,7 @@ fn softmax_maps(@builtin(global_invocation_id) gid: vec3<u32>) {
                 sm_y[yo + cell * st] = a;
                 sm_y[yo + cell * st + 1u] = b;
                 bad = bad + bad4(a) + bad4(b);
-                let nd = 1.0 - a.x;
+                let nd = read_nd(a.x);
                 sm_store(cell, pack_vp(b.x, b.z), pack_nd(nd, nd_r));
                 nd_r = nd;
             }

@@ -87,7 +87,11 @@ impl Pipeline {
     }
 }
 
-/// The planner's learned cost weights (`planner.*`) from the model's weights file.
+/// The planner's learned cost weights (`planner.*`) from the model's weights file, reading
+/// the network's maps through the file's calibration (`map_pos_weight`).
 pub fn cost_weights(weights: &Weights) -> Result<CostWeights> {
-    CostWeights::from_tensors(&weights.with_prefix("planner."))
+    Ok(CostWeights {
+        calibration: weights.calibration,
+        ..CostWeights::from_tensors(&weights.with_prefix("planner."))?
+    })
 }

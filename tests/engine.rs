@@ -150,12 +150,34 @@ fn a_missed_readback_deadline_is_a_typed_timeout() {
 /// plan of a standalone planner (its own packing node) on the same maps, route and ego state.
 #[test]
 fn the_fused_maps_path_plans_like_a_standalone_planner_on_the_same_maps() {
+    let plain = fused_vs_standalone(ivmp::ops::map_pack::Calibration::IDENTITY);
+    // Weights whose maps were trained with positive weights: both packings read them through
+    // the file's calibration, and the planner scores the lower (calibrated) probabilities.
+    let cal = ivmp::ops::map_pack::Calibration::new([1.5, 4.0, 4.0, 8.0], "test").unwrap();
+    let calibrated = fused_vs_standalone(cal);
+    for (k, (a, b)) in plain.iter().zip(&calibrated).enumerate() {
+        let (a, b) = (a.safe_stop.costs, b.safe_stop.costs);
+        assert!(
+            b.vehicle < a.vehicle && b.pedestrian < a.pedestrian,
+            "frame {k}: calibrated {b:?} vs plain {a:?}"
+        );
+        assert!(b.non_drivable != a.non_drivable, "frame {k}");
+        assert_eq!(b.route, a.route, "frame {k}");
+    }
+}
+
+/// Three streamed frames through the pipeline and a standalone planner on its maps (weights
+/// read through `calib`): the plans, equal.
+fn fused_vs_standalone(calib: ivmp::ops::map_pack::Calibration) -> Vec<ivmp::plan::Plan> {
     use ivmp::model::net::{FrameInput, Mode, NetOptions};
     use ivmp::pipeline::{Pipeline, cost_weights};
     use ivmp::plan::{Maps, Planner};
     let opts = common::options(5);
     let gpu = common::gpu();
-    let weights = opts.weights.clone().unwrap();
+    let weights = ivmp::model::weights::Weights {
+        calibration: calib,
+        ..opts.weights.clone().unwrap()
+    };
     let cfg = ModelConfig::small();
     let (w, h) = (cfg.image_w, cfg.image_h);
     let net = NetOptions::new(Mode::Streaming, w, h);
@@ -171,6 +193,7 @@ fn the_fused_maps_path_plans_like_a_standalone_planner_on_the_same_maps() {
         ..Route::arc(0.01, 3.5, 9.0)
     };
     let mut rng = ivmp::util::Rng::new(9);
+    let mut plans = Vec::new();
     for k in 0..3 {
         let imgs: Vec<Vec<u8>> = (0..6)
             .map(|_| (0..w * h * 3).map(|_| rng.int(0, 255) as u8).collect())
@@ -196,5 +219,7 @@ fn the_fused_maps_path_plans_like_a_standalone_planner_on_the_same_maps() {
         let alone = standalone.plan(&ego, &route, Maps::Host(&maps)).unwrap();
         assert_eq!(fused, alone, "frame {k}");
         assert_eq!(fused.stats.non_finite_map_values, 0);
+        plans.push(fused);
     }
+    plans
 }

@@ -7,7 +7,7 @@ use common::{assert_close, gpu};
 use ivmp::gpu::{BuildOptions, DType, GraphBuilder, TensorId};
 use ivmp::ops::conv2d::{Conv2d, SlideTile, Tile};
 use ivmp::ops::gemm::{self, GemmVariant};
-use ivmp::ops::map_pack::{self, PackShape, PackedMaps};
+use ivmp::ops::map_pack::{self, Calibration, PackShape, PackedMaps};
 use ivmp::ops::norm;
 use ivmp::ops::preprocess::{self, Crop, PreprocessParams};
 use ivmp::ops::resample::Resample;
@@ -1216,11 +1216,14 @@ fn softmax_matches_cpu_reference_and_is_stable() {
 #[test]
 fn fused_maps_softmax_matches_softmax_and_the_packing_reference() {
     let gpu = gpu();
-    for (seed, n, rows, cols, pre, post) in [
-        (700u64, 11, 128, 128, 0, 0),
-        (701, 3, 9, 10, 4, 4),
-        (702, 2, 6, 7, 4, 0),
-        (703, 1, 2, 2, 0, 4),
+    let cal = Calibration::new([1.5, 4.0, 4.0, 8.0], "test").unwrap();
+    for (seed, n, rows, cols, pre, post, calib) in [
+        (700u64, 11, 128, 128, 0, 0, Calibration::IDENTITY),
+        (701, 3, 9, 10, 4, 4, Calibration::IDENTITY),
+        (702, 2, 6, 7, 4, 0, Calibration::IDENTITY),
+        (703, 1, 2, 2, 0, 4, Calibration::IDENTITY),
+        (704, 11, 128, 128, 0, 0, cal),
+        (705, 3, 9, 10, 4, 4, cal),
     ] {
         let mut rng = Rng::new(seed);
         let ct = pre + 8 + post;
@@ -1239,7 +1242,7 @@ fn fused_maps_softmax_matches_softmax_and_the_packing_reference() {
         let fused = g
             .input("m.fused", &[n, rows, cols, ct], DType::F32)
             .unwrap();
-        let pm = PackedMaps::declare(&mut g, "m.packed", "m.flags", shape).unwrap();
+        let pm = PackedMaps::declare(&mut g, "m.packed", "m.flags", shape, calib).unwrap();
         for t in [plain, fused, pm.packed, pm.flags] {
             g.output(t);
         }
@@ -1279,9 +1282,17 @@ fn fused_maps_softmax_matches_softmax_and_the_packing_reference() {
                 .chunks(ct)
                 .flat_map(|c| c[pre..pre + 8].to_vec())
                 .collect();
-            let (words, flags) = map_pack::pack(&cells, shape);
+            let (words, flags) = map_pack::pack(&cells, shape, &calib);
             let got = bits(pm.packed);
-            assert_eq!(got, words, "seed {seed}: packed words");
+            // Bit for bit without calibration; one 16-bit step with it (the division).
+            let steps = if calib.is_identity() { 0 } else { 1 };
+            let apart = map_pack::first_word_apart(&got, &words, steps);
+            assert!(
+                apart.is_none(),
+                "seed {seed}: packed word {apart:?}: gpu {:#x} cpu {:#x}",
+                got[apart.unwrap_or(0)],
+                words[apart.unwrap_or(0)]
+            );
             assert_eq!(
                 graph.read(pm.flags).unwrap(),
                 flags.as_slice(),

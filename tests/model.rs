@@ -121,6 +121,26 @@ fn il_gpu_forward_matches_cpu_reference() {
     gpu_vs_cpu(Variant::Il, BackboneNorm::Running);
 }
 
+/// A safetensors file's bytes with metadata `key` set to `value` (removed for `None`),
+/// rewritten by the format's spec alone (u64 header length, JSON header padded to 8 bytes).
+fn with_metadata(bytes: &[u8], key: &str, value: Option<&str>) -> Vec<u8> {
+    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let mut h: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n]).unwrap();
+    let md = h["__metadata__"].as_object_mut().unwrap();
+    match value {
+        Some(v) => md.insert(key.into(), v.into()),
+        None => md.remove(key),
+    };
+    let mut hb = serde_json::to_vec(&h).unwrap();
+    while !hb.len().is_multiple_of(8) {
+        hb.push(b' ');
+    }
+    let mut out = (hb.len() as u64).to_le_bytes().to_vec();
+    out.extend_from_slice(&hb);
+    out.extend_from_slice(&bytes[8 + n..]);
+    out
+}
+
 /// `backbone_norm` in the metadata: written and read back, absent = running (schema 1), a
 /// value outside the two is refused naming it; the two modes compute different maps.
 #[test]
@@ -149,23 +169,7 @@ fn backbone_norm_is_in_the_file_and_changes_the_network() {
         "the hash must tell the two modes apart"
     );
     // A schema-1 file: no key at all.
-    let strip = |bytes: &[u8], value: Option<&str>| -> Vec<u8> {
-        let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
-        let mut h: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n]).unwrap();
-        let md = h["__metadata__"].as_object_mut().unwrap();
-        match value {
-            Some(v) => md.insert("backbone_norm".into(), v.into()),
-            None => md.remove("backbone_norm"),
-        };
-        let mut hb = serde_json::to_vec(&h).unwrap();
-        while !hb.len().is_multiple_of(8) {
-            hb.push(b' ');
-        }
-        let mut out = (hb.len() as u64).to_le_bytes().to_vec();
-        out.extend_from_slice(&hb);
-        out.extend_from_slice(&bytes[8 + n..]);
-        out
-    };
+    let strip = |bytes: &[u8], value: Option<&str>| with_metadata(bytes, "backbone_norm", value);
     let v1 = Weights::from_bytes(&strip(&bytes, None), src).unwrap();
     assert_eq!(v1.backbone_norm, BackboneNorm::Running);
     let bad = Weights::from_bytes(&strip(&bytes, Some("batch")), src).unwrap_err();
@@ -188,6 +192,64 @@ fn backbone_norm_is_in_the_file_and_changes_the_network() {
     assert!(
         diff > 1e-2,
         "frame and running normalisation give the same logits ({diff})"
+    );
+}
+
+/// `map_pos_weight` in the metadata (schema 3): written as a JSON array when not identity and
+/// read back, absent = identity (no key written), anything but four finite positive numbers
+/// refused naming the key; the hash tells calibrated from plain files; the planner's weights
+/// carry it.
+#[test]
+fn map_pos_weight_is_in_the_file_and_reaches_the_planner() {
+    use ivmp::ops::map_pack::Calibration;
+    let cfg = ModelConfig::small();
+    let plain = Weights::random(&cfg, Variant::Student, 3);
+    assert!(plain.calibration.is_identity());
+    let w = Weights {
+        calibration: Calibration::new([1.0, 4.0, 4.0, 8.0], "test").unwrap(),
+        ..plain.clone()
+    };
+    let src = std::path::Path::new("<test>");
+    let header = |bytes: &[u8]| -> serde_json::Value {
+        let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+        serde_json::from_slice(&bytes[8..8 + n]).unwrap()
+    };
+    let bytes = w.to_bytes().unwrap();
+    // Independently of our reader: the header's metadata holds the array as JSON text.
+    let md = &header(&bytes)["__metadata__"];
+    let arr: Vec<f64> = serde_json::from_str(md["map_pos_weight"].as_str().unwrap()).unwrap();
+    assert_eq!(arr, vec![1.0, 4.0, 4.0, 8.0]);
+    let back = Weights::from_bytes(&bytes, src).unwrap();
+    assert_eq!(back.calibration, w.calibration);
+    assert_eq!(back.tensors, w.tensors);
+    assert!(
+        header(&plain.to_bytes().unwrap())["__metadata__"]
+            .get("map_pos_weight")
+            .is_none()
+    );
+    // A calibrated file read back and written as identity drops the key.
+    let again = Weights {
+        calibration: Calibration::IDENTITY,
+        ..back.clone()
+    };
+    let again = Weights::from_bytes(&again.to_bytes().unwrap(), src).unwrap();
+    assert!(again.calibration.is_identity());
+    assert_ne!(
+        w.hash(),
+        plain.hash(),
+        "the hash must tell calibrated files apart"
+    );
+    assert_eq!(again.hash(), plain.hash());
+    for bad in ["[1,0,4,8]", "[1,4,4]", "[1,4,4,\"x\"]", "4", "[1,-4,4,8]"] {
+        let out = with_metadata(&bytes, "map_pos_weight", Some(bad));
+        let e = Weights::from_bytes(&out, src).unwrap_err().to_string();
+        assert!(e.contains("map_pos_weight"), "{bad}: {e}");
+    }
+    let cw = ivmp::pipeline::cost_weights(&back).unwrap();
+    assert_eq!(cw.calibration, w.calibration);
+    assert_eq!(
+        cw.w_map,
+        ivmp::pipeline::cost_weights(&plain).unwrap().w_map
     );
 }
 

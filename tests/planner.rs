@@ -7,7 +7,7 @@ use std::sync::OnceLock;
 
 use ivmp::gpu::params::check_layout;
 use ivmp::gpu::{BuildOptions, DType, Family, Gpu, GpuOptions, GraphBuilder};
-use ivmp::ops::map_pack::{self, PackShape, PackedMaps};
+use ivmp::ops::map_pack::{self, Calibration, PackShape, PackedMaps};
 use ivmp::plan::controller::{Bicycle, Controller, ControllerConfig, Reference, Vehicle};
 use ivmp::plan::cost::{
     self, CostConfig, CostContext, CostParams, CostTerms, CostWeights, HostMaps,
@@ -310,10 +310,25 @@ fn gpu_argmin_equals_cpu_argmin_on_random_maps() {
 /// on grids whose column counts take each run length; twice with the same bits.
 #[test]
 fn map_packing_matches_the_cpu_reference() {
-    for (seed, rows, cols) in [(1u64, 128, 128), (2, 9, 10), (3, 6, 7), (4, 2, 2)] {
+    let cal = Calibration::new([1.5, 4.0, 4.0, 8.0], "test").unwrap();
+    for (seed, rows, cols, calib) in [
+        (1u64, 128, 128, Calibration::IDENTITY),
+        (2, 9, 10, Calibration::IDENTITY),
+        (3, 6, 7, Calibration::IDENTITY),
+        (4, 2, 2, Calibration::IDENTITY),
+        (5, 128, 128, cal),
+        (6, 9, 10, cal),
+    ] {
         let shape = PackShape { n: 11, rows, cols };
         let mut rng = Rng::new(seed);
-        let mut maps = rng.vec(shape.cells() * 8, -0.2, 1.2);
+        // Calibrated: probabilities as a softmax gives them (outside [0, 1] the odds formula
+        // has a pole).
+        let (lo, hi) = if calib.is_identity() {
+            (-0.2, 1.2)
+        } else {
+            (0.0, 1.0)
+        };
+        let mut maps = rng.vec(shape.cells() * 8, lo, hi);
         // Exact rounding ties of x * 65535, the ends, and non-finite values.
         for k in 0..64 {
             let i = rng.int(0, maps.len() - 1);
@@ -323,13 +338,15 @@ fn map_packing_matches_the_cpu_reference() {
         }
         let mut g = GraphBuilder::for_gpu(gpu());
         let m = g.input("maps", &[11, rows, cols, 8], DType::F32).unwrap();
-        let pm = PackedMaps::declare(&mut g, "packed", "flags", shape).unwrap();
+        let pm = PackedMaps::declare(&mut g, "packed", "flags", shape, calib).unwrap();
         cost::add_prep(&mut g, "pack", m, &pm).unwrap();
         g.output(pm.packed);
         g.output(pm.flags);
         let mut graph = g.build(gpu(), BuildOptions::default()).unwrap();
         graph.write(m, &maps).unwrap();
-        let (want, flags) = map_pack::pack(&maps, shape);
+        let (want, flags) = map_pack::pack(&maps, shape, &calib);
+        // Bit for bit without calibration; one 16-bit step with it (the division).
+        let steps = if calib.is_identity() { 0 } else { 1 };
         for run in 0..2 {
             graph.run().unwrap();
             let got: Vec<u32> = graph
@@ -338,7 +355,7 @@ fn map_packing_matches_the_cpu_reference() {
                 .iter()
                 .map(|v| v.to_bits())
                 .collect();
-            let diff = got.iter().zip(&want).position(|(a, b)| a != b);
+            let diff = map_pack::first_word_apart(&got, &want, steps);
             assert!(
                 diff.is_none(),
                 "seed {seed} run {run}: word {diff:?}: gpu {:#x} cpu {:#x}",
@@ -361,7 +378,17 @@ fn map_packing_matches_the_cpu_reference() {
 /// bit, and the CPU reference of the cost within tolerance.
 #[test]
 fn host_packed_and_gpu_packed_maps_give_the_same_costs() {
-    let w = CostWeights::default();
+    costs_on_packed_maps(Calibration::IDENTITY);
+    // Maps read through a calibration: the GPU's packing may round one 16-bit step away from
+    // the host's, so both runs are checked against the CPU reference within tolerance.
+    costs_on_packed_maps(Calibration::new([1.5, 4.0, 4.0, 8.0], "test").unwrap());
+}
+
+fn costs_on_packed_maps(calibration: Calibration) {
+    let w = CostWeights {
+        calibration,
+        ..CostWeights::default()
+    };
     let c = cfg(1024);
     let route = Route {
         lanes_left: 1,
@@ -399,21 +426,35 @@ fn host_packed_and_gpu_packed_maps_give_the_same_costs() {
             .map(f32::to_bits)
             .collect()
     };
-    assert_eq!(bits(&runs[0].0), bits(&runs[1].0));
-    assert_eq!(runs[0].1, runs[1].1);
+    if calibration.is_identity() {
+        assert_eq!(bits(&runs[0].0), bits(&runs[1].0));
+        assert_eq!(runs[0].1, runs[1].1);
+    }
     let cpu = cost::evaluate_all(&traj, &ctx, &maps, &w, &c.cost, 2);
-    for (i, (g, r)) in runs[1].0.iter().zip(&cpu).enumerate() {
-        let (ga, ra) = (g.to_array(), r.to_array());
-        for j in 0..12 {
-            assert!(
-                close(ga[j], ra[j], COST_ATOL, COST_RTOL),
-                "sample {i} term {j}: gpu {} cpu {}",
-                ga[j],
-                ra[j]
-            );
+    for run in &runs {
+        for (i, (g, r)) in run.0.iter().zip(&cpu).enumerate() {
+            let (ga, ra) = (g.to_array(), r.to_array());
+            for j in 0..12 {
+                assert!(
+                    close(ga[j], ra[j], COST_ATOL, COST_RTOL),
+                    "{calibration:?} sample {i} term {j}: gpu {} cpu {}",
+                    ga[j],
+                    ra[j]
+                );
+            }
         }
     }
     assert_eq!(runs[1].1, select::select_cpu(&cpu, c.top_k + 1));
+    if !calibration.is_identity() {
+        // The calibration moved the map terms (the comparison above holds either way).
+        let plain = cost::evaluate_all(&traj, &ctx, &maps, &CostWeights::default(), &c.cost, 2);
+        let lower = cpu
+            .iter()
+            .zip(&plain)
+            .filter(|(a, b)| a.vehicle < b.vehicle)
+            .count();
+        assert!(lower > 0, "no sample's vehicle term changed");
+    }
 }
 
 /// A device opened without optional features (no SHADER_INT64: the cost kernel's 32-bit
@@ -499,6 +540,7 @@ fn ties_go_to_the_lowest_index() {
         w_route: 0.0,
         w_lane: 0.0,
         w_comfort: [0.0; 4],
+        ..CostWeights::DEFAULT
     };
     let c = cfg(2048);
     let mut p = Planner::new(gpu(), &c, &w).unwrap();

@@ -452,7 +452,13 @@ fn cases(gpu: &Gpu, rng: &mut Rng) -> Result<Vec<Case>> {
                     rows: h,
                     cols: w,
                 };
-                let pm = crate::ops::map_pack::PackedMaps::declare(g, "packed", "flags", shape)?;
+                let pm = crate::ops::map_pack::PackedMaps::declare(
+                    g,
+                    "packed",
+                    "flags",
+                    shape,
+                    crate::ops::map_pack::Calibration::IDENTITY,
+                )?;
                 g.output(pm.flags);
                 softmax::add_maps(
                     g,

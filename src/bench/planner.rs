@@ -12,7 +12,7 @@ use serde::Serialize;
 use crate::error::Result;
 use crate::gpu::{BuildOptions, DType, Gpu, Graph, GraphBuilder};
 use crate::ops::View;
-use crate::ops::map_pack::PackedMaps;
+use crate::ops::map_pack::{Calibration, PackedMaps};
 use crate::ops::softmax::{self, SoftmaxParams};
 use crate::plan::cost::{self, CostContext, CostTerms, CostWeights, HostMaps};
 use crate::plan::route::{Route, RouteFrame};
@@ -105,7 +105,13 @@ fn maps_softmax_graph(gpu: &Gpu, fused: bool) -> Result<(Graph, crate::gpu::Tens
     g.output(m);
     let p = SoftmaxParams::class_pairs(View::of(&g, s)?, MAP_CHANNELS / 2);
     if fused {
-        let pm = PackedMaps::declare(&mut g, "M.packed", "M.flags", cost::pack_shape(&grid))?;
+        let pm = PackedMaps::declare(
+            &mut g,
+            "M.packed",
+            "M.flags",
+            cost::pack_shape(&grid),
+            Calibration::IDENTITY,
+        )?;
         g.output(pm.flags);
         softmax::add_maps(&mut g, "M.softmax", s, m, p, &pm)?;
     } else {

@@ -366,6 +366,7 @@ fn cmd_info(adapter: &Option<String>, InfoArgs { json }: InfoArgs) -> Result<()>
             "variant": w.variant.name(),
             "hash": format!("{:016x}", w.hash()),
             "backbone_norm": w.backbone_norm.name(),
+            "map_pos_weight": w.calibration.pos_weight,
         })
     });
     if json {
@@ -400,8 +401,8 @@ fn cmd_info(adapter: &Option<String>, InfoArgs { json }: InfoArgs) -> Result<()>
         model::print_model_summary(&models);
         match &embedded {
             Some(e) => println!(
-                "embedded weights: {} (hash {}, backbone_norm {})",
-                e["variant"], e["hash"], e["backbone_norm"]
+                "embedded weights: {} (hash {}, backbone_norm {}, map_pos_weight {})",
+                e["variant"], e["hash"], e["backbone_norm"], e["map_pos_weight"]
             ),
             None => println!("embedded weights: none (not trained yet)"),
         }

@@ -352,6 +352,11 @@ pub fn schema_markdown() -> String {
          normalises a batch (their running statistics are not read); `running`: by the running\n\
          statistics, folded into the conv at load. Files without the key are schema 1 and read\n\
          as `running`. The BEV part's BatchNorms always use their running statistics (folded).\n\n\
+         `map_pos_weight` (schema 3) is a JSON array of four numbers: the positive weights the\n\
+         maps' loss gave drivable, lane divider, vehicle and pedestrian in training (the\n\
+         trainer's `class_pos_weight`). Such a loss multiplies the odds of class c by its weight,\n\
+         so the planner reads p / (p + w (1 - p)) for drivable, vehicle and pedestrian; the maps\n\
+         M themselves are left as the network gives them. Absent means all 1 (p as it is).\n\n\
          The feature tensor per camera is `[depth logits (D) | context (C)]`; the teacher appends\n\
          `[flow features | mixed context]`. M channel 2c is class c (drivable, lane divider,\n\
          vehicle, pedestrian), 2c + 1 is not class c.\n",

@@ -368,7 +368,7 @@ impl Builder<'_> {
             rows: out.rows,
             cols: out.cols,
         };
-        let pm = PackedMaps::declare(self.g, "M.packed", "M.flags", shape)?;
+        let pm = PackedMaps::declare(self.g, "M.packed", "M.flags", shape, self.w.calibration)?;
         softmax::add_maps(self.g, "M.softmax", s, m, p, &pm)?;
         Ok((s, m, Some(pm)))
     }

@@ -3,7 +3,9 @@
 //! the file against the architecture's schema and reports every missing, unexpected,
 //! mis-shaped, non-f32 or non-finite tensor in one error. The metadata's `backbone_norm` says
 //! how the backbone's BatchNorms normalise ([`BackboneNorm`]; files without it are schema 1,
-//! running statistics). BN on running statistics is folded into the preceding conv here
+//! running statistics). `map_pos_weight` (schema 3) holds the positive weights the maps' loss
+//! was trained with, which the planner undoes when it reads the maps
+//! ([`Calibration`]; absent = all 1). BN on running statistics is folded into the preceding conv here
 //! (w' = w * g / sqrt(var + eps), b' = beta - mean * g / sqrt(var + eps)).
 
 use std::collections::{BTreeMap, HashMap};
@@ -14,6 +16,7 @@ use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use crate::error::{Error, Result};
 use crate::model::arch::{Arch, BN_EPS, PLANNER_INIT, Variant};
 use crate::model::config::ModelConfig;
+use crate::ops::map_pack::Calibration;
 use crate::util::Rng;
 
 /// The default student weights (`weights/ivmp-s.safetensors`), embedded in the binary.
@@ -84,6 +87,9 @@ pub struct Weights {
     pub variant: Variant,
     /// How the backbone's BatchNorms normalise (metadata `backbone_norm`).
     pub backbone_norm: BackboneNorm,
+    /// The positive weights of the maps' training loss, which the planner undoes (metadata
+    /// `map_pos_weight`, a JSON array of four numbers; absent = identity).
+    pub calibration: Calibration,
     /// Every tensor by schema name: (PyTorch shape, f32 data), unfolded (BN kept separate).
     pub tensors: BTreeMap<String, (Vec<usize>, Vec<f32>)>,
     /// Everything else the file's metadata said (training seeds, data, steps).
@@ -121,6 +127,7 @@ impl Weights {
             config: cfg.clone(),
             variant,
             backbone_norm: BackboneNorm::Frame,
+            calibration: Calibration::IDENTITY,
             tensors,
             metadata,
         }
@@ -286,6 +293,17 @@ impl Weights {
             Some(v) => BackboneNorm::parse(v).map_err(|e| file_err(e.to_string()))?,
             None => BackboneNorm::Running,
         };
+        let calibration = match md.get("map_pos_weight") {
+            Some(v) => {
+                let w: [f32; 4] = serde_json::from_str(v).map_err(|e| {
+                    file_err(format!(
+                        "metadata map_pos_weight {v:?} is not four numbers: {e}"
+                    ))
+                })?;
+                Calibration::new(w, "map_pos_weight").map_err(|e| file_err(e.to_string()))?
+            }
+            None => Calibration::IDENTITY,
+        };
         if let Some((c, v)) = assumed
             && (c.name != config.name || v != variant)
         {
@@ -372,6 +390,7 @@ impl Weights {
             config,
             variant,
             backbone_norm,
+            calibration,
             tensors,
             metadata: md,
         })
@@ -387,6 +406,14 @@ impl Weights {
         );
         md.insert("variant".into(), self.variant.name().into());
         md.insert("backbone_norm".into(), self.backbone_norm.name().into());
+        md.remove("map_pos_weight");
+        if !self.calibration.is_identity() {
+            md.insert(
+                "map_pos_weight".into(),
+                serde_json::to_string(&self.calibration.pos_weight)
+                    .map_err(|e| Error::param("map_pos_weight", e.to_string()))?,
+            );
+        }
         let bytes: Vec<(String, Vec<usize>, Vec<u8>)> = self
             .tensors
             .iter()
@@ -493,9 +520,9 @@ impl Weights {
     }
 
     /// FNV-1a hash of what the network computes: the tensors in name order (each name's
-    /// bytes, then its f32 data), then `backbone_norm=frame` for a per-frame backbone (a
-    /// schema-1 file keeps the hash it had); shapes and other metadata are not hashed; shown
-    /// by `ivmp info`.
+    /// bytes, then its f32 data), then `backbone_norm=frame` for a per-frame backbone and the
+    /// positive weights for a calibrated file (a schema-1 file keeps the hash it had); shapes
+    /// and other metadata are not hashed; shown by `ivmp info`.
     pub fn hash(&self) -> u64 {
         let mut h = crate::util::Fnv::default();
         for (n, (_, d)) in &self.tensors {
@@ -503,6 +530,10 @@ impl Weights {
         }
         if self.backbone_norm == BackboneNorm::Frame {
             h.write(b"backbone_norm=frame");
+        }
+        if !self.calibration.is_identity() {
+            h.write(b"map_pos_weight=")
+                .write_f32(&self.calibration.pos_weight);
         }
         h.0
     }

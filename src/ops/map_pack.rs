@@ -5,7 +5,8 @@
 //! ([`softmax::add_maps`](crate::ops::softmax::add_maps)) or by the planner's own packing node
 //! for maps from anywhere else; read by the planner's cost kernel. It lives in `ops` because
 //! both the network's softmax and the planner write it. [`pack`] is the CPU reference of both
-//! producers, word for word.
+//! producers, word for word (with a non-identity [`Calibration`] to one 16-bit step: the
+//! shaders' division may differ from the host's by an ulp).
 
 use crate::error::{Error, Result};
 use crate::gpu::{GraphBuilder, TensorId};
@@ -18,6 +19,62 @@ pub const WORDS: usize = 6;
 /// Runs of cells per producer invocation (`RUNS_PER` in map_pack.wgsl): one non-finite count
 /// per invocation.
 pub const RUNS_PER: usize = 8;
+
+/// How the packing reads a producer's probabilities. A map loss with positive weight w on
+/// class c (`-(w y log p + (1 - y) log(1 - p))`, the trainer's `class_pos_weight`) drives p
+/// towards w q / (w q + 1 - q) for a true frequency q: the odds times w. The packing undoes it,
+/// `q = p / (p + w (1 - p))`, so the planner scores probabilities (w = 1: p as it is). Only the
+/// classes the planner reads matter: drivable, vehicle, pedestrian (the lane divider's weight
+/// is kept for the record).
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Calibration {
+    /// Positive weight per class: drivable, lane divider, vehicle, pedestrian (> 0, finite).
+    pub pos_weight: [f32; 4],
+}
+
+impl Default for Calibration {
+    fn default() -> Self {
+        Self::IDENTITY
+    }
+}
+
+impl Calibration {
+    /// Probabilities read as they are (maps trained without positive weights, or not trained).
+    pub const IDENTITY: Calibration = Calibration {
+        pos_weight: [1.0; 4],
+    };
+
+    /// Checks every weight is finite and > 0 (`what` names the setting in the error).
+    pub fn new(pos_weight: [f32; 4], what: &str) -> Result<Calibration> {
+        if pos_weight.iter().any(|w| !w.is_finite() || *w <= 0.0) {
+            return Err(Error::param(
+                what,
+                format!("{pos_weight:?}: every positive weight must be finite and > 0"),
+            ));
+        }
+        Ok(Calibration { pos_weight })
+    }
+
+    /// Whether every weight is 1 (the packing reads p unchanged).
+    pub fn is_identity(&self) -> bool {
+        self.pos_weight == [1.0; 4]
+    }
+
+    /// Class `c`'s probability `p` as the planner reads it (`calib` in map_pack.wgsl).
+    pub fn read(&self, c: usize, p: f32) -> f32 {
+        let w = self.pos_weight[c];
+        if w == 1.0 { p } else { p / (p + w * (1.0 - p)) }
+    }
+
+    /// The override constants of map_pack.wgsl.
+    pub fn constants(&self) -> [(&'static str, f64); 3] {
+        [
+            ("POS_W_DRIVABLE", self.pos_weight[0] as f64),
+            ("POS_W_VEHICLE", self.pos_weight[2] as f64),
+            ("POS_W_PEDESTRIAN", self.pos_weight[3] as f64),
+        ]
+    }
+}
 
 /// The geometry of `n` packed maps of `rows x cols` cells.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -72,7 +129,7 @@ impl PackShape {
 }
 
 /// Handles of packed maps in a graph under construction.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq)]
 pub struct PackedMaps {
     /// The packed words `[shape.words()]` (u32 bits in an f32 tensor).
     pub packed: TensorId,
@@ -80,22 +137,34 @@ pub struct PackedMaps {
     pub flags: TensorId,
     /// Their geometry.
     pub shape: PackShape,
+    /// How their producer reads the probabilities it packs.
+    pub calib: Calibration,
 }
 
 impl PackedMaps {
-    /// Declares the two transients (`packed`, `flags` are their names).
+    /// Declares the two transients (`packed`, `flags` are their names); their producer reads
+    /// the maps through `calib`.
     pub fn declare(
         g: &mut GraphBuilder,
         packed: &str,
         flags: &str,
         shape: PackShape,
+        calib: Calibration,
     ) -> Result<PackedMaps> {
         shape.validate(packed)?;
         Ok(PackedMaps {
             packed: g.transient(packed, &[shape.words()])?,
             flags: g.transient(flags, &[shape.invocations()])?,
             shape,
+            calib,
         })
+    }
+
+    /// The override constants of a producer: the shape's and the calibration's.
+    pub fn constants(&self) -> Vec<(&'static str, f64)> {
+        let mut c = self.shape.constants().to_vec();
+        c.extend(self.calib.constants());
+        c
     }
 
     /// Errors unless `maps` holds `[n, rows, cols, 8]` floats of this shape.
@@ -126,16 +195,28 @@ pub fn pack2x16(a: f32, b: f32) -> u32 {
     unorm16_bits(a) | (unorm16_bits(b) << 16)
 }
 
+/// First word of `got` whose 16-bit halves differ from `want`'s by more than `steps` (the
+/// tolerance of a calibrated packing, whose division may round differently on the GPU).
+pub fn first_word_apart(got: &[u32], want: &[u32], steps: u32) -> Option<usize> {
+    if got.len() != want.len() {
+        return Some(got.len().min(want.len()));
+    }
+    let apart = |a: u32, b: u32| (a as i64 - b as i64).unsigned_abs() > steps as u64;
+    got.iter()
+        .zip(want)
+        .position(|(&a, &b)| apart(a & 0xffff, b & 0xffff) || apart(a >> 16, b >> 16))
+}
+
 /// CPU reference of the packing (softmax_maps and plan_maps write the same words): maps
-/// `[n, rows, cols, 8]` -> (packed words `[n * rows * cols * 6]`, non-finite count per
-/// producer invocation `[shape.invocations()]`).
-pub fn pack(maps: &[f32], shape: PackShape) -> (Vec<u32>, Vec<f32>) {
+/// `[n, rows, cols, 8]` read through `calib` -> (packed words `[n * rows * cols * 6]`,
+/// non-finite count of the maps as given per producer invocation `[shape.invocations()]`).
+pub fn pack(maps: &[f32], shape: PackShape, calib: &Calibration) -> (Vec<u32>, Vec<f32>) {
     let (rows, cols) = (shape.rows, shape.cols);
     let vp = |cell: usize| {
         let m = &maps[cell * CHANNELS..(cell + 1) * CHANNELS];
-        pack2x16(m[4], m[6])
+        pack2x16(calib.read(2, m[4]), calib.read(3, m[6]))
     };
-    let nd = |cell: usize| 1.0 - maps[cell * CHANNELS];
+    let nd = |cell: usize| 1.0 - calib.read(0, maps[cell * CHANNELS]);
     let mut words = vec![0u32; shape.words()];
     for t in 0..shape.n {
         for r in 0..rows {

@@ -182,7 +182,7 @@ pub fn add_maps(
             vec![x, y, pm.packed, pm.flags],
             Kernel::SoftmaxMaps.flat_dispatch(pm.shape.invocations())?,
         )
-        .with_constants(&pm.shape.constants()),
+        .with_constants(&pm.constants()),
     )
 }
 

@@ -15,7 +15,7 @@ use crate::error::{Error, Result};
 use crate::geometry::BevGrid;
 use crate::gpu::{GraphBuilder, Kernel, NodeDesc, NodeId, TensorId};
 use crate::gpu_params;
-use crate::ops::map_pack::{self, PackShape, PackedMaps};
+use crate::ops::map_pack::{self, Calibration, PackShape, PackedMaps};
 use crate::plan::route::{ROUTE_DS, ROUTE_POINTS, ROUTE_S0, RouteFrame, mix};
 use crate::plan::sampler::Limits;
 use crate::plan::{MAP_CHANNELS, MAP_STEPS, STATE_FLOATS, STEPS, Trajectory};
@@ -150,7 +150,8 @@ gpu_params! {
     }
 }
 
-/// The planner's learned parameters w (weights file tensors `planner.*`).
+/// The planner's learned parameters w (weights file tensors `planner.*`) and how it reads the
+/// maps.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct CostWeights {
     /// `planner.w_map`: vehicle, pedestrian, non-drivable (per step of mean footprint
@@ -163,6 +164,11 @@ pub struct CostWeights {
     /// `planner.w_comfort`: longitudinal acceleration, lateral acceleration, jerk, curvature
     /// (per unit above the threshold, summed over the ten steps).
     pub w_comfort: [f32; 4],
+    /// Not learned: how the maps' probabilities are read (the positive weights their
+    /// network's map loss was trained with, weights file metadata `map_pos_weight`; identity
+    /// for maps from anywhere else). Fixed when a planner is built.
+    #[serde(default)]
+    pub calibration: Calibration,
 }
 
 impl Default for CostWeights {
@@ -180,6 +186,7 @@ impl CostWeights {
         w_route: 1.0,
         w_lane: 2.0,
         w_comfort: [2.0, 2.0, 1.0, 20.0],
+        calibration: Calibration::IDENTITY,
     };
 
     /// Tensor names in the weights file.
@@ -461,20 +468,20 @@ impl HostMaps {
     }
 
     /// (p_vehicle, p_pedestrian, 1 - p_drivable) of one cell as the packed maps hold them
-    /// (`ops::map_pack`): 16-bit unorm (step 1/65535, clamped to [0, 1]).
-    fn packed(&self, t: usize, r: usize, q: usize) -> [f32; 3] {
+    /// (`ops::map_pack`): read through `cal`, 16-bit unorm (step 1/65535, clamped to [0, 1]).
+    fn packed(&self, t: usize, r: usize, q: usize, cal: &Calibration) -> [f32; 3] {
         let b = self.index(t, r, q);
         [
-            unorm16(self.data[b + 4]),
-            unorm16(self.data[b + 6]),
-            unorm16(1.0 - self.data[b]),
+            unorm16(cal.read(2, self.data[b + 4])),
+            unorm16(cal.read(3, self.data[b + 6])),
+            unorm16(1.0 - cal.read(0, self.data[b])),
         ]
     }
 
     /// Bilinear read at an ego point, clamped to the edge cells (same as `map_at` in WGSL: at
     /// the clamp the edge tap's neighbour has weight 0, so the 0 the packed maps hold past the
     /// edge and the edge value read here give the same result).
-    pub fn sample(&self, t: usize, p: [f32; 2]) -> [f32; 3] {
+    pub fn sample(&self, t: usize, p: [f32; 2], cal: &Calibration) -> [f32; 3] {
         let g = &self.grid;
         let cc = ((g.y_max - p[1]) / g.cell - 0.5).clamp(0.0, (g.cols - 1) as f32);
         let rr = ((g.x_max - p[0]) / g.cell - 0.5).clamp(0.0, (g.rows - 1) as f32);
@@ -482,8 +489,8 @@ impl HostMaps {
         let (tc, tr) = (cc - fc, rr - fr);
         let (c0, r0) = (fc as usize, fr as usize);
         let (c1, r1) = ((c0 + 1).min(g.cols - 1), (r0 + 1).min(g.rows - 1));
-        let (m00, m01) = (self.packed(t, r0, c0), self.packed(t, r0, c1));
-        let (m10, m11) = (self.packed(t, r1, c0), self.packed(t, r1, c1));
+        let (m00, m01) = (self.packed(t, r0, c0, cal), self.packed(t, r0, c1, cal));
+        let (m10, m11) = (self.packed(t, r1, c0, cal), self.packed(t, r1, c1, cal));
         std::array::from_fn(|j| mix(mix(m00[j], m01[j], tc), mix(m10[j], m11[j], tc), tr))
     }
 
@@ -534,7 +541,7 @@ pub fn evaluate(
         let mut m = [0f32; 3];
         for p in &pts {
             let q = [s.x + ch * p[0] - sh * p[1], s.y + sh * p[0] + ch * p[1]];
-            let v = maps.sample(k + 1, q);
+            let v = maps.sample(k + 1, q, &w.calibration);
             for j in 0..3 {
                 m[j] += v[j];
             }
@@ -735,7 +742,7 @@ pub fn add_prep(
             vec![maps, pm.packed, pm.flags],
             Kernel::PlanMaps.flat_dispatch(n_inv)?,
         )
-        .with_constants(&pm.shape.constants()),
+        .with_constants(&pm.constants()),
     )
 }
 

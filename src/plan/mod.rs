@@ -272,6 +272,7 @@ impl PlannerNodes {
             "plan.maps_packed",
             "plan.map_flags",
             cost::pack_shape(&cfg.cost.grid),
+            weights.calibration,
         )?;
         cost::add_prep(g, "plan.maps", maps, &pm)?;
         Self::add_packed(g, &pm, cfg, weights)
@@ -287,6 +288,15 @@ impl PlannerNodes {
         weights: &CostWeights,
     ) -> Result<PlannerNodes> {
         cfg.sampler.validate()?;
+        if pm.calib != weights.calibration {
+            return Err(Error::param(
+                "planner.calibration",
+                format!(
+                    "the maps are packed with {:?}, the cost weights read them with {:?}",
+                    pm.calib, weights.calibration
+                ),
+            ));
+        }
         if cfg.top_k > MAX_TOP_K {
             return Err(Error::param(
                 "planner.top_k",
@@ -412,8 +422,18 @@ impl PlannerNodes {
         &self.weights
     }
 
-    /// Changes the learned weights (takes effect at the next `prepare`).
+    /// Changes the learned weights (takes effect at the next `prepare`); the calibration is
+    /// fixed when the nodes are built (it specialises the packing), another one is an error.
     pub fn set_weights(&mut self, w: &CostWeights) -> Result<()> {
+        if w.calibration != self.weights.calibration {
+            return Err(Error::param(
+                "planner.calibration",
+                format!(
+                    "{:?}: the planner was built with {:?}; build a new one",
+                    w.calibration, self.weights.calibration
+                ),
+            ));
+        }
         self.cost_base = CostParams::new(self.cfg.sampler.n, &self.cfg.cost, w)?;
         self.weights = *w;
         Ok(())
@@ -572,7 +592,13 @@ impl CostEvaluator {
                     &[MAP_STEPS, grid.rows, grid.cols, MAP_CHANNELS],
                     None,
                 )?;
-                let pm = PackedMaps::declare(&mut g, "eval.packed", "eval.flags", shape)?;
+                let pm = PackedMaps::declare(
+                    &mut g,
+                    "eval.packed",
+                    "eval.flags",
+                    shape,
+                    weights.calibration,
+                )?;
                 cost::add_prep(&mut g, "eval.maps", m, &pm)?;
                 (Some(m), pm)
             }
@@ -587,6 +613,7 @@ impl CostEvaluator {
                         packed,
                         flags,
                         shape,
+                        calib: weights.calibration,
                     },
                 )
             }
@@ -656,7 +683,7 @@ impl CostEvaluator {
                         found: vec![maps.len()],
                     });
                 }
-                let (words, flags) = map_pack::pack(maps, self.packed.shape);
+                let (words, flags) = map_pack::pack(maps, self.packed.shape, &self.packed.calib);
                 self.graph
                     .write_bytes(self.packed.packed, 0, bytemuck::cast_slice(&words))?;
                 self.graph.write(self.packed.flags, &flags)?;

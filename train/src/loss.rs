@@ -11,6 +11,7 @@ use burn::tensor::activation::log_softmax;
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use ivmp::geometry::BevGrid;
 use ivmp::model::config::{CLASSES, FUTURE_MAPS};
+use ivmp::ops::map_pack::Calibration;
 use ivmp::plan::cost::{self, CostConfig, CostContext, CostWeights, HostMaps};
 use ivmp::plan::route::{Route, RouteFrame};
 use ivmp::plan::sampler::{self, SamplerConfig};
@@ -121,6 +122,25 @@ fn empty_maps(grid: BevGrid) -> &'static HostMaps {
     M.get_or_init(|| HostMaps::empty_road(grid))
 }
 
+/// Maps M `[11, 8, X, Y]` as the planner reads them (`ops::map_pack::Calibration`, the same
+/// arithmetic): p -> p / (p + w (1 - p)) on channels 0, 4, 6 (drivable, vehicle, pedestrian,
+/// the three the cost reads); the other channels unchanged.
+pub fn calibrated(maps: Tensor<4>, cal: &Calibration) -> Tensor<4> {
+    if cal.is_identity() {
+        return maps;
+    }
+    let ch = maps.dims()[1];
+    let mut chans: Vec<Tensor<4>> = (0..ch).map(|c| maps.clone().narrow(1, c, 1)).collect();
+    for (class, c) in [(0, 0), (2, 4), (3, 6)] {
+        let w = cal.pos_weight[class];
+        if w != 1.0 {
+            let p = chans[c].clone();
+            chans[c] = p.clone() / (p.clone() + p.neg().add_scalar(1.0).mul_scalar(w));
+        }
+    }
+    Tensor::cat(chans, 1)
+}
+
 /// Route of a data sample: the lane centre ahead, one lane, `speed` reference.
 pub fn route_of(points: &[[f32; 2]], speed: f32) -> Route {
     Route {
@@ -163,6 +183,7 @@ impl PlanSet {
             w_route: 1.0,
             w_lane: 1.0,
             w_comfort: [1.0; 4],
+            calibration: Calibration::IDENTITY,
         };
         let maps = empty_maps(cost_cfg.grid);
         let mut fixed = Vec::with_capacity(trajs.len() * 6);
@@ -234,8 +255,10 @@ impl PlanSet {
         self.trajs.len() - 1
     }
 
-    /// Cost features `[n + 1, 9]` on maps M `[11, 8, X, Y]` (probabilities).
-    pub fn features(&self, maps: Tensor<4>) -> Tensor<2> {
+    /// Cost features `[n + 1, 9]` on maps M `[11, 8, X, Y]` (probabilities) read through
+    /// `cal` as the runtime's packing reads them ([`calibrated`]).
+    pub fn features(&self, maps: Tensor<4>, cal: &Calibration) -> Tensor<2> {
+        let maps = calibrated(maps, cal);
         let [t, ch, h, w] = maps.dims();
         let flat = maps.permute([0, 2, 3, 1]).reshape([t * h * w, ch]);
         let n = self.trajs.len();
@@ -261,7 +284,7 @@ impl PlanSet {
     /// Costs f `[n + 1]` of every row with the learned weights.
     pub fn costs(&self, maps: Tensor<4>, w: &PlannerW) -> Tensor<1> {
         let n = self.trajs.len();
-        self.features(maps)
+        self.features(maps, &w.calibration)
             .matmul(w.vector().reshape([FEATURES, 1]))
             .reshape([n])
     }
@@ -474,44 +497,61 @@ mod tests {
             ..SamplerConfig::default()
         };
         let ps = PlanSet::new(&ego, &route, &human, &sc, &cost_cfg, &d).unwrap();
-        let w = CostWeights::default();
-        let pw = crate::model::PlannerW {
-            w_map: burn::module::Param::from_tensor(Tensor::from_data(
-                TensorData::new(w.w_map.to_vec(), [3]),
+        let mut totals = Vec::new();
+        for calibration in [
+            Calibration::IDENTITY,
+            Calibration::new([1.5, 4.0, 4.0, 8.0], "test").unwrap(),
+        ] {
+            let w = CostWeights {
+                calibration,
+                ..CostWeights::default()
+            };
+            let pw = crate::model::PlannerW {
+                w_map: burn::module::Param::from_tensor(Tensor::from_data(
+                    TensorData::new(w.w_map.to_vec(), [3]),
+                    &d,
+                )),
+                w_route: burn::module::Param::from_tensor(Tensor::from_data(
+                    TensorData::new(vec![w.w_route], [1]),
+                    &d,
+                )),
+                w_lane: burn::module::Param::from_tensor(Tensor::from_data(
+                    TensorData::new(vec![w.w_lane], [1]),
+                    &d,
+                )),
+                w_comfort: burn::module::Param::from_tensor(Tensor::from_data(
+                    TensorData::new(w.w_comfort.to_vec(), [4]),
+                    &d,
+                )),
+                calibration,
+            };
+            // HostMaps [11, H, W, 8] -> burn [11, 8, H, W].
+            let m = Tensor::<4>::from_data(
+                TensorData::new(hm.data.clone(), [11, g.rows, g.cols, 8]),
                 &d,
-            )),
-            w_route: burn::module::Param::from_tensor(Tensor::from_data(
-                TensorData::new(vec![w.w_route], [1]),
-                &d,
-            )),
-            w_lane: burn::module::Param::from_tensor(Tensor::from_data(
-                TensorData::new(vec![w.w_lane], [1]),
-                &d,
-            )),
-            w_comfort: burn::module::Param::from_tensor(Tensor::from_data(
-                TensorData::new(w.w_comfort.to_vec(), [4]),
-                &d,
-            )),
-        };
-        // HostMaps [11, H, W, 8] -> burn [11, 8, H, W].
-        let m = Tensor::<4>::from_data(
-            TensorData::new(hm.data.clone(), [11, g.rows, g.cols, 8]),
-            &d,
-        )
-        .permute([0, 3, 1, 2]);
-        let costs = v1(ps.costs(m, &pw));
-        let rf = RouteFrame::new(&route, &ego).unwrap();
-        let mut ctx = vec![0f32; CTX_LEN];
-        let a0 = sc.params(&ego, &rf, &mut ctx).a0;
-        let cctx = CostContext { route: &rf, a0 };
-        for (i, t) in ps.trajs.iter().enumerate() {
-            let want = cost::evaluate(t, &cctx, &hm, &w, &cost_cfg).total;
-            // The runtime reads maps as 16-bit unorm: ~1e-5 per read times w <= 40.
-            assert!(
-                (costs[i] - want).abs() <= 2e-3 + 1e-4 * want.abs(),
-                "trajectory {i}: {} vs {want}",
-                costs[i]
-            );
+            )
+            .permute([0, 3, 1, 2]);
+            let costs = v1(ps.costs(m, &pw));
+            totals.push(costs.clone());
+            let rf = RouteFrame::new(&route, &ego).unwrap();
+            let mut ctx = vec![0f32; CTX_LEN];
+            let a0 = sc.params(&ego, &rf, &mut ctx).a0;
+            let cctx = CostContext { route: &rf, a0 };
+            for (i, t) in ps.trajs.iter().enumerate() {
+                let want = cost::evaluate(t, &cctx, &hm, &w, &cost_cfg).total;
+                // The runtime reads maps as 16-bit unorm: ~1e-5 per read times w <= 40.
+                assert!(
+                    (costs[i] - want).abs() <= 2e-3 + 1e-4 * want.abs(),
+                    "{calibration:?} trajectory {i}: {} vs {want}",
+                    costs[i]
+                );
+            }
         }
+        // The calibration changes the map terms (the comparison above holds either way).
+        let moved = totals[0]
+            .iter()
+            .zip(&totals[1])
+            .filter(|(a, b)| (*a - *b).abs() > 1.0);
+        assert!(moved.count() > totals[0].len() / 2);
     }
 }

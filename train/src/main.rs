@@ -13,6 +13,7 @@ use ivmp::data::flow_est::{self, FlowInput};
 use ivmp::model::arch::Variant;
 use ivmp::model::config::ModelConfig;
 use ivmp::model::weights::Weights;
+use ivmp::ops::map_pack::Calibration;
 use ivmp_train::data::{Load, TrainData};
 use ivmp_train::model::IvmpNet;
 use ivmp_train::optim::Checkpoint;
@@ -193,8 +194,10 @@ fn main() -> Result<()> {
     };
     // The config says how the backbone normalises (weights trained on running statistics
     // go on normalised per frame when it says `frame`).
+    // The planner reads the maps undoing the positive weights this run trains them with.
     let init = Weights {
         backbone_norm: tc.backbone_norm.runtime(),
+        calibration: Calibration::new(tc.class_pos_weight, "class_pos_weight")?,
         ..init
     };
     let mut meta = init.metadata.clone();

@@ -18,6 +18,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 use ivmp::model::arch::{Arch, MbBlock, PLAN_STEPS, S_CHANNELS, STATE};
 use ivmp::model::config::{CAMERAS, CLASSES, FUTURE_MAPS};
 use ivmp::model::weights::{BackboneNorm, Weights};
+use ivmp::ops::map_pack::Calibration;
 
 use crate::lift::LiftPlan;
 
@@ -312,13 +313,16 @@ pub struct IlHead {
     pub fc2: Linear,
 }
 
-/// The planner's learned cost weights w (`planner.*`).
+/// The planner's learned cost weights w (`planner.*`) and how it reads the maps (the
+/// weights' `map_pos_weight`, not learned).
 #[derive(Module, Debug)]
 pub struct PlannerW {
     pub w_map: Param<Tensor<1>>,
     pub w_route: Param<Tensor<1>>,
     pub w_lane: Param<Tensor<1>>,
     pub w_comfort: Param<Tensor<1>>,
+    #[module(skip)]
+    pub calibration: Calibration,
 }
 
 impl PlannerW {
@@ -494,6 +498,7 @@ impl IvmpNet {
                 w_route: Param::from_tensor(tensor::<1>(w, "planner.w_route", dev)?),
                 w_lane: Param::from_tensor(tensor::<1>(w, "planner.w_lane", dev)?),
                 w_comfort: Param::from_tensor(tensor::<1>(w, "planner.w_comfort", dev)?),
+                calibration: w.calibration,
             },
         })
     }
@@ -539,6 +544,7 @@ impl IvmpNet {
             } else {
                 BackboneNorm::Running
             },
+            calibration: self.planner.calibration,
             tensors: t,
             metadata: like.metadata.clone(),
         };

@@ -352,7 +352,7 @@ pub fn loss_chunk(
             let tmaps = to_dev(model::maps(to.logits.clone()), dev);
             let tw = to_dev(t.net.planner.vector(), dev);
             let tcost = host(
-                &ps.features(tmaps)
+                &ps.features(tmaps, &t.net.planner.calibration)
                     .matmul(tw.reshape([loss::FEATURES, 1]))
                     .reshape([ps.trajs.len()]),
             );

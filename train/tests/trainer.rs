@@ -352,6 +352,7 @@ fn resume_continues_a_run_bit_for_bit() {
             ("chunk", 2.into()),
             ("val_every", 2.into()),
             ("precise_bn_windows", 2.into()),
+            ("class_pos_weight", serde_json::json!([1.0, 4.0, 4.0, 8.0])),
         ],
     );
     let fx = fixture_dir();
@@ -367,6 +368,12 @@ fn resume_continues_a_run_bit_for_bit() {
     assert_same_run(&a, &b, "after resume");
     // The log has each step once.
     assert_eq!(losses(&a).len(), 5);
+    // The weights say which positive weights their maps were trained with (the planner
+    // undoes them).
+    for d in [&a, &b] {
+        let w = ivmp::model::weights::Weights::load(Path::new(&out(d))).unwrap();
+        assert_eq!(w.calibration.pos_weight, [1.0, 4.0, 4.0, 8.0]);
+    }
     let _ = std::fs::remove_dir_all(&base);
 }
 
