@@ -811,17 +811,20 @@ fn weights_load_from_tensors_with_defaults() {
 
 #[test]
 fn planner_reuses_its_graph() {
+    // A device of its own: the shared one's pipeline cache grows with the tests running beside
+    // this one (other constants, e.g. a calibration, are other pipelines).
+    let own = Gpu::new(&GpuOptions::default()).unwrap();
     let c = cfg(1024);
-    let mut p = Planner::new(gpu(), &c, &CostWeights::default()).unwrap();
+    let mut p = Planner::new(&own, &c, &CostWeights::default()).unwrap();
     let maps = random_maps(5);
     let route = Route::arc(0.03, 3.5, 8.0);
     let a = p.plan(&ego(7.0), &route, Maps::Host(&maps.data)).unwrap();
-    let pipelines = gpu().pipeline_count();
+    let pipelines = own.pipeline_count();
     for _ in 0..3 {
         let b = p.plan(&ego(7.0), &route, Maps::Resident).unwrap();
         assert_eq!(a, b);
     }
-    assert_eq!(gpu().pipeline_count(), pipelines);
+    assert_eq!(own.pipeline_count(), pipelines);
 }
 
 #[test]
