@@ -7,7 +7,7 @@ mod common;
 use common::{assert_close, gpu};
 use ivmp::gpu::graph::{Interval, Placement, Pool, find_live_overlap, plan_placements};
 use ivmp::gpu::params::check_layout;
-use ivmp::gpu::{BuildOptions, DType, Family, GraphBuilder, Kernel, NodeDesc};
+use ivmp::gpu::{BuildOptions, DType, Family, Gpu, GpuOptions, GraphBuilder, Kernel, NodeDesc};
 use ivmp::ops::conv2d::Conv2d;
 use ivmp::ops::resample::Resample;
 use ivmp::ops::{Act, HostTensor, View};
@@ -24,7 +24,20 @@ fn build_chain(
     HostTensor,
     HostTensor,
 ) {
-    let gpu = gpu();
+    build_chain_on(gpu(), rng)
+}
+
+/// [`build_chain`] on a given device.
+fn build_chain_on(
+    gpu: &Gpu,
+    rng: &mut Rng,
+) -> (
+    ivmp::gpu::Graph,
+    ivmp::gpu::TensorId,
+    ivmp::gpu::TensorId,
+    HostTensor,
+    HostTensor,
+) {
     let (n, h, w, c0, c1, c2) = (2, 12, 16, 5, 8, 6);
     let ca = Conv2d::new(c0, c1, 3).act(Act::Silu);
     let cb = Conv2d::new(c1, c2, 1).act(Act::Relu);
@@ -409,13 +422,16 @@ fn build_errors_name_node_and_tensor() {
 
 #[test]
 fn pipelines_are_cached_by_kernel_and_constants() {
+    // A device of its own: the shared one's cache grows with the tests running beside this.
+    let _ = gpu(); // the adapter's environment, as every test sets it
+    let own = Gpu::new(&GpuOptions::default()).unwrap();
     let mut rng = Rng::new(4);
-    let _ = build_chain(&mut rng);
-    let before = gpu().pipeline_count();
+    let _ = build_chain_on(&own, &mut rng);
+    let before = own.pipeline_count();
     let mut rng = Rng::new(5);
-    let _ = build_chain(&mut rng);
+    let _ = build_chain_on(&own, &mut rng);
     assert_eq!(
-        gpu().pipeline_count(),
+        own.pipeline_count(),
         before,
         "rebuilding the same graph compiled new pipelines"
     );

@@ -813,6 +813,7 @@ fn weights_load_from_tensors_with_defaults() {
 fn planner_reuses_its_graph() {
     // A device of its own: the shared one's pipeline cache grows with the tests running beside
     // this one (other constants, e.g. a calibration, are other pipelines).
+    let _ = gpu(); // the adapter's environment, as every test sets it
     let own = Gpu::new(&GpuOptions::default()).unwrap();
     let c = cfg(1024);
     let mut p = Planner::new(&own, &c, &CostWeights::default()).unwrap();
