@@ -15,29 +15,21 @@ use ivmp::util::Rng;
 
 /// x -> conv a (SiLU) -> down2x -> conv b -> up2x, concat [up, conv a] by channel offsets ->
 /// conv c (3x3, dilation 2, residual = conv a output) -> out.
-fn build_chain(
-    rng: &mut Rng,
-) -> (
-    ivmp::gpu::Graph,
-    ivmp::gpu::TensorId,
-    ivmp::gpu::TensorId,
-    HostTensor,
-    HostTensor,
-) {
+fn build_chain(rng: &mut Rng) -> Chain {
     build_chain_on(gpu(), rng)
 }
 
-/// [`build_chain`] on a given device.
-fn build_chain_on(
-    gpu: &Gpu,
-    rng: &mut Rng,
-) -> (
+/// The built chain: graph, input and output tensors, the host input and the CPU reference output.
+type Chain = (
     ivmp::gpu::Graph,
     ivmp::gpu::TensorId,
     ivmp::gpu::TensorId,
     HostTensor,
     HostTensor,
-) {
+);
+
+/// [`build_chain`] on a given device.
+fn build_chain_on(gpu: &Gpu, rng: &mut Rng) -> Chain {
     let (n, h, w, c0, c1, c2) = (2, 12, 16, 5, 8, 6);
     let ca = Conv2d::new(c0, c1, 3).act(Act::Silu);
     let cb = Conv2d::new(c1, c2, 1).act(Act::Relu);
