@@ -888,3 +888,39 @@ fn controller_tracks_a_curved_reference() {
         .is_err()
     );
 }
+
+/// The calibration specialises the packing: a planner refuses weights that read the maps
+/// through another one, naming the setting, and keeps scoring with its own.
+#[test]
+fn a_planner_keeps_the_calibration_it_was_built_with() {
+    let c = cfg(256);
+    let mut p = Planner::new(gpu(), &c, &CostWeights::default()).unwrap();
+    let other = CostWeights {
+        calibration: Calibration::new([1.0, 4.0, 4.0, 8.0], "test").unwrap(),
+        ..CostWeights::default()
+    };
+    let e = p.set_weights(&other).unwrap_err().to_string();
+    assert!(e.contains("planner.calibration"), "{e}");
+    // Behind a producer that packs with another calibration: refused when built.
+    let mut g = GraphBuilder::for_gpu(gpu());
+    let pm = PackedMaps::declare(
+        &mut g,
+        "packed",
+        "flags",
+        cost::pack_shape(&c.cost.grid),
+        Calibration::IDENTITY,
+    )
+    .unwrap();
+    let e = ivmp::plan::PlannerNodes::add_packed(&mut g, &pm, &c, &other)
+        .err()
+        .expect("a calibration mismatch is refused")
+        .to_string();
+    assert!(e.contains("planner.calibration"), "{e}");
+    assert!(p.nodes().weights().calibration.is_identity());
+    let w = CostWeights {
+        w_route: 3.0,
+        ..CostWeights::default()
+    };
+    p.set_weights(&w).unwrap();
+    assert_eq!(p.nodes().weights().w_route, 3.0);
+}
