@@ -1284,9 +1284,7 @@ fn fused_maps_softmax_matches_softmax_and_the_packing_reference() {
                 .collect();
             let (words, flags) = map_pack::pack(&cells, shape, &calib);
             let got = bits(pm.packed);
-            // Bit for bit without calibration; one 16-bit step with it (the division).
-            let steps = if calib.is_identity() { 0 } else { 1 };
-            let apart = map_pack::first_word_apart(&got, &words, steps);
+            let apart = map_pack::first_word_apart(&got, &words, calib.pack_steps());
             assert!(
                 apart.is_none(),
                 "seed {seed}: packed word {apart:?}: gpu {:#x} cpu {:#x}",

@@ -40,6 +40,25 @@ fn close(a: f32, b: f32, atol: f32, rtol: f32) -> bool {
     (a - b).abs() <= atol + rtol * b.abs() || (a.is_nan() && b.is_nan())
 }
 
+/// Every term of every sample of `gpu` within the cost tolerance of `cpu` (`what` labels the
+/// failure); the largest absolute difference.
+fn assert_costs_close(what: &str, gpu: &[CostTerms], cpu: &[CostTerms]) -> f32 {
+    let mut worst = 0f32;
+    for (i, (g, r)) in gpu.iter().zip(cpu).enumerate() {
+        let (ga, ra) = (g.to_array(), r.to_array());
+        for j in 0..ga.len() {
+            assert!(
+                close(ga[j], ra[j], COST_ATOL, COST_RTOL),
+                "{what} sample {i} term {j}: gpu {} cpu {}",
+                ga[j],
+                ra[j]
+            );
+            worst = worst.max((ga[j] - ra[j]).abs());
+        }
+    }
+    worst
+}
+
 fn cfg(n: usize) -> PlannerConfig {
     let mut c = PlannerConfig::default();
     c.sampler.n = n;
@@ -269,18 +288,11 @@ fn gpu_argmin_equals_cpu_argmin_on_random_maps() {
             a0: e.accel,
         };
         let cpu_costs = cost::evaluate_all(&traj, &ctx, &maps, &w, &c.cost, 2);
-        for (i, (g, r)) in gpu_costs.iter().zip(&cpu_costs).enumerate() {
-            let (ga, ra) = (g.to_array(), r.to_array());
-            for j in 0..12 {
-                assert!(
-                    close(ga[j], ra[j], COST_ATOL, COST_RTOL),
-                    "seed {seed} sample {i} term {j}: gpu {} cpu {}",
-                    ga[j],
-                    ra[j]
-                );
-                worst = worst.max((ga[j] - ra[j]).abs());
-            }
-        }
+        worst = worst.max(assert_costs_close(
+            &format!("seed {seed}"),
+            &gpu_costs,
+            &cpu_costs,
+        ));
         let cpu_rank = select::select_cpu(&cpu_costs, c.top_k + 1);
         let mut gpu_rank = vec![plan.chosen.index];
         gpu_rank.extend(plan.runners_up.iter().map(|r| r.index));
@@ -345,8 +357,7 @@ fn map_packing_matches_the_cpu_reference() {
         let mut graph = g.build(gpu(), BuildOptions::default()).unwrap();
         graph.write(m, &maps).unwrap();
         let (want, flags) = map_pack::pack(&maps, shape, &calib);
-        // Bit for bit without calibration; one 16-bit step with it (the division).
-        let steps = if calib.is_identity() { 0 } else { 1 };
+        let steps = calib.pack_steps();
         for run in 0..2 {
             graph.run().unwrap();
             let got: Vec<u32> = graph
@@ -432,17 +443,7 @@ fn costs_on_packed_maps(calibration: Calibration) {
     }
     let cpu = cost::evaluate_all(&traj, &ctx, &maps, &w, &c.cost, 2);
     for run in &runs {
-        for (i, (g, r)) in run.0.iter().zip(&cpu).enumerate() {
-            let (ga, ra) = (g.to_array(), r.to_array());
-            for j in 0..12 {
-                assert!(
-                    close(ga[j], ra[j], COST_ATOL, COST_RTOL),
-                    "{calibration:?} sample {i} term {j}: gpu {} cpu {}",
-                    ga[j],
-                    ra[j]
-                );
-            }
-        }
+        assert_costs_close(&format!("{calibration:?}"), &run.0, &cpu);
     }
     assert_eq!(runs[1].1, select::select_cpu(&cpu, c.top_k + 1));
     if !calibration.is_identity() {
@@ -518,17 +519,7 @@ fn cost_kernels_with_and_without_int64_agree_bit_for_bit() {
     assert_eq!(bits(&runs[0].0), bits(&runs[1].0));
     assert_eq!(runs[0].1, runs[1].1);
     let cpu = cost::evaluate_all(&traj, &ctx, &maps, &w, &c.cost, 2);
-    for (i, (g, r)) in runs[1].0.iter().zip(&cpu).enumerate() {
-        let (ga, ra) = (g.to_array(), r.to_array());
-        for j in 0..12 {
-            assert!(
-                close(ga[j], ra[j], COST_ATOL, COST_RTOL),
-                "sample {i} term {j}: gpu {} cpu {}",
-                ga[j],
-                ra[j]
-            );
-        }
-    }
+    assert_costs_close("int64", &runs[1].0, &cpu);
     assert_eq!(runs[1].1, select::select_cpu(&cpu, c.top_k + 1));
 }
 

@@ -60,6 +60,12 @@ impl Calibration {
         self.pos_weight == [1.0; 4]
     }
 
+    /// 16-bit steps a GPU packing may lie from [`pack`]'s: none without calibration, one with
+    /// it (the shaders' division may round an ulp differently from the host's).
+    pub fn pack_steps(&self) -> u32 {
+        if self.is_identity() { 0 } else { 1 }
+    }
+
     /// Class `c`'s probability `p` as the planner reads it (`calib` in map_pack.wgsl).
     pub fn read(&self, c: usize, p: f32) -> f32 {
         let w = self.pos_weight[c];
