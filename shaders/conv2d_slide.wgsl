@@ -41,19 +41,6 @@ struct Acc {
     a12: mat4x4<f32>, a13: mat4x4<f32>, a14: mat4x4<f32>, a15: mat4x4<f32>,
 }
 
-// The weights of one tap for 4 input channels (x, y, z, w of an input vec4): 4 x TC4 vec4s.
-struct W4 {
-    w0: mat4x4<f32>, w1: mat4x4<f32>, w2: mat4x4<f32>, w3: mat4x4<f32>,
-}
-
-fn load_w4(i: u32) -> W4 {
-    return W4(load_w(i), load_w(i + p.cout_g4), load_w(i + 2u * p.cout_g4), load_w(i + 3u * p.cout_g4));
-}
-
-fn acc_px(a: mat4x4<f32>, v: vec4<f32>, w: W4) -> mat4x4<f32> {
-    return acc16(acc16(acc16(acc16(a, v.x, w.w0), v.y, w.w1), v.z, w.w2), v.w, w.w3);
-}
-
 // Window entry j of one input row: 4 input channels (from `c0`, `nc` of them valid) at column
 // ix0 + j * d; zero outside the image and past the group's channels. Branch-free selects:
 // divergent branches run both sides on llvmpipe. XV4: one vec4 load; else four component

@@ -93,6 +93,23 @@ fn load_w(i: u32) -> mat4x4<f32> {
     return w;
 }
 
+// The weights of 4 consecutive input channels (x, y, z, w of an input vec4; a tap of a 3x3
+// conv, a K step of 4 in the GEMM): 4 x TC4 vec4s, `p.cout_g4` apart.
+struct W4 {
+    w0: mat4x4<f32>, w1: mat4x4<f32>, w2: mat4x4<f32>, w3: mat4x4<f32>,
+}
+
+fn load_w4(i: u32) -> W4 {
+    return W4(load_w(i), load_w(i + p.cout_g4), load_w(i + 2u * p.cout_g4), load_w(i + 3u * p.cout_g4));
+}
+
+// One pixel's (GEMM: row's) tile takes all four channels of v back to back, in order x, y, z, w:
+// with more accumulators than registers, each is then reloaded and stored once per 4 FMAs
+// rather than once per FMA, and each output's sum keeps the channel order.
+fn acc_px(a: mat4x4<f32>, v: vec4<f32>, w: W4) -> mat4x4<f32> {
+    return acc16(acc16(acc16(acc16(a, v.x, w.w0), v.y, w.w1), v.z, w.w2), v.w, w.w3);
+}
+
 // The TC4 bias vec4s of one output-channel block, loaded once per invocation (a per-pixel
 // reload costs as many storage accesses as a small-K GEMM's inputs).
 fn load_bias(i: u32) -> mat4x4<f32> {

@@ -25,6 +25,14 @@ fn xv(i: u32) -> vec4<f32> {
     return x[i];
 }
 
+// Input vec4 k4 of the row at channel offset b, times SE's gate s when GATE (else s is 1 and
+// unused).
+fn gated(b: u32, k4: u32, s: vec4<f32>) -> vec4<f32> {
+    let v = xv((b >> 2u) + k4);
+    if (GATE != 0u) { return v * s; }
+    return v;
+}
+
 fn store_row(row: u32, c0: u32, v: vec4<f32>) {
     store4(row, c0, p.cout_g, v + bias[c0 / 4u]);
 }
@@ -68,63 +76,23 @@ fn gemm_reg(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(workgroup_id
     let b15 = min(r0 + 15u, last) * p.in_cs + p.in_co;
     if (XV4 != 0u) {
         let gbase = GOFF + (r0 / (p.ih * p.iw)) * (p.cin_g / 4u);
+        // Each row's tile takes the four K values of one input vec4 back to back (`acc_px`):
+        // the same per-output order, K ascending, as the scalar loop below.
         for (var k4 = 0u; k4 < p.cin_g / 4u; k4++) {
-            var v0 = xv((b0 >> 2u) + k4);
-            var v1 = xv((b1 >> 2u) + k4);
-            var v2 = xv((b2 >> 2u) + k4);
-            var v3 = xv((b3 >> 2u) + k4);
-            var v4 = vec4<f32>(); var v5 = vec4<f32>(); var v6 = vec4<f32>(); var v7 = vec4<f32>();
-            var v8 = vec4<f32>(); var v9 = vec4<f32>(); var v10 = vec4<f32>(); var v11 = vec4<f32>();
-            var v12 = vec4<f32>(); var v13 = vec4<f32>(); var v14 = vec4<f32>(); var v15 = vec4<f32>();
-            if (TM > 4u) { v4 = xv((b4 >> 2u) + k4); v5 = xv((b5 >> 2u) + k4); v6 = xv((b6 >> 2u) + k4); v7 = xv((b7 >> 2u) + k4); }
+            let w = load_w4(4u * k4 * p.cout_g4 + cb * TC4);
+            var s = vec4<f32>(1.0);
+            if (GATE != 0u) { s = bias[gbase + k4]; }
+            a0 = acc_px(a0, gated(b0, k4, s), w); a1 = acc_px(a1, gated(b1, k4, s), w);
+            a2 = acc_px(a2, gated(b2, k4, s), w); a3 = acc_px(a3, gated(b3, k4, s), w);
+            if (TM > 4u) {
+                a4 = acc_px(a4, gated(b4, k4, s), w); a5 = acc_px(a5, gated(b5, k4, s), w);
+                a6 = acc_px(a6, gated(b6, k4, s), w); a7 = acc_px(a7, gated(b7, k4, s), w);
+            }
             if (TM > 8u) {
-                v8 = xv((b8 >> 2u) + k4); v9 = xv((b9 >> 2u) + k4); v10 = xv((b10 >> 2u) + k4); v11 = xv((b11 >> 2u) + k4);
-                v12 = xv((b12 >> 2u) + k4); v13 = xv((b13 >> 2u) + k4); v14 = xv((b14 >> 2u) + k4); v15 = xv((b15 >> 2u) + k4);
-            }
-            if (GATE != 0u) {
-                let s = bias[gbase + k4];
-                v0 *= s; v1 *= s; v2 *= s; v3 *= s;
-                if (TM > 4u) { v4 *= s; v5 *= s; v6 *= s; v7 *= s; }
-                if (TM > 8u) {
-                    v8 *= s; v9 *= s; v10 *= s; v11 *= s; v12 *= s; v13 *= s; v14 *= s; v15 *= s;
-                }
-            }
-            // K in order (x, y, z, w): the scalar loop's summation order, identical bits.
-            {
-                let w = load_w((4u * k4 + 0u) * p.cout_g4 + cb * TC4);
-                a0 = acc16(a0, v0.x, w); a1 = acc16(a1, v1.x, w); a2 = acc16(a2, v2.x, w); a3 = acc16(a3, v3.x, w);
-                if (TM > 4u) { a4 = acc16(a4, v4.x, w); a5 = acc16(a5, v5.x, w); a6 = acc16(a6, v6.x, w); a7 = acc16(a7, v7.x, w); }
-                if (TM > 8u) {
-                    a8 = acc16(a8, v8.x, w); a9 = acc16(a9, v9.x, w); a10 = acc16(a10, v10.x, w); a11 = acc16(a11, v11.x, w);
-                    a12 = acc16(a12, v12.x, w); a13 = acc16(a13, v13.x, w); a14 = acc16(a14, v14.x, w); a15 = acc16(a15, v15.x, w);
-                }
-            }
-            {
-                let w = load_w((4u * k4 + 1u) * p.cout_g4 + cb * TC4);
-                a0 = acc16(a0, v0.y, w); a1 = acc16(a1, v1.y, w); a2 = acc16(a2, v2.y, w); a3 = acc16(a3, v3.y, w);
-                if (TM > 4u) { a4 = acc16(a4, v4.y, w); a5 = acc16(a5, v5.y, w); a6 = acc16(a6, v6.y, w); a7 = acc16(a7, v7.y, w); }
-                if (TM > 8u) {
-                    a8 = acc16(a8, v8.y, w); a9 = acc16(a9, v9.y, w); a10 = acc16(a10, v10.y, w); a11 = acc16(a11, v11.y, w);
-                    a12 = acc16(a12, v12.y, w); a13 = acc16(a13, v13.y, w); a14 = acc16(a14, v14.y, w); a15 = acc16(a15, v15.y, w);
-                }
-            }
-            {
-                let w = load_w((4u * k4 + 2u) * p.cout_g4 + cb * TC4);
-                a0 = acc16(a0, v0.z, w); a1 = acc16(a1, v1.z, w); a2 = acc16(a2, v2.z, w); a3 = acc16(a3, v3.z, w);
-                if (TM > 4u) { a4 = acc16(a4, v4.z, w); a5 = acc16(a5, v5.z, w); a6 = acc16(a6, v6.z, w); a7 = acc16(a7, v7.z, w); }
-                if (TM > 8u) {
-                    a8 = acc16(a8, v8.z, w); a9 = acc16(a9, v9.z, w); a10 = acc16(a10, v10.z, w); a11 = acc16(a11, v11.z, w);
-                    a12 = acc16(a12, v12.z, w); a13 = acc16(a13, v13.z, w); a14 = acc16(a14, v14.z, w); a15 = acc16(a15, v15.z, w);
-                }
-            }
-            {
-                let w = load_w((4u * k4 + 3u) * p.cout_g4 + cb * TC4);
-                a0 = acc16(a0, v0.w, w); a1 = acc16(a1, v1.w, w); a2 = acc16(a2, v2.w, w); a3 = acc16(a3, v3.w, w);
-                if (TM > 4u) { a4 = acc16(a4, v4.w, w); a5 = acc16(a5, v5.w, w); a6 = acc16(a6, v6.w, w); a7 = acc16(a7, v7.w, w); }
-                if (TM > 8u) {
-                    a8 = acc16(a8, v8.w, w); a9 = acc16(a9, v9.w, w); a10 = acc16(a10, v10.w, w); a11 = acc16(a11, v11.w, w);
-                    a12 = acc16(a12, v12.w, w); a13 = acc16(a13, v13.w, w); a14 = acc16(a14, v14.w, w); a15 = acc16(a15, v15.w, w);
-                }
+                a8 = acc_px(a8, gated(b8, k4, s), w); a9 = acc_px(a9, gated(b9, k4, s), w);
+                a10 = acc_px(a10, gated(b10, k4, s), w); a11 = acc_px(a11, gated(b11, k4, s), w);
+                a12 = acc_px(a12, gated(b12, k4, s), w); a13 = acc_px(a13, gated(b13, k4, s), w);
+                a14 = acc_px(a14, gated(b14, k4, s), w); a15 = acc_px(a15, gated(b15, k4, s), w);
             }
         }
     } else {
