@@ -1,6 +1,8 @@
 //! How fast llvmpipe serves one lane's loads from each binding kind: per-lane (scattered)
 //! vec4 loads from a storage buffer, a read-only storage buffer, a `texture_2d<f32>`
-//! (rgba32float, `textureLoad`) and a uniform buffer; and the same-address (broadcast) case.
+//! (rgba32float, `textureLoad`), a uniform buffer, a read-only storage texture
+//! (`texture_storage_2d<rgba32float, read>`, what the weights are) and a `texture_1d<f32>`; and
+//! the same-address (broadcast) case.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 use std::time::Instant;
 
@@ -12,6 +14,29 @@ struct P { n: u32, m: u32, w: u32, pad: u32 }
 @group(0) @binding(3) var<storage, read> ro: array<vec4<f32>>;
 @group(0) @binding(4) var tex: texture_2d<f32>;
 @group(0) @binding(5) var<uniform> ub: array<vec4<f32>, 1024>;
+@group(0) @binding(6) var img: texture_storage_2d<rgba32float, read>;
+@group(0) @binding(7) var tex1: texture_1d<f32>;
+
+@compute @workgroup_size(16)
+fn k_img(@builtin(global_invocation_id) g: vec3<u32>) {
+    let i = g.x; if (i >= p.n) { return; }
+    var s = vec4<f32>(0.0);
+    for (var j = 0u; j < 64u; j++) {
+        let a = addr(i, j);
+        s += textureLoad(img, vec2<u32>(a % p.w, a / p.w));
+    }
+    out[i] = s;
+}
+@compute @workgroup_size(16)
+fn k_tex1d(@builtin(global_invocation_id) g: vec3<u32>) {
+    let i = g.x; if (i >= p.n) { return; }
+    var s = vec4<f32>(0.0);
+    for (var j = 0u; j < 64u; j++) {
+        let a = addr(i, j) % 8192u;
+        s += textureLoad(tex1, a, 0);
+    }
+    out[i] = s;
+}
 
 fn addr(i: u32, j: u32) -> u32 { return (i * 17u + j * 131u) % p.m; }
 
@@ -139,6 +164,46 @@ fn main() -> anyhow::Result<()> {
         bytemuck::cast_slice(&data),
     );
     let tv = tex.create_view(&Default::default());
+    let imgt = dev.create_texture_with_data(
+        q,
+        &wgpu::TextureDescriptor {
+            label: Some("img"),
+            size: wgpu::Extent3d {
+                width: w,
+                height: m / w,
+                depth_or_array_layers: 1,
+            },
+            mip_level_count: 1,
+            sample_count: 1,
+            dimension: wgpu::TextureDimension::D2,
+            format: wgpu::TextureFormat::Rgba32Float,
+            usage: wgpu::TextureUsages::STORAGE_BINDING,
+            view_formats: &[],
+        },
+        wgpu::util::TextureDataOrder::LayerMajor,
+        bytemuck::cast_slice(&data),
+    );
+    let iv = imgt.create_view(&Default::default());
+    let t1 = dev.create_texture_with_data(
+        q,
+        &wgpu::TextureDescriptor {
+            label: Some("tex1"),
+            size: wgpu::Extent3d {
+                width: 8192,
+                height: 1,
+                depth_or_array_layers: 1,
+            },
+            mip_level_count: 1,
+            sample_count: 1,
+            dimension: wgpu::TextureDimension::D1,
+            format: wgpu::TextureFormat::Rgba32Float,
+            usage: wgpu::TextureUsages::TEXTURE_BINDING,
+            view_formats: &[],
+        },
+        wgpu::util::TextureDataOrder::LayerMajor,
+        bytemuck::cast_slice(&data[..8192 * 4]),
+    );
+    let t1v = t1.create_view(&Default::default());
     for entry in [
         "k_rw",
         "k_ro",
@@ -148,6 +213,8 @@ fn main() -> anyhow::Result<()> {
         "k_tex_bcast",
         "k_ubo_bcast",
         "k_store",
+        "k_img",
+        "k_tex1d",
     ] {
         let pipe = dev.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
             label: Some(entry),
@@ -176,6 +243,14 @@ fn main() -> anyhow::Result<()> {
             "k_ro" => entries.push(wgpu::BindGroupEntry {
                 binding: 3,
                 resource: ro.as_entire_binding(),
+            }),
+            "k_img" => entries.push(wgpu::BindGroupEntry {
+                binding: 6,
+                resource: wgpu::BindingResource::TextureView(&iv),
+            }),
+            "k_tex1d" => entries.push(wgpu::BindGroupEntry {
+                binding: 7,
+                resource: wgpu::BindingResource::TextureView(&t1v),
             }),
             "k_tex" | "k_tex_bcast" => entries.push(wgpu::BindGroupEntry {
                 binding: 4,

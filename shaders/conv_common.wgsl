@@ -42,10 +42,11 @@ override YV4: u32 = 0u;
 // single channels for views that are not vec4-aligned.
 @group(0) @binding(0) var<uniform> p: ConvParams;
 @group(0) @binding(1) var<storage, read_write> x: array<vec4<f32>>;
-// The weights are a texture (`Kernel::texture_slots`): vec4 i is texel (i % 1024, i / 1024)
-// (`TEX_WIDTH`). llvmpipe fetches texels with one vector gather where a storage load loops
-// over the lanes: weights are most of a register tile's loads.
-@group(0) @binding(2) var wt: texture_2d<f32>;
+// The weights are a read-only storage texture (`Kernel::texture_slots`): vec4 i is texel
+// (i % 1024, i / 1024) (`TEX_WIDTH`). llvmpipe fetches its texels with one vector gather where a
+// storage load loops over the lanes, and without the sampled texture's per-lane mip arithmetic:
+// weights are most of a register tile's loads.
+@group(0) @binding(2) var wt: texture_storage_2d<rgba32float, read>;
 @group(0) @binding(3) var<storage, read_write> bias: array<vec4<f32>>;
 @group(0) @binding(4) var<storage, read_write> y: array<vec4<f32>>;
 @group(0) @binding(5) var<storage, read_write> res: array<vec4<f32>>;
@@ -79,7 +80,7 @@ fn acc16(a: mat4x4<f32>, xv: f32, w: mat4x4<f32>) -> mat4x4<f32> {
 }
 
 fn wtl(i: u32) -> vec4<f32> {
-    return textureLoad(wt, vec2<u32>(i & 1023u, i >> 10u), 0);
+    return textureLoad(wt, vec2<u32>(i & 1023u, i >> 10u));
 }
 
 fn load_w(i: u32) -> mat4x4<f32> {

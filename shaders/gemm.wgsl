@@ -13,15 +13,16 @@ override TM: u32 = 16u;
 // the same as scale-then-GEMM, without the scaled tensor's write and read.
 override GATE: u32 = 0u;
 override GOFF: u32 = 0u;
-// 1: the vec4 input loads come from `xt`, the graph's texture copy of x's binding (vec4 i at
-// texel (i % 1024, i / 1024), `Kernel::staged_slots`): on hosts where llvmpipe's storage
-// loads are its slow per-lane loop, a texel fetch is about 3x cheaper (on others they cost the
-// same; benches/RESULTS.md). The same floats, the same sums.
+// 1: the vec4 input loads come from `xt`, the graph's storage-texture copy of x's binding
+// (vec4 i at texel (i % 1024, i / 1024), `Kernel::staged_slots`): on hosts where llvmpipe's
+// storage-buffer loads are its slow per-lane loop, a texel fetch is about 3x cheaper, and
+// cheaper still than a sampled texture's on every host measured (benches/RESULTS.md). The same
+// floats, the same sums.
 override XTEX: u32 = 0u;
-@group(0) @binding(6) var xt: texture_2d<f32>;
+@group(0) @binding(6) var xt: texture_storage_2d<rgba32float, read>;
 
 fn xv(i: u32) -> vec4<f32> {
-    if (XTEX != 0u) { return textureLoad(xt, vec2<u32>(i & 1023u, i >> 10u), 0); }
+    if (XTEX != 0u) { return textureLoad(xt, vec2<u32>(i & 1023u, i >> 10u)); }
     return x[i];
 }
 

@@ -29,6 +29,12 @@ pub struct KernelRow {
     pub gflops: f64,
     pub gbps: f64,
     pub peak_fraction: f64,
+    /// Fraction of what the roofline model allows at this kernel's arithmetic intensity:
+    /// achieved / min(FMA peak, flops per byte x copy bandwidth). Equals `peak_fraction` for
+    /// compute-bound kernels; for memory-bound ones (the softmaxes, resampling, the planner's
+    /// cost) it is the share of the copy bandwidth they reach, which may exceed 1 where their
+    /// bytes stay in cache.
+    pub roofline_fraction: f64,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -585,12 +591,16 @@ pub fn run(gpu: &Gpu, samples: usize, mut progress: impl FnMut(&str)) -> Result<
         case.graph.run_repeated(1)?;
         let mut ks = Vec::with_capacity(samples);
         let mut fr = Vec::with_capacity(samples);
+        let mut rf = Vec::with_capacity(samples);
+        // GFLOP/s the copy roofline allows at this intensity.
+        let mem_bound = case.flops / case.bytes * copy_gbps;
         for _ in 0..samples {
             let f = fma.run_repeated(1)?.as_secs_f64() * 1e3;
             let k = case.graph.run_repeated(case.reps)?.as_secs_f64() * 1e3 / case.reps as f64;
             let peak = fma_flops / f / 1e6;
             fma_all.push(peak);
             fr.push(case.flops / k / 1e6 / peak);
+            rf.push(case.flops / k / 1e6 / peak.min(mem_bound));
             ks.push(k);
         }
         let ms = median(&ks);
@@ -601,6 +611,7 @@ pub fn run(gpu: &Gpu, samples: usize, mut progress: impl FnMut(&str)) -> Result<
             gflops: case.flops / ms / 1e6,
             gbps: case.bytes / ms / 1e6,
             peak_fraction: median(&fr),
+            roofline_fraction: median(&rf),
         });
     }
     let s = gpu.summary();
@@ -629,18 +640,19 @@ pub fn table(r: &KernelReport) -> String {
         r.samples
     );
     s += &format!(
-        "{:<26} {:<34} {:>9} {:>9} {:>8} {:>6}\n",
-        "kernel", "shape", "ms", "GFLOP/s", "GB/s", "peak"
+        "{:<26} {:<34} {:>9} {:>9} {:>8} {:>6} {:>9}\n",
+        "kernel", "shape", "ms", "GFLOP/s", "GB/s", "peak", "roofline"
     );
     for k in &r.kernels {
         s += &format!(
-            "{:<26} {:<34} {:>9.3} {:>9.2} {:>8.2} {:>5.0}%\n",
+            "{:<26} {:<34} {:>9.3} {:>9.2} {:>8.2} {:>5.0}% {:>8.0}%\n",
             k.name,
             k.shape,
             k.median_ms,
             k.gflops,
             k.gbps,
-            100.0 * k.peak_fraction
+            100.0 * k.peak_fraction,
+            100.0 * k.roofline_fraction
         );
     }
     s

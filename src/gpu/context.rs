@@ -126,6 +126,30 @@ const OPTIONAL_FEATURES: [wgpu::Features; 3] = [
     wgpu::Features::SHADER_INT64,
 ];
 
+/// The conv and GEMM weights are read-only rgba32float storage textures
+/// ([`crate::gpu::Kernel::texture_slots`]): every Vulkan, Metal and DX12 device has them, but
+/// an adapter without them gets an error that says so rather than a failed pipeline.
+fn check_weight_textures(adapter: &wgpu::Adapter) -> Result<()> {
+    let tf = adapter.get_texture_format_features(crate::gpu::kernels::TEX_FORMAT);
+    if tf
+        .allowed_usages
+        .contains(wgpu::TextureUsages::STORAGE_BINDING)
+        && tf
+            .flags
+            .contains(wgpu::TextureFormatFeatureFlags::STORAGE_READ_ONLY)
+    {
+        return Ok(());
+    }
+    Err(Error::Device {
+        adapter: adapter.get_info().name,
+        reason: format!(
+            "{:?} storage textures with read-only access are not supported (the conv and \
+             GEMM weights are bound as one)",
+            crate::gpu::kernels::TEX_FORMAT
+        ),
+    })
+}
+
 impl Gpu {
     /// Picks an adapter (discrete > integrated > virtual > other > CPU, or by name) and opens it.
     pub fn new(opts: &GpuOptions) -> Result<Gpu> {
@@ -183,6 +207,7 @@ impl Gpu {
                 features |= f;
             }
         }
+        check_weight_textures(&adapter)?;
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("ivmp device"),
             required_features: features,
@@ -226,6 +251,21 @@ impl Gpu {
                 ),
             });
         }
+        let textures = crate::gpu::Kernel::ALL
+            .iter()
+            .map(|k| k.texture_slots().len() as u32)
+            .max()
+            .unwrap_or(0);
+        if limits.max_storage_textures_per_shader_stage < textures {
+            return Err(Error::Device {
+                adapter: adapter.get_info().name,
+                reason: format!(
+                    "max_storage_textures_per_shader_stage is {}, the kernels need {textures}",
+                    limits.max_storage_textures_per_shader_stage
+                ),
+            });
+        }
+        check_weight_textures(adapter)?;
         let mut features = wgpu::Features::empty();
         for f in OPTIONAL_FEATURES {
             if device.features().contains(f) {
@@ -353,7 +393,7 @@ impl Gpu {
     }
 
     /// Bind group layout of a kernel: binding 0 = uniform params, 1..=n read-write storage, or a
-    /// sampled float texture at the kernel's [`Kernel::texture_slots`].
+    /// read-only rgba32float storage texture at the kernel's [`Kernel::texture_slots`].
     /// All storage is read-write because aliased tensors share arena buffers and wgpu forbids a
     /// buffer bound read-only and read-write in one dispatch.
     pub fn layout(&self, kernel: Kernel) -> Arc<(wgpu::BindGroupLayout, wgpu::PipelineLayout)> {
@@ -373,10 +413,10 @@ impl Gpu {
         }];
         for i in 0..kernel.storage_bindings() {
             let ty = if kernel.texture_slots().contains(&i) {
-                wgpu::BindingType::Texture {
-                    sample_type: wgpu::TextureSampleType::Float { filterable: false },
+                wgpu::BindingType::StorageTexture {
+                    access: wgpu::StorageTextureAccess::ReadOnly,
+                    format: crate::gpu::kernels::TEX_FORMAT,
                     view_dimension: wgpu::TextureViewDimension::D2,
-                    multisampled: false,
                 }
             } else {
                 wgpu::BindingType::Buffer {

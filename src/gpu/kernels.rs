@@ -156,15 +156,21 @@ macro_rules! kernel_table {
 /// texel `(i % TEX_WIDTH, i / TEX_WIDTH)`; the shaders use the same constant.
 pub const TEX_WIDTH: usize = 1024;
 
+/// The texel format of those textures: one vec4 of f32 per texel, as the buffers hold them.
+pub const TEX_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Rgba32Float;
+
 impl Kernel {
-    /// Indices into [`Kernel::bindings`] that are bound as read-only `texture_2d<f32>`
-    /// (rgba32float, [`TEX_WIDTH`] texels per row) instead of storage buffers: the conv and
-    /// GEMM weights. Why: on some hosts llvmpipe serves a storage load one lane at a time (a
-    /// bounds-checked loop over the SIMD lanes per component) but a texel fetch as one vector
-    /// gather, 3.3x faster per lane; on others (AVX-512) both cost the same
-    /// (`examples/load_paths.rs`, benches/RESULTS.md). The graph keeps the
-    /// tensor's buffer too and mirrors every write into the texture. The GEMM's slot 5 is a
-    /// staged texture ([`Kernel::staged_slots`]).
+    /// Indices into [`Kernel::bindings`] that are bound as read-only storage textures
+    /// (`texture_storage_2d<rgba32float, read>`, [`TEX_WIDTH`] texels per row) instead of
+    /// storage buffers: the conv and GEMM weights. Why: llvmpipe serves a storage-buffer load
+    /// one lane at a time (a bounds-checked loop over the SIMD lanes per component), a texel
+    /// fetch as one vector gather; on some hosts that is 3.3x cheaper per lane, on others
+    /// (AVX-512) the two cost the same. A storage texture's `textureLoad` also skips the
+    /// sampled path's call into llvmpipe's texel-fetch function with its per-lane mip-level
+    /// and size arithmetic: cheaper per access than a `texture_2d<f32>` fetch, and the GEMM
+    /// and the dense 3x3 convs run 1.1-1.3x faster (`examples/load_paths.rs`,
+    /// benches/RESULTS.md). The graph keeps the tensor's buffer too and mirrors every write
+    /// into the texture. The GEMM's slot 5 is a staged texture ([`Kernel::staged_slots`]).
     pub fn texture_slots(self) -> &'static [usize] {
         match self.family() {
             Family::Conv2d => &[1],

@@ -187,19 +187,21 @@ pub fn check_binding_row(
             ));
         };
         if textures.contains(&i) {
-            let sampled_f32 = matches!(
+            let read_only_rgba32f = matches!(
                 module.types[g.ty].inner,
                 naga::TypeInner::Image {
                     dim: naga::ImageDimension::D2,
                     arrayed: false,
-                    class: naga::ImageClass::Sampled {
-                        kind: naga::ScalarKind::Float,
-                        multi: false
+                    class: naga::ImageClass::Storage {
+                        format: naga::StorageFormat::Rgba32Float,
+                        access,
                     },
-                }
+                } if access == naga::StorageAccess::LOAD
             );
-            if !sampled_f32 {
-                return Err(format!("`{name}` is not a texture_2d<f32>"));
+            if !read_only_rgba32f {
+                return Err(format!(
+                    "`{name}` is not a texture_storage_2d<rgba32float, read>"
+                ));
             }
         } else if !matches!(g.space, naga::AddressSpace::Storage { .. }) {
             return Err(format!("`{name}` is not a storage buffer"));
