@@ -319,6 +319,29 @@ fn binding_check_catches_a_wrong_table() {
     assert!(row("ResampleParams", &["rs_y", "rs_x"]).is_err());
     assert!(row("ResampleParams", &["rs_x"]).is_err());
     assert!(row("SoftmaxParams", &["rs_x", "rs_y"]).is_err());
+    // Texture slots: the conv weights must be a read-only rgba32float storage texture.
+    let conv = Family::Conv2d.source();
+    let names = ["x", "wt", "bias", "y", "res"];
+    let tex = |src: &str, slots: &[usize]| {
+        check_binding_row(src, "conv2d", "conv2d", "ConvParams", &names, slots)
+    };
+    assert!(tex(conv, &[1]).is_ok());
+    assert!(tex(conv, &[]).is_err(), "wt checked as a storage buffer");
+    assert!(tex(conv, &[0]).is_err(), "x checked as a texture");
+    let decl = "var wt: texture_storage_2d<rgba32float, read>;";
+    let load = "textureLoad(wt, vec2<u32>(i & 1023u, i >> 10u))";
+    assert!(conv.contains(decl) && conv.contains(load));
+    let sampled = conv
+        .replace(decl, "var wt: texture_2d<f32>;")
+        .replace(load, "textureLoad(wt, vec2<u32>(i & 1023u, i >> 10u), 0)");
+    let read_write = conv.replace(decl, "var wt: texture_storage_2d<rgba32float, read_write>;");
+    for other in [sampled, read_write] {
+        let e = tex(&other, &[1]).unwrap_err();
+        assert!(
+            e.contains("is not a texture_storage_2d<rgba32float, read>"),
+            "{e}"
+        );
+    }
     // A workgroup size other than the shader's, or a literal where it has an override.
     use ivmp::gpu::kernels::Wg;
     use ivmp::gpu::params::check_workgroup_row;
