@@ -217,9 +217,33 @@ fn dw_fast() -> bool {
     return DIL == 1u && (KW == 3u || KW == 5u) && KH <= 5u && STRIDE <= 2u && TP == 8u;
 }
 
-fn ldrow(rowbase: u32, ix: i32, cin_off: u32, nc: u32) -> vec4<f32> {
+// PRE 1: the input is a conv's raw output whose per-frame BatchNorm (`ops::norm::add_stats`)
+// this kernel applies as it loads each window value, act(x * scale + shift) with PRE_ACT, the
+// image's group's scale and shift read from the `res` binding (the norm's stats tensor: vec4
+// PRE_SC + group * PRE_GS + c4, the shift PRE_SH further on; PRE_IMGS images per group), and
+// padding stays zero. `norm_apply`'s expression: the same bits as normalising first, without
+// the normalised tensor's write and read.
+override PRE: u32 = 0u;
+override PRE_ACT: u32 = 0u;
+override PRE_SC: u32 = 0u;
+override PRE_SH: u32 = 0u;
+override PRE_GS: u32 = 0u;
+override PRE_IMGS: u32 = 1u;
+
+// Scale (.s) and shift (.b) of the 4 channels from c4 of image `img` (PRE), else identity.
+struct PreNorm { s: vec4<f32>, b: vec4<f32> }
+
+fn pre_norm(img: u32, c4: u32) -> PreNorm {
+    if (PRE == 0u) { return PreNorm(vec4<f32>(1.0), vec4<f32>(0.0)); }
+    let g4 = (img / PRE_IMGS) * PRE_GS + c4;
+    return PreNorm(res[PRE_SC + g4], res[PRE_SH + g4]);
+}
+
+fn ldrow(rowbase: u32, ix: i32, cin_off: u32, nc: u32, pn: PreNorm) -> vec4<f32> {
     let inside = ix >= 0 && ix < i32(p.iw);
-    return ldx4(select(INVALID, (rowbase + u32(max(ix, 0))) * p.in_cs + cin_off, inside), nc);
+    let v = ldx4(select(INVALID, (rowbase + u32(max(ix, 0))) * p.in_cs + cin_off, inside), nc);
+    if (PRE != 0u) { return select(vec4<f32>(0.0), activate4(fma(v, pn.s, pn.b), PRE_ACT), inside); }
+    return v;
 }
 
 // One input row's window: 7 * STRIDE + KW vec4s (at most 19).
@@ -260,29 +284,29 @@ fn dw_pick(ky: u32, r0: DwRow, r1: DwRow, r2: DwRow, r3: DwRow, r4: DwRow) -> Dw
     return r;
 }
 
-fn dw_load_win(rowbase: u32, ix0: i32, cin_off: u32, nc: u32) -> DwWin {
+fn dw_load_win(rowbase: u32, ix0: i32, cin_off: u32, nc: u32, pn: PreNorm) -> DwWin {
     let nl = 7u * STRIDE + KW;
     var s = DwWin();
-    s.v0 = ldrow(rowbase, ix0 + 0, cin_off, nc);
-    s.v1 = ldrow(rowbase, ix0 + 1, cin_off, nc);
-    s.v2 = ldrow(rowbase, ix0 + 2, cin_off, nc);
-    s.v3 = ldrow(rowbase, ix0 + 3, cin_off, nc);
-    s.v4 = ldrow(rowbase, ix0 + 4, cin_off, nc);
-    s.v5 = ldrow(rowbase, ix0 + 5, cin_off, nc);
-    s.v6 = ldrow(rowbase, ix0 + 6, cin_off, nc);
-    s.v7 = ldrow(rowbase, ix0 + 7, cin_off, nc);
-    s.v8 = ldrow(rowbase, ix0 + 8, cin_off, nc);
-    s.v9 = ldrow(rowbase, ix0 + 9, cin_off, nc);
+    s.v0 = ldrow(rowbase, ix0 + 0, cin_off, nc, pn);
+    s.v1 = ldrow(rowbase, ix0 + 1, cin_off, nc, pn);
+    s.v2 = ldrow(rowbase, ix0 + 2, cin_off, nc, pn);
+    s.v3 = ldrow(rowbase, ix0 + 3, cin_off, nc, pn);
+    s.v4 = ldrow(rowbase, ix0 + 4, cin_off, nc, pn);
+    s.v5 = ldrow(rowbase, ix0 + 5, cin_off, nc, pn);
+    s.v6 = ldrow(rowbase, ix0 + 6, cin_off, nc, pn);
+    s.v7 = ldrow(rowbase, ix0 + 7, cin_off, nc, pn);
+    s.v8 = ldrow(rowbase, ix0 + 8, cin_off, nc, pn);
+    s.v9 = ldrow(rowbase, ix0 + 9, cin_off, nc, pn);
     if (nl > 10u) {
-        if (nl > 10u) { s.v10 = ldrow(rowbase, ix0 + 10, cin_off, nc); }
-        if (nl > 11u) { s.v11 = ldrow(rowbase, ix0 + 11, cin_off, nc); }
-        if (nl > 12u) { s.v12 = ldrow(rowbase, ix0 + 12, cin_off, nc); }
-        if (nl > 13u) { s.v13 = ldrow(rowbase, ix0 + 13, cin_off, nc); }
-        if (nl > 14u) { s.v14 = ldrow(rowbase, ix0 + 14, cin_off, nc); }
-        if (nl > 15u) { s.v15 = ldrow(rowbase, ix0 + 15, cin_off, nc); }
-        if (nl > 16u) { s.v16 = ldrow(rowbase, ix0 + 16, cin_off, nc); }
-        if (nl > 17u) { s.v17 = ldrow(rowbase, ix0 + 17, cin_off, nc); }
-        if (nl > 18u) { s.v18 = ldrow(rowbase, ix0 + 18, cin_off, nc); }
+        if (nl > 10u) { s.v10 = ldrow(rowbase, ix0 + 10, cin_off, nc, pn); }
+        if (nl > 11u) { s.v11 = ldrow(rowbase, ix0 + 11, cin_off, nc, pn); }
+        if (nl > 12u) { s.v12 = ldrow(rowbase, ix0 + 12, cin_off, nc, pn); }
+        if (nl > 13u) { s.v13 = ldrow(rowbase, ix0 + 13, cin_off, nc, pn); }
+        if (nl > 14u) { s.v14 = ldrow(rowbase, ix0 + 14, cin_off, nc, pn); }
+        if (nl > 15u) { s.v15 = ldrow(rowbase, ix0 + 15, cin_off, nc, pn); }
+        if (nl > 16u) { s.v16 = ldrow(rowbase, ix0 + 16, cin_off, nc, pn); }
+        if (nl > 17u) { s.v17 = ldrow(rowbase, ix0 + 17, cin_off, nc, pn); }
+        if (nl > 18u) { s.v18 = ldrow(rowbase, ix0 + 18, cin_off, nc, pn); }
     }
     return s;
 }
@@ -360,6 +384,7 @@ fn conv2d_dw_slide(img: u32, oy0: u32, ox0: u32, c4: u32) {
     let r3 = dw_load_row(3u, c4);
     let r4 = dw_load_row(4u, c4);
     var acc0 = DwAcc(); var acc1 = DwAcc(); var acc2 = DwAcc(); var acc3 = DwAcc();
+    let pn = pre_norm(img, c4);
     let iy0 = i32(oy0 * STRIDE) - i32(p.pad_y);
     let ix0 = i32(ox0 * STRIDE) - i32(p.pad_x);
     // Input row j feeds output row r at kernel row j - r * STRIDE.
@@ -367,7 +392,7 @@ fn conv2d_dw_slide(img: u32, oy0: u32, ox0: u32, c4: u32) {
     for (var j = 0u; j < nrows; j++) {
         let iy = iy0 + i32(j);
         if (iy < 0 || iy >= i32(p.ih)) { continue; }
-        var s = dw_load_win((img * p.ih + u32(iy)) * p.iw, ix0, cin_off, nc);
+        var s = dw_load_win((img * p.ih + u32(iy)) * p.iw, ix0, cin_off, nc, pn);
         if (j < KH) { dw_acc_row(&acc0, &s, dw_pick(j, r0, r1, r2, r3, r4)); }
         if (ROWS > 1u && j >= STRIDE && j - STRIDE < KH) {
             dw_acc_row(&acc1, &s, dw_pick(j - STRIDE, r0, r1, r2, r3, r4));

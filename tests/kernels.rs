@@ -1524,3 +1524,95 @@ fn vec4_and_scalar_paths_give_identical_bits() {
         );
     }
 }
+
+#[test]
+fn depthwise_conv_normalising_its_input_on_load_equals_norm_then_conv() {
+    let gpu = gpu();
+    if !gpu.is_software() {
+        return; // The fused path is the CPU adapters' depthwise sliding window.
+    }
+    for seed in 720..728 {
+        let mut rng = Rng::new(seed);
+        let groups = rng.int(1, 2);
+        let (n, h, w, c) = (
+            groups * rng.int(1, 3),
+            rng.int(3, 13),
+            rng.int(9, 30),
+            4 * rng.int(1, 12),
+        );
+        let k = [3, 5][rng.int(0, 1)];
+        let dw = Conv2d::new(c, c, k)
+            .stride(rng.int(1, 2))
+            .groups(c)
+            .act(random_act(&mut rng));
+        let act = if seed == 720 {
+            Act::Silu
+        } else {
+            random_act(&mut rng)
+        };
+        let xp = [(0, 0), (4, 8)][rng.int(0, 1)];
+        let mut x = rand_host(&mut rng, n, h, w, c);
+        for (i, v) in x.data.iter_mut().enumerate() {
+            *v = *v * (0.2 + (i % c) as f32 * 0.13 % 2.0) + ((i % c) as f32 * 0.7 % 3.0) - 1.0;
+        }
+        let (gamma, beta) = (rng.vec(c, -2.0, 2.0), rng.vec(c, -1.0, 1.0));
+        let wt = rng.vec(c * k * k, -0.5, 0.5);
+        let b = rng.vec(c, -0.2, 0.2);
+        let (oh, ow) = dw.out_hw(h, w).unwrap();
+        let what = format!("seed {seed} {n}x{h}x{w}x{c} in {groups} groups, {dw:?}, norm {act:?}");
+        let mut outs = Vec::new();
+        for fused in [false, true] {
+            let mut g = GraphBuilder::for_gpu(gpu);
+            let (xt, xv) = input_view(&mut g, "x", [n, h, w, c], xp.0, xp.1);
+            let yt = g.transient("y", &[n, oh, ow, c]).unwrap();
+            g.output(yt);
+            let yv = View::of(&g, yt).unwrap();
+            if fused {
+                assert!(dw.takes_prenormed(xv, true), "{what}");
+                let st = norm::add_stats(&mut g, "bn", xv, groups, &gamma, &beta, act).unwrap();
+                dw.add_prenormed(&mut g, "dw", xv, st, &wt, &b, yv).unwrap();
+                assert!(
+                    g.nodes()
+                        .iter()
+                        .all(|nd| nd.kernel != ivmp::gpu::Kernel::NormApply),
+                    "{what}: a normalised tensor is still written"
+                );
+            } else {
+                let nt = g.transient("xn", &[n, h, w, c]).unwrap();
+                let nv = View::of(&g, nt).unwrap();
+                norm::add(&mut g, "bn", xv, groups, &gamma, &beta, act, nv, None).unwrap();
+                dw.add(&mut g, "dw", nv, &wt, &b, yv, None).unwrap();
+            }
+            let mut graph = g.build(gpu, BuildOptions::default()).unwrap();
+            graph.write(xt, &embed(&x, xp.0, xp.1, 3.0)).unwrap();
+            graph.run().unwrap();
+            outs.push(graph.read(yt).unwrap().to_vec());
+        }
+        let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
+        assert!(
+            bits(&outs[0]) == bits(&outs[1]),
+            "{what}: fused and unfused differ"
+        );
+        let xn = HostTensor::from_vec(
+            n,
+            h,
+            w,
+            c,
+            norm::cpu(&x.data, c, groups, &gamma, &beta, act, None),
+        );
+        let want = dw.cpu(&xn, &wt, &b, None);
+        assert_close(&what, &outs[1], &want.data, 1e-4, 1e-4);
+    }
+    // A view that is not whole vec4s is refused, naming the node.
+    let mut g = GraphBuilder::for_gpu(gpu);
+    let (_, xv) = input_view(&mut g, "x", [6, 8, 16, 8], 1, 3);
+    let yt = g.transient("y", &[6, 8, 16, 8]).unwrap();
+    let yv = View::of(&g, yt).unwrap();
+    let dw = Conv2d::new(8, 8, 3).groups(8);
+    let st = norm::add_stats(&mut g, "bn", xv, 1, &[1.0; 8], &[0.0; 8], Act::None).unwrap();
+    let e = dw
+        .add_prenormed(&mut g, "blocks.9.dw", xv, st, &[0.1; 72], &[0.0; 8], yv)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("blocks.9.dw") && e.contains("vec4"), "{e}");
+}

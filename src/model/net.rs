@@ -109,6 +109,72 @@ impl Builder<'_> {
         }
     }
 
+    /// [`Builder::conv`] without the frame norm's apply: where `name` has a frame BN, its
+    /// statistics of `y` for a consumer that normalises on load (`Conv2d::add_prenormed`);
+    /// otherwise the conv finished as [`Builder::conv`] does, and `None`.
+    fn conv_stats(
+        &mut self,
+        node: &str,
+        spec: Conv2d,
+        norm: ConvNorm,
+        x: View,
+        y: View,
+    ) -> Result<Option<norm::FrameStats>> {
+        let cw = self.w.conv_for(node, norm)?;
+        let Some((gamma, beta)) = cw.frame_bn else {
+            spec.add(self.g, node, x, &cw.w, &cw.b, y, None)?;
+            return Ok(None);
+        };
+        spec.act(Act::None)
+            .add(self.g, node, x, &cw.w, &cw.b, y, None)?;
+        let groups = self.frames_of(node, y)?;
+        let st = norm::add_stats(
+            self.g,
+            &format!("{node}.bn"),
+            y,
+            groups,
+            &gamma,
+            &beta,
+            spec.act,
+        )?;
+        Ok(Some(st))
+    }
+
+    /// [`Builder::conv`] of a depthwise layer whose input `x` is normalised on load with `pre`.
+    fn conv_prenormed(
+        &mut self,
+        node: &str,
+        spec: Conv2d,
+        norm: ConvNorm,
+        x: View,
+        pre: norm::FrameStats,
+        y: View,
+    ) -> Result<()> {
+        let cw = self.w.conv_for(node, norm)?;
+        match cw.frame_bn {
+            None => {
+                spec.add_prenormed(self.g, node, x, pre, &cw.w, &cw.b, y)?;
+                Ok(())
+            }
+            Some((gamma, beta)) => {
+                spec.act(Act::None)
+                    .add_prenormed(self.g, node, x, pre, &cw.w, &cw.b, y)?;
+                self.frame_norm(node, y, &gamma, &beta, spec.act, None)
+            }
+        }
+    }
+
+    /// Frames of six images in `y` (the frame norm's groups).
+    fn frames_of(&self, node: &str, y: View) -> Result<usize> {
+        if !y.n.is_multiple_of(CAMERAS) {
+            return Err(Error::node(
+                node,
+                format!("{} images are not whole frames of {CAMERAS}", y.n),
+            ));
+        }
+        Ok(y.n / CAMERAS)
+    }
+
     /// `y = act(BN_frame(y)) [+ res]` in place, each frame's six images by their statistics.
     fn frame_norm(
         &mut self,
@@ -119,14 +185,9 @@ impl Builder<'_> {
         act: Act,
         res: Option<View>,
     ) -> Result<()> {
-        if !y.n.is_multiple_of(CAMERAS) {
-            return Err(Error::node(
-                node,
-                format!("{} images are not whole frames of {CAMERAS}", y.n),
-            ));
-        }
+        let groups = self.frames_of(node, y)?;
         let name = format!("{node}.bn");
-        norm::add(self.g, &name, y, y.n / CAMERAS, gamma, beta, act, y, res)?;
+        norm::add(self.g, &name, y, groups, gamma, beta, act, y, res)?;
         Ok(())
     }
 
@@ -141,29 +202,33 @@ impl Builder<'_> {
         for (i, b) in arch.blocks.iter().enumerate() {
             let p = format!("backbone.blocks.{i}");
             let input = cur;
-            let e = if b.expand != 1 {
-                let e = self.tensor(&format!("bb.{i}.expand"), [n, h, w, b.mid()])?;
-                let spec = Conv2d::new(b.cin, b.mid(), 1).act(Act::Silu);
-                self.conv(
-                    &format!("{p}.expand"),
-                    &format!("{p}.expand"),
-                    spec,
-                    bn,
-                    input,
-                    e,
-                    None,
-                )?;
-                e
-            } else {
-                input
-            };
             let dw = Conv2d::new(b.mid(), b.mid(), b.k)
                 .stride(b.stride)
                 .groups(b.mid())
                 .act(Act::Silu);
+            // The expand's frame norm is applied by the depthwise conv as it loads, where the
+            // adapter's depthwise kernel can (CPU adapters): no normalised tensor in between.
+            let mut pre = None;
+            let e = if b.expand != 1 {
+                let e = self.tensor(&format!("bb.{i}.expand"), [n, h, w, b.mid()])?;
+                let spec = Conv2d::new(b.cin, b.mid(), 1).act(Act::Silu);
+                let node = format!("{p}.expand");
+                if dw.takes_prenormed(e, self.g.software) {
+                    pre = self.conv_stats(&node, spec, bn, input, e)?;
+                } else {
+                    self.conv(&node, &node, spec, bn, input, e, None)?;
+                }
+                e
+            } else {
+                input
+            };
             let (oh, ow) = dw.out_hw(h, w)?;
             let d = self.tensor(&format!("bb.{i}.dw"), [n, oh, ow, b.mid()])?;
-            self.conv(&format!("{p}.dw"), &format!("{p}.dw"), dw, bn, e, d, None)?;
+            let node = format!("{p}.dw");
+            match pre {
+                Some(st) => self.conv_prenormed(&node, dw, bn, e, st, d)?,
+                None => self.conv(&node, &node, dw, bn, e, d, None)?,
+            }
             let (w1, b1) = self.w.conv_b(&format!("{p}.se.fc1"))?;
             let (w2, b2) = self.w.conv_b(&format!("{p}.se.fc2"))?;
             let sw = SeWeights {

@@ -5,6 +5,7 @@
 use crate::error::{Error, Result};
 use crate::gpu::{GraphBuilder, Kernel, NodeDesc, NodeId, TensorId, groups};
 use crate::gpu_params;
+use crate::ops::norm::FrameStats;
 use crate::ops::{Act, HostTensor, View};
 
 gpu_params! {
@@ -373,23 +374,7 @@ impl Conv2d {
         y: View,
         res: Option<View>,
     ) -> Result<NodeId> {
-        self.validate()
-            .map_err(|e| Error::node(name, e.to_string()))?;
-        let ws = self.weight_shape();
-        if w_oihw.len() != ws.iter().product::<usize>() {
-            return Err(Error::Shape {
-                tensor: format!("{name}.weight"),
-                expected: ws.to_vec(),
-                found: vec![w_oihw.len()],
-            });
-        }
-        if bias.len() != self.cout {
-            return Err(Error::Shape {
-                tensor: format!("{name}.bias"),
-                expected: vec![self.cout],
-                found: vec![bias.len()],
-            });
-        }
+        self.check_weights(name, w_oihw, bias)?;
         if crate::ops::gemm::is_pointwise(self) {
             let v = crate::ops::gemm::GemmVariant::for_adapter(self.cout, g.software);
             return crate::ops::gemm::add(self, g, name, x, w_oihw, bias, y, res, v);
@@ -410,6 +395,87 @@ impl Conv2d {
         let wt = g.persistent(&format!("{name}.weight"), &[wp.len()], Some(&wp))?;
         let bt = g.persistent(&format!("{name}.bias"), &[bp.len()], Some(&bp))?;
         self.add_packed(g, name, x, wt, bt, y, res, tile)
+    }
+
+    /// The layer's own checks and its weight and bias lengths (OIHW).
+    fn check_weights(&self, name: &str, w_oihw: &[f32], bias: &[f32]) -> Result<()> {
+        self.validate()
+            .map_err(|e| Error::node(name, e.to_string()))?;
+        let ws = self.weight_shape();
+        if w_oihw.len() != ws.iter().product::<usize>() {
+            return Err(Error::Shape {
+                tensor: format!("{name}.weight"),
+                expected: ws.to_vec(),
+                found: vec![w_oihw.len()],
+            });
+        }
+        if bias.len() != self.cout {
+            return Err(Error::Shape {
+                tensor: format!("{name}.bias"),
+                expected: vec![self.cout],
+                found: vec![bias.len()],
+            });
+        }
+        Ok(())
+    }
+
+    /// Whether [`Conv2d::add_prenormed`] takes this layer on `x`: a depthwise layer on the
+    /// sliding window of CPU adapters, channels and the input view in whole vec4s.
+    pub fn takes_prenormed(&self, x: View, software: bool) -> bool {
+        let Ok((_, ow)) = self.out_hw(x.h, x.w) else {
+            return false;
+        };
+        software
+            && self.is_depthwise()
+            && self.dw_slides(self.tile(ow, software).tp)
+            && self.cout.is_multiple_of(4)
+            && crate::ops::vec4_constant(&[x], self.cout) == 1.0
+    }
+
+    /// Like [`Conv2d::add`] for a depthwise layer whose input `x` is a conv's raw output with
+    /// its per-frame BatchNorm still to apply: the kernel applies `act(x * scale + shift)` with
+    /// `pre`'s statistics as it loads each value (padding stays zero), the expression of
+    /// `norm_apply`, so the result has the bits of `ops::norm::add` then [`Conv2d::add`]
+    /// without the normalised tensor's write and read. Requires [`Conv2d::takes_prenormed`].
+    #[allow(clippy::too_many_arguments)]
+    pub fn add_prenormed(
+        &self,
+        g: &mut GraphBuilder,
+        name: &str,
+        x: View,
+        pre: FrameStats,
+        w_oihw: &[f32],
+        bias: &[f32],
+        y: View,
+    ) -> Result<NodeId> {
+        self.check_weights(name, w_oihw, bias)?;
+        if !self.takes_prenormed(x, g.software) {
+            return Err(Error::node(
+                name,
+                format!(
+                    "cannot normalise its input on load: {self:?} on a {}x{}x{}x{} view needs \
+                     the depthwise sliding window of a CPU adapter and whole vec4s of channels",
+                    x.n, x.h, x.w, x.c
+                ),
+            ));
+        }
+        if (pre.c, pre.groups * pre.images) != (x.c, x.n) {
+            return Err(Error::node(
+                name,
+                format!(
+                    "statistics of {} channels x {} groups of {} images for a {}x{}x{}x{} input",
+                    pre.c, pre.groups, pre.images, x.n, x.h, x.w, x.c
+                ),
+            ));
+        }
+        let (_, ow) = self
+            .out_hw(x.h, x.w)
+            .map_err(|e| Error::node(name, e.to_string()))?;
+        let tile = self.tile(ow, g.software);
+        let (wp, bp) = self.repack(w_oihw, bias, tile);
+        let wt = g.persistent(&format!("{name}.weight"), &[wp.len()], Some(&wp))?;
+        let bt = g.persistent(&format!("{name}.bias"), &[bp.len()], Some(&bp))?;
+        self.add_packed_impl(g, name, x, wt, bt, y, None, tile, Some(pre))
     }
 
     /// Adds the layer on the sliding-window kernel `conv2d_slide` with weights repacked for
@@ -520,6 +586,24 @@ impl Conv2d {
         res: Option<View>,
         tile: Tile,
     ) -> Result<NodeId> {
+        self.add_packed_impl(g, name, x, wt, bt, y, res, tile, None)
+    }
+
+    /// [`Conv2d::add_packed`], with the input normalised on load when `pre` is given
+    /// ([`Conv2d::add_prenormed`]: its stats tensor takes the residual's binding).
+    #[allow(clippy::too_many_arguments)]
+    fn add_packed_impl(
+        &self,
+        g: &mut GraphBuilder,
+        name: &str,
+        x: View,
+        wt: TensorId,
+        bt: TensorId,
+        y: View,
+        res: Option<View>,
+        tile: Tile,
+        pre: Option<FrameStats>,
+    ) -> Result<NodeId> {
         let (oh, ow) = self
             .out_hw(x.h, x.w)
             .map_err(|e| Error::node(name, e.to_string()))?;
@@ -574,7 +658,7 @@ impl Conv2d {
             name,
             kernel,
             &p,
-            vec![x.t, wt, bt, y.t, r.t],
+            vec![x.t, wt, bt, y.t, pre.map_or(r.t, |s| s.stats)],
             [
                 groups(x.n * if dw { tiles_h } else { oh } * tiles_w, tile.wg),
                 1,
@@ -609,6 +693,17 @@ impl Conv2d {
         if dw {
             // Only depthwise nodes carry it: the dense kernels' pipeline keys stay as they were.
             node.constants.push(("ROWS", tile.rows as f64));
+        }
+        if let Some(s) = pre {
+            // Only prenormed nodes carry these: every other pipeline key stays as it was.
+            node.constants.extend([
+                ("PRE", 1.0),
+                ("PRE_ACT", s.act.code()),
+                ("PRE_SC", (s.scale_at / 4) as f64),
+                ("PRE_SH", (s.shift_at() / 4) as f64),
+                ("PRE_GS", (s.c / 4) as f64),
+                ("PRE_IMGS", s.images as f64),
+            ]);
         }
         g.node(node)
     }

@@ -7,7 +7,7 @@
 //! folded into its conv (`Weights::conv_bn`).
 
 use crate::error::{Error, Result};
-use crate::gpu::{GraphBuilder, Kernel, NodeDesc, NodeId};
+use crate::gpu::{GraphBuilder, Kernel, NodeDesc, NodeId, TensorId};
 use crate::gpu_params;
 use crate::ops::{Act, View, vec4_constant};
 
@@ -48,6 +48,32 @@ pub const EPS: f32 = 1e-5;
 /// parallel, then combined in order.
 pub const BLOCK: usize = 256;
 
+/// A frame's BatchNorm statistics as `norm_final` leaves them in the stats tensor, for a
+/// consumer that applies `act(x * scale + shift)` itself as it loads x ([`add_stats`]; the
+/// depthwise conv, `Conv2d::add_prenormed`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct FrameStats {
+    /// The `{name}.stats` tensor.
+    pub stats: TensorId,
+    /// Channels.
+    pub c: usize,
+    /// Groups (frames), each normalised by its own statistics.
+    pub groups: usize,
+    /// Images per group.
+    pub images: usize,
+    /// f32 index of group 0's scale `[groups][c]`; the shifts `[groups][c]` follow.
+    pub scale_at: usize,
+    /// The activation after the normalisation.
+    pub act: Act,
+}
+
+impl FrameStats {
+    /// f32 index of group 0's shift.
+    pub fn shift_at(&self) -> usize {
+        self.scale_at + self.groups * self.c
+    }
+}
+
 /// Adds the statistics and apply nodes (`{name}.partial`, `{name}.final`, `{name}.apply`);
 /// the images of `x` are `groups` runs of `x.n / groups`, each normalised by its own
 /// statistics. `gamma`, `beta` `[c]` (BN's weight and bias) become the persistent `{name}.gb`,
@@ -66,15 +92,6 @@ pub fn add(
     res: Option<View>,
 ) -> Result<NodeId> {
     let c = x.c;
-    for (t, v) in [("weight", gamma), ("bias", beta)] {
-        if v.len() != c {
-            return Err(Error::Shape {
-                tensor: format!("{name}.bn.{t}"),
-                expected: vec![c],
-                found: vec![v.len()],
-            });
-        }
-    }
     for (what, v) in std::iter::once(("output", y)).chain(res.map(|r| ("residual", r))) {
         if (v.n, v.h, v.w, v.c) != (x.n, x.h, x.w, x.c) {
             return Err(Error::node(
@@ -84,6 +101,70 @@ pub fn add(
                     v.n, v.h, v.w, v.c, x.n, x.h, x.w, x.c
                 ),
             ));
+        }
+    }
+    let (p, stats, gb, v4) = stats_nodes(g, name, x, groups, gamma, beta, y, res)?;
+    let lanes = if v4 == 1.0 { 4 } else { 1 };
+    let r = res.unwrap_or(y);
+    g.node(
+        NodeDesc::new(
+            format!("{name}.apply"),
+            Kernel::NormApply,
+            &p,
+            vec![x.t, gb, stats, y.t, r.t],
+            Kernel::NormApply.flat_dispatch(groups * p.m as usize * c / lanes)?,
+        )
+        .with_constants(&[
+            ("ACT", act.code()),
+            ("RES", if res.is_some() { 1.0 } else { 0.0 }),
+            ("V4", v4),
+        ]),
+    )
+}
+
+/// Adds only the statistics nodes (`{name}.partial`, `{name}.final`) of [`add`] on `x`, for a
+/// consumer that normalises as it loads ([`FrameStats`]): `x` stays as it is.
+pub fn add_stats(
+    g: &mut GraphBuilder,
+    name: &str,
+    x: View,
+    groups: usize,
+    gamma: &[f32],
+    beta: &[f32],
+    act: Act,
+) -> Result<FrameStats> {
+    let (p, stats, _, _) = stats_nodes(g, name, x, groups, gamma, beta, x, None)?;
+    Ok(FrameStats {
+        stats,
+        c: x.c,
+        groups,
+        images: x.n / groups,
+        scale_at: 2 * groups * p.blocks as usize * x.c,
+        act,
+    })
+}
+
+/// The checks, the `gb` and `stats` tensors and the partial and final nodes of [`add`]: its
+/// params, the stats and gamma-beta tensors and the vec4 constant.
+#[allow(clippy::too_many_arguments)]
+fn stats_nodes(
+    g: &mut GraphBuilder,
+    name: &str,
+    x: View,
+    groups: usize,
+    gamma: &[f32],
+    beta: &[f32],
+    y: View,
+    res: Option<View>,
+) -> Result<(NormParams, TensorId, TensorId, f64)> {
+    let c = x.c;
+    for (t, v) in [("weight", gamma), ("bias", beta)] {
+        if v.len() != c {
+            return Err(Error::Shape {
+                tensor: format!("{name}.bn.{t}"),
+                expected: vec![c],
+                found: vec![v.len()],
+            });
         }
     }
     if groups == 0 || !x.n.is_multiple_of(groups) {
@@ -142,20 +223,7 @@ pub fn add(
         vec![x.t, gb, stats],
         Kernel::NormFinal.dispatch([groups * c, 1, 1])?,
     ))?;
-    g.node(
-        NodeDesc::new(
-            format!("{name}.apply"),
-            Kernel::NormApply,
-            &p,
-            vec![x.t, gb, stats, y.t, r.t],
-            Kernel::NormApply.flat_dispatch(groups * m * c / lanes)?,
-        )
-        .with_constants(&[
-            ("ACT", act.code()),
-            ("RES", if res.is_some() { 1.0 } else { 0.0 }),
-            ("V4", v4),
-        ]),
-    )
+    Ok((p, stats, gb, v4))
 }
 
 /// CPU reference on dense `[groups * m, c]` rows, each run of m rows normalised by its own
