@@ -402,6 +402,49 @@ fn cases(gpu: &Gpu, rng: &mut Rng) -> Result<Vec<Case>> {
             rng,
         )?);
     }
+    {
+        // An MBConv's expand BN then its depthwise 3x3 at block 1's shape (six 16x44 images, 64
+        // channels): apply and conv as two nodes, and the conv normalising as it loads
+        // (`Conv2d::add_prenormed`, CPU adapters). The statistics dispatches run in both.
+        let (n, h, w, c) = (6, 16, 44, 64);
+        let dw = Conv2d::new(c, c, 3).groups(c).act(Act::Silu);
+        let gamma = rng.vec(c, 0.5, 1.5);
+        let beta = rng.vec(c, -0.1, 0.1);
+        let wt = rng.vec(c * 9, -0.3, 0.3);
+        let b = rng.vec(c, -0.1, 0.1);
+        let flops = (n * h * w * c * (18 + 8)) as f64;
+        let fused = [false, true];
+        for fuse in fused.into_iter().filter(|&f| !f || gpu.is_software()) {
+            let name = if fuse {
+                "norm_dwconv3x3[prenormed]"
+            } else {
+                "norm_dwconv3x3"
+            };
+            v.push(simple_case(
+                gpu,
+                name,
+                format!("{n}x{h}x{w}x{c}, frame BN (SiLU) -> dw 3x3"),
+                flops,
+                (4 * 4 * n * h * w * c) as f64,
+                |g| {
+                    let x = input_nhwc(g, "x", [n, h, w, c])?;
+                    let y = out_nhwc(g, "y", [n, h, w, c])?;
+                    if fuse {
+                        let st =
+                            crate::ops::norm::add_stats(g, "bn", x, 1, &gamma, &beta, Act::Silu)?;
+                        dw.add_prenormed(g, "dw", x, st, &wt, &b, y)?;
+                    } else {
+                        let t = g.transient("xn", &[n, h, w, c])?;
+                        let xn = View::of(g, t)?;
+                        crate::ops::norm::add(g, "bn", x, 1, &gamma, &beta, Act::Silu, xn, None)?;
+                        dw.add(g, "dw", xn, &wt, &b, y, None)?;
+                    }
+                    Ok(vec![(x.t, n * h * w * c)])
+                },
+                rng,
+            )?);
+        }
+    }
     for (name, mode, h, w, c) in [
         ("upsample2x", Resample::Up2x, 64, 64, 32),
         ("downsample2x", Resample::Down2x, 128, 128, 8),
