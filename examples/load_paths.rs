@@ -144,66 +144,33 @@ fn main() -> anyhow::Result<()> {
         contents: bytemuck::cast_slice(&data[..4096]),
         usage: wgpu::BufferUsages::UNIFORM,
     });
-    let tex = dev.create_texture_with_data(
-        q,
-        &wgpu::TextureDescriptor {
-            label: Some("tex"),
-            size: wgpu::Extent3d {
-                width: w,
-                height: m / w,
-                depth_or_array_layers: 1,
+    // One rgba32float texture of `width` x `height` texels from the start of `data`.
+    let texture = |label: &str, dim, (width, height): (u32, u32), usage| {
+        let t = dev.create_texture_with_data(
+            q,
+            &wgpu::TextureDescriptor {
+                label: Some(label),
+                size: wgpu::Extent3d {
+                    width,
+                    height,
+                    depth_or_array_layers: 1,
+                },
+                mip_level_count: 1,
+                sample_count: 1,
+                dimension: dim,
+                format: wgpu::TextureFormat::Rgba32Float,
+                usage,
+                view_formats: &[],
             },
-            mip_level_count: 1,
-            sample_count: 1,
-            dimension: wgpu::TextureDimension::D2,
-            format: wgpu::TextureFormat::Rgba32Float,
-            usage: wgpu::TextureUsages::TEXTURE_BINDING,
-            view_formats: &[],
-        },
-        wgpu::util::TextureDataOrder::LayerMajor,
-        bytemuck::cast_slice(&data),
-    );
-    let tv = tex.create_view(&Default::default());
-    let imgt = dev.create_texture_with_data(
-        q,
-        &wgpu::TextureDescriptor {
-            label: Some("img"),
-            size: wgpu::Extent3d {
-                width: w,
-                height: m / w,
-                depth_or_array_layers: 1,
-            },
-            mip_level_count: 1,
-            sample_count: 1,
-            dimension: wgpu::TextureDimension::D2,
-            format: wgpu::TextureFormat::Rgba32Float,
-            usage: wgpu::TextureUsages::STORAGE_BINDING,
-            view_formats: &[],
-        },
-        wgpu::util::TextureDataOrder::LayerMajor,
-        bytemuck::cast_slice(&data),
-    );
-    let iv = imgt.create_view(&Default::default());
-    let t1 = dev.create_texture_with_data(
-        q,
-        &wgpu::TextureDescriptor {
-            label: Some("tex1"),
-            size: wgpu::Extent3d {
-                width: 8192,
-                height: 1,
-                depth_or_array_layers: 1,
-            },
-            mip_level_count: 1,
-            sample_count: 1,
-            dimension: wgpu::TextureDimension::D1,
-            format: wgpu::TextureFormat::Rgba32Float,
-            usage: wgpu::TextureUsages::TEXTURE_BINDING,
-            view_formats: &[],
-        },
-        wgpu::util::TextureDataOrder::LayerMajor,
-        bytemuck::cast_slice(&data[..8192 * 4]),
-    );
-    let t1v = t1.create_view(&Default::default());
+            wgpu::util::TextureDataOrder::LayerMajor,
+            bytemuck::cast_slice(&data[..(4 * width * height) as usize]),
+        );
+        t.create_view(&Default::default())
+    };
+    use wgpu::{TextureDimension as Dim, TextureUsages as Tu};
+    let tv = texture("tex", Dim::D2, (w, m / w), Tu::TEXTURE_BINDING);
+    let iv = texture("img", Dim::D2, (w, m / w), Tu::STORAGE_BINDING);
+    let t1v = texture("tex1", Dim::D1, (8192, 1), Tu::TEXTURE_BINDING);
     for entry in [
         "k_rw",
         "k_ro",

@@ -91,6 +91,36 @@ fn an_engine_on_the_hosts_device_equals_one_on_its_own() {
     .unwrap();
     let gpu = ivmp::gpu::Gpu::from_wgpu(&adapter, &device, &queue).unwrap();
     assert!(!gpu.owns_device());
+    // A device opened with fewer storage buffers or textures per stage than the kernels bind
+    // is refused, naming the limit.
+    for (limit, limits) in [
+        (
+            "max_storage_buffers_per_shader_stage is 4",
+            wgpu::Limits {
+                max_storage_buffers_per_shader_stage: 4,
+                ..adapter.limits()
+            },
+        ),
+        (
+            "max_storage_textures_per_shader_stage is 1",
+            wgpu::Limits {
+                max_storage_textures_per_shader_stage: 1,
+                ..adapter.limits()
+            },
+        ),
+    ] {
+        let (d, q) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("small host"),
+            required_limits: limits,
+            ..Default::default()
+        }))
+        .unwrap();
+        let e = ivmp::gpu::Gpu::from_wgpu(&adapter, &d, &q)
+            .err()
+            .expect(limit)
+            .to_string();
+        assert!(e.contains(limit), "{e}");
+    }
     let cfg = ModelConfig::small();
     let opts = common::options(2);
     let mut hosted = Engine::with_gpu(gpu, opts).unwrap();

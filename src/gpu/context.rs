@@ -237,33 +237,28 @@ impl Gpu {
         queue: &wgpu::Queue,
     ) -> Result<Gpu> {
         let limits = device.limits();
-        let need = crate::gpu::Kernel::ALL
-            .iter()
-            .map(|k| (k.storage_bindings() - k.texture_slots().len()) as u32)
-            .max()
-            .unwrap_or(0);
-        if limits.max_storage_buffers_per_shader_stage < need {
-            return Err(Error::Device {
-                adapter: adapter.get_info().name,
-                reason: format!(
-                    "max_storage_buffers_per_shader_stage is {}, the kernels need {need}",
-                    limits.max_storage_buffers_per_shader_stage
-                ),
-            });
-        }
-        let textures = crate::gpu::Kernel::ALL
-            .iter()
-            .map(|k| k.texture_slots().len() as u32)
-            .max()
-            .unwrap_or(0);
-        if limits.max_storage_textures_per_shader_stage < textures {
-            return Err(Error::Device {
-                adapter: adapter.get_info().name,
-                reason: format!(
-                    "max_storage_textures_per_shader_stage is {}, the kernels need {textures}",
-                    limits.max_storage_textures_per_shader_stage
-                ),
-            });
+        // The most storage buffers and storage textures one kernel binds, against the device's.
+        let most = |f: fn(&crate::gpu::Kernel) -> usize| {
+            crate::gpu::Kernel::ALL.iter().map(f).max().unwrap_or(0) as u32
+        };
+        for (limit, have, need) in [
+            (
+                "max_storage_buffers_per_shader_stage",
+                limits.max_storage_buffers_per_shader_stage,
+                most(|k| k.storage_bindings() - k.texture_slots().len()),
+            ),
+            (
+                "max_storage_textures_per_shader_stage",
+                limits.max_storage_textures_per_shader_stage,
+                most(|k| k.texture_slots().len()),
+            ),
+        ] {
+            if have < need {
+                return Err(Error::Device {
+                    adapter: adapter.get_info().name,
+                    reason: format!("{limit} is {have}, the kernels need {need}"),
+                });
+            }
         }
         check_weight_textures(adapter)?;
         let mut features = wgpu::Features::empty();
