@@ -385,16 +385,28 @@ impl Conv2d {
         check_io(name, x, y, res, self.cin, self.cout, oh, ow)?;
         if g.software && self.slides() {
             let st = self.slide_tile();
-            let (wp, bp) = self.repack(w_oihw, bias, st.tile());
-            let wt = g.persistent(&format!("{name}.weight"), &[wp.len()], Some(&wp))?;
-            let bt = g.persistent(&format!("{name}.bias"), &[bp.len()], Some(&bp))?;
+            let (wt, bt) = self.persist_packed(g, name, w_oihw, bias, st.tile())?;
             return self.add_slide_packed(g, name, x, wt, bt, y, res, st);
         }
         let tile = self.tile(ow, g.software);
+        let (wt, bt) = self.persist_packed(g, name, w_oihw, bias, tile)?;
+        self.add_packed(g, name, x, wt, bt, y, res, tile)
+    }
+
+    /// The weights and bias repacked for `tile` as the persistent `{name}.weight` and
+    /// `{name}.bias`.
+    fn persist_packed(
+        &self,
+        g: &mut GraphBuilder,
+        name: &str,
+        w_oihw: &[f32],
+        bias: &[f32],
+        tile: Tile,
+    ) -> Result<(TensorId, TensorId)> {
         let (wp, bp) = self.repack(w_oihw, bias, tile);
         let wt = g.persistent(&format!("{name}.weight"), &[wp.len()], Some(&wp))?;
         let bt = g.persistent(&format!("{name}.bias"), &[bp.len()], Some(&bp))?;
-        self.add_packed(g, name, x, wt, bt, y, res, tile)
+        Ok((wt, bt))
     }
 
     /// The layer's own checks and its weight and bias lengths (OIHW).
@@ -472,9 +484,7 @@ impl Conv2d {
             .out_hw(x.h, x.w)
             .map_err(|e| Error::node(name, e.to_string()))?;
         let tile = self.tile(ow, g.software);
-        let (wp, bp) = self.repack(w_oihw, bias, tile);
-        let wt = g.persistent(&format!("{name}.weight"), &[wp.len()], Some(&wp))?;
-        let bt = g.persistent(&format!("{name}.bias"), &[bp.len()], Some(&bp))?;
+        let (wt, bt) = self.persist_packed(g, name, w_oihw, bias, tile)?;
         self.add_packed_impl(g, name, x, wt, bt, y, None, tile, Some(pre))
     }
 
