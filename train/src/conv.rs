@@ -76,28 +76,53 @@ pub fn conv2d(x: Tensor<4>, weight: Tensor<4>, bias: Option<Tensor<1>>, g: ConvG
     debug_assert_eq!(k, g.k);
     let (ho, wo) = (g.out(h), g.out(w));
     let y = if g.groups == 1 && k > 1 && g.stride == 1 && o < c && shift_outputs() {
-        // Fewer outputs than inputs: multiply first, shift after. z = W x holds, per tap, the
-        // product at every input pixel `[N, k*k, O, H, W]`; the output sums the taps' shifted
-        // copies. That moves k*k*O values per pixel where im2col moves k*k*C.
-        let p = g.pad();
-        let wt = weight.permute([2, 3, 0, 1]).reshape([1, k * k * o, c]);
-        let z = wt.matmul(x.reshape([n, c, h * w]));
-        let z = z.reshape([n, k * k * o, h, w]);
-        let zp = if p > 0 {
-            z.pad([(p, p), (p, p)], burn::tensor::ops::PadMode::Constant(0.0))
-        } else {
-            z
-        };
+        // Fewer outputs than inputs: multiply first, shift after. Per tap, z_t = W_t x holds
+        // the product at every input pixel `[N, O, H, W]`, and the output sums the taps'
+        // shifted copies. That moves k*k*O values per pixel where im2col moves k*k*C. One
+        // matmul per tap (not one over all taps, split by channel afterwards) because a
+        // slice's backward is a zero tensor of its source's whole shape: slicing each tap out
+        // of one `[N, k*k*O, ..]` product made k*k zero tensors k*k times larger than the
+        // gradient they carry. The shift is a slice of the part that lands inside the output,
+        // padded back to the output's size (a pad's backward is a slice: no zeros).
+        let wt = weight.permute([2, 3, 0, 1]); // [k, k, O, C]
+        let xf = x.reshape([n, c, h * w]);
         let mut acc: Option<Tensor<4>> = None;
         for ky in 0..k {
             for kx in 0..k {
-                let t = ky * k + kx;
-                let term = zp.clone().slice([
-                    Slice::from(0..n),
-                    Slice::from(t * o..(t + 1) * o),
-                    Slice::from(ky * g.dil..ky * g.dil + ho),
-                    Slice::from(kx * g.dil..kx * g.dil + wo),
-                ]);
+                // Output (yo, xo) reads the product at (yo + dy, xo + dx).
+                let dy = (ky * g.dil) as isize - g.pad() as isize;
+                let dx = (kx * g.dil) as isize - g.pad() as isize;
+                let (sy0, sy1) = (dy.max(0), (ho as isize + dy).min(h as isize));
+                let (sx0, sx1) = (dx.max(0), (wo as isize + dx).min(w as isize));
+                if sy1 <= sy0 || sx1 <= sx0 {
+                    continue; // the whole tap falls in the zero padding
+                }
+                let wk = wt
+                    .clone()
+                    .slice([
+                        Slice::from(ky..ky + 1),
+                        Slice::from(kx..kx + 1),
+                        Slice::from(0..o),
+                        Slice::from(0..c),
+                    ])
+                    .reshape([1, o, c]);
+                let z = wk.matmul(xf.clone()).reshape([n, o, h, w]);
+                let (hs, ws) = ((sy1 - sy0) as usize, (sx1 - sx0) as usize);
+                let term = if (hs, ws) == (h, w) && (ho, wo) == (h, w) {
+                    z
+                } else {
+                    let (top, left) = ((-dy).max(0) as usize, (-dx).max(0) as usize);
+                    z.slice([
+                        Slice::from(0..n),
+                        Slice::from(0..o),
+                        Slice::from(sy0 as usize..sy1 as usize),
+                        Slice::from(sx0 as usize..sx1 as usize),
+                    ])
+                    .pad(
+                        [(top, ho - top - hs), (left, wo - left - ws)],
+                        burn::tensor::ops::PadMode::Constant(0.0),
+                    )
+                };
                 acc = Some(match acc {
                     Some(a) => a + term,
                     None => term,

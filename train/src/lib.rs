@@ -2,6 +2,7 @@
 //! Modules mirror `ivmp::model::cpu::forward` and export `ivmp::model::weights::Weights`
 //! the runtime loads; losses follow the paper (eqs. 3, 6-11).
 
+pub mod act;
 pub mod conv;
 pub mod data;
 pub mod lift;
@@ -9,5 +10,6 @@ pub mod loss;
 pub mod model;
 pub mod optim;
 pub mod peer;
+pub mod resample;
 pub mod train;
 pub mod util;

@@ -11,7 +11,7 @@ use anyhow::{Context, Result, anyhow, bail};
 use burn::module::{Module, Param, RunningState};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{BatchNorm, BatchNormConfig, PaddingConfig2d};
-use burn::tensor::activation::{relu, sigmoid, silu, softmax};
+use burn::tensor::activation::{relu, sigmoid, softmax};
 use burn::tensor::module::{avg_pool2d, interpolate};
 use burn::tensor::ops::{AvgPoolOptions, InterpolateMode, InterpolateOptions};
 use burn::tensor::{Device, Tensor, TensorData};
@@ -80,6 +80,41 @@ fn conv(c: &Conv2d, x: Tensor<4>) -> Tensor<4> {
         )
     } else {
         c.forward(x)
+    }
+}
+
+/// SiLU: `crate::act` (one vectorised pass, hand-written gradient), or burn's under
+/// `IVMP_TRAIN_CONV=burn`.
+fn silu<const D: usize>(x: Tensor<D>) -> Tensor<D> {
+    if matmul_convs() {
+        crate::act::silu(x)
+    } else {
+        burn::tensor::activation::silu(x)
+    }
+}
+
+/// Bilinear 2x up (align_corners = false, as the runtime): `crate::resample`, or burn's own
+/// `interpolate` under `IVMP_TRAIN_CONV=burn` (the trainer before issue 15).
+fn up2x(x: Tensor<4>) -> Tensor<4> {
+    if matmul_convs() {
+        crate::resample::up2x(x)
+    } else {
+        interpolate(
+            x,
+            // burn's default is align_corners = true; the runtime (and PyTorch) use false.
+            InterpolateOptions::new(InterpolateMode::Bilinear)
+                .with_align_corners(false)
+                .with_scale_factor([2.0, 2.0]),
+        )
+    }
+}
+
+/// 2x2 mean: `crate::resample`, or burn's `avg_pool2d` under `IVMP_TRAIN_CONV=burn`.
+fn down2x(x: Tensor<4>) -> Tensor<4> {
+    if matmul_convs() {
+        crate::resample::down2x(x)
+    } else {
+        avg_pool2d(x, AvgPoolOptions::new([2, 2]).with_stride([2, 2]))
     }
 }
 
@@ -675,23 +710,12 @@ impl IvmpNet {
         let d1 = relu(self.fusion_d1.forward(fb.clone()));
         let d2 = relu(self.fusion_d2.forward(fb.clone()));
         let ff = Tensor::cat(vec![d1, d2], 1);
-        let up = |x: Tensor<4>| {
-            interpolate(
-                x,
-                // burn's default is align_corners = true; the runtime (and PyTorch) use false.
-                InterpolateOptions::new(InterpolateMode::Bilinear)
-                    .with_align_corners(false)
-                    .with_scale_factor([2.0, 2.0]),
-            )
-        };
+        let up = up2x;
         let h0 = relu(self.init_conv.forward(ff.clone()));
         let mut s = vec![conv(&self.init_conv2, relu(conv(&self.init_conv1, up(h0))))];
         for _ in 1..FUTURE_MAPS {
             let prev = s.last().expect("S_t0").clone();
-            let down = avg_pool2d(
-                prev.clone(),
-                AvgPoolOptions::new([2, 2]).with_stride([2, 2]),
-            );
+            let down = down2x(prev.clone());
             let r = conv(&self.u_reduce, Tensor::cat(vec![ff.clone(), down], 1));
             let next = prev + conv(&self.u_conv2, relu(conv(&self.u_conv1, up(r))));
             s.push(next);

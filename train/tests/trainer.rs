@@ -56,7 +56,8 @@ fn matmul_convs_match_burn_conv2d_with_gradients() {
     let dev = Device::flex().autodiff();
     let mut rng = Rng::new(11);
     // (n, cin, cout, h, w, k, stride, dil, groups): output-shift (cout < cin), im2col
-    // (cout >= cin, strided), 1x1, dilated, depthwise (taps), odd sizes.
+    // (cout >= cin, strided), 1x1, dilated, depthwise (taps), odd sizes, a dilation whose
+    // outer taps fall wholly in the padding.
     let cases = [
         (2, 12, 5, 9, 13, 3, 1, 1, 1),
         (1, 20, 6, 16, 16, 3, 1, 2, 1),
@@ -65,6 +66,7 @@ fn matmul_convs_match_burn_conv2d_with_gradients() {
         (2, 6, 9, 7, 5, 1, 1, 1, 1),
         (2, 8, 8, 10, 12, 3, 2, 1, 8),
         (1, 5, 5, 9, 9, 5, 1, 1, 5),
+        (1, 10, 3, 4, 6, 3, 1, 4, 1),
     ];
     for (n, ci, co, h, w, k, s, d, g) in cases {
         let p = d * (k - 1) / 2;
@@ -115,6 +117,94 @@ fn matmul_convs_match_burn_conv2d_with_gradients() {
             1e-4,
         );
     }
+}
+
+/// The resampling the BEV part trains with equals burn's `interpolate` (bilinear,
+/// align_corners = false) and `avg_pool2d` (2x2, stride 2), outputs and input gradients,
+/// at odd and even sizes and an extent of one.
+#[test]
+fn resampling_matches_burn_interpolate_and_avg_pool_with_gradients() {
+    use burn::tensor::module::{avg_pool2d, interpolate};
+    use burn::tensor::ops::{AvgPoolOptions, InterpolateMode, InterpolateOptions};
+    let dev = Device::flex().autodiff();
+    let mut rng = Rng::new(12);
+    for shape in [[2, 3, 5, 7], [1, 4, 1, 6], [1, 2, 8, 8]] {
+        let x = random(shape, &mut rng, &dev);
+        // A weighted sum, so that every output element's gradient differs.
+        let [n, c, h, w] = shape;
+        let up_w = random([n, c, 2 * h, 2 * w], &mut rng, &dev);
+        let xa = x.clone().require_grad();
+        let ya = interpolate(
+            xa.clone(),
+            InterpolateOptions::new(InterpolateMode::Bilinear)
+                .with_align_corners(false)
+                .with_scale_factor([2.0, 2.0]),
+        );
+        let ga = (ya.clone() * up_w.clone()).sum().backward();
+        let xb = x.clone().require_grad();
+        let yb = ivmp_train::resample::up2x(xb.clone());
+        let gb = (yb.clone() * up_w).sum().backward();
+        let what = format!("up2x {shape:?}");
+        assert_eq!(ya.dims(), yb.dims(), "{what}: output shape");
+        assert_close(&what, &vals(&yb), &vals(&ya), 1e-6, 1e-5);
+        assert_close(
+            &format!("{what} dx"),
+            &vals(&xb.grad(&gb).unwrap()),
+            &vals(&xa.grad(&ga).unwrap()),
+            1e-6,
+            1e-5,
+        );
+        if h % 2 == 0 && w % 2 == 0 {
+            let dn_w = random([n, c, h / 2, w / 2], &mut rng, &dev);
+            let xa = x.clone().require_grad();
+            let ya = avg_pool2d(xa.clone(), AvgPoolOptions::new([2, 2]).with_stride([2, 2]));
+            let ga = (ya.clone() * dn_w.clone()).sum().backward();
+            let xb = x.require_grad();
+            let yb = ivmp_train::resample::down2x(xb.clone());
+            let gb = (yb.clone() * dn_w).sum().backward();
+            let what = format!("down2x {shape:?}");
+            assert_eq!(ya.dims(), yb.dims(), "{what}: output shape");
+            assert_close(&what, &vals(&yb), &vals(&ya), 1e-6, 1e-5);
+            assert_close(
+                &format!("{what} dx"),
+                &vals(&xb.grad(&gb).unwrap()),
+                &vals(&xa.grad(&ga).unwrap()),
+                1e-6,
+                1e-5,
+            );
+        }
+    }
+}
+
+/// The trainer's SiLU equals burn's, outputs and input gradients (on the autodiff device),
+/// and on the inference device it gives the same values.
+#[test]
+fn silu_matches_burn_with_gradients() {
+    let dev = Device::flex().autodiff();
+    let mut rng = Rng::new(13);
+    let x = random([2, 3, 9, 11], &mut rng, &dev) * 12.0;
+    let wt = random([2, 3, 9, 11], &mut rng, &dev);
+    let xa = x.clone().require_grad();
+    let ya = burn::tensor::activation::silu(xa.clone());
+    let ga = (ya.clone() * wt.clone()).sum().backward();
+    let xb = x.clone().require_grad();
+    let yb = ivmp_train::act::silu(xb.clone());
+    let gb = (yb.clone() * wt).sum().backward();
+    assert_close("silu", &vals(&yb), &vals(&ya), 1e-6, 1e-5);
+    assert_close(
+        "silu dx",
+        &vals(&xb.grad(&gb).unwrap()),
+        &vals(&xa.grad(&ga).unwrap()),
+        1e-6,
+        1e-5,
+    );
+    let idev = Device::flex();
+    let xi = Tensor::<4>::from_data(x.to_data(), &idev);
+    assert_eq!(
+        vals(&ivmp_train::act::silu(xi)),
+        vals(&yb),
+        "inference values"
+    );
 }
 
 /// The forward of a chunk (frames shared, each splatted once, warps per window) equals the
