@@ -5,6 +5,7 @@
 //! `perf`. Here one loop over the values computes y = x s and dy/dx = s (1 + x (1 - s)) with a
 //! vectorisable exp, and the autodiff graph only sees y = y0 + (x - stop(x)) * dy/dx: the
 //! value is y0 exactly (the bracket is 0) and the gradient is dy/dx, through one multiply.
+//! Tensors without a graph (inference) take burn's own SiLU.
 
 use burn::tensor::{Tensor, TensorData};
 
@@ -45,19 +46,26 @@ fn silu_and_grad(x: &[f32]) -> (Vec<f32>, Vec<f32>) {
     (y, d)
 }
 
-/// x * sigmoid(x), any shape; the gradient is exact up to the exp's rounding.
+/// x * sigmoid(x), any shape; the value and gradient are exact up to the exp's rounding.
 pub fn silu<const D: usize>(x: Tensor<D>) -> Tensor<D> {
+    if !x.is_require_grad() {
+        // Inference (the frozen teacher, validation, precise BN): burn's own. Tensors made
+        // here from host values and handed on without a graph grew the process by ~130 MB
+        // per training step of the student (its teacher's forward; measured, cause inside
+        // burn's Flex backend not found), where burn's sigmoid does not.
+        return burn::tensor::activation::silu(x);
+    }
     let dev = x.device();
     let shape = x.dims();
     let v = x.clone().detach().into_data().convert::<f32>();
     let v = v.as_slice::<f32>().expect("f32 values");
     let (y, d) = silu_and_grad(v);
     let y0 = Tensor::<D>::from_data(TensorData::new(y, shape), &dev);
-    if !x.is_require_grad() {
-        return y0;
-    }
     let d = Tensor::<D>::from_data(TensorData::new(d, shape), &dev);
-    y0 + (x.clone() - x.detach()) * d
+    // burn's `detach` keeps `require_grad`: the copy would be a second leaf of the graph with
+    // a gradient of its own. A constant it must be.
+    let stop = x.clone().detach().set_require_grad(false);
+    y0 + (x - stop) * d
 }
 
 #[cfg(test)]

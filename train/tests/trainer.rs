@@ -177,7 +177,7 @@ fn resampling_matches_burn_interpolate_and_avg_pool_with_gradients() {
 }
 
 /// The trainer's SiLU equals burn's, outputs and input gradients (on the autodiff device),
-/// and on the inference device it gives the same values.
+/// and on the inference device (burn's own there) the same values within the exp's rounding.
 #[test]
 fn silu_matches_burn_with_gradients() {
     let dev = Device::flex().autodiff();
@@ -200,10 +200,12 @@ fn silu_matches_burn_with_gradients() {
     );
     let idev = Device::flex();
     let xi = Tensor::<4>::from_data(x.to_data(), &idev);
-    assert_eq!(
-        vals(&ivmp_train::act::silu(xi)),
-        vals(&yb),
-        "inference values"
+    assert_close(
+        "silu inference",
+        &vals(&ivmp_train::act::silu(xi)),
+        &vals(&yb),
+        1e-6,
+        1e-5,
     );
 }
 
