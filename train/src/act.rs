@@ -5,7 +5,9 @@
 //! `perf`. Here one loop over the values computes y = x s and dy/dx = s (1 + x (1 - s)) with a
 //! vectorisable exp, and the autodiff graph only sees y = y0 + (x - stop(x)) * dy/dx: the
 //! value is y0 exactly (the bracket is 0) and the gradient is dy/dx, through one multiply.
-//! Tensors without a graph (inference) take burn's own SiLU.
+//! Tensors outside a graph (inference) get y alone, computed in place. (`is_tracked`, not
+//! `is_require_grad`: the latter is true for leaves only, and a version that tested it
+//! handed every intermediate activation on as a constant, cutting the backbone's gradients.)
 
 use burn::tensor::{Tensor, TensorData};
 
@@ -48,12 +50,15 @@ fn silu_and_grad(x: &[f32]) -> (Vec<f32>, Vec<f32>) {
 
 /// x * sigmoid(x), any shape; the value and gradient are exact up to the exp's rounding.
 pub fn silu<const D: usize>(x: Tensor<D>) -> Tensor<D> {
-    if !x.is_require_grad() {
-        // Inference (the frozen teacher, validation, precise BN): burn's own. Tensors made
-        // here from host values and handed on without a graph grew the process by ~130 MB
-        // per training step of the student (its teacher's forward; measured, cause inside
-        // burn's Flex backend not found), where burn's sigmoid does not.
-        return burn::tensor::activation::silu(x);
+    if !x.is_tracked() {
+        // No graph (inference: the frozen teacher, validation, precise BN): y alone, in place
+        // in the buffer the backend handed out.
+        let dev = x.device();
+        let mut data = x.into_data().convert::<f32>();
+        for v in data.as_mut_slice::<f32>().expect("f32 values") {
+            *v *= 1.0 / (1.0 + exp(-*v));
+        }
+        return Tensor::from_data(data, &dev);
     }
     let dev = x.device();
     let shape = x.dims();

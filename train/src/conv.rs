@@ -86,6 +86,15 @@ pub fn conv2d(x: Tensor<4>, weight: Tensor<4>, bias: Option<Tensor<1>>, g: ConvG
         // padded back to the output's size (a pad's backward is a slice: no zeros).
         let wt = weight.permute([2, 3, 0, 1]); // [k, k, O, C]
         let xf = x.reshape([n, c, h * w]);
+        // Without a graph (inference: a frozen teacher, validation) no backward follows, and
+        // one matmul over all taps beats nine.
+        let grad = xf.is_tracked() || wt.is_tracked();
+        let whole = (!grad).then(|| {
+            wt.clone()
+                .reshape([1, k * k * o, c])
+                .matmul(xf.clone())
+                .reshape([n, k * k * o, h, w])
+        });
         let mut acc: Option<Tensor<4>> = None;
         for ky in 0..k {
             for kx in 0..k {
@@ -97,16 +106,20 @@ pub fn conv2d(x: Tensor<4>, weight: Tensor<4>, bias: Option<Tensor<1>>, g: ConvG
                 if sy1 <= sy0 || sx1 <= sx0 {
                     continue; // the whole tap falls in the zero padding
                 }
-                let wk = wt
-                    .clone()
-                    .slice([
-                        Slice::from(ky..ky + 1),
-                        Slice::from(kx..kx + 1),
-                        Slice::from(0..o),
-                        Slice::from(0..c),
-                    ])
-                    .reshape([1, o, c]);
-                let z = wk.matmul(xf.clone()).reshape([n, o, h, w]);
+                let z = match &whole {
+                    Some(all) => all.clone().narrow(1, (ky * k + kx) * o, o),
+                    None => wt
+                        .clone()
+                        .slice([
+                            Slice::from(ky..ky + 1),
+                            Slice::from(kx..kx + 1),
+                            Slice::from(0..o),
+                            Slice::from(0..c),
+                        ])
+                        .reshape([1, o, c])
+                        .matmul(xf.clone())
+                        .reshape([n, o, h, w]),
+                };
                 let (hs, ws) = ((sy1 - sy0) as usize, (sx1 - sx0) as usize);
                 let term = if (hs, ws) == (h, w) && (ho, wo) == (h, w) {
                     z

@@ -83,7 +83,7 @@ fn matmul_convs_match_burn_conv2d_with_gradients() {
         let xa = x.clone().require_grad();
         let ya = conv.forward(xa.clone());
         let ga = (ya.clone() * ya.clone()).sum().backward();
-        let xb = x.require_grad();
+        let xb = x.clone().require_grad();
         let geom = ConvGeom {
             k,
             stride: s,
@@ -95,6 +95,18 @@ fn matmul_convs_match_burn_conv2d_with_gradients() {
         let what = format!("{ci}->{co} k{k} s{s} d{d} g{g}");
         assert_eq!(ya.dims(), yb.dims(), "{what}: output shape");
         assert_close(&format!("{what} y"), &vals(&yb), &vals(&ya), 1e-5, 1e-5);
+        // The inference device (no graph: its own formulation of the output shift).
+        let idev = Device::flex();
+        let on = |t: &Tensor<4>| Tensor::<4>::from_data(t.to_data(), &idev);
+        let bi = Tensor::<1>::from_data(bv.to_data(), &idev);
+        let yi = conv2d(on(&x), on(&wv), Some(bi), geom);
+        assert_close(
+            &format!("{what} y (inference)"),
+            &vals(&yi),
+            &vals(&ya),
+            1e-5,
+            1e-5,
+        );
         assert_close(
             &format!("{what} dx"),
             &vals(&xb.grad(&gb).unwrap()),
@@ -184,11 +196,13 @@ fn silu_matches_burn_with_gradients() {
     let mut rng = Rng::new(13);
     let x = random([2, 3, 9, 11], &mut rng, &dev) * 12.0;
     let wt = random([2, 3, 9, 11], &mut rng, &dev);
+    // Through an intermediate (what the network hands it: tracked, not a leaf), so that a
+    // silu that let go of the graph there would lose the gradient.
     let xa = x.clone().require_grad();
-    let ya = burn::tensor::activation::silu(xa.clone());
+    let ya = burn::tensor::activation::silu(xa.clone() * 1.5);
     let ga = (ya.clone() * wt.clone()).sum().backward();
     let xb = x.clone().require_grad();
-    let yb = ivmp_train::act::silu(xb.clone());
+    let yb = ivmp_train::act::silu(xb.clone() * 1.5);
     let gb = (yb.clone() * wt).sum().backward();
     assert_close("silu", &vals(&yb), &vals(&ya), 1e-6, 1e-5);
     assert_close(
@@ -199,7 +213,7 @@ fn silu_matches_burn_with_gradients() {
         1e-5,
     );
     let idev = Device::flex();
-    let xi = Tensor::<4>::from_data(x.to_data(), &idev);
+    let xi = Tensor::<4>::from_data(x.to_data(), &idev) * 1.5;
     assert_close(
         "silu inference",
         &vals(&ivmp_train::act::silu(xi)),
@@ -207,6 +221,71 @@ fn silu_matches_burn_with_gradients() {
         1e-6,
         1e-5,
     );
+}
+
+/// Every parameter of every variant gets a gradient from one window's loss, and a non-zero
+/// one: no op of the training graph lets go of it (a SiLU that did cut the backbone off).
+#[test]
+fn every_parameter_gets_a_gradient() {
+    use burn::module::{ModuleVisitor, Param};
+    struct Check<'a> {
+        grads: &'a burn::tensor::Gradients,
+        params: usize,
+        missing: usize,
+        zero: usize,
+    }
+    impl ModuleVisitor for Check<'_> {
+        fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<D>>) {
+            // BatchNorm running statistics are state, not trained; the planner's cost weights
+            // (4 values or fewer) are not read by IL, and may see the same feature on the
+            // human's trajectory and the winning sample (the loss tests cover them).
+            if !p.val().is_require_grad() || p.val().dims().iter().product::<usize>() <= 4 {
+                return;
+            }
+            self.params += 1;
+            match p.val().grad(self.grads) {
+                None => {
+                    self.missing += 1;
+                    eprintln!("no gradient: {:?}", p.val().dims());
+                }
+                Some(g) => {
+                    if vals(&g).iter().all(|v| *v == 0.0) {
+                        self.zero += 1;
+                        eprintln!("zero gradient: {:?}", p.val().dims());
+                    }
+                }
+            }
+        }
+    }
+    let cfg = ModelConfig::small();
+    let data = fixture();
+    for variant in [Variant::StudentNd, Variant::Teacher, Variant::Il] {
+        let s = Setup::new(&cfg, variant, &data.ds.rig, TrainConfig::default()).unwrap();
+        let net = IvmpNet::from_weights(&Weights::random(&cfg, variant, 5), &s.dev).unwrap();
+        let win = data.window(1, variant.has_flow()).unwrap();
+        let (loss, _) = train::loss(&s, &net, None, &win).unwrap();
+        let grads = loss.backward();
+        let mut c = Check {
+            grads: &grads,
+            params: 0,
+            missing: 0,
+            zero: 0,
+        };
+        net.visit(&mut c);
+        println!("{}: {} parameters", variant.name(), c.params);
+        assert!(
+            c.params > 50,
+            "{}: {} parameters visited",
+            variant.name(),
+            c.params
+        );
+        assert_eq!(
+            (c.missing, c.zero),
+            (0, 0),
+            "{}: parameters without / with zero gradient",
+            variant.name()
+        );
+    }
 }
 
 /// The forward of a chunk (frames shared, each splatted once, warps per window) equals the
