@@ -2,7 +2,6 @@
 //! Modules mirror `ivmp::model::cpu::forward` and export `ivmp::model::weights::Weights`
 //! the runtime loads; losses follow the paper (eqs. 3, 6-11).
 
-pub mod act;
 pub mod conv;
 pub mod data;
 pub mod lift;

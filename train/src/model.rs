@@ -11,7 +11,7 @@ use anyhow::{Context, Result, anyhow, bail};
 use burn::module::{Module, Param, RunningState};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{BatchNorm, BatchNormConfig, PaddingConfig2d};
-use burn::tensor::activation::{relu, sigmoid, softmax};
+use burn::tensor::activation::{relu, sigmoid, silu, softmax};
 use burn::tensor::module::{avg_pool2d, interpolate};
 use burn::tensor::ops::{AvgPoolOptions, InterpolateMode, InterpolateOptions};
 use burn::tensor::{Device, Tensor, TensorData};
@@ -80,16 +80,6 @@ fn conv(c: &Conv2d, x: Tensor<4>) -> Tensor<4> {
         )
     } else {
         c.forward(x)
-    }
-}
-
-/// SiLU: `crate::act` (one vectorised pass, hand-written gradient), or burn's under
-/// `IVMP_TRAIN_CONV=burn`.
-fn silu<const D: usize>(x: Tensor<D>) -> Tensor<D> {
-    if matmul_convs() {
-        crate::act::silu(x)
-    } else {
-        burn::tensor::activation::silu(x)
     }
 }
 

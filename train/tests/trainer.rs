@@ -188,43 +188,10 @@ fn resampling_matches_burn_interpolate_and_avg_pool_with_gradients() {
     }
 }
 
-/// The trainer's SiLU equals burn's, outputs and input gradients (on the autodiff device),
-/// and on the inference device (burn's own there) the same values within the exp's rounding.
-#[test]
-fn silu_matches_burn_with_gradients() {
-    let dev = Device::flex().autodiff();
-    let mut rng = Rng::new(13);
-    let x = random([2, 3, 9, 11], &mut rng, &dev) * 12.0;
-    let wt = random([2, 3, 9, 11], &mut rng, &dev);
-    // Through an intermediate (what the network hands it: tracked, not a leaf), so that a
-    // silu that let go of the graph there would lose the gradient.
-    let xa = x.clone().require_grad();
-    let ya = burn::tensor::activation::silu(xa.clone() * 1.5);
-    let ga = (ya.clone() * wt.clone()).sum().backward();
-    let xb = x.clone().require_grad();
-    let yb = ivmp_train::act::silu(xb.clone() * 1.5);
-    let gb = (yb.clone() * wt).sum().backward();
-    assert_close("silu", &vals(&yb), &vals(&ya), 1e-6, 1e-5);
-    assert_close(
-        "silu dx",
-        &vals(&xb.grad(&gb).unwrap()),
-        &vals(&xa.grad(&ga).unwrap()),
-        1e-6,
-        1e-5,
-    );
-    let idev = Device::flex();
-    let xi = Tensor::<4>::from_data(x.to_data(), &idev) * 1.5;
-    assert_close(
-        "silu inference",
-        &vals(&ivmp_train::act::silu(xi)),
-        &vals(&yb),
-        1e-6,
-        1e-5,
-    );
-}
-
 /// Every parameter of every variant gets a gradient from one window's loss, and a non-zero
-/// one: no op of the training graph lets go of it (a SiLU that did cut the backbone off).
+/// one: no op of the training graph lets go of it (a hand-written SiLU that asked
+/// `is_require_grad`, true for leaves only, handed intermediates on as constants and cut
+/// the backbone off).
 #[test]
 fn every_parameter_gets_a_gradient() {
     use burn::module::{ModuleVisitor, Param};
