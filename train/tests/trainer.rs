@@ -131,6 +131,28 @@ fn matmul_convs_match_burn_conv2d_with_gradients() {
     }
 }
 
+/// `ours` and `theirs` on x: the same output shape and values, and the same gradient at x of
+/// the output weighted by random weights (so that every output element's gradient differs).
+fn assert_same_op(
+    what: &str,
+    x: &Tensor<4>,
+    rng: &mut Rng,
+    ours: impl Fn(Tensor<4>) -> Tensor<4>,
+    theirs: impl Fn(Tensor<4>) -> Tensor<4>,
+) {
+    let wt = random(theirs(x.clone()).dims(), rng, &x.device());
+    let run = |f: &dyn Fn(Tensor<4>) -> Tensor<4>| {
+        let xg = x.clone().require_grad();
+        let y = f(xg.clone());
+        let g = (y.clone() * wt.clone()).sum().backward();
+        (y, xg.grad(&g).unwrap())
+    };
+    let ((ya, ga), (yb, gb)) = (run(&theirs), run(&ours));
+    assert_eq!(ya.dims(), yb.dims(), "{what}: output shape");
+    assert_close(what, &vals(&yb), &vals(&ya), 1e-6, 1e-5);
+    assert_close(&format!("{what} dx"), &vals(&gb), &vals(&ga), 1e-6, 1e-5);
+}
+
 /// The resampling the BEV part trains with equals burn's `interpolate` (bilinear,
 /// align_corners = false) and `avg_pool2d` (2x2, stride 2), outputs and input gradients,
 /// at odd and even sizes and an extent of one.
@@ -142,47 +164,27 @@ fn resampling_matches_burn_interpolate_and_avg_pool_with_gradients() {
     let mut rng = Rng::new(12);
     for shape in [[2, 3, 5, 7], [1, 4, 1, 6], [1, 2, 8, 8]] {
         let x = random(shape, &mut rng, &dev);
-        // A weighted sum, so that every output element's gradient differs.
-        let [n, c, h, w] = shape;
-        let up_w = random([n, c, 2 * h, 2 * w], &mut rng, &dev);
-        let xa = x.clone().require_grad();
-        let ya = interpolate(
-            xa.clone(),
-            InterpolateOptions::new(InterpolateMode::Bilinear)
-                .with_align_corners(false)
-                .with_scale_factor([2.0, 2.0]),
+        assert_same_op(
+            &format!("up2x {shape:?}"),
+            &x,
+            &mut rng,
+            ivmp_train::resample::up2x,
+            |x| {
+                interpolate(
+                    x,
+                    InterpolateOptions::new(InterpolateMode::Bilinear)
+                        .with_align_corners(false)
+                        .with_scale_factor([2.0, 2.0]),
+                )
+            },
         );
-        let ga = (ya.clone() * up_w.clone()).sum().backward();
-        let xb = x.clone().require_grad();
-        let yb = ivmp_train::resample::up2x(xb.clone());
-        let gb = (yb.clone() * up_w).sum().backward();
-        let what = format!("up2x {shape:?}");
-        assert_eq!(ya.dims(), yb.dims(), "{what}: output shape");
-        assert_close(&what, &vals(&yb), &vals(&ya), 1e-6, 1e-5);
-        assert_close(
-            &format!("{what} dx"),
-            &vals(&xb.grad(&gb).unwrap()),
-            &vals(&xa.grad(&ga).unwrap()),
-            1e-6,
-            1e-5,
-        );
-        if h % 2 == 0 && w % 2 == 0 {
-            let dn_w = random([n, c, h / 2, w / 2], &mut rng, &dev);
-            let xa = x.clone().require_grad();
-            let ya = avg_pool2d(xa.clone(), AvgPoolOptions::new([2, 2]).with_stride([2, 2]));
-            let ga = (ya.clone() * dn_w.clone()).sum().backward();
-            let xb = x.require_grad();
-            let yb = ivmp_train::resample::down2x(xb.clone());
-            let gb = (yb.clone() * dn_w).sum().backward();
-            let what = format!("down2x {shape:?}");
-            assert_eq!(ya.dims(), yb.dims(), "{what}: output shape");
-            assert_close(&what, &vals(&yb), &vals(&ya), 1e-6, 1e-5);
-            assert_close(
-                &format!("{what} dx"),
-                &vals(&xb.grad(&gb).unwrap()),
-                &vals(&xa.grad(&ga).unwrap()),
-                1e-6,
-                1e-5,
+        if shape[2] % 2 == 0 && shape[3] % 2 == 0 {
+            assert_same_op(
+                &format!("down2x {shape:?}"),
+                &x,
+                &mut rng,
+                ivmp_train::resample::down2x,
+                |x| avg_pool2d(x, AvgPoolOptions::new([2, 2]).with_stride([2, 2])),
             );
         }
     }
