@@ -700,14 +700,16 @@ impl IvmpNet {
         let d1 = relu(self.fusion_d1.forward(fb.clone()));
         let d2 = relu(self.fusion_d2.forward(fb.clone()));
         let ff = Tensor::cat(vec![d1, d2], 1);
-        let up = up2x;
         let h0 = relu(self.init_conv.forward(ff.clone()));
-        let mut s = vec![conv(&self.init_conv2, relu(conv(&self.init_conv1, up(h0))))];
+        let mut s = vec![conv(
+            &self.init_conv2,
+            relu(conv(&self.init_conv1, up2x(h0))),
+        )];
         for _ in 1..FUTURE_MAPS {
             let prev = s.last().expect("S_t0").clone();
             let down = down2x(prev.clone());
             let r = conv(&self.u_reduce, Tensor::cat(vec![ff.clone(), down], 1));
-            let next = prev + conv(&self.u_conv2, relu(conv(&self.u_conv1, up(r))));
+            let next = prev + conv(&self.u_conv2, relu(conv(&self.u_conv1, up2x(r))));
             s.push(next);
         }
         let logits = Tensor::cat(s, 0);
