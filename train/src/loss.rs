@@ -33,15 +33,74 @@ fn pair_log_probs(logits: Tensor<4>) -> (Tensor<4>, Tensor<4>) {
 /// a_c (one per class) counters the rarity of vehicles, pedestrians and dividers (FIERY weights
 /// its vehicle class the same way); all ones is the paper's plain eq. 3.
 pub fn map_ce(logits: Tensor<4>, target: Tensor<4>, pos_weight: [f32; CLASSES]) -> Tensor<1> {
+    map_ce_cells(logits, target, pos_weight).mean()
+}
+
+/// The per-cell terms of [`map_ce`], `[11, 4, X, Y]`, each >= 0.
+fn map_ce_cells(logits: Tensor<4>, target: Tensor<4>, pos_weight: [f32; CLASSES]) -> Tensor<4> {
     let (pos, neg) = pair_log_probs(logits);
     let one = target.ones_like();
     let a = Tensor::<4>::from_data(
         TensorData::new(pos_weight.to_vec(), [1, CLASSES, 1, 1]),
         &target.device(),
     );
-    (target.clone() * pos * a + (one - target) * neg)
-        .mean()
-        .neg()
+    (target.clone() * pos * a + (one - target) * neg).neg()
+}
+
+/// L_M against labels with FIERY's two refinements of its segmentation loss (training-only
+/// additions to the paper; `top_k` 1 and `discount` 1 give [`map_ce`] exactly):
+/// - top-k: per map and class only the `ceil(top_k * cells)` cells with the largest loss
+///   count (the kept set is chosen on the loss's values and then held fixed, so the gradient
+///   is that of a masked mean). A vehicle covers 0.4-0.8 % of the cells, so in a plain mean
+///   the easy empty cells outvote it; in the top quarter every vehicle cell the net gets
+///   wrong competes only with the hardest negatives.
+/// - discount: map t (0 = the present) weighs `discount^t`, the weights scaled to mean 1
+///   (the far future is the least predictable and otherwise takes 10 of 11 shares).
+pub fn map_ce_fiery(
+    logits: Tensor<4>,
+    target: Tensor<4>,
+    pos_weight: [f32; CLASSES],
+    top_k: f32,
+    discount: f32,
+) -> Tensor<1> {
+    if top_k >= 1.0 && discount == 1.0 {
+        return map_ce(logits, target, pos_weight);
+    }
+    let cells = map_ce_cells(logits, target, pos_weight);
+    let [n, c, h, w] = cells.dims();
+    let dev = cells.device();
+    let per_row = h * w;
+    let keep = ((top_k.clamp(0.0, 1.0) * per_row as f32).ceil() as usize).clamp(1, per_row);
+    let tw: Vec<f32> = (0..n).map(|t| discount.powi(t as i32)).collect();
+    let tsum: f32 = tw.iter().sum();
+    let mut mask = vec![0f32; n * c * per_row];
+    if keep == per_row {
+        mask.fill(1.0);
+    } else {
+        let vals = cells.clone().detach().into_data().convert::<f32>();
+        let vals = vals.as_slice::<f32>().expect("f32 loss");
+        let mut row = vec![0f32; per_row];
+        for (v, m) in vals
+            .chunks_exact(per_row)
+            .zip(mask.chunks_exact_mut(per_row))
+        {
+            row.copy_from_slice(v);
+            // The keep-th largest value; ties at it are all kept (a few cells more than keep).
+            let (_, kth, _) = row.select_nth_unstable_by(per_row - keep, |a, b| a.total_cmp(b));
+            let thr = *kth;
+            for (mi, &vi) in m.iter_mut().zip(v) {
+                *mi = if vi >= thr { 1.0 } else { 0.0 };
+            }
+        }
+    }
+    // Each row's kept cells averaged, rows weighted by their map's discount.
+    for (r, m) in mask.chunks_exact_mut(per_row).enumerate() {
+        let kept = m.iter().filter(|&&x| x > 0.0).count().max(1) as f32;
+        let wt = tw[r / c] * n as f32 / tsum / (kept * (n * c) as f32);
+        m.iter_mut().for_each(|x| *x *= wt);
+    }
+    let mask = Tensor::<4>::from_data(TensorData::new(mask, [n, c, h, w]), &dev);
+    (cells * mask).sum()
 }
 
 /// Depth supervision (training-only, after BEVDepth): mean over the feature pixels with a
@@ -421,6 +480,69 @@ mod tests {
         for (a, b) in p.iter().zip([0.75, 0.5, 0.25, 0.5]) {
             close(*a, b, 1e-6);
         }
+    }
+
+    /// The FIERY form against a direct host computation: per map and class the mean of the
+    /// `ceil(k * cells)` largest per-cell terms, maps weighted `d^t` scaled to mean 1; and its
+    /// gradient reaches only the kept cells.
+    #[test]
+    fn fiery_top_k_and_discount_match_a_host_computation() {
+        let d = dev();
+        let (n, h, w) = (3usize, 4usize, 5usize);
+        let mut rng = Rng::new(41);
+        let lg: Vec<f32> = (0..n * 8 * h * w).map(|_| rng.range(-4.0, 4.0)).collect();
+        let y: Vec<f32> = (0..n * 4 * h * w)
+            .map(|_| if rng.f32() < 0.3 { 1.0 } else { 0.0 })
+            .collect();
+        let pw = [1.0, 4.0, 4.0, 8.0];
+        let logits = Tensor::<4>::from_data(TensorData::new(lg.clone(), [n, 8, h, w]), &d);
+        let target = Tensor::<4>::from_data(TensorData::new(y.clone(), [n, 4, h, w]), &d);
+        // Plain settings are eq. 3's mean, bit for bit.
+        assert_eq!(
+            v1(map_ce_fiery(logits.clone(), target.clone(), pw, 1.0, 1.0)),
+            v1(map_ce(logits.clone(), target.clone(), pw))
+        );
+        let (k, disc) = (0.25f32, 0.5f32);
+        let cells = h * w;
+        let keep = (k * cells as f32).ceil() as usize;
+        let tw: Vec<f32> = (0..n).map(|t| disc.powi(t as i32)).collect();
+        let tsum: f32 = tw.iter().sum();
+        let mut want = 0f64;
+        for t in 0..n {
+            for c in 0..4 {
+                let mut row: Vec<f64> = (0..cells)
+                    .map(|i| {
+                        let (a, b) = (
+                            lg[((t * 8 + 2 * c) * cells) + i] as f64,
+                            lg[((t * 8 + 2 * c + 1) * cells) + i] as f64,
+                        );
+                        let m = a.max(b);
+                        let lse = m + ((a - m).exp() + (b - m).exp()).ln();
+                        let yy = y[(t * 4 + c) * cells + i] as f64;
+                        -(pw[c] as f64 * yy * (a - lse) + (1.0 - yy) * (b - lse))
+                    })
+                    .collect();
+                row.sort_by(|a, b| b.total_cmp(a));
+                let mean = row[..keep].iter().sum::<f64>() / keep as f64;
+                want += mean * (tw[t] * n as f32 / tsum) as f64 / (n * 4) as f64;
+            }
+        }
+        let got = v1(map_ce_fiery(logits.clone(), target.clone(), pw, k, disc))[0] as f64;
+        assert!(
+            (got - want).abs() <= 1e-5 + 1e-5 * want.abs(),
+            "{got} vs {want}"
+        );
+        // Gradient: zero on every dropped cell (both logits of its class pair), non-zero on
+        // the kept ones.
+        let ad = Device::flex().autodiff();
+        let lt =
+            Tensor::<4>::from_data(TensorData::new(lg.clone(), [n, 8, h, w]), &ad).require_grad();
+        let tt = Tensor::<4>::from_data(TensorData::new(y, [n, 4, h, w]), &ad);
+        let g = map_ce_fiery(lt.clone(), tt, pw, k, disc).backward();
+        let gr = lt.grad(&g).unwrap().into_data().convert::<f32>();
+        let gr = gr.as_slice::<f32>().unwrap();
+        let nonzero = gr.iter().filter(|v| **v != 0.0).count();
+        assert_eq!(nonzero, 2 * keep * n * 4, "two logits per kept cell");
     }
 
     #[test]

@@ -73,6 +73,15 @@ pub struct TrainConfig {
     /// (files without it: running statistics, runs 1-14).
     #[serde(default)]
     pub backbone_norm: NormMode,
+    /// FIERY's top-k cross entropy in L_M (labels only, not L_DM): the fraction of each map's
+    /// and class's cells, the hardest, that the loss averages (files without it: 1, all
+    /// cells, eq. 3). See [`loss::map_ce_fiery`].
+    #[serde(default = "unit")]
+    pub map_top_k: f32,
+    /// FIERY's future discount in L_M: map t weighs `future_discount^t` (files without it:
+    /// 1, every map alike).
+    #[serde(default = "unit")]
+    pub future_discount: f32,
 }
 
 /// [`ivmp::model::weights::BackboneNorm`] as the training config spells it.
@@ -129,6 +138,10 @@ fn one() -> usize {
     1
 }
 
+fn unit() -> f32 {
+    1.0
+}
+
 fn unit_weights() -> [f32; 4] {
     [1.0; 4]
 }
@@ -154,6 +167,8 @@ impl Default for TrainConfig {
             lr_schedule: LrSchedule::Constant,
             lr_min: 0.0,
             backbone_norm: NormMode::Frame,
+            map_top_k: 1.0,
+            future_discount: 1.0,
         }
     }
 }
@@ -186,6 +201,18 @@ impl Setup {
             ..SamplerConfig::default()
         };
         sampler.validate().context("plan_samples")?;
+        if !(tc.map_top_k > 0.0 && tc.map_top_k <= 1.0) {
+            bail!(
+                "map_top_k {}: expected a fraction of the cells in (0, 1]",
+                tc.map_top_k
+            );
+        }
+        if !(tc.future_discount > 0.0 && tc.future_discount <= 1.0) {
+            bail!(
+                "future_discount {}: expected a weight ratio in (0, 1]",
+                tc.future_discount
+            );
+        }
         let cost = CostConfig {
             grid: cfg.output,
             ..CostConfig::default()
@@ -287,7 +314,13 @@ pub fn loss_chunk(
                 .iter()
                 .zip(&out.wins)
                 .map(|(w, o)| {
-                    loss::map_ce(o.logits.clone(), w.label_tensor(dev), s.tc.class_pos_weight)
+                    loss::map_ce_fiery(
+                        o.logits.clone(),
+                        w.label_tensor(dev),
+                        s.tc.class_pos_weight,
+                        s.tc.map_top_k,
+                        s.tc.future_discount,
+                    )
                 })
                 .collect(),
         )
@@ -326,9 +359,12 @@ pub fn loss_chunk(
     let tout = match s.variant {
         Variant::Student => {
             let t = teacher.context("the student needs --teacher weights")?;
-            let tin = ch.input(&s.cfg, &s.idev)?;
-            let tplan = s.ilift.plan_chunk(&ch.poses, k, &s.idev);
-            Some((t, t.net.forward_chunk(&t.arch, &tin, &tplan)?))
+            let tout = util::phase("teacher forward", || {
+                let tin = ch.input(&s.cfg, &s.idev)?;
+                let tplan = s.ilift.plan_chunk(&ch.poses, k, &s.idev);
+                t.net.forward_chunk(&t.arch, &tin, &tplan)
+            })?;
+            Some((t, tout))
         }
         _ => None,
     };
