@@ -82,6 +82,11 @@ pub struct TrainConfig {
     /// 1, every map alike).
     #[serde(default = "unit")]
     pub future_discount: f32,
+    /// Whether L_P and L_DP reach the maps (the paper: the planning loss trains the network
+    /// end to end). `false`: they read the maps as constants and train the planner's cost
+    /// weights only, so the maps learn from L_M (and L_DM) alone (files without it: true).
+    #[serde(default = "yes")]
+    pub plan_loss_through_maps: bool,
 }
 
 /// [`ivmp::model::weights::BackboneNorm`] as the training config spells it.
@@ -138,6 +143,10 @@ fn one() -> usize {
     1
 }
 
+fn yes() -> bool {
+    true
+}
+
 fn unit() -> f32 {
     1.0
 }
@@ -169,6 +178,7 @@ impl Default for TrainConfig {
             backbone_norm: NormMode::Frame,
             map_top_k: 1.0,
             future_discount: 1.0,
+            plan_loss_through_maps: true,
         }
     }
 }
@@ -372,7 +382,12 @@ pub fn loss_chunk(
     for (i, (win, o)) in ch.wins.iter().zip(&out.wins).enumerate() {
         let ps = util::phase("losses: plan samples", || s.plan_set(win, dev))?;
         let costs = util::phase("losses: plan costs", || {
-            ps.costs(model::maps(o.logits.clone()), &net.planner)
+            let logits = if s.tc.plan_loss_through_maps {
+                o.logits.clone()
+            } else {
+                o.logits.clone().detach()
+            };
+            ps.costs(model::maps(logits), &net.planner)
         });
         lp.push(util::phase("losses: plan margin", || {
             ps.max_margin(costs.clone(), ps.human_row())

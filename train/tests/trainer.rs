@@ -190,6 +190,77 @@ fn resampling_matches_burn_interpolate_and_avg_pool_with_gradients() {
     }
 }
 
+/// `plan_loss_through_maps = false` keeps L_P's gradient off the network: with L_P the only
+/// loss, no tensor bigger than the planner's cost weights gets a non-zero gradient, where the
+/// paper's end-to-end form reaches the backbone; the loss value is the same.
+#[test]
+fn the_planning_loss_can_be_kept_off_the_maps() {
+    use burn::module::{ModuleVisitor, Param};
+    struct Count<'a> {
+        grads: &'a burn::tensor::Gradients,
+        big_nonzero: usize,
+        small_nonzero: usize,
+    }
+    impl ModuleVisitor for Count<'_> {
+        fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<D>>) {
+            if let Some(g) = p.val().grad(self.grads) {
+                if vals(&g).iter().any(|v| *v != 0.0) {
+                    if p.val().dims().iter().product::<usize>() > 16 {
+                        self.big_nonzero += 1;
+                    } else {
+                        self.small_nonzero += 1;
+                    }
+                }
+            }
+        }
+    }
+    let cfg = ModelConfig::small();
+    let data = fixture();
+    let variant = Variant::StudentNd;
+    let win = data.window(1, false).unwrap();
+    let mut seen = Vec::new();
+    for through in [true, false] {
+        let tc = TrainConfig {
+            lambdas: ivmp_train::loss::Lambdas {
+                m: 0.0,
+                p: 1.0,
+                depth: 0.0,
+                ..Default::default()
+            },
+            plan_loss_through_maps: through,
+            ..TrainConfig::default()
+        };
+        let s = Setup::new(&cfg, variant, &data.ds.rig, tc).unwrap();
+        let net = IvmpNet::from_weights(&Weights::random(&cfg, variant, 5), &s.dev).unwrap();
+        let (loss, parts) = train::loss(&s, &net, None, &win).unwrap();
+        let grads = loss.backward();
+        let mut c = Count {
+            grads: &grads,
+            big_nonzero: 0,
+            small_nonzero: 0,
+        };
+        net.visit(&mut c);
+        println!(
+            "through maps {through}: L_P {:?}, {} network tensors and {} small ones with a gradient",
+            parts.get("L_P"),
+            c.big_nonzero,
+            c.small_nonzero
+        );
+        assert!(
+            c.small_nonzero > 0,
+            "the planner's weights learn either way"
+        );
+        if through {
+            assert!(c.big_nonzero > 20, "{} tensors", c.big_nonzero);
+        } else {
+            assert_eq!(c.big_nonzero, 0);
+        }
+        seen.push(parts.get("L_P").copied());
+    }
+    assert!(seen[0].is_some_and(|v| v > 0.0), "{seen:?}");
+    assert_eq!(seen[0], seen[1]);
+}
+
 /// Every parameter of every variant gets a gradient from one window's loss, and a non-zero
 /// one: no op of the training graph lets go of it (a hand-written SiLU that asked
 /// `is_require_grad`, true for leaves only, handed intermediates on as constants and cut
