@@ -203,13 +203,13 @@ fn the_planning_loss_can_be_kept_off_the_maps() {
     }
     impl ModuleVisitor for Count<'_> {
         fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<D>>) {
-            if let Some(g) = p.val().grad(self.grads) {
-                if vals(&g).iter().any(|v| *v != 0.0) {
-                    if p.val().dims().iter().product::<usize>() > 16 {
-                        self.big_nonzero += 1;
-                    } else {
-                        self.small_nonzero += 1;
-                    }
+            if let Some(g) = p.val().grad(self.grads)
+                && vals(&g).iter().any(|v| *v != 0.0)
+            {
+                if p.val().dims().iter().product::<usize>() > 16 {
+                    self.big_nonzero += 1;
+                } else {
+                    self.small_nonzero += 1;
                 }
             }
         }
