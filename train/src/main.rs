@@ -206,6 +206,7 @@ fn main() -> Result<()> {
         for k in [
             "trained_steps",
             "val_mean_iou",
+            "val_mean_iou_t0",
             "teacher",
             "teacher_flow",
             "early_stop",
@@ -371,7 +372,7 @@ fn main() -> Result<()> {
     if new_csv {
         writeln!(
             csv,
-            "step,seconds,total,L_M,L_P,L_DM,L_DP,L_DF,L_IL,L_depth,val_iou_drivable,val_iou_lane,val_iou_vehicle,val_iou_pedestrian,val_l2,val_depth_acc"
+            "step,seconds,total,L_M,L_P,L_DM,L_DP,L_DF,L_IL,L_depth,val_iou_drivable,val_iou_lane,val_iou_vehicle,val_iou_pedestrian,val_l2,val_depth_acc,val_t0_drivable,val_t0_lane,val_t0_vehicle,val_t0_pedestrian"
         )?;
     }
     let bar = ProgressBar::new(tc.steps as u64);
@@ -381,7 +382,7 @@ fn main() -> Result<()> {
     );
     bar.set_position(start as u64);
     let mut last_ckpt = Instant::now();
-    // Early stop: the validation score is the mean IoU over the four classes; the run keeps
+    // Early stop: the validation score is the mean IoU at t0 over the four classes; the run keeps
     // the weights of its best validation (`<stem>.best.safetensors`) and ships those.
     let best_path = log_dir.join(format!("{stem}.best.safetensors"));
     // The early-stop state travels in the checkpoint's metadata ("score,step,stale").
@@ -451,12 +452,13 @@ fn main() -> Result<()> {
         if !val_wins.is_empty() && ((step + 1) % tc.val_every == 0 || step + 1 == tc.steps) {
             let (vnet, vw) = export(&net, step + 1)?;
             let r = train::validate(&setup, &vnet, &val_wins)?;
+            let [t0d, t0l, t0v, t0p] = r.iou_t0;
             vals = format!(
-                "{:.4},{:.4},{:.4},{:.4},{:.3},{:.4}",
+                "{:.4},{:.4},{:.4},{:.4},{:.3},{:.4},{t0d:.4},{t0l:.4},{t0v:.4},{t0p:.4}",
                 r.iou[0], r.iou[1], r.iou[2], r.iou[3], r.l2, r.depth_acc
             );
             let msg = format!(
-                "step {}: val IoU d/l/v/p {:.3}/{:.3}/{:.3}/{:.3}, L2 {:.2} m, depth acc {:.3}, w {:?}",
+                "step {}: val IoU t0 d/l/v/p {t0d:.3}/{t0l:.3}/{t0v:.3}/{t0p:.3} (all maps {:.3}/{:.3}/{:.3}/{:.3}), L2 {:.2} m, depth acc {:.3}, w {:?}",
                 step + 1,
                 r.iou[0],
                 r.iou[1],
@@ -471,7 +473,9 @@ fn main() -> Result<()> {
             } else {
                 bar.println(msg);
             }
-            let score = r.iou.iter().sum::<f32>() / r.iou.len() as f32;
+            // The present map's mean IoU: the maps a plan is made on and the metric
+            // (runs up to 19 chose on all 11 maps, `val_mean_iou`).
+            let score = r.iou_t0.iter().sum::<f32>() / r.iou_t0.len() as f32;
             if best.is_none_or(|(b, _)| score > b) {
                 best = Some((score, step + 1));
                 stale = 0;
@@ -479,7 +483,7 @@ fn main() -> Result<()> {
                 vw.metadata
                     .insert("trained_steps".into(), (step + 1).to_string());
                 vw.metadata
-                    .insert("val_mean_iou".into(), format!("{score:.4}"));
+                    .insert("val_mean_iou_t0".into(), format!("{score:.4}"));
                 vw.save(&best_path)
                     .with_context(|| format!("saving {}", best_path.display()))?;
             } else {
@@ -490,7 +494,7 @@ fn main() -> Result<()> {
                 eprintln!("early stop at step {last_step}: no better validation in {stale} checks");
             }
         } else {
-            vals.push_str(",,,,,");
+            vals.push_str(",,,,,,,,,");
         }
         let g = |k: &str| parts.get(k).map(|v| format!("{v:.5}")).unwrap_or_default();
         writeln!(
@@ -535,10 +539,10 @@ fn main() -> Result<()> {
             w.metadata
                 .insert("trained_steps".into(), last_step.to_string());
             w.metadata
-                .insert("val_mean_iou".into(), format!("{score:.4}"));
+                .insert("val_mean_iou_t0".into(), format!("{score:.4}"));
             w.save(&a.out)
                 .with_context(|| format!("saving {}", a.out.display()))?;
-            eprintln!("best validation (mean IoU {score:.4}) at step {at} of {last_step}");
+            eprintln!("best validation (mean IoU at t0 {score:.4}) at step {at} of {last_step}");
         }
         None => export(&net, last_step)?
             .1

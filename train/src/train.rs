@@ -558,7 +558,11 @@ pub fn precise_bn(
 /// mean position error (m) of the chosen (or, IL, regressed) trajectory.
 #[derive(Clone, Debug, Default, Serialize)]
 pub struct ValReport {
+    /// IoU per class over all 11 maps.
     pub iou: [f32; CLASSES],
+    /// IoU per class of the present map (t0), what `ivmp eval`'s `iou_t0` and the issue's
+    /// targets measure; the trainer keeps the weights whose t0 mean is best.
+    pub iou_t0: [f32; CLASSES],
     pub l2: f32,
     pub windows: usize,
     /// Share of the feature pixels with a depth target whose most likely bin is the target
@@ -574,6 +578,7 @@ pub fn validate(s: &Setup, net: &IvmpNet, wins: &[Window]) -> Result<ValReport> 
     let net = net.valid();
     let dev = &s.idev;
     let (mut inter, mut union) = ([0f64; CLASSES], [0f64; CLASSES]);
+    let (mut inter0, mut union0) = ([0f64; CLASSES], [0f64; CLASSES]);
     let mut l2 = 0f64;
     let (mut d_hit, mut d_n) = (0usize, 0usize);
     for win in wins {
@@ -603,6 +608,10 @@ pub fn validate(s: &Setup, net: &IvmpNet, wins: &[Window]) -> Result<ValReport> 
                     let gt = lab.get(t, c, i / lab.cols, i % lab.cols);
                     inter[c] += (pred && gt) as u8 as f64;
                     union[c] += (pred || gt) as u8 as f64;
+                    if t == 0 {
+                        inter0[c] += (pred && gt) as u8 as f64;
+                        union0[c] += (pred || gt) as u8 as f64;
+                    }
                 }
             }
         }
@@ -620,14 +629,18 @@ pub fn validate(s: &Setup, net: &IvmpNet, wins: &[Window]) -> Result<ValReport> 
         }
     }
     let n = wins.len().max(1) as f64;
-    Ok(ValReport {
-        iou: std::array::from_fn(|c| {
-            if union[c] > 0.0 {
-                (inter[c] / union[c]) as f32
+    let ratio = |i: &[f64; CLASSES], u: &[f64; CLASSES]| -> [f32; CLASSES] {
+        std::array::from_fn(|c| {
+            if u[c] > 0.0 {
+                (i[c] / u[c]) as f32
             } else {
                 f32::NAN
             }
-        }),
+        })
+    };
+    Ok(ValReport {
+        iou: ratio(&inter, &union),
+        iou_t0: ratio(&inter0, &union0),
         l2: (l2 / n) as f32,
         windows: wins.len(),
         depth_acc: if d_n > 0 {
