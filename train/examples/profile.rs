@@ -7,6 +7,8 @@
 //! With `IVMP_PEER_SOCKET=PATH` and `IVMP_PEER_RANK=0|1` two such processes (started at the
 //! same time, one per rank) train as one with their gradients exchanged (`ivmp_train::peer`,
 //! the trainer's `--peer-socket`): W chunks each, 2 W per step; per-window times count both.
+//! With `IVMP_TEACHER_CACHE=DIR` the student's random teacher keeps its outputs there (the
+//! trainer's `--teacher-cache`): a second run with the same arguments reads them all.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -17,6 +19,7 @@ use ivmp::model::config::ModelConfig;
 use ivmp::model::weights::Weights;
 use ivmp_train::data::{Load, TrainData};
 use ivmp_train::model::IvmpNet;
+use ivmp_train::tcache::TeacherCache;
 use ivmp_train::train::{self, Setup, Teacher, TrainConfig};
 
 fn main() -> Result<()> {
@@ -41,13 +44,19 @@ fn main() -> Result<()> {
         ..TrainConfig::default()
     };
     let s = Setup::new(&cfg, variant, &data.ds.rig, tc.clone())?;
-    let teacher = (variant == Variant::Student).then(|| {
+    let teacher = if variant == Variant::Student {
         let tw = Weights::random(&cfg, Variant::Teacher, 2);
-        Teacher {
+        let cache = std::env::var_os("IVMP_TEACHER_CACHE")
+            .map(|root| TeacherCache::open(root.as_ref(), &tw, data.flow_input, &data))
+            .transpose()?;
+        Some(Teacher {
             arch: tw.arch(),
-            net: IvmpNet::from_weights(&tw, &s.idev).expect("teacher"),
-        }
-    });
+            net: IvmpNet::from_weights(&tw, &s.idev)?,
+            cache,
+        })
+    } else {
+        None
+    };
     let init = Weights::random(&cfg, variant, 1);
     let mut net = IvmpNet::from_weights(&init, &s.dev)?;
     let mut optim = train::optimizer(&tc);
@@ -71,7 +80,8 @@ fn main() -> Result<()> {
         let batch = (0..w)
             .map(|i| {
                 let (sq, j, n) = full[((step * procs + rank) * w + i) % full.len()];
-                data.chunk(sq, j, n, load)
+                let what = Teacher::chunk_load(teacher.as_ref(), load, sq, j, n);
+                data.chunk(sq, j, n, what)
             })
             .collect::<Result<Vec<_>>>()?;
         let t_load = t.elapsed().as_secs_f64();

@@ -10,5 +10,6 @@ pub mod model;
 pub mod optim;
 pub mod peer;
 pub mod resample;
+pub mod tcache;
 pub mod train;
 pub mod util;

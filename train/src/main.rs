@@ -18,6 +18,7 @@ use ivmp_train::data::{Load, TrainData};
 use ivmp_train::model::IvmpNet;
 use ivmp_train::optim::Checkpoint;
 use ivmp_train::peer::Peer;
+use ivmp_train::tcache::TeacherCache;
 use ivmp_train::train::{self, Setup, Teacher, TrainConfig};
 use ivmp_train::util;
 
@@ -35,6 +36,12 @@ struct Args {
     /// Frozen teacher weights (required by ivmp-s).
     #[arg(long)]
     teacher: Option<PathBuf>,
+    /// Keep the frozen teacher's outputs per window in this folder (f16, ~4 MB per window
+    /// at the small config) and read them back instead of running the teacher again: later
+    /// epochs and later runs with the same teacher, flow and data skip its forward. The
+    /// student then reads every teacher output rounded to f16, cached or fresh.
+    #[arg(long, requires = "teacher")]
+    teacher_cache: Option<PathBuf>,
     /// Steps to train (overrides the config file).
     #[arg(long)]
     steps: Option<usize>,
@@ -126,9 +133,15 @@ fn main() -> Result<()> {
                     w.variant.name()
                 );
             }
+            let cache = a
+                .teacher_cache
+                .as_deref()
+                .map(|root| TeacherCache::open(root, &w, flow_input, &data))
+                .transpose()?;
             Some(Teacher {
                 arch: w.arch(),
                 net: IvmpNet::from_weights(&w, &setup.idev)?,
+                cache,
             })
         }
         (None, Variant::Student) => {
@@ -274,7 +287,8 @@ fn main() -> Result<()> {
     let order = util::order(chunks.len(), tc.seed, tc.steps.max(start + 1) * workers);
     let load_chunk = |i: usize| {
         let (s, j, n) = chunks[i];
-        data.chunk(s, j, n, load)
+        let what = Teacher::chunk_load(teacher.as_ref(), load, s, j, n);
+        data.chunk(s, j, n, what)
     };
     // This process's chunks of step `step` (all of them without a peer).
     let batch_of = |step: usize| -> Result<Vec<ivmp_train::data::Chunk>> {

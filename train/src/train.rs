@@ -18,12 +18,13 @@ use ivmp::plan::sampler::SamplerConfig;
 use ivmp::plan::{State, Trajectory};
 use serde::{Deserialize, Serialize};
 
-use crate::data::{Chunk, Window};
+use crate::data::{Chunk, Load, Window};
 use crate::lift::LiftIndex;
 use crate::loss::{self, Lambdas, PlanSet};
 use crate::model::{self, ChunkOutput, IvmpNet};
 use crate::optim::AdamW;
 use crate::peer::Peer;
+use crate::tcache::{self, TeacherCache};
 use crate::util;
 
 /// Hyper-parameters (committed as `weights/train.json`).
@@ -263,6 +264,39 @@ impl Setup {
 pub struct Teacher {
     pub net: IvmpNet,
     pub arch: Arch,
+    /// Its outputs per window on disk (`--teacher-cache`); `None`: computed every time.
+    pub cache: Option<TeacherCache>,
+}
+
+impl Teacher {
+    /// What a student reads of chunk (sequence `s`, samples `j .. j + n`): `load` without
+    /// the flow (the teacher's input only) when every window of it is cached.
+    pub fn chunk_load(t: Option<&Teacher>, load: Load, s: usize, j: usize, n: usize) -> Load {
+        let cached = t
+            .and_then(|t| t.cache.as_ref())
+            .is_some_and(|c| (j..j + n).all(|jj| c.has((s, jj))));
+        Load {
+            flow: load.flow && !cached,
+            ..load
+        }
+    }
+
+    /// The teacher's outputs of `ch`'s windows (inference device): from its cache where it
+    /// has one and every window is there, else its forward (written to the cache).
+    pub fn outputs(&self, s: &Setup, ch: &Chunk) -> Result<Vec<model::Output>> {
+        let fresh = || -> Result<Vec<model::Output>> {
+            let tin = ch.input(&s.cfg, &s.idev)?;
+            let tplan = s.ilift.plan_chunk(&ch.poses, ch.len(), &s.idev);
+            Ok(self.net.forward_chunk(&self.arch, &tin, &tplan)?.wins)
+        };
+        match &self.cache {
+            None => fresh(),
+            Some(c) => {
+                let origins: Vec<_> = ch.wins.iter().map(|w| w.origin).collect();
+                tcache::outputs(c, &origins, &s.idev, fresh)
+            }
+        }
+    }
 }
 
 /// Per-term loss values of one step.
@@ -369,11 +403,7 @@ pub fn loss_chunk(
     let tout = match s.variant {
         Variant::Student => {
             let t = teacher.context("the student needs --teacher weights")?;
-            let tout = util::phase("teacher forward", || {
-                let tin = ch.input(&s.cfg, &s.idev)?;
-                let tplan = s.ilift.plan_chunk(&ch.poses, k, &s.idev);
-                t.net.forward_chunk(&t.arch, &tin, &tplan)
-            })?;
+            let tout = util::phase("teacher forward", || t.outputs(s, ch))?;
             Some((t, tout))
         }
         _ => None,
@@ -393,7 +423,7 @@ pub fn loss_chunk(
             ps.max_margin(costs.clone(), ps.human_row())
         }));
         if let Some((t, tout)) = &tout {
-            let to = &tout.wins[i];
+            let to = &tout[i];
             let tprobs = to_dev(loss::class_probs(to.logits.clone()), dev);
             // Unweighted: the teacher's probabilities already carry the class weighting it was
             // trained with; weighting its soft targets again inflates the student's rare classes.

@@ -32,6 +32,7 @@ fn student_steps_do_not_grow_memory() {
     let teacher = Teacher {
         arch: tw.arch(),
         net: IvmpNet::from_weights(&tw, &s.idev).unwrap(),
+        cache: None,
     };
     let mut net =
         IvmpNet::from_weights(&Weights::random(&cfg, Variant::Student, 1), &s.dev).unwrap();

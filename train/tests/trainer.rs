@@ -662,3 +662,153 @@ fn teacher_refuses_data_without_estimated_flow() {
     assert!(!out.exists());
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// IEEE 754 binary16 (little-endian bits) to f32, written from the format's definition.
+fn f16_bits_to_f32(h: u16) -> f32 {
+    let sign = if h & 0x8000 != 0 { -1.0 } else { 1.0 };
+    let exp = ((h >> 10) & 0x1f) as i32;
+    let frac = (h & 0x3ff) as f32;
+    match exp {
+        0 => sign * frac * 2f32.powi(-24),
+        31 if frac == 0.0 => sign * f32::INFINITY,
+        31 => f32::NAN,
+        e => sign * (1.0 + frac / 1024.0) * 2f32.powi(e - 15),
+    }
+}
+
+/// `--teacher-cache`: a student run with a cold cache (3 windows, 4 steps: three written, one
+/// read back) and the same run with the cache warm (every window read, no flow loaded) give
+/// the same weights, AdamW state and losses, bit for bit; the files decode, read by the
+/// safetensors layout alone (8-byte little-endian header length, JSON header, F16 data), to
+/// the values the cache's reader returns and to the teacher's forward within f16 rounding; a
+/// damaged file is an error naming it.
+#[test]
+fn a_teacher_cache_gives_the_same_run_cold_and_warm() {
+    let base = std::env::temp_dir().join(format!("ivmp_tcache_{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&base);
+    std::fs::create_dir_all(&base).unwrap();
+    let cfg = ModelConfig::small();
+    let tw = Weights::random(&cfg, Variant::Teacher, 2);
+    let tpath = base.join("t.safetensors");
+    tw.save(&tpath).unwrap();
+    let conf = test_config(
+        &base,
+        &[
+            ("steps", 4.into()),
+            ("chunk", 1.into()),
+            ("val_every", 4.into()),
+            ("precise_bn_windows", 1.into()),
+        ],
+    );
+    let fx = fixture_dir();
+    let cache_root = base.join("cache");
+    let (fxs, confs, ts, cs) = (
+        fx.to_str().unwrap(),
+        conf.to_str().unwrap(),
+        tpath.to_str().unwrap(),
+        cache_root.to_str().unwrap(),
+    );
+    let (a, b) = (base.join("a"), base.join("b"));
+    let out = |d: &Path| d.join("s.safetensors").to_str().unwrap().to_string();
+    let common = [
+        "ivmp-s",
+        "--data",
+        fxs,
+        "--val",
+        fxs,
+        "--config",
+        confs,
+        "--teacher",
+        ts,
+        "--flow",
+        "exact",
+        "--teacher-cache",
+        cs,
+    ];
+    run_train(&[&common[..], &["--out", &out(&a)]].concat());
+    let data = fixture();
+    let cache = ivmp_train::tcache::TeacherCache::open(
+        &cache_root,
+        &tw,
+        ivmp::data::flow_est::FlowInput::Exact,
+        &data,
+    )
+    .unwrap();
+    let mut files: Vec<String> = std::fs::read_dir(&cache.dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    files.sort();
+    let want: Vec<String> = data
+        .items
+        .iter()
+        .map(|&o| {
+            cache
+                .path(o)
+                .file_name()
+                .unwrap()
+                .to_string_lossy()
+                .into_owned()
+        })
+        .collect();
+    assert_eq!(files, want, "one file per window, no temporary left");
+    run_train(&[&common[..], &["--out", &out(&b)]].concat());
+    assert_same_run(&a, &b, "with a cold and a warm teacher cache");
+
+    // The teacher's forward on window 1, here, against its file read by the layout alone.
+    let s = Setup::new(&cfg, Variant::Student, &data.ds.rig, TrainConfig::default()).unwrap();
+    let teacher = train::Teacher {
+        arch: tw.arch(),
+        net: IvmpNet::from_weights(&tw, &s.idev).unwrap(),
+        cache: None,
+    };
+    let win = data.window(1, true).unwrap();
+    let origin = win.origin;
+    let fresh = teacher.outputs(&s, &Chunk::of(&win)).unwrap();
+    let got = cache
+        .get(origin, &s.idev)
+        .unwrap()
+        .expect("window 1 cached");
+    let bytes = std::fs::read(cache.path(origin)).unwrap();
+    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n]).unwrap();
+    assert_eq!(header["__metadata__"]["format"], "ivmp-teacher-cache");
+    for (name, ours, f32s) in [
+        ("fb", vals(&got.fb), vals(&fresh[0].fb)),
+        ("logits", vals(&got.logits), vals(&fresh[0].logits)),
+    ] {
+        let h = &header[name];
+        assert_eq!(h["dtype"], "F16", "{name}");
+        let shape: Vec<usize> = h["shape"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_u64().unwrap() as usize)
+            .collect();
+        let (lo, hi) = (
+            h["data_offsets"][0].as_u64().unwrap() as usize,
+            h["data_offsets"][1].as_u64().unwrap() as usize,
+        );
+        let raw = &bytes[8 + n + lo..8 + n + hi];
+        assert_eq!(raw.len(), 2 * shape.iter().product::<usize>(), "{name}");
+        let decoded: Vec<f32> = raw
+            .chunks_exact(2)
+            .map(|b| f16_bits_to_f32(u16::from_le_bytes([b[0], b[1]])))
+            .collect();
+        assert!(
+            decoded == ours,
+            "{name}: the cache's reader and the layout disagree"
+        );
+        // f16 keeps 11 significant bits: half an ulp is 2^-11 relative.
+        assert_close(name, &decoded, &f32s, 1e-6, 5e-4);
+        assert!(decoded.iter().any(|v| *v != 0.0), "{name} is all zeros");
+    }
+    // A torn file names itself.
+    std::fs::write(cache.path(origin), &bytes[..bytes.len() / 2]).unwrap();
+    let err = format!("{:#}", cache.get(origin, &s.idev).err().expect("an error"));
+    assert!(
+        err.contains(&cache.path(origin).display().to_string()),
+        "{err}"
+    );
+    let _ = std::fs::remove_dir_all(&base);
+}
