@@ -21,6 +21,7 @@ use safetensors::tensor::{Dtype, TensorView};
 
 use crate::data::TrainData;
 use crate::model::Output;
+use crate::util::host;
 
 /// One folder of cached teacher outputs: `<root>/<teacher hash>-<flow>-<dataset hash>/`,
 /// one file `s<sequence>_<sample>.safetensors` per window.
@@ -146,14 +147,6 @@ impl TeacherCache {
         std::fs::write(&tmp, &bytes).with_context(|| format!("writing {}", tmp.display()))?;
         std::fs::rename(&tmp, &path).with_context(|| format!("renaming to {}", path.display()))
     }
-}
-
-fn host(t: &Tensor<4>) -> Vec<f32> {
-    t.to_data()
-        .convert::<f32>()
-        .as_slice::<f32>()
-        .expect("f32 tensor data")
-        .to_vec()
 }
 
 /// `t` with every value rounded to f16 and back, what [`TeacherCache::get`] returns for it.

@@ -25,7 +25,7 @@ use crate::model::{self, ChunkOutput, IvmpNet};
 use crate::optim::AdamW;
 use crate::peer::Peer;
 use crate::tcache::{self, TeacherCache};
-use crate::util;
+use crate::util::{self, host};
 
 /// Hyper-parameters (committed as `weights/train.json`).
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -304,14 +304,6 @@ pub type Parts = BTreeMap<&'static str, f32>;
 
 fn scalar(t: &Tensor<1>) -> f32 {
     t.to_data().convert::<f32>().as_slice::<f32>().expect("f32")[0]
-}
-
-fn host(t: &Tensor<1>) -> Vec<f32> {
-    t.to_data()
-        .convert::<f32>()
-        .as_slice::<f32>()
-        .expect("f32")
-        .to_vec()
 }
 
 /// Moves a constant to `dev` (through the host: teacher outputs carry no graph).

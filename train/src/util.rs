@@ -4,6 +4,7 @@
 use std::path::Path;
 
 use anyhow::{Context, Result};
+use burn::tensor::Tensor;
 use ivmp::util::Rng;
 
 /// `steps` item indices: a fresh seeded permutation of `0..n` per epoch.
@@ -103,4 +104,13 @@ pub fn take_phases() -> Vec<(&'static str, f64)> {
         .lock()
         .map(|mut p| std::mem::take(&mut *p))
         .unwrap_or_default()
+}
+
+/// A tensor's values on the host as f32, in its row-major order.
+pub fn host<const D: usize>(t: &Tensor<D>) -> Vec<f32> {
+    t.to_data()
+        .convert::<f32>()
+        .as_slice::<f32>()
+        .expect("f32 tensor data")
+        .to_vec()
 }
