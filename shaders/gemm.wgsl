@@ -21,6 +21,58 @@ override GOFF: u32 = 0u;
 override XTEX: u32 = 0u;
 @group(0) @binding(6) var xt: texture_storage_2d<rgba32float, read>;
 
+// 1: the tile also writes the frame norm's block partials of its outputs (norm.wgsl with
+// NORM_BLOCK = TM): per output channel the TM rows' mean, then their sum of squared deviations
+// from it, both in row order, as `norm_partial` computes them, into `gst` as (mean, M2) pairs at
+// [tile][cout_g] (tile = global block index). The norm's statistics then need no pass that
+// reads the output again. The op guarantees ACT none, no residual, TM = 16, whole tiles that
+// never straddle a group of rows, cout_g a multiple of 4.
+override STATS: u32 = 0u;
+@group(0) @binding(7) var<storage, read_write> gst: array<vec4<f32>>;
+
+fn m2_acc(m2: mat4x4<f32>, v: mat4x4<f32>, mean: mat4x4<f32>) -> mat4x4<f32> {
+    let d = v - mean;
+    return mat4x4<f32>(fma(d[0], d[0], m2[0]), fma(d[1], d[1], m2[1]), fma(d[2], d[2], m2[2]), fma(d[3], d[3], m2[3]));
+}
+
+// Column vec4 j (channels c0..c0 + 4) of a tile's partials.
+fn store_partials(t: u32, c0: u32, mean: vec4<f32>, m2: vec4<f32>) {
+    if (c0 < p.cout_g) {
+        let i = (t * p.cout_g + c0) / 2u;
+        gst[i] = vec4<f32>(mean.x, m2.x, mean.y, m2.y);
+        gst[i + 1u] = vec4<f32>(mean.z, m2.z, mean.w, m2.w);
+    }
+}
+
+fn tile_stats(t: u32, cb: u32, bm: mat4x4<f32>,
+              a0: mat4x4<f32>, a1: mat4x4<f32>, a2: mat4x4<f32>, a3: mat4x4<f32>,
+              a4: mat4x4<f32>, a5: mat4x4<f32>, a6: mat4x4<f32>, a7: mat4x4<f32>,
+              a8: mat4x4<f32>, a9: mat4x4<f32>, a10: mat4x4<f32>, a11: mat4x4<f32>,
+              a12: mat4x4<f32>, a13: mat4x4<f32>, a14: mat4x4<f32>, a15: mat4x4<f32>) {
+    // The stored values (store_rows adds the bias the same way), summed from zero in row order.
+    let v0 = a0 + bm; let v1 = a1 + bm; let v2 = a2 + bm; let v3 = a3 + bm;
+    let v4 = a4 + bm; let v5 = a5 + bm; let v6 = a6 + bm; let v7 = a7 + bm;
+    let v8 = a8 + bm; let v9 = a9 + bm; let v10 = a10 + bm; let v11 = a11 + bm;
+    let v12 = a12 + bm; let v13 = a13 + bm; let v14 = a14 + bm; let v15 = a15 + bm;
+    var s = mat4x4<f32>();
+    s = s + v0; s = s + v1; s = s + v2; s = s + v3; s = s + v4; s = s + v5; s = s + v6; s = s + v7;
+    s = s + v8; s = s + v9; s = s + v10; s = s + v11; s = s + v12; s = s + v13; s = s + v14; s = s + v15;
+    let n = f32(TM);
+    let mean = mat4x4<f32>(s[0] / n, s[1] / n, s[2] / n, s[3] / n);
+    var m2 = mat4x4<f32>();
+    m2 = m2_acc(m2, v0, mean); m2 = m2_acc(m2, v1, mean); m2 = m2_acc(m2, v2, mean); m2 = m2_acc(m2, v3, mean);
+    m2 = m2_acc(m2, v4, mean); m2 = m2_acc(m2, v5, mean); m2 = m2_acc(m2, v6, mean); m2 = m2_acc(m2, v7, mean);
+    m2 = m2_acc(m2, v8, mean); m2 = m2_acc(m2, v9, mean); m2 = m2_acc(m2, v10, mean); m2 = m2_acc(m2, v11, mean);
+    m2 = m2_acc(m2, v12, mean); m2 = m2_acc(m2, v13, mean); m2 = m2_acc(m2, v14, mean); m2 = m2_acc(m2, v15, mean);
+    let c0 = cb * TC4 * 4u;
+    store_partials(t, c0, mean[0], m2[0]);
+    if (TC4 > 1u) { store_partials(t, c0 + 4u, mean[1], m2[1]); }
+    if (TC4 > 2u) {
+        store_partials(t, c0 + 8u, mean[2], m2[2]);
+        store_partials(t, c0 + 12u, mean[3], m2[3]);
+    }
+}
+
 fn xv(i: u32) -> vec4<f32> {
     if (XTEX != 0u) { return textureLoad(xt, vec2<u32>(i & 1023u, i >> 10u)); }
     return x[i];
@@ -139,6 +191,9 @@ fn gemm_reg(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(workgroup_id
     if (13u < nvalid) { store_rows(r0 + 13u, cb, bm, a13); }
     if (14u < nvalid) { store_rows(r0 + 14u, cb, bm, a14); }
     if (15u < nvalid) { store_rows(r0 + 15u, cb, bm, a15); }
+    if (STATS != 0u) {
+        tile_stats(t, cb, bm, a0, a1, a2, a3, a4, a5, a6, a7, a8, a9, a10, a11, a12, a13, a14, a15);
+    }
 }
 
 var<workgroup> tile_a: array<f32, 1024>;

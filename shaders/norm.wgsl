@@ -26,7 +26,10 @@ struct NormParams {
     pad0: u32,
 }
 
-const NORM_BLOCK: u32 = 256u;
+// Rows per block of the partials: 256 for `norm_partial`; a producer that writes the partials
+// itself (the register GEMM's STATS epilogue, gemm.wgsl) uses its tile's rows, and `norm_final`
+// is specialised to the same.
+override NORM_BLOCK: u32 = 256u;
 
 override ACT: u32 = 0u;
 override RES: u32 = 0u;
@@ -93,29 +96,48 @@ fn ld4(r: u32, c0: u32) -> vec4<f32> {
     return vec4<f32>(ld_x(i), 0.0, 0.0, 0.0);
 }
 
-@compute @workgroup_size(64)
+// Workgroups of 8: a frame has only c (or c / 4) of these invocations, and llvmpipe runs a
+// workgroup on one thread; with 8 they spread over its threads.
+@compute @workgroup_size(8)
 fn norm_final(@builtin(global_invocation_id) gid: vec3<u32>) {
-    // Invocation = (channel, row group), channels fastest.
-    if (gid.x >= np.c * np.groups) { return; }
-    let ch = gid.x % np.c;
-    let g = gid.x / np.c;
-    let first = g * np.blocks * np.c + ch;
+    // Invocation = (channel lane group, row group), lane groups fastest. With V4 (c a multiple
+    // of 4) four channels' pairs are two vec4 loads per block, the same arithmetic per channel.
+    let lg = np.c / lanes();
+    if (gid.x >= lg * np.groups) { return; }
+    let c0 = (gid.x % lg) * lanes();
+    let g = gid.x / lg;
+    let first = g * np.blocks * np.c + c0;
     var n = f32(block_rows(0u));
-    var mean = ld_s(2u * first);
-    var m2 = ld_s(2u * first + 1u);
+    var mm = ld_pairs(first);
+    var mean = mm[0];
+    var m2 = mm[1];
     for (var b = 1u; b < np.blocks; b++) {
         let nb = f32(block_rows(b));
-        let i = first + b * np.c;
-        let d = ld_s(2u * i) - mean;
+        mm = ld_pairs(first + b * np.c);
+        let d = mm[0] - mean;
         let nt = n + nb;
-        mean = fma(d, nb / nt, mean);
-        m2 = m2 + ld_s(2u * i + 1u) + d * d * (n * nb / nt);
+        mean = fma(d, vec4<f32>(nb / nt), mean);
+        m2 = m2 + mm[1] + d * d * (n * nb / nt);
         n = nt;
     }
-    let scale = nm_gb[ch] / sqrt(m2 / n + np.eps);
     let at = 2u * np.groups * np.blocks * np.c + g * np.c;
-    st_s(at + ch, scale);
-    st_s(at + np.groups * np.c + ch, fma(-mean, scale, nm_gb[np.c + ch]));
+    for (var k = 0u; k < lanes(); k++) {
+        let ch = c0 + k;
+        let scale = nm_gb[ch] / sqrt(m2[k] / n + np.eps);
+        st_s(at + ch, scale);
+        st_s(at + np.groups * np.c + ch, fma(-mean[k], scale, nm_gb[np.c + ch]));
+    }
+}
+
+// The (mean, M2) pairs of channels i.. (pair index i = block * c + channel): 4 channels' with
+// V4 (two vec4s; i is a multiple of 4 there), else channel i's in .x.
+fn ld_pairs(i: u32) -> mat2x4<f32> {
+    if (V4 != 0u) {
+        let a = nm_stats[i >> 1u];
+        let b = nm_stats[(i >> 1u) + 1u];
+        return mat2x4<f32>(vec4<f32>(a.x, a.z, b.x, b.z), vec4<f32>(a.y, a.w, b.y, b.w));
+    }
+    return mat2x4<f32>(vec4<f32>(ld_s(2u * i), 0.0, 0.0, 0.0), vec4<f32>(ld_s(2u * i + 1u), 0.0, 0.0, 0.0));
 }
 
 @compute @workgroup_size(64)

@@ -1078,6 +1078,7 @@ fn se_gate_fused_into_gemm_matches_cpu_reference() {
                     rt.map(|(_, v)| v),
                     variant,
                     Box::new(move |g, s| se::add_squeeze(g, "se", xv, hid, sw, s).map(|_| ())),
+                    None,
                 )
                 .unwrap();
                 assert!(
@@ -1521,6 +1522,149 @@ fn vec4_and_scalar_paths_give_identical_bits() {
         assert!(
             outs[0] == outs[1],
             "k{k} {cin}->{cout}: vec4 and scalar paths differ"
+        );
+    }
+}
+
+/// The register GEMM writing its output's frame-norm block partials (`gemm::add_with_partials`,
+/// `norm::Partials::Producer`) against the GEMM followed by the norm's own partial node over the
+/// same 16-row blocks: the same bits (output, statistics, normalised result, with and without a
+/// residual, one or two groups, channel offsets on the input); and against the CPU reference
+/// (the GEMM's, then `norm::cpu_blocks` with 16-row blocks). No `.bn.partial` node remains.
+/// A GEMM with an activation or a residual is refused, naming the node.
+#[test]
+fn gemm_writing_the_frame_norm_partials_equals_gemm_then_norm() {
+    let gpu = gpu();
+    if !gpu.is_software() {
+        return; // The register GEMM is the CPU adapters' kernel.
+    }
+    let variant = |cout: usize| GemmVariant::for_adapter(cout, true);
+    for seed in 740..748 {
+        let mut rng = Rng::new(seed);
+        let groups = rng.int(1, 2);
+        // Rows per group a multiple of 16: images of 4 x 4k pixels.
+        let (n, h, w) = (groups * rng.int(1, 3), 4 * rng.int(1, 3), 4 * rng.int(1, 6));
+        let (cin, cout) = (4 * rng.int(1, 12), 4 * rng.int(1, 20));
+        let conv = Conv2d::new(cin, cout, 1);
+        let act = if seed == 740 {
+            Act::Silu
+        } else {
+            random_act(&mut rng)
+        };
+        let with_res = seed % 2 == 1;
+        let x = rand_host(&mut rng, n, h, w, cin);
+        let wc = rng.vec(cout * cin, -0.5, 0.5);
+        // Biases far from zero: the statistics must see them.
+        let bc = rng.vec(cout, -3.0, 3.0);
+        let (gamma, beta) = (rng.vec(cout, -2.0, 2.0), rng.vec(cout, -1.0, 1.0));
+        let r = rand_host(&mut rng, n, h, w, cout);
+        let what = format!(
+            "seed {seed} {n}x{h}x{w}x{cin} -> {cout} in {groups} groups, norm {act:?}, residual {with_res}"
+        );
+        let mut outs = Vec::new();
+        for fused in [false, true] {
+            let mut g = GraphBuilder::for_gpu(gpu);
+            let (xt, xv) = input_view(&mut g, "x", [n, h, w, cin], 4, 8);
+            let (yt, yv) = input_view(&mut g, "y", [n, h, w, cout], 0, 0);
+            let (zt, zv) = input_view(&mut g, "z", [n, h, w, cout], 0, 0);
+            let (rt, rv) = input_view(&mut g, "r", [n, h, w, cout], 0, 0);
+            g.output(yt);
+            g.output(zt);
+            let res = with_res.then_some(rv);
+            let partials = if fused {
+                assert!(
+                    gemm::writes_partials(&conv, yv, groups, variant(cout)),
+                    "{what}"
+                );
+                let pp = norm::producer_partials(&mut g, "bn", yv, groups, 16).unwrap();
+                gemm::add_with_partials(&conv, &mut g, "gemm", xv, &wc, &bc, yv, variant(cout), pp)
+                    .unwrap();
+                norm::Partials::Producer(pp)
+            } else {
+                gemm::add(&conv, &mut g, "gemm", xv, &wc, &bc, yv, None, variant(cout)).unwrap();
+                norm::Partials::Node { block: 16 }
+            };
+            norm::add_with(
+                &mut g, "bn", yv, groups, &gamma, &beta, act, zv, res, partials,
+            )
+            .unwrap();
+            let partial_nodes = g
+                .nodes()
+                .iter()
+                .filter(|nd| nd.kernel == ivmp::gpu::Kernel::NormPartial)
+                .count();
+            assert_eq!(partial_nodes, usize::from(!fused), "{what}");
+            let mut graph = g.build(gpu, BuildOptions::default()).unwrap();
+            graph.write(xt, &embed(&x, 4, 8, 3.0)).unwrap();
+            graph.write(rt, &r.data).unwrap();
+            graph.run().unwrap();
+            outs.push((
+                graph.read(yt).unwrap().to_vec(),
+                graph.read(zt).unwrap().to_vec(),
+            ));
+        }
+        let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
+        assert!(
+            bits(&outs[0].0) == bits(&outs[1].0),
+            "{what}: the GEMM's outputs differ"
+        );
+        assert!(
+            bits(&outs[0].1) == bits(&outs[1].1),
+            "{what}: the normalised outputs differ with the partials from the GEMM"
+        );
+        let y = conv.cpu(&x, &wc, &bc, None);
+        assert_close(&what, &outs[1].0, &y.data, 1e-5, 1e-5);
+        let want = norm::cpu_blocks(
+            &y.data,
+            cout,
+            groups,
+            &gamma,
+            &beta,
+            act,
+            with_res.then_some(&r.data[..]),
+            16,
+        );
+        assert_close(&what, &outs[1].1, &want, 1e-4, 1e-4);
+    }
+    // An activation before the norm, or a residual, cannot take the partials.
+    for (act, res) in [(Act::Silu, false), (Act::None, true)] {
+        let mut g = GraphBuilder::for_gpu(gpu);
+        let (_, xv) = input_view(&mut g, "x", [6, 4, 8, 8], 0, 0);
+        let (_, yv) = input_view(&mut g, "y", [6, 4, 8, 8], 0, 0);
+        let conv = Conv2d::new(8, 8, 1).act(act);
+        let pp = norm::producer_partials(&mut g, "bn", yv, 1, 16).unwrap();
+        let e = if res {
+            gemm::add_gated(
+                &conv,
+                &mut g,
+                "blocks.9.project",
+                xv,
+                &[0.1; 64],
+                &[0.0; 8],
+                yv,
+                Some(xv),
+                variant(8),
+                Box::new(|_, _| Ok(())),
+                Some(pp),
+            )
+        } else {
+            gemm::add_with_partials(
+                &conv,
+                &mut g,
+                "blocks.9.project",
+                xv,
+                &[0.1; 64],
+                &[0.0; 8],
+                yv,
+                variant(8),
+                pp,
+            )
+        }
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.contains("blocks.9.project") && e.contains("partials"),
+            "{e}"
         );
     }
 }

@@ -445,6 +445,64 @@ fn cases(gpu: &Gpu, rng: &mut Rng) -> Result<Vec<Case>> {
             )?);
         }
     }
+    {
+        // An MBConv's expand GEMM and its frame BN's statistics at block 1's shape (six 32x88
+        // images, 16 -> 64 channels): the norm's partial node reading the GEMM's output, and the
+        // register GEMM writing the partials itself (`gemm::add_with_partials`, CPU adapters).
+        let (n, h, w, k, c) = (6, 32, 88, 16, 64);
+        let conv = Conv2d::new(k, c, 1);
+        let gamma = rng.vec(c, 0.5, 1.5);
+        let beta = rng.vec(c, -0.1, 0.1);
+        let wt = rng.vec(k * c, -0.3, 0.3);
+        let b = rng.vec(c, -0.1, 0.1);
+        let variant = GemmVariant::for_adapter(c, gpu.is_software());
+        let m = n * h * w;
+        let flops = (2 * m * k * c + 3 * m * c) as f64;
+        for fuse in [false, true]
+            .into_iter()
+            .filter(|&f| !f || gpu.is_software())
+        {
+            let name = if fuse {
+                "gemm_norm_stats[partials]"
+            } else {
+                "gemm_norm_stats"
+            };
+            v.push(simple_case(
+                gpu,
+                name,
+                format!("{m}x{k} @ {k}x{c}, frame BN statistics"),
+                flops,
+                (4 * m * (k + c)) as f64,
+                |g| {
+                    let x = input_nhwc(g, "x", [n, h, w, k])?;
+                    let y = out_nhwc(g, "y", [n, h, w, c])?;
+                    let partials = if fuse {
+                        let pp = crate::ops::norm::producer_partials(g, "bn", y, 1, 16)?;
+                        gemm::add_with_partials(&conv, g, "expand", x, &wt, &b, y, variant, pp)?;
+                        crate::ops::norm::Partials::Producer(pp)
+                    } else {
+                        gemm::add(&conv, g, "expand", x, &wt, &b, y, None, variant)?;
+                        crate::ops::norm::Partials::Node {
+                            block: crate::ops::norm::BLOCK,
+                        }
+                    };
+                    let beta = &beta;
+                    crate::ops::norm::add_stats_with(
+                        g,
+                        "bn",
+                        y,
+                        1,
+                        &gamma,
+                        beta,
+                        Act::Silu,
+                        partials,
+                    )?;
+                    Ok(vec![(x.t, m * k)])
+                },
+                rng,
+            )?);
+        }
+    }
     for (name, mode, h, w, c) in [
         ("upsample2x", Resample::Up2x, 64, 64, 32),
         ("downsample2x", Resample::Down2x, 128, 128, 8),

@@ -238,13 +238,13 @@ kernel_table! {
     Conv2dSlide => Conv2d, "conv2d_slide", "ConvParams", Wg::Override("WG"), ["x", "wt", "bias", "y", "res"];
     Conv2dUp => Conv2d, "conv2d_up", "ConvParams", Wg::Override("WG"), ["x", "wt", "bias", "y", "res"];
     Conv2dDepthwise => Conv2d, "conv2d_dw", "ConvParams", Wg::Override("WG"), ["x", "wt", "bias", "y", "res"];
-    GemmReg => Gemm, "gemm_reg", "ConvParams", Wg::Override("WG"), ["x", "wt", "bias", "y", "res", "xt"];
+    GemmReg => Gemm, "gemm_reg", "ConvParams", Wg::Override("WG"), ["x", "wt", "bias", "y", "res", "xt", "gst"];
     GemmWg => Gemm, "gemm_wg", "ConvParams", Wg::Fixed([16, 16, 1]), ["x", "wt", "bias", "y", "res", "xt"];
     SeSqueeze => Se, "se_squeeze", "SeParams", Wg::Fixed([64, 1, 1]), ["se_x", "se_w1", "se_b1", "se_w2", "se_b2", "se_s"];
     SeScale => Se, "se_scale", "SeParams", Wg::Fixed([64, 1, 1]), ["se_x", "se_w1", "se_b1"];
     SePool => Se, "se_pool", "SeParams", Wg::Fixed([64, 1, 1]), ["se_x", "se_w1"];
     NormPartial => Norm, "norm_partial", "NormParams", Wg::Fixed([64, 1, 1]), ["nm_x", "nm_gb", "nm_stats"];
-    NormFinal => Norm, "norm_final", "NormParams", Wg::Fixed([64, 1, 1]), ["nm_x", "nm_gb", "nm_stats"];
+    NormFinal => Norm, "norm_final", "NormParams", Wg::Fixed([8, 1, 1]), ["nm_x", "nm_gb", "nm_stats"];
     NormApply => Norm, "norm_apply", "NormParams", Wg::Fixed([64, 1, 1]), ["nm_x", "nm_gb", "nm_stats", "nm_y", "nm_res"];
     Upsample2x => Resample, "upsample2x", "ResampleParams", Wg::Fixed([8, 8, 1]), ["rs_x", "rs_y"];
     Downsample2x => Resample, "downsample2x", "ResampleParams", Wg::Fixed([8, 8, 1]), ["rs_x", "rs_y"];

@@ -102,11 +102,34 @@ impl Builder<'_> {
                 Ok(())
             }
             Some((gamma, beta)) => {
-                spec.act(Act::None)
-                    .add(self.g, node, x, &cw.w, &cw.b, y, None)?;
-                self.frame_norm(node, y, &gamma, &beta, spec.act, res)
+                let partials = self.conv_normed(node, spec.act(Act::None), x, &cw.w, &cw.b, y)?;
+                self.frame_norm(node, y, &gamma, &beta, spec.act, res, partials)
             }
         }
+    }
+
+    /// The conv of a layer with a frame norm, `spec` without activation: a pointwise one on a
+    /// CPU adapter as the register GEMM that writes the norm's block partials too (no
+    /// `{node}.bn.partial` pass reading `y` again); otherwise the conv alone, the partials
+    /// left to the norm's own node.
+    fn conv_normed(
+        &mut self,
+        node: &str,
+        spec: Conv2d,
+        x: View,
+        w: &[f32],
+        b: &[f32],
+        y: View,
+    ) -> Result<norm::Partials> {
+        let groups = self.frames_of(node, y)?;
+        let variant = GemmVariant::for_adapter(spec.cout, self.g.software);
+        if self.g.software && gemm::writes_partials(&spec, y, groups, variant) {
+            let pp = norm::producer_partials(self.g, &format!("{node}.bn"), y, groups, 16)?;
+            gemm::add_with_partials(&spec, self.g, node, x, w, b, y, variant, pp)?;
+            return Ok(norm::Partials::Producer(pp));
+        }
+        spec.add(self.g, node, x, w, b, y, None)?;
+        Ok(norm::Partials::Node { block: norm::BLOCK })
     }
 
     /// [`Builder::conv`] without the frame norm's apply: where `name` has a frame BN, its
@@ -125,10 +148,9 @@ impl Builder<'_> {
             spec.add(self.g, node, x, &cw.w, &cw.b, y, None)?;
             return Ok(None);
         };
-        spec.act(Act::None)
-            .add(self.g, node, x, &cw.w, &cw.b, y, None)?;
+        let partials = self.conv_normed(node, spec.act(Act::None), x, &cw.w, &cw.b, y)?;
         let groups = self.frames_of(node, y)?;
-        let st = norm::add_stats(
+        let st = norm::add_stats_with(
             self.g,
             &format!("{node}.bn"),
             y,
@@ -136,6 +158,7 @@ impl Builder<'_> {
             &gamma,
             &beta,
             spec.act,
+            partials,
         )?;
         Ok(Some(st))
     }
@@ -159,7 +182,8 @@ impl Builder<'_> {
             Some((gamma, beta)) => {
                 spec.act(Act::None)
                     .add_prenormed(self.g, node, x, pre, &cw.w, &cw.b, y)?;
-                self.frame_norm(node, y, &gamma, &beta, spec.act, None)
+                let partials = norm::Partials::Node { block: norm::BLOCK };
+                self.frame_norm(node, y, &gamma, &beta, spec.act, None, partials)
             }
         }
     }
@@ -175,7 +199,9 @@ impl Builder<'_> {
         Ok(y.n / CAMERAS)
     }
 
-    /// `y = act(BN_frame(y)) [+ res]` in place, each frame's six images by their statistics.
+    /// `y = act(BN_frame(y)) [+ res]` in place, each frame's six images by their statistics,
+    /// the block partials from `partials`.
+    #[allow(clippy::too_many_arguments)]
     fn frame_norm(
         &mut self,
         node: &str,
@@ -184,10 +210,11 @@ impl Builder<'_> {
         beta: &[f32],
         act: Act,
         res: Option<View>,
+        partials: norm::Partials,
     ) -> Result<()> {
         let groups = self.frames_of(node, y)?;
         let name = format!("{node}.bn");
-        norm::add(self.g, &name, y, groups, gamma, beta, act, y, res)?;
+        norm::add_with(self.g, &name, y, groups, gamma, beta, act, y, res, partials)?;
         Ok(())
     }
 
@@ -246,6 +273,18 @@ impl Builder<'_> {
                 let name = format!("{p}.project");
                 let cw = self.w.conv_for(&name, bn)?;
                 let (se_name, hidden) = (format!("{p}.se"), b.se_hidden);
+                let pp = match cw.frame_bn {
+                    Some(_) => {
+                        let groups = self.frames_of(&name, out)?;
+                        if gemm::writes_partials(&proj, out, groups, variant) {
+                            let bn = format!("{name}.bn");
+                            Some(norm::producer_partials(self.g, &bn, out, groups, 16)?)
+                        } else {
+                            None
+                        }
+                    }
+                    None => None,
+                };
                 gemm::add_gated(
                     &proj,
                     self.g,
@@ -259,9 +298,13 @@ impl Builder<'_> {
                     Box::new(move |g, s| {
                         se::add_squeeze(g, &se_name, d, hidden, &sw, s).map(|_| ())
                     }),
+                    pp,
                 )?;
                 if let Some((gamma, beta)) = &cw.frame_bn {
-                    self.frame_norm(&name, out, gamma, beta, Act::None, res)?;
+                    let partials = pp.map_or(norm::Partials::Node { block: norm::BLOCK }, |pp| {
+                        norm::Partials::Producer(pp)
+                    });
+                    self.frame_norm(&name, out, gamma, beta, Act::None, res, partials)?;
                 }
                 cur = out;
                 (h, w) = (oh, ow);

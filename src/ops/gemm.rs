@@ -2,11 +2,14 @@
 //! y `[n, h, w, cout]` (view). Two kernels: a register-tiled one for CPU adapters and a
 //! workgroup-memory tiled one for GPUs; `Conv2d` layers with k = 1, stride 1, no padding and one
 //! group are routed here. [`add_gated`] also scales x per (image, channel) by an SE gate
-//! `[n, cin]` as it loads it (the backbone's project convs on CPU adapters).
+//! `[n, cin]` as it loads it (the backbone's project convs on CPU adapters);
+//! [`add_with_partials`] also writes a frame norm's block partials of y (`[tiles][cout]`
+//! (mean, M2) pairs) so that the norm needs no pass over y for its statistics.
 
 use crate::error::{Error, Result};
 use crate::gpu::{GraphBuilder, Kernel, NodeDesc, NodeId, TensorId, groups};
 use crate::ops::conv2d::{Conv2d, ConvParams, Tile, check_io};
+use crate::ops::norm::ProducerPartials;
 use crate::ops::{View, vec4_constant};
 
 /// Which GEMM kernel to use.
@@ -60,7 +63,55 @@ pub fn add(
     res: Option<View>,
     variant: GemmVariant,
 ) -> Result<NodeId> {
-    add_impl(c, g, name, x, w_oihw, bias, y, res, variant, None)
+    add_impl(c, g, name, x, w_oihw, bias, y, res, variant, None, None)
+}
+
+/// Whether [`add_with_partials`] applies: the register kernel with 16-row tiles, a plain GEMM
+/// (no activation), whole vec4 outputs, and every group of `groups` (frames) whole tiles.
+pub fn writes_partials(c: &Conv2d, y: View, groups: usize, variant: GemmVariant) -> bool {
+    match variant {
+        GemmVariant::Register { tm, .. } => {
+            tm == 16
+                && is_pointwise(c)
+                && c.act == crate::ops::Act::None
+                && vec4_constant(&[y], c.cout) == 1.0
+                && groups > 0
+                && y.n.is_multiple_of(groups)
+                && (y.n / groups * y.h * y.w).is_multiple_of(tm)
+        }
+        GemmVariant::Workgroup => false,
+    }
+}
+
+/// [`add`] (no residual) that also writes the frame norm's block partials of `y` into
+/// `pp` (`norm::producer_partials` with blocks of the tile's 16 rows): the norm's statistics
+/// then skip the pass that reads `y` again (`norm::Partials::Producer`). The partials have the
+/// bits a `norm_partial` node over the same blocks computes. Requires [`writes_partials`].
+#[allow(clippy::too_many_arguments)]
+pub fn add_with_partials(
+    c: &Conv2d,
+    g: &mut GraphBuilder,
+    name: &str,
+    x: View,
+    w_oihw: &[f32],
+    bias: &[f32],
+    y: View,
+    variant: GemmVariant,
+    pp: ProducerPartials,
+) -> Result<NodeId> {
+    add_impl(
+        c,
+        g,
+        name,
+        x,
+        w_oihw,
+        bias,
+        y,
+        None,
+        variant,
+        None,
+        Some(pp),
+    )
 }
 
 /// Adds the squeeze node that writes SE's gate `[n, cin]` into the given tensor ([`add_gated`]).
@@ -80,7 +131,8 @@ pub fn gate_applies(c: &Conv2d, x: View, variant: GemmVariant) -> bool {
 /// `y = W (x * s) + b [+ res]` with SE's per-(image, channel) gate `s` applied as x is loaded:
 /// SE's scale node and its output tensor disappear. `squeeze` adds the node that writes `s`
 /// `[x.n, cin]` into the tensor it is given (a slice of this node's bias buffer), before this
-/// node. Requires [`gate_applies`].
+/// node. Requires [`gate_applies`]; with `partials` (and no `res`), also [`writes_partials`], as
+/// [`add_with_partials`].
 #[allow(clippy::too_many_arguments)]
 pub fn add_gated(
     c: &Conv2d,
@@ -93,6 +145,7 @@ pub fn add_gated(
     res: Option<View>,
     variant: GemmVariant,
     squeeze: Squeeze<'_>,
+    partials: Option<ProducerPartials>,
 ) -> Result<NodeId> {
     if !gate_applies(c, x, variant) {
         return Err(Error::node(
@@ -103,7 +156,19 @@ pub fn add_gated(
             ),
         ));
     }
-    add_impl(c, g, name, x, w_oihw, bias, y, res, variant, Some(squeeze))
+    add_impl(
+        c,
+        g,
+        name,
+        x,
+        w_oihw,
+        bias,
+        y,
+        res,
+        variant,
+        Some(squeeze),
+        partials,
+    )
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -118,6 +183,7 @@ fn add_impl(
     res: Option<View>,
     variant: GemmVariant,
     squeeze: Option<Squeeze<'_>>,
+    partials: Option<ProducerPartials>,
 ) -> Result<NodeId> {
     if !is_pointwise(c) {
         return Err(Error::node(
@@ -143,6 +209,26 @@ fn add_impl(
         wg: 8,
         rows: 1,
     };
+    if let Some(pp) = partials {
+        let fits = res.is_none()
+            && writes_partials(c, y, pp.groups, variant)
+            && pp.block == 16
+            && pp.c == c.cout
+            && pp.groups * pp.m == y.n * y.h * y.w;
+        if !fits {
+            return Err(Error::node(
+                name,
+                format!(
+                    "the frame norm's partials fuse only into a register GEMM of 16-row tiles without activation or residual, whole vec4 outputs and groups of whole tiles matching the partials ({c:?}, output {}x{}x{}x{}, {variant:?}, partials {pp:?}, residual {})",
+                    y.n,
+                    y.h,
+                    y.w,
+                    y.c,
+                    res.is_some()
+                ),
+            ));
+        }
+    }
     let (wp, bp) = c.repack(w_oihw, bias, tile);
     let c4 = wp.len() / 4 / c.cin;
     let wt = g.persistent(&format!("{name}.weight"), &[wp.len()], Some(&wp))?;
@@ -216,11 +302,19 @@ fn add_impl(
                 // Ungated nodes leave GATE and GOFF at their defaults: the same pipelines.
                 k.extend([("GATE", 1.0), ("GOFF", (goff / 4) as f64)]);
             }
+            // Without partials the slot binds y (unread): the same pipelines as before STATS.
+            let st = match partials {
+                Some(pp) => {
+                    k.push(("STATS", 1.0));
+                    pp.stats
+                }
+                None => y.t,
+            };
             NodeDesc::new(
                 name,
                 Kernel::GemmReg,
                 &p,
-                vec![x.t, wt, bt, y.t, r.t, xt],
+                vec![x.t, wt, bt, y.t, r.t, xt, st],
                 [groups(tiles, wg), 1, (c4 / tc4) as u32],
             )
             .with_constants(&k)

@@ -74,6 +74,71 @@ impl FrameStats {
     }
 }
 
+/// A frame norm's statistics tensor allocated before the node that produces `x`, for a producer
+/// that writes the block partials itself (the register GEMM's `STATS` epilogue,
+/// `gemm::add_with_partials`): per group of `m` rows, `m / block` blocks of `block` rows each,
+/// `(mean, M2)` pairs at `[group][block][c]` (the layout `norm_partial` writes). [`add_with`]
+/// and [`add_stats_with`] then add only the final (and apply) nodes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ProducerPartials {
+    /// The `{name}.stats` tensor.
+    pub stats: TensorId,
+    /// Rows per block.
+    pub block: usize,
+    /// Groups of rows normalised separately.
+    pub groups: usize,
+    /// Rows per group (a multiple of `block`).
+    pub m: usize,
+    /// Channels.
+    pub c: usize,
+}
+
+impl ProducerPartials {
+    /// Blocks per group.
+    pub fn blocks(&self) -> usize {
+        self.m / self.block
+    }
+}
+
+/// Where a frame norm's block partials come from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Partials {
+    /// A `{name}.partial` node that reads x, over blocks of this many rows ([`BLOCK`] in
+    /// [`add`] and [`add_stats`]).
+    Node {
+        /// Rows per block.
+        block: usize,
+    },
+    /// x's producer writes them ([`producer_partials`]).
+    Producer(ProducerPartials),
+}
+
+/// Allocates `{name}.stats` for a producer of `x` that writes the partials over blocks of
+/// `block` rows ([`ProducerPartials`]); every group's rows must be whole blocks.
+pub fn producer_partials(
+    g: &mut GraphBuilder,
+    name: &str,
+    x: View,
+    groups: usize,
+    block: usize,
+) -> Result<ProducerPartials> {
+    let (m, c) = norm_rows(name, x, groups)?;
+    if block == 0 || !m.is_multiple_of(block) {
+        return Err(Error::node(
+            name,
+            format!("{m} rows per group are not whole blocks of {block}"),
+        ));
+    }
+    let stats = stats_tensor(g, name, groups, m / block, c)?;
+    Ok(ProducerPartials {
+        stats,
+        block,
+        groups,
+        m,
+        c,
+    })
+}
+
 /// Adds the statistics and apply nodes (`{name}.partial`, `{name}.final`, `{name}.apply`);
 /// the images of `x` are `groups` runs of `x.n / groups`, each normalised by its own
 /// statistics. `gamma`, `beta` `[c]` (BN's weight and bias) become the persistent `{name}.gb`,
@@ -91,6 +156,34 @@ pub fn add(
     y: View,
     res: Option<View>,
 ) -> Result<NodeId> {
+    add_with(
+        g,
+        name,
+        x,
+        groups,
+        gamma,
+        beta,
+        act,
+        y,
+        res,
+        Partials::Node { block: BLOCK },
+    )
+}
+
+/// [`add`] with the partials from `partials`: a node over blocks of its size, or x's producer.
+#[allow(clippy::too_many_arguments)]
+pub fn add_with(
+    g: &mut GraphBuilder,
+    name: &str,
+    x: View,
+    groups: usize,
+    gamma: &[f32],
+    beta: &[f32],
+    act: Act,
+    y: View,
+    res: Option<View>,
+    partials: Partials,
+) -> Result<NodeId> {
     let c = x.c;
     for (what, v) in std::iter::once(("output", y)).chain(res.map(|r| ("residual", r))) {
         if (v.n, v.h, v.w, v.c) != (x.n, x.h, x.w, x.c) {
@@ -103,7 +196,7 @@ pub fn add(
             ));
         }
     }
-    let (p, stats, gb, v4) = stats_nodes(g, name, x, groups, gamma, beta, y, res)?;
+    let (p, stats, gb, v4) = stats_nodes(g, name, x, groups, gamma, beta, y, res, partials)?;
     let lanes = if v4 == 1.0 { 4 } else { 1 };
     let r = res.unwrap_or(y);
     g.node(
@@ -133,7 +226,31 @@ pub fn add_stats(
     beta: &[f32],
     act: Act,
 ) -> Result<FrameStats> {
-    let (p, stats, _, _) = stats_nodes(g, name, x, groups, gamma, beta, x, None)?;
+    add_stats_with(
+        g,
+        name,
+        x,
+        groups,
+        gamma,
+        beta,
+        act,
+        Partials::Node { block: BLOCK },
+    )
+}
+
+/// [`add_stats`] with the partials from `partials`.
+#[allow(clippy::too_many_arguments)]
+pub fn add_stats_with(
+    g: &mut GraphBuilder,
+    name: &str,
+    x: View,
+    groups: usize,
+    gamma: &[f32],
+    beta: &[f32],
+    act: Act,
+    partials: Partials,
+) -> Result<FrameStats> {
+    let (p, stats, _, _) = stats_nodes(g, name, x, groups, gamma, beta, x, None, partials)?;
     Ok(FrameStats {
         stats,
         c: x.c,
@@ -144,8 +261,39 @@ pub fn add_stats(
     })
 }
 
-/// The checks, the `gb` and `stats` tensors and the partial and final nodes of [`add`]: its
-/// params, the stats and gamma-beta tensors and the vec4 constant.
+/// Rows per group and channels of a frame norm on `x`, checked.
+fn norm_rows(name: &str, x: View, groups: usize) -> Result<(usize, usize)> {
+    if groups == 0 || !x.n.is_multiple_of(groups) {
+        return Err(Error::node(
+            name,
+            format!("{} images do not split into {groups} groups", x.n),
+        ));
+    }
+    let m = x.n / groups * x.h * x.w;
+    if m == 0 || x.c == 0 {
+        return Err(Error::node(name, "normalising an empty view"));
+    }
+    Ok((m, x.c))
+}
+
+/// `{name}.stats`: the partials `[groups][blocks][c]` (pairs), then scale and shift
+/// `[groups][c]` each; read as vec4s, so a whole number of them.
+fn stats_tensor(
+    g: &mut GraphBuilder,
+    name: &str,
+    groups: usize,
+    blocks: usize,
+    c: usize,
+) -> Result<TensorId> {
+    g.transient(
+        &format!("{name}.stats"),
+        &[(2 * groups * (blocks * c + c)).next_multiple_of(4)],
+    )
+}
+
+/// The checks, the `gb` and `stats` tensors and the partial (unless x's producer writes the
+/// partials) and final nodes of [`add`]: its params, the stats and gamma-beta tensors and the
+/// vec4 constant.
 #[allow(clippy::too_many_arguments)]
 fn stats_nodes(
     g: &mut GraphBuilder,
@@ -156,6 +304,7 @@ fn stats_nodes(
     beta: &[f32],
     y: View,
     res: Option<View>,
+    partials: Partials,
 ) -> Result<(NormParams, TensorId, TensorId, f64)> {
     let c = x.c;
     for (t, v) in [("weight", gamma), ("bias", beta)] {
@@ -167,27 +316,38 @@ fn stats_nodes(
             });
         }
     }
-    if groups == 0 || !x.n.is_multiple_of(groups) {
-        return Err(Error::node(
-            name,
-            format!("{} images do not split into {groups} groups", x.n),
-        ));
-    }
-    let m = x.n / groups * x.h * x.w;
-    if m == 0 || c == 0 {
-        return Err(Error::node(name, "normalising an empty view"));
-    }
+    let (m, _) = norm_rows(name, x, groups)?;
+    let (block, stats) = match partials {
+        Partials::Node { block } => {
+            if block == 0 {
+                return Err(Error::node(name, "blocks of 0 rows"));
+            }
+            (block, None)
+        }
+        Partials::Producer(pp) => {
+            if (pp.groups, pp.m, pp.c) != (groups, m, c) {
+                return Err(Error::node(
+                    name,
+                    format!(
+                        "the producer's partials cover {} groups of {} rows x {} channels, the norm {groups} of {m} x {c}",
+                        pp.groups, pp.m, pp.c
+                    ),
+                ));
+            }
+            (pp.block, Some(pp.stats))
+        }
+    };
     let gb = g.persistent(
         &format!("{name}.gb"),
         &[2 * c],
         Some(&[gamma, beta].concat()),
     )?;
-    let blocks = m.div_ceil(BLOCK);
-    // Read as vec4s: a whole number of them.
-    let stats = g.transient(
-        &format!("{name}.stats"),
-        &[(2 * groups * (blocks * c + c)).next_multiple_of(4)],
-    )?;
+    let blocks = m.div_ceil(block);
+    let producer = stats.is_some();
+    let stats = match stats {
+        Some(s) => s,
+        None => stats_tensor(g, name, groups, blocks, c)?,
+    };
     let r = res.unwrap_or(y);
     let p = NormParams {
         m: m as u32,
@@ -206,23 +366,36 @@ fn stats_nodes(
     let views: Vec<View> = [x, y].into_iter().chain(res).collect();
     let v4 = vec4_constant(&views, c);
     let lanes = if v4 == 1.0 { 4 } else { 1 };
+    // The default block leaves the constant unset: the same pipelines as before it existed.
+    let bk: &[(&str, f64)] = if block == BLOCK {
+        &[]
+    } else {
+        &[("NORM_BLOCK", block as f64)]
+    };
+    // The final node reads only the stats: four channels per invocation wherever c allows.
+    let fl = if c.is_multiple_of(4) { 4 } else { 1 };
+    if !producer {
+        g.node(
+            NodeDesc::new(
+                format!("{name}.partial"),
+                Kernel::NormPartial,
+                &p,
+                vec![x.t, gb, stats],
+                Kernel::NormPartial.flat_dispatch(groups * blocks * c / lanes)?,
+            )
+            .with_constants(&[&[("V4", v4)], bk].concat()),
+        )?;
+    }
     g.node(
         NodeDesc::new(
-            format!("{name}.partial"),
-            Kernel::NormPartial,
+            format!("{name}.final"),
+            Kernel::NormFinal,
             &p,
             vec![x.t, gb, stats],
-            Kernel::NormPartial.flat_dispatch(groups * blocks * c / lanes)?,
+            Kernel::NormFinal.dispatch([groups * c / fl, 1, 1])?,
         )
-        .with_constants(&[("V4", v4)]),
+        .with_constants(&[&[("V4", if fl == 4 { 1.0 } else { 0.0 })], bk].concat()),
     )?;
-    g.node(NodeDesc::new(
-        format!("{name}.final"),
-        Kernel::NormFinal,
-        &p,
-        vec![x.t, gb, stats],
-        Kernel::NormFinal.dispatch([groups * c, 1, 1])?,
-    ))?;
     Ok((p, stats, gb, v4))
 }
 
@@ -236,6 +409,21 @@ pub fn cpu(
     beta: &[f32],
     act: Act,
     res: Option<&[f32]>,
+) -> Vec<f32> {
+    cpu_blocks(x, c, groups, gamma, beta, act, res, BLOCK)
+}
+
+/// [`cpu`] over blocks of `block` rows ([`Partials`]).
+#[allow(clippy::too_many_arguments)]
+pub fn cpu_blocks(
+    x: &[f32],
+    c: usize,
+    groups: usize,
+    gamma: &[f32],
+    beta: &[f32],
+    act: Act,
+    res: Option<&[f32]>,
+    block: usize,
 ) -> Vec<f32> {
     let rows = x.len() / c;
     let m = rows / groups;
@@ -254,6 +442,7 @@ pub fn cpu(
             beta,
             act,
             res.map(|r| &r[span.clone()]),
+            block,
         );
         y[span].copy_from_slice(&out);
     }
@@ -268,14 +457,15 @@ fn cpu_group(
     beta: &[f32],
     act: Act,
     res: Option<&[f32]>,
+    block: usize,
 ) -> Vec<f32> {
     let m = x.len() / c;
     let mut y = vec![0.0; x.len()];
     for ch in 0..c {
         // (rows, mean, M2) per block, combined in block order.
         let mut acc: Option<(f32, f32, f32)> = None;
-        for r0 in (0..m).step_by(BLOCK) {
-            let rows = r0..(r0 + BLOCK).min(m);
+        for r0 in (0..m).step_by(block) {
+            let rows = r0..(r0 + block).min(m);
             let nb = rows.len() as f32;
             let mut s = 0.0f32;
             for r in rows.clone() {
