@@ -65,6 +65,45 @@ impl IouAcc {
     }
 }
 
+/// The probability thresholds of [`SweepAcc`]: 0.1 .. 0.9 (0.5 is what [`IouAcc`] counts).
+pub const SWEEP: [f32; 9] = [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9];
+
+/// Intersection / union counts at t0 per class at each threshold of [`SWEEP`]
+/// (`p_class >= threshold`): how far a class's IoU is held back by where its probabilities
+/// sit rather than by what the maps see (a calibration diagnostic; the reported IoU stays at
+/// 0.5).
+#[derive(Clone, Debug, Default)]
+pub struct SweepAcc {
+    inter: [[u64; CLASSES]; SWEEP.len()],
+    union: [[u64; CLASSES]; SWEEP.len()],
+}
+
+impl SweepAcc {
+    /// `maps` and `bits` as [`IouAcc::add`]; only the t0 map is read.
+    pub fn add(&mut self, maps: &[f32], bits: &[u8], cells: usize) {
+        for (i, &b) in bits.iter().take(cells).enumerate() {
+            for c in 0..CLASSES {
+                let p = maps[i * 2 * CLASSES + 2 * c];
+                let gt = b & (1 << c) != 0;
+                for (k, &th) in SWEEP.iter().enumerate() {
+                    let pred = p >= th;
+                    self.inter[k][c] += (pred && gt) as u64;
+                    self.union[k][c] += (pred || gt) as u64;
+                }
+            }
+        }
+    }
+    /// IoU at t0 of class c at threshold `SWEEP[k]` (NaN when neither has the class).
+    pub fn iou(&self, k: usize, c: usize) -> f64 {
+        let u = self.union[k][c];
+        if u == 0 {
+            f64::NAN
+        } else {
+            self.inter[k][c] as f64 / u as f64
+        }
+    }
+}
+
 /// L2 (m) between plan and expert positions, steps 1..10 at 0.5 s.
 pub fn l2_per_step(plan: &[[f32; 2]], expert: &[[f32; 2]]) -> Vec<f32> {
     plan.iter()
@@ -192,6 +231,47 @@ mod tests {
         assert!((acc.iou(0, 2) - 1.0 / 3.0).abs() < 1e-12);
         assert!((acc.iou_all(2) - 1.0 / 3.0).abs() < 1e-12);
         assert!(acc.iou(0, 3).is_nan(), "absent class has no IoU");
+    }
+
+    /// The sweep at 0.5 equals the reported t0 IoU on random maps; a known mask at other
+    /// thresholds.
+    #[test]
+    fn the_threshold_sweep_counts_what_iou_counts_at_one_half() {
+        let cells = 64;
+        let mut rng = crate::util::Rng::new(31);
+        let maps = rng.vec(FUTURE_MAPS * cells * 8, 0.0, 1.0);
+        let bits: Vec<u8> = (0..FUTURE_MAPS * cells)
+            .map(|_| (rng.next_u64() & 15) as u8)
+            .collect();
+        let (mut acc, mut sw) = (IouAcc::new(), SweepAcc::default());
+        acc.add(&maps, &bits, cells);
+        sw.add(&maps, &bits, cells);
+        let half = SWEEP
+            .iter()
+            .position(|&t| t == 0.5)
+            .expect("0.5 in the sweep");
+        for c in 0..CLASSES {
+            assert_eq!(
+                sw.iou(half, c).to_bits(),
+                acc.iou(0, c).to_bits(),
+                "class {c}"
+            );
+        }
+        // Vehicle at 0.9, 0.6, 0.49 on cells 0, 1, 3, labelled on 1, 2: at 0.3 cells 0, 1, 3
+        // are predicted (IoU 1/4), at 0.7 cell 0 only (0/3).
+        let mut maps = vec![0f32; cells * 8];
+        let mut bits = vec![0u8; cells];
+        maps[4] = 0.9;
+        maps[8 + 4] = 0.6;
+        maps[3 * 8 + 4] = 0.49;
+        bits[1] = 1 << 2;
+        bits[2] = 1 << 2;
+        let mut sw = SweepAcc::default();
+        sw.add(&maps, &bits, cells);
+        let at = |t: f32| SWEEP.iter().position(|&x| x == t).expect("threshold");
+        assert!((sw.iou(at(0.3), 2) - 0.25).abs() < 1e-12);
+        assert_eq!(sw.iou(at(0.7), 2), 0.0);
+        assert!(sw.iou(at(0.5), 3).is_nan());
     }
 
     #[test]

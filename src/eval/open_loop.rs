@@ -8,7 +8,7 @@ use serde::Serialize;
 use crate::data::Dataset;
 use crate::data::flow_est::FlowInput;
 use crate::error::Result;
-use crate::eval::metrics::{self, IouAcc};
+use crate::eval::metrics::{self, IouAcc, SWEEP, SweepAcc};
 use crate::gpu::Gpu;
 use crate::model::arch::{PLAN_STEPS, STATE};
 use crate::model::config::{CAMERAS, CLASS_NAMES, CLASSES, FUTURE_MAPS, PAST_FRAMES};
@@ -52,6 +52,19 @@ pub struct EvalReport {
     /// sequences).
     #[serde(default)]
     pub per_sequence: Vec<SeqStats>,
+    /// IoU at t0 per class (and mean) at the probability thresholds `metrics::SWEEP`: where
+    /// each class's best threshold lies (the reported IoU is at 0.5).
+    #[serde(default)]
+    pub iou_t0_by_threshold: Vec<ThresholdRow>,
+}
+
+/// One threshold of [`EvalReport::iou_t0_by_threshold`].
+#[derive(Clone, Debug, Serialize, serde::Deserialize)]
+pub struct ThresholdRow {
+    /// `p_class >= threshold` counts as predicted.
+    pub threshold: f64,
+    /// Per class and mean, at t0.
+    pub iou: Vec<(String, f64)>,
 }
 
 impl EvalReport {
@@ -112,6 +125,7 @@ pub fn evaluate(
     let grid = cfg.output;
     let cells = grid.rows * grid.cols;
     let mut iou = IouAcc::new();
+    let mut sweep = SweepAcc::default();
     let (mut l2a, mut l2u) = ([0f64; 5], [0f64; 5]);
     let (mut n, mut coll, mut coll_n, mut off, mut fallbacks) =
         (0usize, 0usize, 0usize, 0usize, 0usize);
@@ -182,7 +196,9 @@ pub fn evaluate(
                 *reasons.entry(name).or_insert(0usize) += 1;
             }
             let mut one = IouAcc::new();
-            one.add(pipe.net.maps()?, &s.labels.bits, cells);
+            let maps = pipe.net.maps()?;
+            one.add(maps, &s.labels.bits, cells);
+            sweep.add(maps, &s.labels.bits, cells);
             iou.merge(&one);
             let st = per_sequence.last_mut().expect("this sequence's stats");
             for c in 0..CLASSES {
@@ -266,6 +282,20 @@ pub fn evaluate(
         median_ms_streaming: crate::util::median(&times),
         flow: w.variant.has_flow().then_some(flow_input),
         per_sequence: per_sequence.into_iter().filter(|s| s.samples > 0).collect(),
+        iou_t0_by_threshold: SWEEP
+            .iter()
+            .enumerate()
+            .map(|(k, &threshold)| {
+                let mut iou: Vec<(String, f64)> = (0..CLASSES)
+                    .map(|c| (CLASS_NAMES[c].to_string(), sweep.iou(k, c)))
+                    .collect();
+                let m = mean(&iou.iter().map(|x| x.1).collect::<Vec<_>>());
+                iou.push(("mean".into(), m));
+                // The f32 threshold as its decimal (0.1, not 0.10000000149).
+                let threshold = (f64::from(threshold) * 1e6).round() / 1e6;
+                ThresholdRow { threshold, iou }
+            })
+            .collect(),
     })
 }
 

@@ -757,6 +757,7 @@ mod tests {
             median_ms_streaming: ms,
             flow: None,
             per_sequence: Vec::new(),
+            iou_t0_by_threshold: Vec::new(),
         }
     }
 
