@@ -50,6 +50,59 @@ fn store_post(pix: u32, v0: vec4<f32>, v1: vec4<f32>) {
     store4_lin(pix, 4u, 8u, post.m10 * t0 + post.m11 * t1 + post.c);
 }
 
+// DOWN = 1 (with POST): the tile also writes its output's 2x2 means (`downsample2x`'s sum,
+// in its order) into `dn`, pixel (img, Y / 2, X / 2) at channel DN_CO of a view with channel
+// stride DN_CS: the next BEV step's down(S) without the pass that reads S back. Whole tiles
+// only (ow a multiple of 16, oh of 4) and whole-vec4 views (the op checks).
+override DOWN: u32 = 0u;
+override DN_CS: u32 = 8u;
+override DN_CO: u32 = 0u;
+@group(0) @binding(6) var<storage, read_write> dn: array<vec4<f32>>;
+
+// What `store_post` stores at pixel `pix` (residual included; YV4), stored, and returned.
+fn post_px(pix: u32, a: mat4x4<f32>, bm: mat4x4<f32>) -> mat2x4<f32> {
+    let t0 = activate4(a[0] + bm[0], ACT);
+    let t1 = activate4(a[1] + bm[1], ACT);
+    var o0 = post.m00 * t0 + post.m01 * t1 + post.b;
+    var o1 = post.m10 * t0 + post.m11 * t1 + post.c;
+    if (RES != 0u) {
+        let rb = pix * p.res_cs + p.res_co;
+        o0 += res[rb >> 2u];
+        o1 += res[(rb >> 2u) + 1u];
+    }
+    let ob = pix * p.out_cs + p.out_co;
+    y[ob >> 2u] = o0;
+    y[(ob >> 2u) + 1u] = o1;
+    return mat2x4<f32>(o0, o1);
+}
+
+// Output pixels (Y, X), (Y, X + 1), (Y + 1, X), (Y + 1, X + 1) of image img (Y, X even) and
+// their mean into `dn`.
+fn down_quad(img: u32, oy: u32, ox: u32, q00: mat4x4<f32>, q01: mat4x4<f32>, q10: mat4x4<f32>, q11: mat4x4<f32>, bm: mat4x4<f32>) {
+    let pix = (img * p.oh + oy) * p.ow + ox;
+    let v00 = post_px(pix, q00, bm);
+    let v01 = post_px(pix + 1u, q01, bm);
+    let v10 = post_px(pix + p.ow, q10, bm);
+    let v11 = post_px(pix + p.ow + 1u, q11, bm);
+    let db = (((img * (p.oh / 2u) + oy / 2u) * (p.ow / 2u) + ox / 2u) * DN_CS + DN_CO) >> 2u;
+    dn[db] = 0.25 * (v00[0] + v01[0] + v10[0] + v11[0]);
+    dn[db + 1u] = 0.25 * (v00[1] + v01[1] + v10[1] + v11[1]);
+}
+
+// Row pair (r0, r1) at output row oy of a DOWN tile: 8 quads along the 16 columns.
+fn down_rows(img: u32, oy: u32, ox0: u32, r0: ptr<function, Acc>, r1: ptr<function, Acc>, bm: mat4x4<f32>) {
+    let a = *r0;
+    let b = *r1;
+    down_quad(img, oy, ox0, a.a0, a.a1, b.a0, b.a1, bm);
+    down_quad(img, oy, ox0 + 2u, a.a2, a.a3, b.a2, b.a3, bm);
+    down_quad(img, oy, ox0 + 4u, a.a4, a.a5, b.a4, b.a5, bm);
+    down_quad(img, oy, ox0 + 6u, a.a6, a.a7, b.a6, b.a7, bm);
+    down_quad(img, oy, ox0 + 8u, a.a8, a.a9, b.a8, b.a9, bm);
+    down_quad(img, oy, ox0 + 10u, a.a10, a.a11, b.a10, b.a11, bm);
+    down_quad(img, oy, ox0 + 12u, a.a12, a.a13, b.a12, b.a13, bm);
+    down_quad(img, oy, ox0 + 14u, a.a14, a.a15, b.a14, b.a15, bm);
+}
+
 // Low-resolution column window entry k (column m0 - 1 + k, clamped) of row `iy` (clamped).
 fn up_load(rb: u32, m: i32, c0: u32, nc: u32) -> vec4<f32> {
     let b = (rb + u32(clamp(m, 0, i32(p.iw) - 1))) * p.in_cs + c0;
@@ -192,6 +245,11 @@ fn conv2d_up(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(workgroup_i
     let c_end = p.cout_g;
     let bm = load_bias(cb * TC4);
     if (POST != 0u) { post = load_post(); }
+    if (DOWN != 0u) {
+        down_rows(img, oy0, ox0, &a0, &a1, bm);
+        down_rows(img, oy0 + 2u, ox0, &a2, &a3, bm);
+        return;
+    }
     let nvalid = min(16u, p.ow - ox0);
     let pix0 = (img * p.oh + oy0) * p.ow + ox0;
     store_row_tile(&a0, pix0, 1u, nvalid, cb * TC4 * 4u, c_end, bm);

@@ -711,6 +711,7 @@ fn fused_tail_matches_cpu_reference() {
             (&w2, &b2),
             yv,
             rt.map(|(_, v)| v),
+            None,
         )
         .unwrap();
         assert_eq!(g.nodes().len(), 1, "one node");
@@ -739,6 +740,118 @@ fn fused_tail_matches_cpu_reference() {
             &want.data,
             1e-4,
             1e-4,
+        );
+    }
+}
+
+/// The fused tail writing its output's 2x2 mean as well (`upconv::add_tail` with `down`, the
+/// next BEV step's input, into a channel view as the network's `cat`) against the tail
+/// followed by a `Resample::Down2x` node: the same bits in y and in the mean; the mean
+/// against the CPU reference (the tail's, then the downsampling's); the channels around the
+/// view untouched. A down view of the wrong size, or outputs that are not whole 16 x 4
+/// tiles, is refused naming the node.
+#[test]
+fn fused_tail_writing_the_next_steps_mean_equals_tail_then_downsample() {
+    let gpu = gpu();
+    if !gpu.is_software() {
+        return; // The fused tail is the CPU adapters' path.
+    }
+    let nc = upconv::TAIL_CHANNELS;
+    for seed in [830, 831] {
+        let mut rng = Rng::new(seed);
+        let cin = 4 * rng.int(1, 4);
+        let conv = Conv2d::new(cin, nc, 3).act(random_act(&mut rng));
+        let post = Conv2d::new(nc, nc, 1);
+        // Outputs of whole 16 x 4 tiles: inputs 8k wide, 2k high.
+        let (n, h, w) = (rng.int(1, 2), 2 * rng.int(1, 4), 8 * rng.int(1, 3));
+        let (oh, ow) = (2 * h, 2 * w);
+        let x = rand_host(&mut rng, n, h, w, cin);
+        let w1 = rng.vec(conv.weight_shape().iter().product(), -0.5, 0.5);
+        let b1 = rng.vec(nc, -0.5, 0.5);
+        let w2 = rng.vec(nc * nc, -0.5, 0.5);
+        let b2 = rng.vec(nc, -0.5, 0.5);
+        let res = (seed % 2 == 0).then(|| rand_host(&mut rng, n, oh, ow, nc));
+        // The mean goes to channels 4..12 of a 16-channel tensor (as `cat`'s last slice).
+        let (dpre, dpost) = (4, 4);
+        let what = format!("seed {seed} {conv:?} n{n} {h}x{w} res {}", res.is_some());
+        let mut outs = Vec::new();
+        for fused in [false, true] {
+            let mut g = GraphBuilder::for_gpu(gpu);
+            let (xt, xv) = input_view(&mut g, "x", [n, h, w, cin], 0, 0);
+            let (yt, yv) = input_view(&mut g, "y", [n, oh, ow, nc], 0, 0);
+            let (dt, dv) = input_view(&mut g, "d", [n, h, w, nc], dpre, dpost);
+            let rt = res
+                .as_ref()
+                .map(|_| input_view(&mut g, "res", [n, oh, ow, nc], 0, 0));
+            g.output(yt);
+            g.output(dt);
+            let (c1w, c2w) = ((&w1[..], &b1[..]), (&w2[..], &b2[..]));
+            let rv = rt.map(|(_, v)| v);
+            if fused {
+                upconv::add_tail(&conv, &post, &mut g, "tail", xv, c1w, c2w, yv, rv, Some(dv))
+                    .unwrap();
+                assert_eq!(g.nodes().len(), 1, "{what}: one node");
+            } else {
+                upconv::add_tail(&conv, &post, &mut g, "tail", xv, c1w, c2w, yv, rv, None).unwrap();
+                Resample::Down2x.add(&mut g, "down", yv, dv).unwrap();
+            }
+            let mut graph = g.build(gpu, BuildOptions::default()).unwrap();
+            graph.write(xt, &x.data).unwrap();
+            graph
+                .write(dt, &vec![SENTINEL; n * h * w * (dpre + nc + dpost)])
+                .unwrap();
+            if let (Some((rt, _)), Some(r)) = (rt, &res) {
+                graph.write(rt, &r.data).unwrap();
+            }
+            graph.run().unwrap();
+            outs.push((
+                graph.read(yt).unwrap().to_vec(),
+                graph.read(dt).unwrap().to_vec(),
+            ));
+        }
+        let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
+        assert!(
+            bits(&outs[0].0) == bits(&outs[1].0),
+            "{what}: the tails' outputs differ"
+        );
+        assert!(
+            bits(&outs[0].1) == bits(&outs[1].1),
+            "{what}: the means differ"
+        );
+        let ct = dpre + nc + dpost;
+        check_untouched(&outs[1].1, ct, dpre, nc);
+        let tail = upconv::cpu_tail(&conv, &post, &x, (&w1, &b1), (&w2, &b2), res.as_ref());
+        let want = Resample::Down2x.cpu(&tail);
+        let got: Vec<f32> = (0..n * h * w)
+            .flat_map(|p| outs[1].1[p * ct + dpre..p * ct + dpre + nc].to_vec())
+            .collect();
+        assert_close(&what, &got, &want.data, 1e-4, 1e-4);
+    }
+    // A down view of the wrong size; outputs 20 wide (not whole 16-column tiles).
+    for (w, dw) in [(8, 4), (10, 10)] {
+        let mut g = GraphBuilder::for_gpu(gpu);
+        let (_, xv) = input_view(&mut g, "x", [1, 2, w, 4], 0, 0);
+        let (_, yv) = input_view(&mut g, "y", [1, 4, 2 * w, nc], 0, 0);
+        let (_, dv) = input_view(&mut g, "d", [1, 2, dw, nc], 0, 0);
+        let conv = Conv2d::new(4, nc, 3);
+        let post = Conv2d::new(nc, nc, 1);
+        let e = upconv::add_tail(
+            &conv,
+            &post,
+            &mut g,
+            "bev.step3.tail",
+            xv,
+            (&[0.1; 288], &[0.0; 8]),
+            (&[0.1; 64], &[0.0; 8]),
+            yv,
+            None,
+            Some(dv),
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.contains("bev.step3.tail") && e.contains("2x2 mean"),
+            "{e}"
         );
     }
 }

@@ -318,35 +318,55 @@ fn cases(gpu: &Gpu, rng: &mut Rng) -> Result<Vec<Case>> {
         let b2 = rng.vec(cout, -0.1, 0.1);
         let flops = flops + 2.0 * (4 * h * w * cout * cout) as f64;
         let bytes = 4.0 * (h * w * cin + 8 * h * w * cout) as f64;
-        v.push(simple_case(
-            gpu,
-            "up2x_conv3x3_conv1x1",
-            format!(
-                "{h}x{w}x{cin} -> up 2x -> {}x{}x{cout} k3 -> k1 + res",
-                2 * h,
-                2 * w
-            ),
-            flops,
-            bytes,
-            |g| {
-                let x = input_nhwc(g, "x", [1, h, w, cin])?;
-                let r = input_nhwc(g, "res", [1, 2 * h, 2 * w, cout])?;
-                let y = out_nhwc(g, "y", [1, 2 * h, 2 * w, cout])?;
-                upconv::add_tail(
-                    &c,
-                    &post,
-                    g,
-                    "up2x_conv3x3_conv1x1",
-                    x,
-                    (&wt, &b),
-                    (&w2, &b2),
-                    y,
-                    Some(r),
-                )?;
-                Ok(vec![(x.t, h * w * cin), (r.t, 4 * h * w * cout)])
-            },
-            rng,
-        )?);
+        // And with the next BEV step's input: the tail's 2x2 mean written by the same node
+        // (`[+down]`) against a `downsample2x` node after it.
+        for down in [None, Some(false), Some(true)] {
+            let name = match down {
+                None => "up2x_conv3x3_conv1x1",
+                Some(false) => "up2x_conv3x3_conv1x1+downsample2x",
+                Some(true) => "up2x_conv3x3_conv1x1[+down]",
+            };
+            let extra = if down.is_some() { 2 * h * w * cout } else { 0 };
+            v.push(simple_case(
+                gpu,
+                name,
+                format!(
+                    "{h}x{w}x{cin} -> up 2x -> {}x{}x{cout} k3 -> k1 + res{}",
+                    2 * h,
+                    2 * w,
+                    if down.is_some() { " -> 2x2 mean" } else { "" }
+                ),
+                flops + (extra * 4) as f64 / 2.0,
+                bytes + 4.0 * extra as f64,
+                |g| {
+                    let x = input_nhwc(g, "x", [1, h, w, cin])?;
+                    let r = input_nhwc(g, "res", [1, 2 * h, 2 * w, cout])?;
+                    let y = out_nhwc(g, "y", [1, 2 * h, 2 * w, cout])?;
+                    let d = match down {
+                        Some(_) => Some(out_nhwc(g, "d", [1, h, w, cout])?),
+                        None => None,
+                    };
+                    let fused = d.filter(|_| down == Some(true) && gpu.is_software());
+                    upconv::add_tail(
+                        &c,
+                        &post,
+                        g,
+                        name,
+                        x,
+                        (&wt, &b),
+                        (&w2, &b2),
+                        y,
+                        Some(r),
+                        fused,
+                    )?;
+                    if let (Some(d), None) = (d, fused) {
+                        Resample::Down2x.add(g, "down", y, d)?;
+                    }
+                    Ok(vec![(x.t, h * w * cin), (r.t, 4 * h * w * cout)])
+                },
+                rng,
+            )?);
+        }
     }
     {
         let (n, h, w, c, hid) = (6, 16, 44, 64, 16);

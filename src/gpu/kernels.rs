@@ -236,7 +236,7 @@ kernel_table! {
     Copy => Roofline, "copy", "RooflineParams", Wg::Fixed([64, 1, 1]), ["buf_a", "buf_b"];
     Conv2d => Conv2d, "conv2d", "ConvParams", Wg::Override("WG"), ["x", "wt", "bias", "y", "res"];
     Conv2dSlide => Conv2d, "conv2d_slide", "ConvParams", Wg::Override("WG"), ["x", "wt", "bias", "y", "res"];
-    Conv2dUp => Conv2d, "conv2d_up", "ConvParams", Wg::Override("WG"), ["x", "wt", "bias", "y", "res"];
+    Conv2dUp => Conv2d, "conv2d_up", "ConvParams", Wg::Override("WG"), ["x", "wt", "bias", "y", "res", "dn"];
     Conv2dDepthwise => Conv2d, "conv2d_dw", "ConvParams", Wg::Override("WG"), ["x", "wt", "bias", "y", "res"];
     GemmReg => Gemm, "gemm_reg", "ConvParams", Wg::Override("WG"), ["x", "wt", "bias", "y", "res", "xt", "gst"];
     GemmWg => Gemm, "gemm_wg", "ConvParams", Wg::Fixed([16, 16, 1]), ["x", "wt", "bias", "y", "res", "xt"];

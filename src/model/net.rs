@@ -426,7 +426,16 @@ impl Builder<'_> {
             h0,
             None,
         )?;
-        self.u_tail("bev.init", "bev.init", arch, h0, st[0], None)?;
+        // A fused tail also writes its output's 2x2 mean into `down` for the next step.
+        let mut down_written = self.u_tail(
+            "bev.init",
+            "bev.init",
+            arch,
+            h0,
+            st[0],
+            None,
+            Some(cat.slice(ff, S_CHANNELS)?),
+        )?;
         // U's reduce is a 1x1 conv over [F_f | down(S_{t-1})]: its F_f part (and the bias) is
         // the same at every step, so it runs once (`bev.u.base`) and each step adds the part
         // of its own 8 channels to it (the residual input): 10 GEMMs over 40 channels become
@@ -445,7 +454,9 @@ impl Builder<'_> {
         for t in 1..FUTURE_MAPS {
             let (prev, cur) = (st[t - 1], st[t]);
             let down = cat.slice(ff, S_CHANNELS)?;
-            Resample::Down2x.add(self.g, &format!("bev.step{t}.down"), prev, down)?;
+            if !down_written {
+                Resample::Down2x.add(self.g, &format!("bev.step{t}.down"), prev, down)?;
+            }
             let r = self.tensor(
                 &format!("bev.step{t}.reduce"),
                 [1, grid.rows, grid.cols, hid],
@@ -459,7 +470,16 @@ impl Builder<'_> {
                 r,
                 Some(base),
             )?;
-            self.u_tail(&format!("bev.step{t}"), "bev.u", arch, r, cur, Some(prev))?;
+            let next_down = (t + 1 < FUTURE_MAPS).then_some(down);
+            down_written = self.u_tail(
+                &format!("bev.step{t}"),
+                "bev.u",
+                arch,
+                r,
+                cur,
+                Some(prev),
+                next_down,
+            )?;
         }
         let m = self
             .g
@@ -481,7 +501,9 @@ impl Builder<'_> {
         Ok((s, m, Some(pm)))
     }
 
-    /// up2x -> conv1 3x3 (ReLU) -> conv2 1x1 [+ residual] into `y`.
+    /// up2x -> conv1 3x3 (ReLU) -> conv2 1x1 [+ residual] into `y`; where the tail is one
+    /// node that can (CPU adapters), also y's 2x2 mean into `down`: true when it did.
+    #[allow(clippy::too_many_arguments)]
     fn u_tail(
         &mut self,
         node: &str,
@@ -490,7 +512,8 @@ impl Builder<'_> {
         x: View,
         y: View,
         res: Option<View>,
-    ) -> Result<()> {
+        down: Option<View>,
+    ) -> Result<bool> {
         let out = arch.cfg.output;
         let hid = arch.hidden;
         let c1 = Conv2d::new(hid, S_CHANNELS, 3).act(Act::Relu);
@@ -510,8 +533,9 @@ impl Builder<'_> {
                 (&w2, &b2),
                 y,
                 res,
+                down,
             )?;
-            return Ok(());
+            return Ok(down.is_some());
         }
         let t1 = self.tensor(
             &format!("{node}.conv1"),
@@ -542,7 +566,8 @@ impl Builder<'_> {
             t1,
             y,
             res,
-        )
+        )?;
+        Ok(false)
     }
 
     /// IL head on M; returns (input tensor whose last 6 values the host fills with the ego

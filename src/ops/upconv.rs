@@ -6,7 +6,9 @@
 //! U's tail (`model::net`) runs an upsampling and then a 3x3 conv at the output resolution; on
 //! CPU adapters this kernel replaces the pair: the upsampled tensor is formed in registers and
 //! never stored (measured, benches/RESULTS.md). [`add_tail`] also applies the 1x1 8 -> 8 conv
-//! that ends the tail to the tile in registers (y `[n, 2h, 2w, 8]`, post weight `[8, 8, 1, 1]`).
+//! that ends the tail to the tile in registers (y `[n, 2h, 2w, 8]`, post weight `[8, 8, 1, 1]`),
+//! and with `down` also writes y's 2x2 means (`[n, h, w, 8]`, [`Resample::Down2x`]'s bits) for
+//! the next BEV step.
 
 use crate::error::{Error, Result};
 use crate::gpu::{GraphBuilder, Kernel, NodeDesc, NodeId, groups};
@@ -57,7 +59,7 @@ pub fn add(
     y: View,
     res: Option<View>,
 ) -> Result<NodeId> {
-    add_impl(c, g, name, x, w_oihw, bias, None, y, res)
+    add_impl(c, g, name, x, w_oihw, bias, None, y, res, None)
 }
 
 /// The output channels [`add_tail`] takes (the BEV maps' `S_CHANNELS`).
@@ -76,7 +78,9 @@ pub fn applies_tail(c: &Conv2d, post: &Conv2d) -> bool {
 
 /// U's tail as one node: `y = W2 act(conv(up2x(x)) + b) + b2 [+ res]`, the 1x1 conv `post`
 /// (weight `[8, 8, 1, 1]`, bias `[8]`) applied in registers, so the conv's output is never
-/// stored. Shapes as [`add`] with `c.cout` = 8.
+/// stored. Shapes as [`add`] with `c.cout` = 8. With `down` (`[n, h, w, 8]`, whole vec4s;
+/// y whole tiles: 2w a multiple of 16, 2h of 4, whole vec4s) the node also writes
+/// `Resample::Down2x` of y there, bit for bit, so no pass reads y back for it.
 #[allow(clippy::too_many_arguments)]
 pub fn add_tail(
     c: &Conv2d,
@@ -88,6 +92,7 @@ pub fn add_tail(
     (w2, b2): (&[f32], &[f32]),
     y: View,
     res: Option<View>,
+    down: Option<View>,
 ) -> Result<NodeId> {
     if !applies_tail(c, post) {
         return Err(Error::node(
@@ -105,7 +110,7 @@ pub fn add_tail(
             found: vec![w2.len()],
         });
     }
-    add_impl(c, g, name, x, w_oihw, bias, Some((w2, b2)), y, res)
+    add_impl(c, g, name, x, w_oihw, bias, Some((w2, b2)), y, res, down)
 }
 
 /// The post conv's parameters after the conv's 2 bias vec4s (conv2d_up.wgsl's `load_post`):
@@ -133,6 +138,7 @@ fn add_impl(
     post: Option<(&[f32], &[f32])>,
     y: View,
     res: Option<View>,
+    down: Option<View>,
 ) -> Result<NodeId> {
     if !applies(c) {
         return Err(Error::node(
@@ -161,6 +167,23 @@ fn add_impl(
     let wt = g.persistent(&format!("{name}.weight"), &[wp.len()], Some(&wp))?;
     let bt = g.persistent(&format!("{name}.bias"), &[bp.len()], Some(&bp))?;
     let r = res.unwrap_or(y);
+    let yv4 = vec4_constant(&std::iter::once(y).chain(res).collect::<Vec<_>>(), c.cout);
+    if let Some(d) = down {
+        let fits = (d.n, d.h, d.w, d.c) == (x.n, x.h, x.w, TAIL_CHANNELS)
+            && vec4_constant(&[d], TAIL_CHANNELS) == 1.0
+            && yv4 == 1.0
+            && ow.is_multiple_of(TP)
+            && oh.is_multiple_of(ROWS);
+        if !fits {
+            return Err(Error::node(
+                name,
+                format!(
+                    "the fused 2x2 mean needs a view [{}, {}, {}, {TAIL_CHANNELS}] of whole vec4s (got {}x{}x{}x{}, channels {} of {}) and outputs of whole 16 x 4 tiles and vec4s ({oh}x{ow})",
+                    x.n, x.h, x.w, d.n, d.h, d.w, d.c, d.c_off, d.c_total
+                ),
+            ));
+        }
+    }
     let (tiles_w, tiles_h) = (ow.div_ceil(TP), oh.div_ceil(ROWS));
     let p = ConvParams {
         n: x.n as u32,
@@ -195,22 +218,30 @@ fn add_impl(
         name,
         Kernel::Conv2dUp,
         &p,
-        vec![x.t, wt, bt, y.t, r.t],
+        // Without `down` the slot binds y (unread).
+        vec![x.t, wt, bt, y.t, r.t, down.map_or(y.t, |d| d.t)],
         [groups(x.n * tiles_h * tiles_w, WG), 1, (c4 / t.tc4) as u32],
     )
-    .with_constants(&[
-        ("TP", TP as f64),
-        ("TC4", t.tc4 as f64),
-        ("ACT", c.act.code()),
-        ("RES", if res.is_some() { 1.0 } else { 0.0 }),
-        ("WG", WG as f64),
-        ("POST", if post.is_some() { 1.0 } else { 0.0 }),
-        ("XV4", vec4_constant(&[x], c.cin)),
-        (
-            "YV4",
-            vec4_constant(&std::iter::once(y).chain(res).collect::<Vec<_>>(), c.cout),
-        ),
-    ]);
+    .with_constants(&{
+        let mut k = vec![
+            ("TP", TP as f64),
+            ("TC4", t.tc4 as f64),
+            ("ACT", c.act.code()),
+            ("RES", if res.is_some() { 1.0 } else { 0.0 }),
+            ("WG", WG as f64),
+            ("POST", if post.is_some() { 1.0 } else { 0.0 }),
+            ("XV4", vec4_constant(&[x], c.cin)),
+            ("YV4", yv4),
+        ];
+        if let Some(d) = down {
+            k.extend([
+                ("DOWN", 1.0),
+                ("DN_CS", d.c_total as f64),
+                ("DN_CO", d.c_off as f64),
+            ]);
+        }
+        k
+    });
     g.node(node)
 }
 
