@@ -4,7 +4,9 @@
 //! y = act(gamma (x - mean) / sqrt(var + eps) + beta) [+ res] (view). What
 //! training computes for a batch, so a streaming engine normalises each frame as the network
 //! was trained (docs/training.md, "BatchNorm at deployment"); BN with running statistics stays
-//! folded into its conv (`Weights::conv_bn`).
+//! folded into its conv (`Weights::conv_bn`). The block statistics come from a partial node
+//! that reads x, or from x's producer ([`Partials::Producer`]: the register GEMM writes them as
+//! it stores x, `gemm::add_with_partials`).
 
 use crate::error::{Error, Result};
 use crate::gpu::{GraphBuilder, Kernel, NodeDesc, NodeId, TensorId};
