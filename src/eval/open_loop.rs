@@ -321,6 +321,28 @@ pub fn table(
     if let Some(p) = prior {
         s += &p.table_row();
     }
+    if rs.iter().any(|r| !r.iou_t0_by_threshold.is_empty()) {
+        s += "\nIoU at t0 at each class's best threshold of 0.1 .. 0.9 (the threshold in brackets)\n";
+        for r in rs.iter().filter(|r| !r.iou_t0_by_threshold.is_empty()) {
+            s += &format!("{:<17} {:>7} ", r.label(), r.samples);
+            for c in 0..CLASSES {
+                let best = r
+                    .iou_t0_by_threshold
+                    .iter()
+                    .filter_map(|row| row.iou.get(c).map(|x| (row.threshold, x.1)))
+                    .filter(|x| !x.1.is_nan())
+                    .max_by(|a, b| a.1.total_cmp(&b.1));
+                // No threshold is best where every one reads 0.
+                let cell = match best {
+                    Some((t, v)) if v > 0.0 => format!("{v:.3} ({t:.1})"),
+                    Some((_, v)) => format!("{v:.3} (-)"),
+                    None => "-".to_string(),
+                };
+                s += &format!("{cell:>16} ");
+            }
+            s += "\n";
+        }
+    }
     s += "\nL2 to the expert (m): at the step | mean up to the step, 1..5 s\n";
     for r in rs {
         s += &format!(
@@ -349,4 +371,53 @@ pub fn table(
         }
     }
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The table's best-threshold line names each class's best IoU and its threshold, and a
+    /// dash where every threshold reads 0.
+    #[test]
+    fn the_table_names_each_classes_best_threshold() {
+        let row = |threshold: f64, v: [f64; 4]| ThresholdRow {
+            threshold,
+            iou: CLASS_NAMES
+                .iter()
+                .zip(v)
+                .map(|(c, x)| (c.to_string(), x))
+                .collect(),
+        };
+        let r = EvalReport {
+            variant: "ivmp-s".into(),
+            weights: String::new(),
+            samples: 8,
+            iou_t0: vec![("mean".into(), 0.3)],
+            iou_per_step: Vec::new(),
+            iou_all_steps: vec![("mean".into(), 0.3)],
+            l2_at: [1.0; 5],
+            l2_upto: [1.0; 5],
+            collision_rate: 0.0,
+            off_drivable_rate: 0.0,
+            fallback_rate: 0.0,
+            fallback_reasons: Default::default(),
+            median_ms_streaming: 1.0,
+            flow: None,
+            per_sequence: Vec::new(),
+            iou_t0_by_threshold: vec![
+                row(0.3, [0.8, 0.25, 0.4, 0.0]),
+                row(0.5, [0.9, 0.2, 0.3, 0.0]),
+            ],
+        };
+        let t = table(&[r], None, "test adapter");
+        let line = t
+            .lines()
+            .skip_while(|l| !l.starts_with("IoU at t0 at each class's best"))
+            .nth(1)
+            .expect("a best-threshold line");
+        for want in ["0.900 (0.5)", "0.250 (0.3)", "0.400 (0.3)", "0.000 (-)"] {
+            assert!(line.contains(want), "{want} not in {line:?}");
+        }
+    }
 }
