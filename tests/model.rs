@@ -722,3 +722,35 @@ fn student_weights_relabel_between_s_and_s_nd_only() {
         .to_string();
     assert!(e.contains("ivmp-t") && e.contains("ivmp-s"), "{e}");
 }
+
+/// The paper config's student builds and runs a streaming frame (maps `[11, 200, 200, 8]`,
+/// finite, each class pair summing to 1): its 200 x 200 maps are not whole 16 x 4 tiles of U's
+/// fused tail, so their 2x2 means stay `Resample::Down2x` nodes, where the small config's 128 x
+/// 128 maps take them from the tail (CPU adapters).
+#[test]
+fn the_paper_config_builds_and_runs_with_its_downsample_nodes() {
+    let gpu = gpu();
+    for cfg in [ModelConfig::small(), ModelConfig::paper()] {
+        let w = Weights::random(&cfg, Variant::Student, 5);
+        let rig = Rig::nuscenes_like(cfg.image_w as u32, cfg.image_h as u32);
+        let mut net = Net::build(gpu, &w, &rig, &NetOptions::native(&w, Mode::Streaming)).unwrap();
+        let downs = net
+            .graph
+            .node_names()
+            .filter(|n| n.starts_with("bev.step") && n.ends_with(".down"))
+            .count();
+        let fused = gpu.is_software() && cfg.output.cols.is_multiple_of(16);
+        assert_eq!(downs, if fused { 0 } else { 10 }, "{}", cfg.name);
+        if cfg.name != "paper" {
+            continue;
+        }
+        let s = sequence(&cfg, 1, 77);
+        net.run(&[frame(&s, &cfg, 0, false)], [0.0; 6]).unwrap();
+        let maps = net.maps().unwrap();
+        assert_eq!(maps.len(), 11 * 200 * 200 * 8);
+        assert!(maps.iter().all(|v| v.is_finite()), "non-finite paper maps");
+        for pair in maps.chunks(2) {
+            assert!((pair[0] + pair[1] - 1.0).abs() < 1e-5, "{pair:?}");
+        }
+    }
+}

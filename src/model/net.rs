@@ -519,6 +519,8 @@ impl Builder<'_> {
         let c1 = Conv2d::new(hid, S_CHANNELS, 3).act(Act::Relu);
         let c2 = Conv2d::new(S_CHANNELS, S_CHANNELS, 1);
         if self.g.software && upconv::applies_tail(&c1, &c2) {
+            // The mean only where the tail's tiles cover y whole (not at the paper's 200 x 200).
+            let down = down.filter(|&d| upconv::down_applies(y, res, d));
             // CPU adapters: one node forms the upsampled rows in registers and applies conv2
             // to the tile before the store (ops::upconv).
             let (w, b) = self.w.conv_b(&format!("{name}.conv1"))?;

@@ -76,6 +76,17 @@ pub fn applies_tail(c: &Conv2d, post: &Conv2d) -> bool {
         && post.act == Act::None
 }
 
+/// Whether [`add_tail`] can also write y's 2x2 mean into `down`: `down` is `[y.n, y.h / 2,
+/// y.w / 2, 8]` of whole vec4s, and y is whole 16 x 4 tiles of whole vec4s (the paper
+/// config's 200 x 200 maps are not: their means stay a `Resample::Down2x` node).
+pub fn down_applies(y: View, res: Option<View>, down: View) -> bool {
+    (down.n, 2 * down.h, 2 * down.w, down.c) == (y.n, y.h, y.w, TAIL_CHANNELS)
+        && vec4_constant(&[down], TAIL_CHANNELS) == 1.0
+        && vec4_constant(&std::iter::once(y).chain(res).collect::<Vec<_>>(), y.c) == 1.0
+        && y.w.is_multiple_of(TP)
+        && y.h.is_multiple_of(ROWS)
+}
+
 /// U's tail as one node: `y = W2 act(conv(up2x(x)) + b) + b2 [+ res]`, the 1x1 conv `post`
 /// (weight `[8, 8, 1, 1]`, bias `[8]`) applied in registers, so the conv's output is never
 /// stored. Shapes as [`add`] with `c.cout` = 8. With `down` (`[n, h, w, 8]`, whole vec4s;
@@ -168,21 +179,14 @@ fn add_impl(
     let bt = g.persistent(&format!("{name}.bias"), &[bp.len()], Some(&bp))?;
     let r = res.unwrap_or(y);
     let yv4 = vec4_constant(&std::iter::once(y).chain(res).collect::<Vec<_>>(), c.cout);
-    if let Some(d) = down {
-        let fits = (d.n, d.h, d.w, d.c) == (x.n, x.h, x.w, TAIL_CHANNELS)
-            && vec4_constant(&[d], TAIL_CHANNELS) == 1.0
-            && yv4 == 1.0
-            && ow.is_multiple_of(TP)
-            && oh.is_multiple_of(ROWS);
-        if !fits {
-            return Err(Error::node(
-                name,
-                format!(
-                    "the fused 2x2 mean needs a view [{}, {}, {}, {TAIL_CHANNELS}] of whole vec4s (got {}x{}x{}x{}, channels {} of {}) and outputs of whole 16 x 4 tiles and vec4s ({oh}x{ow})",
-                    x.n, x.h, x.w, d.n, d.h, d.w, d.c, d.c_off, d.c_total
-                ),
-            ));
-        }
+    if let Some(d) = down.filter(|&d| !down_applies(y, res, d)) {
+        return Err(Error::node(
+            name,
+            format!(
+                "the fused 2x2 mean needs a view [{}, {}, {}, {TAIL_CHANNELS}] of whole vec4s (got {}x{}x{}x{}, channels {} of {}) and outputs of whole 16 x 4 tiles and vec4s ({oh}x{ow})",
+                x.n, x.h, x.w, d.n, d.h, d.w, d.c, d.c_off, d.c_total
+            ),
+        ));
     }
     let (tiles_w, tiles_h) = (ow.div_ceil(TP), oh.div_ceil(ROWS));
     let p = ConvParams {
