@@ -46,22 +46,22 @@ impl IouAcc {
     }
     /// IoU of class c at step t (NaN when neither prediction nor label has the class).
     pub fn iou(&self, t: usize, c: usize) -> f64 {
-        let u = self.union[t][c];
-        if u == 0 {
-            f64::NAN
-        } else {
-            self.inter[t][c] as f64 / u as f64
-        }
+        ratio(self.inter[t][c], self.union[t][c])
     }
     /// IoU of class c over all steps.
     pub fn iou_all(&self, c: usize) -> f64 {
         let i: u64 = self.inter.iter().map(|v| v[c]).sum();
         let u: u64 = self.union.iter().map(|v| v[c]).sum();
-        if u == 0 {
-            f64::NAN
-        } else {
-            i as f64 / u as f64
-        }
+        ratio(i, u)
+    }
+}
+
+/// Intersection over union; NaN for an empty union.
+fn ratio(inter: u64, union: u64) -> f64 {
+    if union == 0 {
+        f64::NAN
+    } else {
+        inter as f64 / union as f64
     }
 }
 
@@ -95,12 +95,7 @@ impl SweepAcc {
     }
     /// IoU at t0 of class c at threshold `SWEEP[k]` (NaN when neither has the class).
     pub fn iou(&self, k: usize, c: usize) -> f64 {
-        let u = self.union[k][c];
-        if u == 0 {
-            f64::NAN
-        } else {
-            self.inter[k][c] as f64 / u as f64
-        }
+        ratio(self.inter[k][c], self.union[k][c])
     }
 }
 
