@@ -47,6 +47,12 @@ fn rand_host(rng: &mut Rng, n: usize, h: usize, w: usize, c: usize) -> HostTenso
 }
 
 /// Output channels outside the written view must keep their sentinel.
+/// Two GPU results are the same bits (`what` says which and where).
+fn assert_same_bits(what: &str, a: &[f32], b: &[f32]) {
+    let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
+    assert!(bits(a) == bits(b), "{what}");
+}
+
 fn check_untouched(got: &[f32], ct: usize, pre: usize, c: usize) {
     for (i, v) in got.iter().enumerate() {
         let ch = i % ct;
@@ -809,15 +815,12 @@ fn fused_tail_writing_the_next_steps_mean_equals_tail_then_downsample() {
                 graph.read(dt).unwrap().to_vec(),
             ));
         }
-        let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
-        assert!(
-            bits(&outs[0].0) == bits(&outs[1].0),
-            "{what}: the tails' outputs differ"
+        assert_same_bits(
+            &format!("{what}: the tails' outputs differ"),
+            &outs[0].0,
+            &outs[1].0,
         );
-        assert!(
-            bits(&outs[0].1) == bits(&outs[1].1),
-            "{what}: the means differ"
-        );
+        assert_same_bits(&format!("{what}: the means differ"), &outs[0].1, &outs[1].1);
         let ct = dpre + nc + dpost;
         check_untouched(&outs[1].1, ct, dpre, nc);
         let tail = upconv::cpu_tail(&conv, &post, &x, (&w1, &b1), (&w2, &b2), res.as_ref());
@@ -1716,14 +1719,15 @@ fn gemm_writing_the_frame_norm_partials_equals_gemm_then_norm() {
                 graph.read(zt).unwrap().to_vec(),
             ));
         }
-        let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
-        assert!(
-            bits(&outs[0].0) == bits(&outs[1].0),
-            "{what}: the GEMM's outputs differ"
+        assert_same_bits(
+            &format!("{what}: the GEMM's outputs differ"),
+            &outs[0].0,
+            &outs[1].0,
         );
-        assert!(
-            bits(&outs[0].1) == bits(&outs[1].1),
-            "{what}: the normalised outputs differ with the partials from the GEMM"
+        assert_same_bits(
+            &format!("{what}: the normalised outputs differ with the partials from the GEMM"),
+            &outs[0].1,
+            &outs[1].1,
         );
         let y = conv.cpu(&x, &wc, &bc, None);
         assert_close(&what, &outs[1].0, &y.data, 1e-5, 1e-5);
@@ -1845,10 +1849,10 @@ fn depthwise_conv_normalising_its_input_on_load_equals_norm_then_conv() {
             graph.run().unwrap();
             outs.push(graph.read(yt).unwrap().to_vec());
         }
-        let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
-        assert!(
-            bits(&outs[0]) == bits(&outs[1]),
-            "{what}: fused and unfused differ"
+        assert_same_bits(
+            &format!("{what}: fused and unfused differ"),
+            &outs[0],
+            &outs[1],
         );
         let xn = HostTensor::from_vec(
             n,
