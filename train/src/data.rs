@@ -10,7 +10,7 @@ use anyhow::{Context, Result, bail};
 use burn::tensor::{Device, Tensor, TensorData};
 use ivmp::data::flow_est::FlowInput;
 use ivmp::data::{Dataset, Sample};
-use ivmp::geometry::Se2;
+use ivmp::geometry::{BevGrid, Se2, point_ego};
 use ivmp::model::config::{CAMERAS, CLASSES, FUTURE_MAPS, ModelConfig, PAST_FRAMES};
 use ivmp::model::net::FrameInput;
 use ivmp::ops::preprocess::{self, PreprocessParams};
@@ -243,6 +243,43 @@ impl Chunk {
             .then(|| depth_tensor(&self.depths, self.width, self.height, cfg, dev))
     }
 
+    /// The auxiliary semantic loss's targets of each window's t0 frame ([`sem_targets`]):
+    /// target `[6K, 4, fh, fw]`, mask `[6K, 1, fh, fw]` and the count of pixels with a
+    /// target; `None` when the depths were not loaded.
+    pub fn sem_target(
+        &self,
+        cfg: &ModelConfig,
+        mats: &[f32],
+        dev: &Device,
+    ) -> Option<(Tensor<4>, Tensor<4>, usize)> {
+        if self.depths.len() != self.images.len() {
+            return None;
+        }
+        let lift = cfg.lift();
+        let (fh, fw) = (lift.feat_h(), lift.feat_w());
+        let (mut t, mut m, mut n) = (Vec::new(), Vec::new(), 0);
+        for (i, w) in self.wins.iter().enumerate() {
+            let cells = w.labels.rows * w.labels.cols;
+            let (ti, mi, ni) = sem_targets(
+                &self.depths[PAST_FRAMES - 1 + i],
+                (self.width, self.height),
+                mats,
+                &w.labels.bits[..cells],
+                &cfg.output,
+                cfg,
+            );
+            t.extend(ti);
+            m.extend(mi);
+            n += ni;
+        }
+        let k = self.wins.len() * CAMERAS;
+        Some((
+            Tensor::from_data(TensorData::new(t, [k, CLASSES, fh, fw]), dev),
+            Tensor::from_data(TensorData::new(m, [k, 1, fh, fw]), dev),
+            n,
+        ))
+    }
+
     /// Ground truth `[11 K, 4, X, Y]`, t-major like the network's logits.
     pub fn label_tensor(&self, dev: &Device) -> Tensor<4> {
         let k = self.wins.len();
@@ -313,13 +350,74 @@ pub fn depth_onehot(
     (out, n)
 }
 
+/// The auxiliary semantic loss's targets of one frame (its six images, `depth` `[6, H, W]`,
+/// the t0 label map `bits` `[rows * cols]` of the same frame): per feature pixel, the patch's
+/// nearest surface (the pixel of the minimum positive depth in its `stride x stride` patch,
+/// as the depth target takes it) back-projected through the rig (`mats`:
+/// `ivmp::geometry::rig_matrices`) into the ego frame, and the classes of the BEV cell it
+/// falls in as 0/1 `[6, 4, fh, fw]`; the mask `[6, 1, fh, fw]` is 1 where the patch has a
+/// surface inside the grid. A renderer keeps no per-pixel class; for the ground and for
+/// agents' boxes the cell's classes are the surface's. Returns (target, mask, count).
+pub fn sem_targets(
+    depth: &[f32],
+    (width, height): (usize, usize),
+    mats: &[f32],
+    bits: &[u8],
+    grid: &BevGrid,
+    cfg: &ModelConfig,
+) -> (Vec<f32>, Vec<f32>, usize) {
+    let lift = cfg.lift();
+    let (fh, fw, s) = (lift.feat_h(), lift.feat_w(), lift.stride);
+    let mut target = vec![0f32; CAMERAS * CLASSES * fh * fw];
+    let mut mask = vec![0f32; CAMERAS * fh * fw];
+    let mut n = 0;
+    for c in 0..CAMERAS {
+        let img = &depth[c * width * height..(c + 1) * width * height];
+        let m = &mats[c * 16..c * 16 + 16];
+        for fy in 0..fh {
+            for fx in 0..fw {
+                let mut near = (f32::INFINITY, 0, 0);
+                for y in fy * s..((fy + 1) * s).min(height) {
+                    for x in fx * s..((fx + 1) * s).min(width) {
+                        let v = img[y * width + x];
+                        if v > 0.0 && v < near.0 {
+                            near = (v, x, y);
+                        }
+                    }
+                }
+                let (d, x, y) = near;
+                if !d.is_finite() {
+                    continue;
+                }
+                let p = point_ego(m, x as f32 + 0.5, y as f32 + 0.5, d);
+                let [col, row] = grid.to_cell([p.x, p.y]);
+                if !(col >= 0.0 && row >= 0.0)
+                    || col as usize >= grid.cols
+                    || row as usize >= grid.rows
+                {
+                    continue;
+                }
+                let b = bits[row as usize * grid.cols + col as usize];
+                for k in 0..CLASSES {
+                    if b & (1 << k) != 0 {
+                        target[((c * CLASSES + k) * fh + fy) * fw + fx] = 1.0;
+                    }
+                }
+                mask[(c * fh + fy) * fw + fx] = 1.0;
+                n += 1;
+            }
+        }
+    }
+    (target, mask, n)
+}
+
 /// What [`TrainData::load`] reads besides the images, labels and states.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct Load {
     /// The optical flow of every frame (teacher, and the student's frozen teacher), from
     /// the source [`TrainData::flow_input`] names.
     pub flow: bool,
-    /// The ground-truth depth of all five frames (depth supervision).
+    /// The ground-truth depth of all five frames (depth supervision, the semantic loss).
     pub depth: bool,
 }
 

@@ -406,6 +406,11 @@ pub struct Lambdas {
     /// cross entropy; 0 (the default of files without it) turns it off.
     #[serde(default)]
     pub depth: f32,
+    /// The auxiliary per-pixel semantic loss (an addition to the paper, every variant): weight
+    /// of [`sem_bce`] on the first four context channels of each window's t0 images; 0 (the
+    /// default of files without it) turns it off.
+    #[serde(default)]
+    pub sem: f32,
 }
 
 impl Default for Lambdas {
@@ -419,8 +424,34 @@ impl Default for Lambdas {
             df: 1.0,
             il: 0.1,
             depth: 0.0,
+            sem: 0.0,
         }
     }
+}
+
+/// The auxiliary per-pixel semantic loss: binary cross entropy with logits of `logits`
+/// `[n, 4, fh, fw]` (the first four context channels of the lift's images) against `target`
+/// (same shape, 1 = the class of the BEV cell the pixel's nearest surface lies in), counted
+/// where `mask` `[n, 1, fh, fw]` is 1; positives of class c weigh `pos_weight[c]` as in L_M.
+/// The mean over the `n_px` masked pixels and the four classes.
+pub fn sem_bce(
+    logits: Tensor<4>,
+    target: Tensor<4>,
+    mask: Tensor<4>,
+    n_px: usize,
+    pos_weight: [f32; CLASSES],
+) -> Tensor<1> {
+    let dev = logits.device();
+    let pw = Tensor::<1>::from_data(TensorData::new(pos_weight.to_vec(), [CLASSES]), &dev)
+        .reshape([1, CLASSES, 1, 1]);
+    // Stable form: max(x, 0) - x t + log(1 + exp(-|x|)).
+    let bce = logits.clone().clamp_min(0.0) - logits.clone() * target.clone()
+        + logits.abs().neg().exp().add_scalar(1.0).log();
+    // Weight pos_weight on positives, 1 on negatives: 1 + (pw - 1) t.
+    let w = (pw.sub_scalar(1.0) * target).add_scalar(1.0);
+    (bce * w * mask)
+        .sum()
+        .div_scalar((n_px.max(1) * CLASSES) as f32)
 }
 
 /// Number of elements of the map loss (to report).

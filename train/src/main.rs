@@ -257,7 +257,8 @@ fn main() -> Result<()> {
     }
     let load = Load {
         flow: need_flow,
-        depth: tc.lambdas.depth > 0.0,
+        // The semantic loss places each pixel by its depth.
+        depth: tc.lambdas.depth > 0.0 || tc.lambdas.sem > 0.0,
     };
     let mut optim = match &resumed {
         Some(c) => c.optim.clone(),
@@ -386,7 +387,7 @@ fn main() -> Result<()> {
     if new_csv {
         writeln!(
             csv,
-            "step,seconds,total,L_M,L_P,L_DM,L_DP,L_DF,L_IL,L_depth,val_iou_drivable,val_iou_lane,val_iou_vehicle,val_iou_pedestrian,val_l2,val_depth_acc,val_t0_drivable,val_t0_lane,val_t0_vehicle,val_t0_pedestrian"
+            "step,seconds,total,L_M,L_P,L_DM,L_DP,L_DF,L_IL,L_depth,val_iou_drivable,val_iou_lane,val_iou_vehicle,val_iou_pedestrian,val_l2,val_depth_acc,val_t0_drivable,val_t0_lane,val_t0_vehicle,val_t0_pedestrian,L_sem"
         )?;
     }
     let bar = ProgressBar::new(tc.steps as u64);
@@ -513,7 +514,7 @@ fn main() -> Result<()> {
         let g = |k: &str| parts.get(k).map(|v| format!("{v:.5}")).unwrap_or_default();
         writeln!(
             csv,
-            "{},{dt:.3},{},{},{},{},{},{},{},{},{vals}",
+            "{},{dt:.3},{},{},{},{},{},{},{},{},{vals},{}",
             step + 1,
             g("total"),
             g("L_M"),
@@ -522,7 +523,8 @@ fn main() -> Result<()> {
             g("L_DP"),
             g("L_DF"),
             g("L_IL"),
-            g("L_depth")
+            g("L_depth"),
+            g("L_sem")
         )?;
         bar.set_message(format!("loss {} ({dt:.2} s/step)", g("total")));
         bar.inc(1);

@@ -403,6 +403,9 @@ pub struct Output {
 pub struct ChunkOutput {
     /// The lift's depth distribution pi `[6F, D, fh, fw]` (depth supervision).
     pub depth: Tensor<4>,
+    /// The context the lift splats `[6F, C, fh, fw]` (the auxiliary semantic loss reads
+    /// its first four channels).
+    pub ctx: Tensor<4>,
     /// Per window, oldest first.
     pub wins: Vec<Output>,
 }
@@ -650,7 +653,7 @@ impl IvmpNet {
         ctx: Tensor<4>,
     ) -> ChunkOutput {
         let fbs = crate::util::phase("forward: lift, splat, warps", || {
-            plan.apply_windows(depth.clone(), ctx)
+            plan.apply_windows(depth.clone(), ctx.clone())
         });
         let k = fbs.len();
         let wins = fbs
@@ -665,7 +668,7 @@ impl IvmpNet {
                 crate::util::phase("forward: BEV part", || self.bev(arch, fb, ego))
             })
             .collect();
-        ChunkOutput { depth, wins }
+        ChunkOutput { depth, ctx, wins }
     }
 
     /// [`IvmpNet::forward_chunk`] with the backbone run on one frame's six images at a time:

@@ -12,7 +12,7 @@ use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor};
 use ivmp::geometry::rig::Rig;
 use ivmp::model::arch::{Arch, Variant};
-use ivmp::model::config::{CLASSES, FUTURE_MAPS, ModelConfig, PAST_FRAMES};
+use ivmp::model::config::{CAMERAS, CLASSES, FUTURE_MAPS, ModelConfig, PAST_FRAMES};
 use ivmp::plan::cost::CostConfig;
 use ivmp::plan::sampler::SamplerConfig;
 use ivmp::plan::{State, Trajectory};
@@ -198,6 +198,9 @@ pub struct Setup {
     /// The autodiff device (training) and its inner device (inference: teacher, validation).
     pub dev: Device,
     pub idev: Device,
+    /// The rig's per-camera back-projection (`ivmp::geometry::rig_matrices`): the semantic
+    /// loss's targets.
+    pub rig_mats: Vec<f32>,
 }
 
 impl Setup {
@@ -239,6 +242,7 @@ impl Setup {
             cost,
             dev,
             idev,
+            rig_mats: ivmp::geometry::rig_matrices(rig),
         })
     }
 
@@ -372,6 +376,28 @@ pub fn loss_chunk(
         });
         parts.insert("L_depth", scalar(&ld));
         total = total + ld.mul_scalar(l.depth);
+    }
+    if l.sem > 0.0 {
+        let (target, mask, n) = ch.sem_target(&s.cfg, &s.rig_mats, dev).context(
+            "the semantic loss is on (lambdas.sem > 0) but the window has no depth to place its pixels",
+        )?;
+        let ls = util::phase("losses: semantic", || {
+            // Each window's t0 images: frames K-1+i of the chunk's F = K + 4.
+            let logits = Tensor::cat(
+                (0..k)
+                    .map(|i| {
+                        out.ctx
+                            .clone()
+                            .narrow(0, (PAST_FRAMES - 1 + i) * CAMERAS, CAMERAS)
+                            .narrow(1, 0, CLASSES)
+                    })
+                    .collect(),
+                0,
+            );
+            loss::sem_bce(logits, target, mask, n, s.tc.class_pos_weight)
+        });
+        parts.insert("L_sem", scalar(&ls));
+        total = total + ls.mul_scalar(l.sem);
     }
     if s.variant == Variant::Il {
         let il = mean(

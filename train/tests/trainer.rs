@@ -14,7 +14,7 @@ use ivmp::model::config::ModelConfig;
 use ivmp::model::weights::Weights;
 use ivmp::util::Rng;
 use ivmp_train::conv::{ConvGeom, conv2d};
-use ivmp_train::data::{Chunk, Load, TrainData, depth_onehot};
+use ivmp_train::data::{Chunk, Load, TrainData, depth_onehot, sem_targets};
 use ivmp_train::model::IvmpNet;
 use ivmp_train::train::{self, Setup, TrainConfig};
 
@@ -414,6 +414,113 @@ fn depth_targets_take_the_nearest_surface_of_each_patch() {
     assert_eq!(t.iter().sum::<f32>(), 2.0);
     assert_eq!(t[6 * fh * fw], 1.0, "camera 0, bin 6, pixel (0, 0)");
     assert_eq!(t[2 * d * fh * fw + 3], 1.0, "camera 2, bin 0, pixel (0, 3)");
+}
+
+/// Two ground points placed by the rig's forward projection (`Rig::project`, not the
+/// back-projection the targets use), one seen by the front camera and one behind: each lands
+/// on its own cell's classes, every other pixel (sky) gets no target. Neighbouring cells hold
+/// other classes, so a cell, a camera or an axis off by one reads the wrong bits.
+#[test]
+fn semantic_targets_take_the_classes_of_the_cell_under_each_pixel() {
+    let cfg = ModelConfig::small();
+    let (w, h) = (cfg.image_w, cfg.image_h);
+    let lift = cfg.lift();
+    let (fh, fw, s) = (lift.feat_h(), lift.feat_w(), lift.stride);
+    let grid = cfg.output;
+    let rig = ivmp::geometry::Rig::nuscenes_like(w as u32, h as u32);
+    let mats = ivmp::geometry::rig_matrices(&rig);
+    // Every cell a lane divider, except the two target cells and the rows beside them.
+    let mut bits = vec![0b0010u8; grid.rows * grid.cols];
+    let centre = |r: usize, q: usize| {
+        glam::Vec3::new(
+            grid.x_max - (r as f32 + 0.5) * grid.cell,
+            grid.y_max - (q as f32 + 0.5) * grid.cell,
+            0.0,
+        )
+    };
+    let cases = [((50usize, 66usize), 0b0101u8), ((80, 62), 0b1001)];
+    let mut depth = vec![0f32; 6 * w * h];
+    let mut expect = Vec::new();
+    for &((r, q), b) in &cases {
+        bits[r * grid.cols + q] = b;
+        let p = rig.project(centre(r, q)).expect("the point is seen");
+        let (x, y) = (p.u as usize, p.v as usize);
+        depth[p.cam * w * h + y * w + x] = p.depth;
+        expect.push((p.cam, y / s, x / s, b));
+    }
+    assert_ne!(expect[0].0, expect[1].0, "two cameras");
+    let (t, m, n) = sem_targets(&depth, (w, h), &mats, &bits, &grid, &cfg);
+    assert_eq!(n, 2);
+    assert_eq!((t.len(), m.len()), (6 * 4 * fh * fw, 6 * fh * fw));
+    assert_eq!(m.iter().sum::<f32>(), 2.0);
+    for &(cam, fy, fx, b) in &expect {
+        assert_eq!(
+            m[(cam * fh + fy) * fw + fx],
+            1.0,
+            "camera {cam} pixel ({fy}, {fx})"
+        );
+        for k in 0..4 {
+            let want = ((b >> k) & 1) as f32;
+            assert_eq!(
+                t[((cam * 4 + k) * fh + fy) * fw + fx],
+                want,
+                "camera {cam} pixel ({fy}, {fx}) class {k}"
+            );
+        }
+    }
+    assert_eq!(t.iter().sum::<f32>(), 4.0, "no other pixel has a class");
+}
+
+/// The semantic loss against the formula by hand: weighted binary cross entropy with logits,
+/// masked, the mean over the masked pixels and the four classes.
+#[test]
+fn semantic_loss_is_the_masked_weighted_binary_cross_entropy() {
+    let dev = Device::flex();
+    let mut rng = Rng::new(5);
+    let (n, hh, ww) = (2usize, 3usize, 2usize);
+    let px = n * hh * ww;
+    let x: Vec<f32> = (0..px * 4).map(|_| rng.range(-30.0, 30.0)).collect();
+    let t: Vec<f32> = (0..px * 4)
+        .map(|_| (rng.range(0.0, 1.0) > 0.5) as u8 as f32)
+        .collect();
+    let m: Vec<f32> = (0..px).map(|i| (i % 3 != 0) as u8 as f32).collect();
+    let count = m.iter().sum::<f32>() as usize;
+    let pw = [1.0, 4.0, 4.0, 8.0];
+    let tensor = |v: &[f32], c: usize| {
+        Tensor::<4>::from_data(TensorData::new(v.to_vec(), [n, c, hh, ww]), &dev)
+    };
+    let got = vals(&ivmp_train::loss::sem_bce(
+        tensor(&x, 4),
+        tensor(&t, 4),
+        tensor(&m, 1),
+        count,
+        pw,
+    ))[0];
+    let mut want = 0f64;
+    for b in 0..n {
+        for (c, &pwc) in pw.iter().enumerate() {
+            for p in 0..hh * ww {
+                let i = (b * 4 + c) * hh * ww + p;
+                if m[b * hh * ww + p] == 0.0 {
+                    continue;
+                }
+                let sig = 1.0 / (1.0 + (-(x[i] as f64)).exp());
+                let (y, wt) = (t[i] as f64, if t[i] > 0.5 { pwc as f64 } else { 1.0 });
+                // -log of a probability that rounds to 0 in f64 is the logit's size.
+                let nll = if y > 0.5 {
+                    -sig.max(1e-300).ln()
+                } else {
+                    -(1.0 - sig).max(1e-300).ln()
+                };
+                want += wt * nll;
+            }
+        }
+    }
+    want /= (count * 4) as f64;
+    assert!(
+        (got as f64 - want).abs() <= 1e-5 + 1e-5 * want.abs(),
+        "sem_bce {got} vs {want}"
+    );
 }
 
 /// After precise BN on a single window, inference (running statistics) reproduces the
