@@ -69,7 +69,11 @@ fn window<'a>(
 }
 
 fn gpu_vs_cpu(variant: Variant, norm: BackboneNorm) {
-    let cfg = ModelConfig::small();
+    gpu_vs_cpu_at(&ModelConfig::small(), variant, norm);
+}
+
+fn gpu_vs_cpu_at(cfg: &ModelConfig, variant: Variant, norm: BackboneNorm) {
+    let cfg = cfg.clone();
     let rig = Rig::nuscenes_like(cfg.image_w as u32, cfg.image_h as u32);
     let w = Weights {
         backbone_norm: norm,
@@ -109,6 +113,28 @@ fn gpu_vs_cpu(variant: Variant, norm: BackboneNorm) {
 fn student_gpu_forward_matches_cpu_reference() {
     gpu_vs_cpu(Variant::Student, BackboneNorm::Frame);
     gpu_vs_cpu(Variant::Student, BackboneNorm::Running);
+}
+
+/// The small trunk at feature stride 4 (`small4`: block 2 keeps its resolution): the lift
+/// gets 44 x 16 feature pixels per camera, four times stride 8's, and the GPU graph still
+/// matches the CPU reference.
+#[test]
+fn the_stride_4_config_matches_cpu_reference_with_four_times_the_rays() {
+    let (c8, c4) = (ModelConfig::small(), ModelConfig::small4());
+    let strides = |c: &ModelConfig| -> Vec<usize> {
+        ivmp::model::arch::Arch::new(c)
+            .blocks
+            .iter()
+            .map(|b| b.stride)
+            .collect()
+    };
+    assert_eq!(strides(&c8), [1, 2, 2, 1]);
+    assert_eq!(strides(&c4), [1, 2, 1, 1]);
+    let (l8, l4) = (c8.lift(), c4.lift());
+    assert_eq!((l4.feat_w(), l4.feat_h()), (44, 8 * 2));
+    assert_eq!(l4.feat_w() * l4.feat_h(), 4 * l8.feat_w() * l8.feat_h());
+    gpu_vs_cpu_at(&c4, Variant::Student, BackboneNorm::Frame);
+    gpu_vs_cpu_at(&c4, Variant::Teacher, BackboneNorm::Frame);
 }
 
 #[test]

@@ -21,7 +21,11 @@ use crate::plan::route::Route;
 /// Configs and variants with parameter counts and FLOPs per frame.
 pub fn model_summary() -> Result<serde_json::Value> {
     let mut out = Vec::new();
-    for cfg in [ModelConfig::small(), ModelConfig::paper()] {
+    for cfg in [
+        ModelConfig::small(),
+        ModelConfig::small4(),
+        ModelConfig::paper(),
+    ] {
         let arch = Arch::new(&cfg);
         let rig = crate::geometry::rig::Rig::nuscenes_like(cfg.image_w as u32, cfg.image_h as u32);
         let mut variants = Vec::new();

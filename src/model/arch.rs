@@ -179,13 +179,24 @@ impl Arch {
                 ],
             )
         } else {
-            // A narrow EfficientNet-style trunk to stride 8, sized for CPU training.
+            // A narrow EfficientNet-style trunk to stride 8, sized for CPU training. At a
+            // smaller config stride the later strided blocks keep their resolution (the same
+            // weights: only the depthwise conv's stride differs).
+            let mut at = 2;
+            let mut s = |down: bool| {
+                if down && at < cfg.stride {
+                    at *= 2;
+                    2
+                } else {
+                    1
+                }
+            };
             (
                 16,
                 vec![
                     mb(16, 16, 1, 3, 1),
-                    mb(16, 24, 4, 3, 2),
-                    mb(24, 40, 4, 3, 2),
+                    mb(16, 24, 4, 3, s(true)),
+                    mb(24, 40, 4, 3, s(true)),
                     mb(40, 40, 4, 3, 1),
                 ],
             )
@@ -227,6 +238,15 @@ impl Arch {
             self.head_out() + self.flow_out()
         } else {
             self.cfg.depth_bins
+        }
+    }
+    /// The stride of flow conv `i` (0-based): 2 until the branch reaches the config's
+    /// feature stride, then 1 (small4's last flow conv keeps its resolution).
+    pub fn flow_stride(&self, i: usize) -> usize {
+        if (2usize << i) <= self.cfg.stride {
+            2
+        } else {
+            1
         }
     }
     /// Channels of the flow backbone's output (its last conv); 0 without one.

@@ -116,14 +116,26 @@ impl ModelConfig {
         }
     }
 
-    /// `small` or `paper`; any other name is an `Error::Param`.
+    /// [`ModelConfig::small`] at feature stride 4 (the backbone's last strided block keeps its
+    /// resolution): four times the lift's rays, for the lift's ceiling (docs/training.md, "The
+    /// lift's ceiling"). Not shipped: no weights are trained for it yet.
+    pub fn small4() -> Self {
+        ModelConfig {
+            name: "small4".into(),
+            stride: 4,
+            ..Self::small()
+        }
+    }
+
+    /// `small`, `small4` or `paper`; any other name is an `Error::Param`.
     pub fn by_name(name: &str) -> Result<Self> {
         match name {
             "small" => Ok(Self::small()),
+            "small4" => Ok(Self::small4()),
             "paper" => Ok(Self::paper()),
             _ => Err(Error::param(
                 "config",
-                format!("unknown config {name:?} (small, paper)"),
+                format!("unknown config {name:?} (small, small4, paper)"),
             )),
         }
     }

@@ -155,7 +155,9 @@ fn features(
             f = conv(
                 w,
                 &name,
-                Conv2d::new(cin, co, 3).stride(2).act(Act::Silu),
+                Conv2d::new(cin, co, 3)
+                    .stride(arch.flow_stride(i))
+                    .act(Act::Silu),
                 bn,
                 &f,
                 None,

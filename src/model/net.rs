@@ -345,7 +345,9 @@ impl Builder<'_> {
         let last = arch.flow.len() - 1;
         let mut cin = 2;
         for (i, &co) in arch.flow.iter().enumerate() {
-            let spec = Conv2d::new(cin, co, 3).stride(2).act(Act::Silu);
+            let spec = Conv2d::new(cin, co, 3)
+                .stride(arch.flow_stride(i))
+                .act(Act::Silu);
             (h, w) = spec.out_hw(h, w)?;
             let out = if i == last {
                 feat.slice(arch.head_out(), co)?

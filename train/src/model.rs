@@ -462,7 +462,7 @@ impl IvmpNet {
                 flow.push(ConvBn::load(
                     w,
                     &format!("flow.conv{}", i + 1),
-                    spec(cin, co, 3).stride(2),
+                    spec(cin, co, 3).stride(arch.flow_stride(i)),
                     frame,
                     dev,
                 )?);
