@@ -749,6 +749,22 @@ fn student_weights_relabel_between_s_and_s_nd_only() {
     assert!(e.contains("ivmp-t") && e.contains("ivmp-s"), "{e}");
 }
 
+/// Weights of one config go on at another of the same schema (small -> small4: strides only)
+/// and are refused, naming both, at one of another schema (paper).
+#[test]
+fn weights_reconfigure_between_configs_of_one_schema_only() {
+    let w = Weights::random(&ModelConfig::small(), Variant::Teacher, 3);
+    let w4 = w.clone().reconfigure(&ModelConfig::small4()).unwrap();
+    assert_eq!(w4.config, ModelConfig::small4());
+    assert_eq!(w4.tensors, w.tensors);
+    assert_eq!(w4.metadata["reconfigured_from"], "small");
+    let e = w
+        .reconfigure(&ModelConfig::paper())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("small") && e.contains("paper"), "{e}");
+}
+
 /// The paper config's student builds and runs a streaming frame (maps `[11, 200, 200, 8]`,
 /// finite, each class pair summing to 1): its 200 x 200 maps are not whole 16 x 4 tiles of U's
 /// fused tail, so their 2x2 means stay `Resample::Down2x` nodes, where the small config's 128 x

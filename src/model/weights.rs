@@ -153,6 +153,25 @@ impl Weights {
         Ok(self)
     }
 
+    /// The same tensors under another model config whose schema is the same (e.g. `small`
+    /// weights at `small4`, which differs in strides only): to go on training at the other
+    /// config. The metadata says `reconfigured_from`. `Error::Param` when the shapes differ.
+    pub fn reconfigure(mut self, cfg: &ModelConfig) -> Result<Weights> {
+        if Arch::new(cfg).schema(self.variant) != self.arch().schema(self.variant) {
+            return Err(Error::param(
+                "init",
+                format!(
+                    "{:?} weights do not fit config {:?} (another schema)",
+                    self.config.name, cfg.name
+                ),
+            ));
+        }
+        self.metadata
+            .insert("reconfigured_from".into(), self.config.name.clone());
+        self.config = cfg.clone();
+        Ok(self)
+    }
+
     /// A teacher that computes exactly what these student-graph weights compute (IVMP-S or
     /// IVMP-S-ND): every shared tensor copied, the flow backbone seeded random, and the `flow.mix`
     /// 1x1 set to pass the context through (`[I | 0]`, bias 0), so the flow features start with

@@ -188,6 +188,12 @@ fn main() -> Result<()> {
         }
         (None, Some(p)) => {
             let mut w = Weights::load(p)?;
+            if w.config != cfg {
+                // `--model` names another config of the same schema (small -> small4).
+                w = w
+                    .reconfigure(&cfg)
+                    .with_context(|| format!("--init {} at --model {}", p.display(), cfg.name))?;
+            }
             if variant.has_flow() && !w.variant.has_flow() {
                 // A teacher on from student-graph weights: function-preserving warm start.
                 w = w
