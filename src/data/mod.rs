@@ -222,6 +222,38 @@ pub fn encode_flow(flow: &[[f32; 2]], valid: &[bool]) -> Vec<u8> {
     out
 }
 
+/// Index of the route point where the route ahead of frame `t0`'s ego starts: the closest
+/// point among those the ego can have reached by then. The nearest point alone is wrong where
+/// the path crosses itself or closes a loop (an intersection driven twice: the later pass
+/// points the other way, and at a loop's end only one point is left), so the search stops
+/// at the arc length of frame 0's point plus the distance driven since, plus 20 m. Leaves
+/// at least two points ahead (`route` has two or more: `Sequence::open` checks).
+pub(crate) fn route_start(route: &[[f32; 2]], frames: &[FrameMeta], t0: usize) -> usize {
+    let mut cum = Vec::with_capacity(route.len());
+    let mut acc = 0f32;
+    for (i, p) in route.iter().enumerate() {
+        if i > 0 {
+            acc += (p[0] - route[i - 1][0]).hypot(p[1] - route[i - 1][1]);
+        }
+        cum.push(acc);
+    }
+    let nearest = |e: &EgoState, upto: f32| {
+        let d2 = |p: &[f32; 2]| (p[0] - e.x).powi(2) + (p[1] - e.y).powi(2);
+        (0..route.len())
+            .take_while(|&i| i == 0 || cum[i] <= upto)
+            .min_by(|&a, &b| d2(&route[a]).total_cmp(&d2(&route[b])))
+            .unwrap_or(0)
+    };
+    // Frame 0 starts within the first stretch of its path (measured: <= 27 m from its start).
+    let first = nearest(&frames[0].ego, 60.0);
+    let driven: f32 = frames[1..=t0]
+        .iter()
+        .zip(&frames[..t0])
+        .map(|(b, a)| (b.ego.x - a.ego.x).hypot(b.ego.y - a.ego.y))
+        .sum();
+    nearest(&frames[t0].ego, cum[first] + driven + 20.0).min(route.len().saturating_sub(2))
+}
+
 pub(crate) fn to_ego(t0: &Se2, p: [f32; 2]) -> [f32; 2] {
     t0.inverse().apply(p)
 }
@@ -735,12 +767,8 @@ impl Sequence {
                 ]
             })
             .collect();
-        // Route ahead from the closest route point.
-        let ego_p = [pose0.x, pose0.y];
-        let d2 = |p: &[f32; 2]| (p[0] - ego_p[0]).powi(2) + (p[1] - ego_p[1]).powi(2);
-        let start = (0..self.meta.route.len())
-            .min_by(|&a, &b| d2(&self.meta.route[a]).total_cmp(&d2(&self.meta.route[b])))
-            .unwrap_or(0);
+        // Route ahead from the closest route point the ego can have reached.
+        let start = route_start(&self.meta.route, fr, t0);
         let route = self.meta.route[start..]
             .iter()
             .take(81)
@@ -846,4 +874,65 @@ pub fn check(dir: &Path) -> Result<CheckReport> {
         frames,
         files,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn frame(index: usize, x: f32, y: f32) -> FrameMeta {
+        FrameMeta {
+            index,
+            time: index as f64 * FRAME_DT as f64,
+            ego: EgoState {
+                x,
+                y,
+                ..EgoState::default()
+            },
+            agents: vec![],
+        }
+    }
+
+    /// A path east along y = 0 from x = -10, then north, west and south round a 40 m block,
+    /// then south through the first leg's crossing, 0.3 m east of it: the crossing near
+    /// (20, 0) is passed twice, 1 m between points.
+    fn crossing_route() -> Vec<[f32; 2]> {
+        let mut r: Vec<[f32; 2]> = (-10..=40).map(|x| [x as f32, 0.0]).collect();
+        r.extend((1..=40).map(|y| [40.0, y as f32]));
+        r.extend((1..=20).map(|x| [40.0 - x as f32, 40.0]));
+        r.extend((1..=60).map(|y| [20.3, 40.0 - y as f32]));
+        r
+    }
+
+    #[test]
+    fn route_ahead_starts_at_the_pass_the_ego_is_on_not_a_later_one() {
+        let route = crossing_route();
+        // The ego drives east from x = -5 in 2.52 m steps and is at (20.2, 0) at frame 10:
+        // nearer the later southbound pass's (20.3, 0) than its own pass's (20, 0).
+        let frames: Vec<FrameMeta> = (0..=10)
+            .map(|k| frame(k, -5.0 + 2.52 * k as f32, 0.0))
+            .collect();
+        let later = route.iter().position(|p| *p == [20.3, 0.0]).unwrap();
+        assert!(later >= 150, "the fixture's second pass is at {later}");
+        let s = route_start(&route, &frames, 10);
+        assert_eq!(route[s], [20.0, 0.0], "start {s}");
+        assert!(s < 40, "picked the later pass at {s}");
+        // Off the crossing the nearest point is the answer, as before.
+        assert_eq!(route[route_start(&route, &frames, 4)], [5.0, 0.0]);
+    }
+
+    #[test]
+    fn route_ahead_keeps_two_points_at_the_end_of_the_path() {
+        let route = crossing_route();
+        let n = route.len();
+        let end = route[n - 1];
+        let frames: Vec<FrameMeta> = (0..=200)
+            .map(|k| {
+                let p = route[(k + 10).min(n - 1)];
+                frame(k, p[0], p[1])
+            })
+            .collect();
+        let s = route_start(&route, &frames, 200);
+        assert_eq!(s, n - 2, "ego at {end:?}");
+    }
 }
