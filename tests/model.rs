@@ -137,6 +137,21 @@ fn the_stride_4_config_matches_cpu_reference_with_four_times_the_rays() {
     gpu_vs_cpu_at(&c4, Variant::Teacher, BackboneNorm::Frame);
 }
 
+/// `small4u`: the trunk to stride 8 as `small`'s, the lift at stride 4 from the head's 2x
+/// upsampling plus `backbone.skip` of block 1 (the teacher's flow features 2x up too); random
+/// weights, so the skip is far from zero. The GPU graph matches the CPU reference.
+#[test]
+fn the_upsampled_head_config_matches_cpu_reference() {
+    let c = ModelConfig::small4u();
+    let arch = ivmp::model::arch::Arch::new(&c);
+    let strides: Vec<usize> = arch.blocks.iter().map(|b| b.stride).collect();
+    assert_eq!(strides, [1, 2, 2, 1], "the trunk keeps small's strides");
+    assert_eq!(arch.skip_from(), Some((1, 24)));
+    assert_eq!((c.lift().feat_w(), c.lift().feat_h()), (44, 16));
+    gpu_vs_cpu_at(&c, Variant::Student, BackboneNorm::Frame);
+    gpu_vs_cpu_at(&c, Variant::Teacher, BackboneNorm::Frame);
+}
+
 #[test]
 fn teacher_gpu_forward_matches_cpu_reference() {
     gpu_vs_cpu(Variant::Teacher, BackboneNorm::Frame);
@@ -758,6 +773,24 @@ fn weights_reconfigure_between_configs_of_one_schema_only() {
     assert_eq!(w4.config, ModelConfig::small4());
     assert_eq!(w4.tensors, w.tensors);
     assert_eq!(w4.metadata["reconfigured_from"], "small");
+    // small -> small4u adds the skip, at zero; every other tensor is the same.
+    let wu = w.clone().reconfigure(&ModelConfig::small4u()).unwrap();
+    for (name, t) in &wu.tensors {
+        match w.tensors.get(name) {
+            Some(old) => assert_eq!(t, old, "{name}"),
+            None => {
+                assert!(name.starts_with("backbone.skip."), "{name}");
+                assert!(t.1.iter().all(|v| *v == 0.0), "{name} is not zero");
+            }
+        }
+    }
+    assert_eq!(wu.tensors.len(), w.tensors.len() + 2);
+    // The way back would drop trained tensors: refused.
+    let e = wu
+        .reconfigure(&ModelConfig::small())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("small4u"), "{e}");
     let e = w
         .reconfigure(&ModelConfig::paper())
         .unwrap_err()

@@ -24,6 +24,7 @@ pub fn model_summary() -> Result<serde_json::Value> {
     for cfg in [
         ModelConfig::small(),
         ModelConfig::small4(),
+        ModelConfig::small4u(),
         ModelConfig::paper(),
     ] {
         let arch = Arch::new(&cfg);

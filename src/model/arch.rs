@@ -184,7 +184,7 @@ impl Arch {
             // weights: only the depthwise conv's stride differs).
             let mut at = 2;
             let mut s = |down: bool| {
-                if down && at < cfg.stride {
+                if down && at < cfg.trunk_stride() {
                     at *= 2;
                     2
                 } else {
@@ -243,11 +243,27 @@ impl Arch {
     /// The stride of flow conv `i` (0-based): 2 until the branch reaches the config's
     /// feature stride, then 1 (small4's last flow conv keeps its resolution).
     pub fn flow_stride(&self, i: usize) -> usize {
-        if (2usize << i) <= self.cfg.stride {
+        if (2usize << i) <= self.cfg.trunk_stride() {
             2
         } else {
             1
         }
+    }
+    /// With `head_up`: the block whose output `backbone.skip` reads (the last one at the lift's
+    /// stride) and its channels; `None` without `head_up` or when no block is at that stride.
+    pub fn skip_from(&self) -> Option<(usize, usize)> {
+        if !self.cfg.head_up {
+            return None;
+        }
+        let mut at = 2;
+        let mut found = None;
+        for (i, b) in self.blocks.iter().enumerate() {
+            at *= b.stride;
+            if at == self.cfg.stride {
+                found = Some((i, b.cout));
+            }
+        }
+        found
     }
     /// Channels of the flow backbone's output (its last conv); 0 without one.
     pub fn flow_out(&self) -> usize {
@@ -304,6 +320,9 @@ impl Arch {
             self.last_channels(),
             1,
         );
+        if let Some((_, cin)) = self.skip_from() {
+            conv_b(&mut s, "backbone.skip", self.head_out(), cin, 1);
+        }
         if variant.has_flow() {
             let mut cin = 2;
             for (i, &co) in self.flow.iter().enumerate() {
@@ -379,7 +398,12 @@ pub fn schema_markdown() -> String {
          M themselves are left as the network gives them. Absent means all 1 (p as it is).\n\n\
          The feature tensor per camera is `[depth logits (D) | context (C)]`; the teacher appends\n\
          `[flow features | mixed context]`. M channel 2c is class c (drivable, lane divider,\n\
-         vehicle, pedestrian), 2c + 1 is not class c.\n",
+         vehicle, pedestrian), 2c + 1 is not class c.\n\n\
+         A config with `head_up` (`small4u`: `small`'s trunk to stride 8, the lift at stride 4)\n\
+         adds `backbone.skip.weight` `[D + C, c, 1, 1]` and `backbone.skip.bias` `[D + C]`, a\n\
+         1x1 conv of the last block at the lift's stride (c its channels, 24 at `small4u`),\n\
+         added to the head's output after its bilinear 2x; the teacher's flow features are\n\
+         upsampled 2x the same way. Otherwise its tensors are `small`'s.\n",
     );
     for cfg in [ModelConfig::small(), ModelConfig::paper()] {
         let arch = Arch::new(&cfg);

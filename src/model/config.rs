@@ -51,6 +51,13 @@ pub struct ModelConfig {
     pub z_min: f32,
     /// Highest ego z (m) of a lifted point (exclusive).
     pub z_max: f32,
+    /// Lift at `stride` from a trunk that runs to `2 * stride`: the head's output is
+    /// bilinearly upsampled 2x and `backbone.skip` (a 1x1 conv of the trunk's last feature map
+    /// at `stride`) is added to it. Every trained receptive field of the `2 * stride` trunk is
+    /// kept, and with the skip at zero the lift reads exactly the upsampled head. Absent in
+    /// files before it (false).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub head_up: bool,
 }
 
 impl ModelConfig {
@@ -82,6 +89,7 @@ impl ModelConfig {
             },
             z_min: -10.0,
             z_max: 10.0,
+            head_up: false,
         }
     }
 
@@ -113,6 +121,7 @@ impl ModelConfig {
             },
             z_min: -10.0,
             z_max: 10.0,
+            head_up: false,
         }
     }
 
@@ -127,15 +136,37 @@ impl ModelConfig {
         }
     }
 
-    /// `small`, `small4` or `paper`; any other name is an `Error::Param`.
+    /// [`ModelConfig::small`]'s trunk to stride 8, lifted at stride 4 (`head_up`): four times
+    /// the lift's rays like `small4`, but every block keeps its stride, so the shipped `small`
+    /// weights go on with the skip at zero (`Weights::reconfigure`).
+    pub fn small4u() -> Self {
+        ModelConfig {
+            name: "small4u".into(),
+            stride: 4,
+            head_up: true,
+            ..Self::small()
+        }
+    }
+
+    /// The stride of the image trunk's last feature map: `stride`, or twice it with `head_up`.
+    pub fn trunk_stride(&self) -> usize {
+        if self.head_up {
+            2 * self.stride
+        } else {
+            self.stride
+        }
+    }
+
+    /// `small`, `small4`, `small4u` or `paper`; any other name is an `Error::Param`.
     pub fn by_name(name: &str) -> Result<Self> {
         match name {
             "small" => Ok(Self::small()),
             "small4" => Ok(Self::small4()),
+            "small4u" => Ok(Self::small4u()),
             "paper" => Ok(Self::paper()),
             _ => Err(Error::param(
                 "config",
-                format!("unknown config {name:?} (small, small4, paper)"),
+                format!("unknown config {name:?} (small, small4, small4u, paper)"),
             )),
         }
     }

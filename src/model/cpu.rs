@@ -94,6 +94,8 @@ fn features(
     let bn = w.backbone_conv_norm();
     let stem = Conv2d::new(3, arch.stem, 3).stride(2).act(Act::Silu);
     let mut cur = conv(w, "backbone.stem", stem, bn, x, None)?;
+    let skip = arch.skip_from();
+    let mut skip_src = None;
     for (i, b) in arch.blocks.iter().enumerate() {
         let p = format!("backbone.blocks.{i}");
         let input = cur.clone();
@@ -135,8 +137,11 @@ fn features(
             &d,
             res,
         )?;
+        if skip.is_some_and(|(s, _)| s == i) {
+            skip_src = Some(cur.clone());
+        }
     }
-    let head = conv(
+    let mut head = conv(
         w,
         "backbone.head",
         Conv2d::new(arch.last_channels(), arch.head_out(), 1),
@@ -144,6 +149,18 @@ fn features(
         &cur,
         None,
     )?;
+    if let (Some((_, cin)), Some(src)) = (skip, &skip_src) {
+        // The head at the trunk's stride, 2x up, plus the skip of the stride-`stride` block.
+        let up = Resample::Up2x.cpu(&head);
+        head = conv(
+            w,
+            "backbone.skip",
+            Conv2d::new(cin, arch.head_out(), 1),
+            ConvNorm::Bias,
+            src,
+            Some(&up),
+        )?;
+    }
     let variant = w.variant;
     let mut feat = HostTensor::zeros(head.n, head.h, head.w, arch.feat_channels(variant));
     set_channels(&mut feat, 0, &head);
@@ -163,6 +180,9 @@ fn features(
                 None,
             )?;
             cin = co;
+        }
+        if arch.cfg.head_up {
+            f = Resample::Up2x.cpu(&f);
         }
         set_channels(&mut feat, arch.head_out(), &f);
         let c = arch.cfg.channels;

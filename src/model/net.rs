@@ -226,7 +226,12 @@ impl Builder<'_> {
         let (mut h, mut w) = stem.out_hw(x.h, x.w)?;
         let mut cur = self.tensor("bb.stem", [n, h, w, arch.stem])?;
         self.conv("backbone.stem", "backbone.stem", stem, bn, x, cur, None)?;
+        let skip = arch.skip_from();
+        let mut skip_src = None;
         for (i, b) in arch.blocks.iter().enumerate() {
+            if skip.is_some_and(|(s, _)| s + 1 == i) {
+                skip_src = Some(cur);
+            }
             let p = format!("backbone.blocks.{i}");
             let input = cur;
             let dw = Conv2d::new(b.mid(), b.mid(), b.k)
@@ -324,16 +329,45 @@ impl Builder<'_> {
             (h, w) = (oh, ow);
         }
         let head = Conv2d::new(arch.last_channels(), arch.head_out(), 1);
+        let Some((s, cin)) = skip else {
+            self.conv(
+                "backbone.head",
+                "backbone.head",
+                head,
+                ConvNorm::Bias,
+                cur,
+                feat.slice(0, arch.head_out())?,
+                None,
+            )?;
+            return Ok(());
+        };
+        // head_up: the 1x1 head at the trunk's stride, bilinearly 2x up (they commute, so this
+        // is the head of the upsampled trunk at a quarter of the cost), plus the skip's 1x1.
+        if s + 1 == arch.blocks.len() {
+            skip_src = Some(cur);
+        }
+        let skip_src = skip_src.ok_or_else(|| Error::node("backbone.skip", "no skip source"))?;
+        let coarse = self.tensor("bb.head", [n, h, w, arch.head_out()])?;
         self.conv(
             "backbone.head",
             "backbone.head",
             head,
             ConvNorm::Bias,
             cur,
-            feat.slice(0, arch.head_out())?,
+            coarse,
             None,
         )?;
-        Ok(())
+        let up = self.tensor("bb.head.up", [n, 2 * h, 2 * w, arch.head_out()])?;
+        Resample::Up2x.add(self.g, "backbone.head.up", coarse, up)?;
+        self.conv(
+            "backbone.skip",
+            "backbone.skip",
+            Conv2d::new(cin, arch.head_out(), 1),
+            ConvNorm::Bias,
+            skip_src,
+            feat.slice(0, arch.head_out())?,
+            Some(up),
+        )
     }
 
     /// Teacher: flow backbone on `flow` `[n, H, W, 2]` into feat's flow channels, then `mix`.
@@ -349,7 +383,7 @@ impl Builder<'_> {
                 .stride(arch.flow_stride(i))
                 .act(Act::Silu);
             (h, w) = spec.out_hw(h, w)?;
-            let out = if i == last {
+            let out = if i == last && !arch.cfg.head_up {
                 feat.slice(arch.head_out(), co)?
             } else {
                 self.tensor(&format!("flow.{i}"), [n, h, w, co])?
@@ -358,6 +392,11 @@ impl Builder<'_> {
             self.conv(&name, &name, spec, bn, cur, out, None)?;
             cur = out;
             cin = co;
+        }
+        if arch.cfg.head_up {
+            // The flow features at the trunk's stride, 2x up to the lift's as the head's are.
+            let dst = feat.slice(arch.head_out(), cin)?;
+            Resample::Up2x.add(self.g, "flow.up", cur, dst)?;
         }
         let c = arch.cfg.channels;
         let mix = Conv2d::new(c + cin, c, 1);

@@ -154,10 +154,17 @@ impl Weights {
     }
 
     /// The same tensors under another model config whose schema is the same (e.g. `small`
-    /// weights at `small4`, which differs in strides only): to go on training at the other
-    /// config. The metadata says `reconfigured_from`. `Error::Param` when the shapes differ.
+    /// weights at `small4`, which differs in strides only), or the same plus `backbone.skip`
+    /// (`small` -> `small4u`, whose skip starts at zero, so the lift reads the upsampled head of
+    /// these weights): to go on training at the other config. The metadata says
+    /// `reconfigured_from`. `Error::Param` when any other tensor differs.
     pub fn reconfigure(mut self, cfg: &ModelConfig) -> Result<Weights> {
-        if Arch::new(cfg).schema(self.variant) != self.arch().schema(self.variant) {
+        let to = Arch::new(cfg).schema(self.variant);
+        let from = self.arch().schema(self.variant);
+        let added: Vec<_> = to.iter().filter(|t| !from.contains(t)).cloned().collect();
+        let fits = from.iter().all(|t| to.contains(t))
+            && added.iter().all(|(n, _)| n.starts_with("backbone.skip."));
+        if !fits {
             return Err(Error::param(
                 "init",
                 format!(
@@ -165,6 +172,10 @@ impl Weights {
                     self.config.name, cfg.name
                 ),
             ));
+        }
+        for (name, shape) in added {
+            let len = shape.iter().product();
+            self.tensors.insert(name, (shape, vec![0.0; len]));
         }
         self.metadata
             .insert("reconfigured_from".into(), self.config.name.clone());

@@ -372,6 +372,8 @@ pub struct IvmpNet {
     pub stem: ConvBn,
     pub blocks: Vec<MbConv>,
     pub head: Conv2d,
+    /// `backbone.skip` (configs with `head_up`).
+    pub skip: Option<Conv2d>,
     pub flow: Vec<ConvBn>,
     pub flow_mix: Option<Conv2d>,
     pub fusion_d1: ConvBn,
@@ -498,6 +500,15 @@ impl IvmpNet {
                 spec(arch.last_channels(), arch.head_out(), 1),
                 dev,
             )?,
+            skip: match arch.skip_from() {
+                Some((_, cin)) => Some(conv_b(
+                    w,
+                    "backbone.skip",
+                    spec(cin, arch.head_out(), 1),
+                    dev,
+                )?),
+                None => None,
+            },
             flow,
             flow_mix,
             fusion_d1: ConvBn::load(
@@ -539,6 +550,9 @@ impl IvmpNet {
             b.export(&mut t, &format!("backbone.blocks.{i}"));
         }
         put_conv_b(&mut t, "backbone.head", &self.head);
+        if let Some(sk) = &self.skip {
+            put_conv_b(&mut t, "backbone.skip", sk);
+        }
         for (i, f) in self.flow.iter().enumerate() {
             f.export(&mut t, &format!("flow.conv{}", i + 1));
         }
@@ -596,10 +610,20 @@ impl IvmpNet {
         flow: Option<Tensor<4>>,
     ) -> Result<(Tensor<4>, Tensor<4>)> {
         let mut cur = silu(self.stem.forward(x));
-        for (b, m) in arch.blocks.iter().zip(&self.blocks) {
+        let skip_at = arch.skip_from().map(|(i, _)| i);
+        let mut skip_src = None;
+        for (i, (b, m)) in arch.blocks.iter().zip(&self.blocks).enumerate() {
             cur = m.forward(cur, b.residual());
+            if skip_at == Some(i) {
+                skip_src = Some(cur.clone());
+            }
         }
-        let head = conv(&self.head, cur);
+        let mut head = conv(&self.head, cur);
+        if let Some(sk) = &self.skip {
+            // head_up: the head at the trunk's stride, 2x up, plus the skip (as the runtime).
+            let src = skip_src.ok_or_else(|| anyhow!("backbone.skip has no source block"))?;
+            head = up2x(head) + conv(sk, src);
+        }
         let (d, c) = (arch.cfg.depth_bins, arch.cfg.channels);
         let depth = softmax(head.clone().narrow(1, 0, d), 1);
         let mut ctx = head.narrow(1, d, c);
@@ -607,6 +631,9 @@ impl IvmpNet {
             let mut f = flow.ok_or_else(|| anyhow!("the teacher needs optical flow input"))?;
             for l in &self.flow {
                 f = silu(l.forward(f));
+            }
+            if arch.cfg.head_up {
+                f = up2x(f);
             }
             ctx = conv(mix, Tensor::cat(vec![ctx, f], 1));
         }

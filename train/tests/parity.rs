@@ -191,6 +191,31 @@ fn parity_teacher_runtime_vs_burn() {
     parity(Variant::Teacher);
 }
 
+/// `small4u` (the lift at stride 4 from the upsampled stride-8 head plus the skip): the
+/// teacher's weights reconfigured there with the skip moved off zero, so both the skip and
+/// the upsampled flow features are in the comparison.
+#[test]
+fn parity_upsampled_head_runtime_vs_burn() {
+    let data = fixture();
+    let (w, kind) = weights(Variant::Teacher, &data, &ModelConfig::small());
+    let cfg = ModelConfig::small4u();
+    let mut w = w.reconfigure(&cfg).unwrap();
+    for (name, (_, v)) in w.tensors.iter_mut() {
+        if name.starts_with("backbone.skip.") {
+            for (i, x) in v.iter_mut().enumerate() {
+                *x = 0.05 * ((i as f32) * 0.61).sin();
+            }
+        }
+    }
+    parity_of(
+        Variant::Teacher,
+        &cfg,
+        &data,
+        &w,
+        &format!("{kind}, small4u"),
+    );
+}
+
 #[test]
 fn parity_il_runtime_vs_burn() {
     parity(Variant::Il);

@@ -919,3 +919,53 @@ fn a_teacher_cache_gives_the_same_run_cold_and_warm() {
     );
     let _ = std::fs::remove_dir_all(&base);
 }
+
+/// `small` weights at `small4u` (`Weights::reconfigure`: the skip starts at zero) give the
+/// lift the bilinear 2x of what they gave it at `small`: the context exactly (every op on
+/// the way is linear after the trunk), the depth logits too (softmax of the upsampled logits);
+/// with the skip moved off zero the context changes. The trunk is shared: the same weights
+/// and the same images give the same stride-8 features at both configs.
+#[test]
+fn the_upsampled_head_starts_as_the_stride_8_head_upsampled() {
+    let dev = Device::flex();
+    let mut rng = Rng::new(41);
+    let (c8, c4) = (ModelConfig::small(), ModelConfig::small4u());
+    let w8 = Weights::random(&c8, Variant::StudentNd, 9);
+    let w4 = w8.clone().reconfigure(&c4).unwrap();
+    let x = random([6, 3, c8.image_h, c8.image_w], &mut rng, &dev);
+    let net8 = IvmpNet::from_weights(&w8, &dev).unwrap();
+    let net4 = IvmpNet::from_weights(&w4, &dev).unwrap();
+    let (a8, a4) = (
+        ivmp::model::arch::Arch::new(&c8),
+        ivmp::model::arch::Arch::new(&c4),
+    );
+    let (d8, x8) = net8.features(&a8, x.clone(), None).unwrap();
+    let (d4, x4) = net4.features(&a4, x.clone(), None).unwrap();
+    let (l4, l8) = (c4.lift(), c8.lift());
+    assert_eq!(x4.dims(), [6, c4.channels, l4.feat_h(), l4.feat_w()]);
+    assert_eq!(
+        (l4.feat_h(), l4.feat_w()),
+        (2 * l8.feat_h(), 2 * l8.feat_w())
+    );
+    let up = ivmp_train::resample::up2x(x8.clone());
+    assert_close("context", &vals(&x4), &vals(&up), 1e-5, 1e-5);
+    // Depth: the upsampled distribution is a different one, but its logits are the upsampled
+    // logits, so log pi4 - up(log pi8) is constant over the bins of each pixel.
+    let diff = d4.log() - ivmp_train::resample::up2x(d8.log());
+    let spread = diff.clone().max_dim(1) - diff.min_dim(1);
+    let worst = vals(&spread).into_iter().fold(0f32, f32::max);
+    assert!(
+        worst < 1e-3,
+        "depth logits are not the upsampled ones: {worst}"
+    );
+    // The skip is wired: moved off zero, it changes the context.
+    let mut w4b = w4.clone();
+    let (_, sk) = w4b.tensors.get_mut("backbone.skip.weight").unwrap();
+    for (i, v) in sk.iter_mut().enumerate() {
+        *v = 0.05 * ((i as f32) * 0.37).sin();
+    }
+    let net4b = IvmpNet::from_weights(&w4b, &dev).unwrap();
+    let (_, x4b) = net4b.features(&a4, x, None).unwrap();
+    let moved = vals(&(x4b - x4).abs()).into_iter().fold(0f32, f32::max);
+    assert!(moved > 1e-3, "the skip has no effect: {moved}");
+}
