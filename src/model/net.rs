@@ -329,25 +329,13 @@ impl Builder<'_> {
             (h, w) = (oh, ow);
         }
         let head = Conv2d::new(arch.last_channels(), arch.head_out(), 1);
-        let Some((s, cin)) = skip else {
-            self.conv(
-                "backbone.head",
-                "backbone.head",
-                head,
-                ConvNorm::Bias,
-                cur,
-                feat.slice(0, arch.head_out())?,
-                None,
-            )?;
-            return Ok(());
-        };
+        let dst = feat.slice(0, arch.head_out())?;
         // head_up: the 1x1 head at the trunk's stride, bilinearly 2x up (they commute, so this
         // is the head of the upsampled trunk at a quarter of the cost), plus the skip's 1x1.
-        if s + 1 == arch.blocks.len() {
-            skip_src = Some(cur);
-        }
-        let skip_src = skip_src.ok_or_else(|| Error::node("backbone.skip", "no skip source"))?;
-        let coarse = self.tensor("bb.head", [n, h, w, arch.head_out()])?;
+        let coarse = match skip {
+            Some(_) => self.tensor("bb.head", [n, h, w, arch.head_out()])?,
+            None => dst,
+        };
         self.conv(
             "backbone.head",
             "backbone.head",
@@ -357,6 +345,13 @@ impl Builder<'_> {
             coarse,
             None,
         )?;
+        let Some((s, cin)) = skip else {
+            return Ok(());
+        };
+        if s + 1 == arch.blocks.len() {
+            skip_src = Some(cur);
+        }
+        let skip_src = skip_src.ok_or_else(|| Error::node("backbone.skip", "no skip source"))?;
         let up = self.tensor("bb.head.up", [n, 2 * h, 2 * w, arch.head_out()])?;
         Resample::Up2x.add(self.g, "backbone.head.up", coarse, up)?;
         self.conv(
@@ -365,7 +360,7 @@ impl Builder<'_> {
             Conv2d::new(cin, arch.head_out(), 1),
             ConvNorm::Bias,
             skip_src,
-            feat.slice(0, arch.head_out())?,
+            dst,
             Some(up),
         )
     }
