@@ -7,7 +7,8 @@
 //! context; with `head_up` the head's output at the trunk's stride is 2x upsampled and
 //! `backbone.skip`, a 1x1 of the last block at the lift's stride, is added) -> softmax over
 //! depth -> lift + splat -> BEV `[1, X', Y', C]`; five frames (ring + SE(2) warps) -> F_b
-//! `[1, X', Y', 5C]` -> fusion (two parallel 3x3 convs, dilation 1 and 2) -> F_f `[1, X', Y', Cf]` -> init (3x3 conv, U) -> S_t0; ten recurrent steps
+//! `[1, X', Y', 5C]` -> fusion (two parallel 3x3 convs, dilation 1 and 2) -> F_f
+//! `[1, X', Y', Cf]` -> init (3x3 conv, U) -> S_t0; ten recurrent steps
 //! S_t = S_{t-1} + U(concat(F_f, down(S_{t-1}))) -> S `[11, X, Y, 8]` -> per-class two-way
 //! softmax -> M `[11, X, Y, 8]` (channel 2c = class c, 2c + 1 = not class c).
 //! U(z) = conv1x1(relu(conv3x3(up2x(reduce1x1(z))))): the linear 1x1 `reduce` runs before the
