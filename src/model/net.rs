@@ -229,9 +229,6 @@ impl Builder<'_> {
         let skip = arch.skip_from();
         let mut skip_src = None;
         for (i, b) in arch.blocks.iter().enumerate() {
-            if skip.is_some_and(|(s, _)| s + 1 == i) {
-                skip_src = Some(cur);
-            }
             let p = format!("backbone.blocks.{i}");
             let input = cur;
             let dw = Conv2d::new(b.mid(), b.mid(), b.k)
@@ -311,22 +308,23 @@ impl Builder<'_> {
                     });
                     self.frame_norm(&name, out, gamma, beta, Act::None, res, partials)?;
                 }
-                cur = out;
-                (h, w) = (oh, ow);
-                continue;
+            } else {
+                se::add(self.g, &format!("{p}.se"), d, b.se_hidden, &sw, d)?;
+                self.conv(
+                    &format!("{p}.project"),
+                    &format!("{p}.project"),
+                    proj,
+                    bn,
+                    d,
+                    out,
+                    res,
+                )?;
             }
-            se::add(self.g, &format!("{p}.se"), d, b.se_hidden, &sw, d)?;
-            self.conv(
-                &format!("{p}.project"),
-                &format!("{p}.project"),
-                proj,
-                bn,
-                d,
-                out,
-                res,
-            )?;
             cur = out;
             (h, w) = (oh, ow);
+            if skip.is_some_and(|(s, _)| s == i) {
+                skip_src = Some(out);
+            }
         }
         let head = Conv2d::new(arch.last_channels(), arch.head_out(), 1);
         let dst = feat.slice(0, arch.head_out())?;
@@ -345,12 +343,9 @@ impl Builder<'_> {
             coarse,
             None,
         )?;
-        let Some((s, cin)) = skip else {
+        let Some((_, cin)) = skip else {
             return Ok(());
         };
-        if s + 1 == arch.blocks.len() {
-            skip_src = Some(cur);
-        }
         let skip_src = skip_src.ok_or_else(|| Error::node("backbone.skip", "no skip source"))?;
         let up = self.tensor("bb.head.up", [n, 2 * h, 2 * w, arch.head_out()])?;
         Resample::Up2x.add(self.g, "backbone.head.up", coarse, up)?;
